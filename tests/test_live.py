@@ -313,8 +313,8 @@ def test_local_loop_safety_stops(small_phantom):
 
 
 def test_live_config_and_geometry_errors(small_phantom):
-    with pytest.raises(ValueError, match="smoothing"):
-        LiveConfig(features=FeatureConfig(smoothing=(2e-3, 1e-3)))
+    # no coarse-to-fine on external images: the finest σ of a schedule
+    assert LiveConfig(features=FeatureConfig(smoothing=(2e-3, 1e-3))).features.smoothing == (1e-3,)
     with pytest.raises(ValueError, match="matrix"):
         LiveConfig(control=ControlConfig(matrix="desired"))
     with pytest.raises(ValueError, match="roi_size"):

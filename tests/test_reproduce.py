@@ -176,7 +176,7 @@ def test_results_json_holds_the_figures(small_run):
     e = js["experiments"]
     # Fig. 6 e–f: both runs, capped at the test's max_iter, with their final errors
     runs = e["fig6ef"]["figures"]["runs"]
-    assert set(runs) == {"default", "raw"} and runs["raw"]["smoothing_mm"] == 0.0
+    assert set(runs) == {"default", "raw"} and runs["raw"]["smoothing_mm"] == [0.0]
     for r in runs.values():
         assert 1 <= r["iterations"] <= 30 and len(r["final_pose_error"]) == 6
         assert r["servo_time_s"] == pytest.approx(r["iterations"] * 0.04)

@@ -186,6 +186,13 @@ def test_cli_writes_result_and_plots(tmp_path):
         assert (out / f).stat().st_size > 0
     trace = np.loadtxt(out / "trace.csv", delimiter=",", skiprows=1)
     assert trace.shape == (16, len(TRACE_COLUMNS))
+    # hybrid force/vision on moving tissue from the command line
+    out2 = tmp_path / "force"
+    assert main(["tracking", "--volume", str(path), "--motion", "sin:ty=1mm,period=2s", "--duration", "0.4",
+                 "--gain", "10", "--kalman", "--matrix", "desired", "--smoothing", "1", "--force", "2",
+                 "--out", str(out2), "--quiet"]) == 0
+    rf = json.loads((out2 / "result.json").read_text())
+    assert rf["force_n"] == 2.0 and abs(rf["final_force_n"] - 2.0) < 0.3
     # a bad motion is a clear error (exit status 2)
     assert main(["tracking", "--volume", str(path), "--motion", "sin:tz=2mm", "--out", str(out)]) == 2
 
@@ -225,3 +232,38 @@ def test_viper_arm_carries_the_probe(phantom, probe):
     e_free = np.linalg.norm(free.tracking[:, ERR][:, :3], axis=1).max()
     e_arm = np.linalg.norm(arm.tracking[:, ERR][:, :3], axis=1).max()
     assert e_arm < 2.0 * e_free + 0.05, (e_free, e_arm)
+
+
+def test_force_tracking_keeps_the_contact_and_the_target(phantom, probe):
+    # hybrid force/vision on moving tissue: y_p to the force law, the Kalman feed-forward
+    # on all six axes (y from the force: skin velocity = probe velocity − d(penetration)/dt)
+    res = _run(phantom, probe, motion="sin:ty=3mm,tz=3mm,period=5s", duration=3.0, kalman=True, force=1.0)
+    assert not res.lost, res.message
+    f = res.column("force_n")
+    assert abs(f[-1] - 1.0) < 0.15 and res.extra["steady_max_force_error_n"] < 0.3
+    assert res.extra["steady_max_translation_error_mm"] < 0.3
+    # vision alone on y: the force column stays 0
+    assert np.all(_run(phantom, probe, motion="none", duration=0.2).column("force_n") == 0)
+
+
+def test_force_tracking_roi_follows_the_depth_relative_to_the_skin(phantom, probe):
+    # no feed-forward: the proportional force law lags the skin by v/λ_f in depth (about
+    # 2 mm here), the ROI follows that depth change (measured by the force, (F − F*)/k̂)
+    res = _run(phantom, probe, motion="sin:ty=3mm,period=3s", duration=3.0, force=3.0)
+    assert not res.lost, res.message
+    shift = res.column("roi_shift_px")
+    depth = res.column("ty_mm")      # the image's y relative to the target = depth change
+    assert np.abs(shift).max() >= 2
+    assert np.all(np.abs(shift + np.round(depth / 0.6)) <= 1)
+
+
+def test_force_tracking_stops_when_the_contact_is_lost(phantom, probe):
+    # a skin moving away at 16 mm/s with λ_f = 1/s: F − F* would have to reach −16 N
+    res = _run(phantom, probe, motion="sin:ty=5mm,period=2s", duration=3.0, force=1.0, force_gain=1.0)
+    assert res.lost and res.reason == StopReason.CONTACT_LOST
+    assert "contact lost" in res.message
+    assert np.all(res.trace[-1, COL["vx_mm_s"]:COL["vx_mm_s"] + 6] == 0)
+    with pytest.raises(ValueError, match="force"):
+        TrackingConfig(force=-1.0)
+    with pytest.raises(ValueError, match="ROI"):
+        TrackingConfig(probe="matrix", force=1.0)

@@ -44,6 +44,7 @@ import inspect
 import logging
 import math
 import time
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -97,7 +98,7 @@ _SAFE_REASONS = (StopReason.CONVERGED, StopReason.ITERATION_LIMIT)
 class LiveConfig:
     """Settings of :func:`run_live` (SI units).
 
-    features : σ (``smoothing[0]``, m; one value: no coarse-to-fine here), on-line estimator
+    features : σ (m; the finest of a coarse-to-fine schedule: none here), on-line estimator
         (``n_ls``, ``beta``, ``d0``, ``online_reference``), open-loop start (``n_init``
         frames at ``init_speed`` m/s along z_p, then back with ``init_return``). Its
         ``gradient``/``prefilter`` are ignored: the live loop always filters each image
@@ -133,9 +134,8 @@ class LiveConfig:
     def __post_init__(self):
         if not (math.isfinite(self.period) and self.period > 0):
             raise ValueError(f"period must be > 0 s, got {self.period!r}")
-        if len(self.features.smoothing) != 1:
-            raise ValueError(f"features.smoothing: the live loop takes one σ, got {self.features.smoothing} "
-                             f"(no coarse-to-fine schedule on external images)")
+        if len(self.features.smoothing) != 1:  # no coarse-to-fine on external images: the finest σ
+            self.features = dataclasses.replace(self.features, smoothing=(self.features.smoothing[-1],))
         if self.control.matrix != "current":
             raise ValueError(f"control.matrix must be 'current' on external images (no L_s* without "
                              f"the volume), got {self.control.matrix!r}")

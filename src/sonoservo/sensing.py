@@ -37,7 +37,7 @@ from .probes import MatrixProbe, MotorizedProbe, Probe2D
 from .render import render_frames
 from .volume import Volume
 
-__all__ = ["FeatureConfig", "Observation", "Sensor", "make_sensor", "GRADIENTS"]
+__all__ = ["DEFAULT_SMOOTHING", "FeatureConfig", "Observation", "Sensor", "make_sensor", "GRADIENTS"]
 
 GRADIENTS = {
     "2d": ("online", "filters", "exact"),
@@ -46,12 +46,20 @@ GRADIENTS = {
 }
 
 
+#: default pre-filter schedule (m): σ = 8 mm until the visual error stops decreasing (or
+#: the coarse task converges), then 4 mm (docs/METHOD.md §1 for the measurements)
+DEFAULT_SMOOTHING = (8e-3, 4e-3)
+
+
 @dataclass
 class FeatureConfig:
     """How features and gradients are computed (SI units).
 
     smoothing : σ of the Gaussian pre-filter in m; a tuple is a coarse-to-fine
-        schedule (non-increasing); (0,) = the paper's raw intensities.
+        schedule (non-increasing); (0,) = the paper's raw intensities. Default
+        :data:`DEFAULT_SMOOTHING`, 8 then 4 mm: positioning starts coarse (wide basin)
+        and finishes at 4 mm; tasks that start at the desired image (tracking, the live
+        loop) use the finest σ of the schedule.
     prefilter : ``"volume"`` or ``"image"``.
     gradient : see the module table.
     elevation_step : dz (m) between the parallel images of the 2-D ``filters`` method
@@ -68,7 +76,7 @@ class FeatureConfig:
     c2f_patience : iterations without progress before the schedule moves to the next σ.
     """
 
-    smoothing: tuple[float, ...] = (4e-3,)
+    smoothing: tuple[float, ...] = DEFAULT_SMOOTHING
     prefilter: str = "volume"
     gradient: str = "online"
     elevation_step: float | None = None
@@ -139,6 +147,10 @@ class Sensor:
         self._nbuf = None
         self.sigma = None
         self._estimator = None
+        if config.prefilter == "volume":  # every σ of a schedule now, not inside the servo loop
+            for sig in dict.fromkeys(config.smoothing):
+                if float(sig) not in self._volumes:
+                    self._volumes[float(sig)] = ft.gaussian_prefilter_volume(volume, float(sig))
         self.set_sigma(config.smoothing[0])
 
     # -- configuration ---------------------------------------------------------------

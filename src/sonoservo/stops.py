@@ -21,6 +21,7 @@ class StopReason(str, Enum):
     ACCELERATION_LIMIT = "acceleration_limit"
     WORKSPACE = "workspace_limit"            # safety: probe left the workspace box
     FORCE_LIMIT = "force_limit"              # safety: contact force above its limit
+    CONTACT_LOST = "contact_lost"            # force control: the probe left the skin
     STALE_IMAGE = "stale_image"              # safety: no new frame for too many periods
     JOINT_LIMIT = "joint_limit"
     USER_STOP = "user_stop"

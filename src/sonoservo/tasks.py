@@ -250,16 +250,37 @@ class Contact:
         self.last_force = 0.0
         self.v_prev = np.zeros(6)
 
-    def fuse(self, T_p, v_vision):
+    def fuse(self, T_p, v_vision, T_world=None, v_rel=None):
+        """The fused twist (6,) for the probe at ``T_p`` (in the frame of the skin plane).
+
+        T_world : the probe pose in the world (gravity; default ``T_p``, a static tissue);
+        v_rel : the probe twist relative to the tissue over the last period (damping;
+        default the last fused twist).
+        """
+        return self.law(self.measure(T_p, T_world, v_rel), v_vision)
+
+    def measure(self, T_p, T_world=None, v_rel=None) -> np.ndarray:
+        """The contact wrench (6,) at the contact point as the controller measures it: F/T
+        sensor reading, gravity compensated, moved to the contact point (eq. 32–33)."""
         fm = self.fm
-        H_pc = self.model.wrench(T_p, self.v_prev)
-        R_s = (T_p @ self.T_p_s)[:3, :3]
+        H_pc = self.model.wrench(T_p, self.v_prev if v_rel is None else v_rel)
+        R_s = ((T_p if T_world is None else T_world) @ self.T_p_s)[:3, :3]
         H_s = self.sensor.measure(R_s, H_pc, self.T_s_pc)
         H = fm.contact_wrench(H_s, self.T_s_pc, R_s, self.mass, self.com_s, self.g)
         self.last_force = float(H[1])
+        return H
+
+    def law(self, H, v_vision) -> np.ndarray:
+        """Eq. 34–35: y_p from the force law on the measured wrench H, the rest from vision."""
+        fm = self.fm
         v = fm.fuse(fm.force_control_velocity(H, self.H_star, self.gain, self.k_hat), v_vision)
         self.v_prev = v
         return v
+
+    def depth_change(self) -> float:
+        """The probe's y displacement relative to the skin (m, + = deeper) since it was at the
+        set-point force, from the last measured force: (F − F*)/k̂."""
+        return (self.last_force - float(self.H_star[1])) / self.k_hat
 
 
 def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | None = None,
@@ -295,6 +316,7 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
     dt = cfg.period
     online = cfg.probe == "2d" and fc.gradient == "online"
     n_open = fc.n_init * (2 if fc.init_return else 1)
+    k_open = 0  # first iteration of the current open-loop start (re-run after a σ switch)
 
     T_des = se3.pose_from_vector(np.asarray(cfg.desired_pose))       # desired (true) image pose
     T_ee_des = T_des @ se3.inv(dT)
@@ -385,8 +407,8 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
             reason = monitor.check_safety(ob.outside)
             if reason is not None:
                 v = np.zeros(6)
-            elif online and k < n_open:
-                v = open_loop_init_twist(k, fc)
+            elif online and k - k_open < n_open:
+                v = open_loop_init_twist(k - k_open, fc)
             else:
                 if cc.matrix == "current":
                     normal_equations(ob.gx, ob.gy, ob.gz, sensor.x, sensor.y, sensor.z, e, H, b)
@@ -430,7 +452,7 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
             row[17] = dt_it * 1e3
             if reason is not None:
                 break
-            if online and k < n_open:
+            if online and k - k_open < n_open:
                 continue
             reason = monitor.update(k, C, v)
             if schedule is not None:
@@ -443,7 +465,8 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
                     H_star = L_star.T @ L_star if L_star is not None else None
                     e = np.empty(sensor.n_features, np.float32)
                     monitor = StopMonitor(stop_cfg, cc.gain)
-                    T_prev = None  # the estimator was reset
+                    T_prev = None  # the estimator was reset: it needs its open-loop start again
+                    k_open = k + 1
                     reason = None if reason != StopReason.ITERATION_LIMIT else reason
             if reason is not None:
                 break

@@ -62,6 +62,7 @@ before the loop; BLAS runs single-threaded inside it.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -97,11 +98,13 @@ _TW = ("vx_mm_s", "vy_mm_s", "vz_mm_s", "wx_deg_s", "wy_deg_s", "wz_deg_s")
 #: ``gz_pixel``: gz (grey/mm) used at the monitored ROI pixel; ``gz_updated``: 1 when the
 #: on-line estimator re-estimated it this iteration; ``gz_ratio``: ⟨gz, gz*⟩/⟨gz*, gz*⟩ over the
 #: ROI, how much of the reference gz* (5 parallel images at the desired pose) the gz used
-#: by the controller carries (1 for L_s*).
+#: by the controller carries (1 for L_s*). ``force_n``: the measured contact force along y_p
+#: (0 without force control); ``roi_shift_px``: rows the ROI was moved to follow the anatomy.
 TRACE_COLUMNS = (["iteration", "time_s", "phase", "visual_error", "correlation"]
                  + ["target_" + a for a in _AX] + list(_AX) + list(_TW)
                  + ["vhat_" + a for a in _TW] + ["vtrue_" + a for a in _TW]
-                 + ["gz_pixel", "gz_updated", "gz_ratio", "saturated", "outside", "iteration_ms"])
+                 + ["gz_pixel", "gz_updated", "gz_ratio", "saturated", "outside", "iteration_ms",
+                    "force_n", "roi_shift_px"])
 _COL = {c: i for i, c in enumerate(TRACE_COLUMNS)}
 
 
@@ -128,7 +131,9 @@ def _pair(value, name: str) -> tuple[float, float]:
 class TrackingConfig:
     """A tracking task (SI units: m, rad, s).
 
-    probe : '2d', 'motorized' or 'matrix'. motion : a :class:`~sonoservo.world.Motion` or a
+    probe : '2d', 'motorized' or 'matrix'. features : its pre-filter is the finest σ of
+        ``features.smoothing`` (the task starts at the desired image: no coarse-to-fine).
+    motion : a :class:`~sonoservo.world.Motion` or a
         spec for :func:`~sonoservo.world.parse_motion` (e.g. :data:`FIG9_MOTION`).
     duration : tracked time (s); iterations at t = 0, dt, …, ≤ duration.
     period : control period dt (s). desired_pose : (6,) (t m, θu rad) of the desired image
@@ -153,6 +158,15 @@ class TrackingConfig:
         row, col)); None picks the largest |gz*| in the central third of the ROI.
     intensity_noise : pixel noise variance (grey²); pose_noise : (σ_t m, σ_r rad) on the
         measured probe poses; calibration_error : (6,) ΔT (t m, θu rad).
+    force : contact force set point along y_p (N), 0 = vision on 6 dof. With it, the skin
+        is a plane attached to the moving volume (through the transducer face at the
+        desired pose, pushed in by F*/k), y_p goes to the force law (eq. 34–35) and the ROI
+        is shifted by the probe's depth change relative to the skin, measured by the force
+        itself: Δy = (F − F*)/k̂ (the robot's own odometry does not see the tissue move).
+        force_gain : λ_f (1/s); contact_stiffness : k = k̂ (N/m); force_noise : σ of the
+        F/T sensor's force noise (N). With ``kalman`` the predicted target twist is fed
+        forward on y_p as well (a proportional force law alone lags a skin moving at v by
+        F − F* = v·k/λ_f and leaves it when that exceeds F*: ``CONTACT_LOST``).
     """
 
     probe: str = "2d"
@@ -180,6 +194,10 @@ class TrackingConfig:
     intensity_noise: float = 0.0
     pose_noise: tuple = (0.0, 0.0)
     calibration_error: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    force: float = 0.0
+    force_gain: float = 3.0
+    contact_stiffness: float = 1000.0
+    force_noise: float = 0.03
 
     def __post_init__(self):
         if self.probe not in ("2d", "motorized", "matrix"):
@@ -222,6 +240,12 @@ class TrackingConfig:
         if not self.intensity_noise >= 0:
             raise ValueError(f"intensity_noise is a variance in grey², must be ≥ 0, got {self.intensity_noise}")
         self.pose_noise = _pair(self.pose_noise, "pose_noise")
+        if not (np.isfinite(self.force) and self.force >= 0):
+            raise ValueError(f"force is the desired contact force in N, ≥ 0 (0 = no force control), got {self.force}")
+        if self.force > 0 and self.probe == "matrix":
+            raise ValueError("force control shifts the ROI inside the image: use the 2d or motorized probe")
+        if not (self.contact_stiffness > 0 and self.force_gain > 0 and self.force_noise >= 0):
+            raise ValueError("contact_stiffness (N/m) and force_gain (1/s) must be > 0, force_noise (N) ≥ 0")
         ce = np.asarray(self.calibration_error, float)
         if ce.shape != (6,) or not np.all(np.isfinite(ce)):
             raise ValueError(f"calibration_error must be 6 finite numbers (t m, θu rad), got {self.calibration_error}")
@@ -324,9 +348,8 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
     cfg = config
     fc = cfg.features
     cc = cfg.control
-    if len(fc.smoothing) > 1:
-        raise ValueError(f"smoothing: tracking uses one pre-filter σ, got the coarse-to-fine list "
-                         f"{[s * 1e3 for s in fc.smoothing]} mm")
+    if len(fc.smoothing) > 1:  # the task starts at the goal: the finest σ of a schedule
+        fc = dataclasses.replace(fc, smoothing=(fc.smoothing[-1],))
     if sensor is None:
         probe = None
         if cfg.probe == "motorized":
@@ -395,6 +418,14 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
     from .tasks import make_probe_robot
 
     carrier = make_probe_robot(cfg.robot, T_ee)  # free-flying probe or the Viper arm
+    contact = None
+    if cfg.force > 0:
+        from .tasks import Contact, _roi_shift
+
+        # the skin moves with the volume: the contact is evaluated in the volume frame
+        contact = Contact(sensor.probe, T_des @ dT_inv, cfg.force, cfg.contact_stiffness, cfg.force_noise,
+                          cfg.force_gain, seed=int(rng.integers(2**31)))
+        roi_u0, roi_v0 = (int(x) for x in sensor.probe.roi_offset)
     kf = (TargetVelocityKalman(dt, q=np.repeat(cfg.kalman_q, 3), r=np.repeat(cfg.kalman_r, 3),
                                predict_ahead=cfg.kalman_ahead, order=cfg.kalman_order)
           if cfg.kalman else None)
@@ -416,6 +447,9 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
     reason = None
     message = ""
     n_low = 0
+    n_free = 0
+    f_prev = cfg.force    # the last measured contact force (N); at t = 0 the set point holds
+    shifted = False       # the ROI moved inside the image since the last image
     k = -1
     t_loop = 0.0
     n_loop = 0
@@ -456,6 +490,9 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
             elif phase == 0:
                 v[2] = fc.init_speed if k < fc.n_init else -fc.init_speed
             else:
+                if contact is not None:   # the F/T reading of this image's pose
+                    v_rel = v_prev - twist_in_frame(motion.twist(t), T_vol_ee)  # relative to the skin
+                    Hc = contact.measure(T_vol_ee, T_world=T_ee, v_rel=v_rel)
                 if cc.matrix == "current":
                     gL = (ob.gx, ob.gy, ob.gz)
                 elif cc.matrix == "desired":
@@ -478,7 +515,15 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
                             # with L̂ᵀds from the fused normal equations: L̂ is never formed)
                             np.subtract(s, s_prev, out=ds)
                             normal_equations(*gL, sensor.x, sensor.y, zz, ds, H2, b2)
-                            vhat = kf.update(v_prev - _solve(H, b2) / dt)
+                            vm = v_prev - _solve(H, b2) / dt
+                            if contact is not None:
+                                # y_p is under force control and the ROI follows the depth:
+                                # the image no longer sees the target's y motion, the force
+                                # does: skin velocity = probe velocity − d(penetration)/dt
+                                vm[1] = v_prev[1] - (contact.last_force - f_prev) / (contact.k_hat * dt)
+                                if shifted:   # the ROI moved: ds mixes two windows
+                                    vm[[0, 2, 3, 4, 5]] = np.nan
+                            vhat = kf.update(vm)
                         v = v + vhat
                     v, sat = saturate(v, cc.max_linear_speed, cc.max_angular_speed)
                     if not np.all(np.isfinite(v)):
@@ -495,6 +540,24 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
                             v = np.zeros(6)
             if reason is not None:
                 v = np.zeros(6)
+            elif contact is not None and phase:
+                v = contact.law(Hc, v)
+                if kf is not None:  # the predicted target twist is fed forward on y_p too
+                    v[1] += vhat[1]
+                n_free = n_free + 1 if contact.last_force < 0.1 * cfg.force else 0
+                if n_free >= cfg.loss_patience:
+                    reason = StopReason.CONTACT_LOST
+                    message = (f"contact lost at t = {t:.2f} s: the measured force stayed below "
+                               f"{0.1 * cfg.force:.2g} N (10 % of the {cfg.force:g} N set point) for "
+                               f"{cfg.loss_patience} iterations; the proportional force law needs "
+                               f"F − F* = v·k/λ_f to follow a skin moving at v: raise --force-gain or "
+                               f"feed the target velocity forward (--kalman)")
+                    v = np.zeros(6)
+                # the anatomy stays in the ROI: follow the depth change relative to the skin
+                dv_roi = roi_v0 + _roi_shift(contact.depth_change(), sensor.probe)
+                shifted = dv_roi != sensor.probe.roi_offset[1]
+                sensor.set_roi_offset(roi_u0, dv_roi)
+                f_prev = contact.last_force
             np.copyto(s_prev, s)
             has_prev = True
             T_ee = carrier.step(v, dt)
@@ -528,8 +591,11 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
             row[col["saturated"]] = float(sat)
             row[col["outside"]] = ob.outside
             row[col["iteration_ms"]] = dt_it * 1e3
+            if contact is not None:
+                row[col["force_n"]] = contact.last_force
+                row[col["roi_shift_px"]] = sensor.probe.roi_offset[1] - roi_v0
             if reason is not None:
-                if reason in (StopReason.TARGET_LOST, StopReason.ROI_OUT_OF_VOLUME):
+                if reason in (StopReason.TARGET_LOST, StopReason.ROI_OUT_OF_VOLUME, StopReason.CONTACT_LOST):
                     t_lost = t
                 break
             if progress is not None and k % 25 == 0:
@@ -554,13 +620,13 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
     final_img = sensor.observe(T_img, gradient=False).image.copy()   # the last image seen
     sensor.reset()
     lost = reason in (StopReason.TARGET_LOST, StopReason.ROI_OUT_OF_VOLUME, StopReason.DIVERGED,
-                      StopReason.SINGULAR)
+                      StopReason.SINGULAR, StopReason.CONTACT_LOST)
     vt = tr[:, c_vt:c_vt + 6] if len(tr) else np.zeros((1, 6))
     extra = {
         "probe": cfg.probe, "gradient": fc.gradient, "matrix": cc.matrix, "law": cc.law,
         "gain": cc.gain, "period_s": dt, "duration_s": cfg.duration, "motion": repr(motion),
         "kalman": bool(cfg.kalman), "odometry": cfg.odometry, "robot": cfg.robot,
-        "smoothing_mm": fc.smoothing[0] * 1e3, "prefilter": fc.prefilter,
+        "smoothing_mm": fc.smoothing[-1] * 1e3, "prefilter": fc.prefilter,
         "init_iterations": n_pre, "lost_time_s": t_lost,
         "min_correlation": float(tr[:, col["correlation"]].min()) if len(tr) else None,
         "loss_correlation": cfg.loss_correlation, "loss_patience": cfg.loss_patience,
@@ -568,6 +634,7 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
         "pose_noise": [cfg.pose_noise[0] * 1e3, float(np.rad2deg(cfg.pose_noise[1]))],
         "calibration_error": [float(x) for x in se3.mm_deg_from_vector(cfg.calibration_error)],
         "saturated_fraction": n_sat / max(n_loop, 1),
+        "force_n": cfg.force,
         "median_iteration_ms": float(np.median(tr[:, col["iteration_ms"]])) if len(tr) else None,
         "max_target_speed_mm_s": float(np.linalg.norm(vt[:, :3], axis=1).max()),
     }
@@ -582,6 +649,13 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
     else:
         extra["steady_max_pose_error"] = extra["steady_rms_pose_error"] = None
         extra["steady_max_translation_error_mm"] = extra["steady_max_visual_error"] = None
+    if contact is not None and len(tr):
+        f = tr[:, col["force_n"]]
+        fs = st[:, col["force_n"]] if len(st) else f
+        extra["final_force_n"] = float(f[-1])
+        extra["max_force_error_n"] = float(np.abs(f - cfg.force).max())
+        extra["steady_max_force_error_n"] = float(np.abs(fs - cfg.force).max())
+        extra["max_roi_shift_px"] = int(np.abs(tr[:, col["roi_shift_px"]]).max())
     if cfg.kalman and len(tr) > 1:
         dv = tr[1:, c_vh:c_vh + 6] - tr[1:, c_vt:c_vt + 6]
         extra["kalman_rms_velocity_error"] = [round(float(x), 6) for x in np.sqrt(np.mean(dv * dv, axis=0))]

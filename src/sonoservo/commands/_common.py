@@ -64,9 +64,11 @@ def add_feature_options(p, probe_default="2d", with_probe=True):
                         "Default: online / weighted / filters")
     g.add_argument("--frames", type=int, default=5, choices=[3, 5],
                    help="tilted frames of the motorized probe (default: %(default)s)")
-    g.add_argument("--smoothing", default="4",
-                   help="Gaussian pre-filter σ in mm; a comma list (e.g. 2,1,0.5) is a coarse-to-fine "
-                        "schedule; 0 = the paper's raw intensities (default: %(default)s)")
+    g.add_argument("--smoothing", default="8,4",
+                   help="Gaussian pre-filter σ in mm; a comma list (e.g. 8,4) is a coarse-to-fine "
+                        "schedule, the next σ when the visual error stops decreasing (positioning; "
+                        "tracking, which starts at the goal, uses the finest); 0 = the paper's raw "
+                        "intensities (default: %(default)s)")
     g.add_argument("--prefilter", default="volume", choices=["volume", "image"],
                    help="smooth the volume once (fast) or each rendered image in-plane (default: %(default)s)")
     g.add_argument("--elevation-step", type=float, default=None, metavar="MM",
@@ -157,6 +159,20 @@ def disturbance_kwargs(args) -> dict:
     return {"intensity_noise": args.intensity_noise,
             "pose_noise": (pn[0] * 1e-3, float(np.deg2rad(pn[1]))),
             "calibration_error": tuple(parse_calibration(args.calibration_error))}
+
+
+def add_force_options(g):
+    """--force/--force-gain/--stiffness on an argument group (hybrid force/vision, SPEC §8)."""
+    g.add_argument("--force", type=float, default=0.0, metavar="NEWTONS",
+                   help="hybrid force/vision control with this contact force along y_p (N; paper: 1 on "
+                        "the phantom, 3 ex vivo); 0 = vision on all 6 dof (default)")
+    g.add_argument("--force-gain", type=float, default=3.0, help="force-control gain λ_f in 1/s (default: %(default)s)")
+    g.add_argument("--stiffness", type=float, default=1000.0,
+                   help="simulated tissue contact stiffness, N/m (default: %(default)s)")
+
+
+def force_kwargs(args) -> dict:
+    return {"force": args.force, "force_gain": args.force_gain, "contact_stiffness": args.stiffness}
 
 
 def add_odometry_option(p):

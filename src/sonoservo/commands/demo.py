@@ -13,7 +13,7 @@ def register(sub):
         help="positioning run on the embedded phantom (paper Fig. 6 e–f) with a short summary",
         description="Generates (once, then cached) the embedded kidney phantom and runs the paper's "
                     "Fig. 6 e–f positioning task: 2-D probe, on-line gradient, λ = 1, from "
-                    "(10, −8, 10 mm, −10, −10, 6°), default smoothing σ = 4 mm. Writes DIR/result.json, "
+                    "(10, −8, 10 mm, −10, −10, 6°), default pre-filter σ = 8 then 4 mm (coarse-to-fine). Writes DIR/result.json, "
                     "trace.csv, the plots and difference images, and a video.")
     p.add_argument("--out", default="out/demo", metavar="DIR", help="output folder (default: %(default)s)")
     p.add_argument("--phantom-size", default="default", choices=["default", "small"],

@@ -34,12 +34,7 @@ def register(sub):
     g.add_argument("--robot", default="free", choices=["free", "viper"],
                    help="probe carrier: a free-flying probe, or a simulated Adept Viper s850 arm "
                         "(q̇ = J⁻¹ eW_p v, damped, joint limits) (default: %(default)s)")
-    g.add_argument("--force", type=float, default=0.0, metavar="NEWTONS",
-                   help="hybrid force/vision control with this contact force along y_p (N; paper: 1 on "
-                        "the phantom, 3 ex vivo); 0 = vision on all 6 dof (default)")
-    g.add_argument("--force-gain", type=float, default=3.0, help="force-control gain λ_f in 1/s (default: %(default)s)")
-    g.add_argument("--stiffness", type=float, default=1000.0,
-                   help="simulated tissue contact stiffness, N/m (default: %(default)s)")
+    C.add_force_options(g)
     g.add_argument("--out", default="out/positioning", metavar="DIR", help="output folder (default: %(default)s)")
     g.add_argument("--video", default=None, metavar="FILE",
                    help="write an animation (.mp4 or .gif): probe image with its ROI beside the difference image")
@@ -55,9 +50,8 @@ def build_config(args):
         probe=args.probe, features=fc, control=C.control_config(args), stop=C.stop_config(args),
         period=args.period, initial_error=tuple(C.mm_deg_to_si(parse_pose(args.initial_error, "--initial-error"))),
         desired_pose=tuple(C.mm_deg_to_si(parse_pose(args.desired_pose, "--desired-pose"))),
-        n_frames=args.frames, seed=args.seed, robot=args.robot, force=args.force,
-        force_gain=args.force_gain, contact_stiffness=args.stiffness, odometry=args.odometry,
-        **C.disturbance_kwargs(args))
+        n_frames=args.frames, seed=args.seed, robot=args.robot, odometry=args.odometry,
+        **C.force_kwargs(args), **C.disturbance_kwargs(args))
 
 
 def run(args) -> int:

@@ -36,6 +36,7 @@ def register(sub):
                         "(default: the volume centre)")
     g.add_argument("--robot", default="free", choices=["free", "viper"],
                    help="probe carrier: a free-flying probe or a simulated Adept Viper s850 arm (default: %(default)s)")
+    C.add_force_options(g)
     g.add_argument("--odometry", default="probe", choices=["probe", "pose", "tissue"],
                    help="motion fed to the on-line gradient estimator: the robot's encoder odometry "
                         "of the probe (blind to the tissue, as in the paper), differences of the noisy "
@@ -110,7 +111,7 @@ def build_config(args):
         kalman_ahead=args.kalman_ahead, odometry=args.odometry,
         loss_correlation=args.loss_correlation, loss_patience=args.loss_patience,
         max_outside=args.max_outside, settle_time=args.settle, n_frames=args.frames, seed=args.seed, robot=args.robot,
-        **C.disturbance_kwargs(args))
+        **C.force_kwargs(args), **C.disturbance_kwargs(args))
     if cfg.n_iterations > args.max_iter:
         cfg.duration = (args.max_iter - 1) * cfg.period
     return cfg

@@ -51,7 +51,7 @@ import numpy as np
 
 from ..control import ControlConfig, StopConfig, difference_image
 from ..probes import MatrixProbe, MotorizedProbe, Probe2D
-from ..sensing import FeatureConfig, Sensor
+from ..sensing import DEFAULT_SMOOTHING, FeatureConfig, Sensor
 from ..stops import StopReason
 from ..tasks import (
     FIG6_START,
@@ -277,6 +277,11 @@ def error_at_time(res: TaskResult, t: float, period: float) -> tuple[np.ndarray,
     return np.asarray(res.final_pose_error, float).copy(), how
 
 
+def _sig(smoothing) -> str:
+    """σ (m) or a coarse-to-fine schedule as text in mm: '4' or '8→4'."""
+    return "→".join(f"{x * 1e3:g}" for x in np.atleast_1d(smoothing))
+
+
 def _v6(e, nd=2) -> str:
     e = np.asarray(e, float)
     return (f"({e[0]:.{nd}f}, {e[1]:.{nd}f}, {e[2]:.{nd}f} mm, "
@@ -351,24 +356,24 @@ def fig6ef(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pri
     pool = pool or SensorPool(volume)
     d = setup.folder("fig6ef")
     period = 0.04
-    sig_default = FeatureConfig().smoothing[0]
+    sig_default = FeatureConfig().smoothing
     probe = setup.probe("2d")
     runs = {}
     res = {}
-    for label, sig in (("default", sig_default), ("raw", 0.0)):
-        fc = FeatureConfig(gradient="online", smoothing=(sig,))
+    for label, sig in (("default", sig_default), ("raw", (0.0,))):
+        fc = FeatureConfig(gradient="online", smoothing=sig)
         cfg = PositioningConfig.from_mm_deg(FIG6_START, probe="2d", features=fc, control=ControlConfig(gain=1.0),
                                             stop=StopConfig(max_iter=setup.iters(2000, 1000)), period=period)
         r = _positioning(volume, cfg, sensor=pool.get(probe, fc))
         res[label] = r
-        runs[label] = {"smoothing_mm": sig * 1e3, **_run_dict(r, period)}
-        log(f"  fig6ef σ = {sig * 1e3:g} mm: {r.reason.value} after {r.iterations} iterations, final {_v6(r.final_pose_error, 3)}")
+        runs[label] = {"smoothing_mm": [x * 1e3 for x in sig], **_run_dict(r, period)}
+        log(f"  fig6ef σ = {_sig(sig)} mm: {r.reason.value} after {r.iterations} iterations, final {_v6(r.final_pose_error, 3)}")
     rd, rr = res["default"], res["raw"]
     panels = [{"title": "visual error C", "ylabel": "grey levels", "logy": True,
                "series": [{"t": rd.trace[:, 1], "y": np.maximum(rd.trace[:, 2], 1e-3),
-                           "label": f"σ = {sig_default * 1e3:g} mm"},
+                           "label": f"σ = {_sig(sig_default)} mm"},
                           {"t": rr.trace[:, 1], "y": np.maximum(rr.trace[:, 2], 1e-3), "label": "σ = 0 (raw)"}]}]
-    panels += _pose_panels([(f"σ={sig_default * 1e3:g}", rd.trace[:, 1], rd.trace[:, 4:10])])
+    panels += _pose_panels([(f"σ={_sig(sig_default)}", rd.trace[:, 1], rd.trace[:, 4:10])])
     panels += _pose_panels([("σ=0", rr.trace[:, 1], rr.trace[:, 4:10])],
                            title_t="translation error, σ = 0 (mm)", title_r="rotation error, σ = 0 (deg)")
     p1 = R.plot_panels(d / "fig6ef_errors.png", panels[:3], title="Fig. 6 e–f: 2-D probe, on-line gradient, λ = 1")
@@ -380,7 +385,7 @@ def fig6ef(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pri
     e = np.asarray(rd.final_pose_error)
     ok = rd.converged and np.all(np.abs(e) < 0.1)
     rows = [
-        _row("Fig. 6 e–f", f"final error, on-line gradient, σ = {sig_default * 1e3:g} mm",
+        _row("Fig. 6 e–f", f"final error, on-line gradient, σ = {_sig(sig_default)} mm",
              "converges; < 0.1 mm and 0.1° on every axis",
              f"{rd.reason.value} in {rd.iterations} it ({rd.iterations * period:.1f} s); {_v6(e, 3)}",
              "matches" if ok else "MISSES",
@@ -403,7 +408,7 @@ def fig6ef(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pri
                          "gain": 1.0, "period_s": period, "n_init": FeatureConfig().n_init,
                          "init_return": FeatureConfig().init_return,
                          "initial_error_mm_deg": FIG6_START, "max_iter": setup.iters(2000, 1000),
-                         "smoothing_mm": (sig_default * 1e3, 0.0)}}
+                         "smoothing_mm": ([x * 1e3 for x in sig_default], 0.0)}}
 
 
 # ----------------------------------------------------------------------------------------
@@ -463,7 +468,7 @@ def fig6gj(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pri
             "figures": {"runs": runs}, "rows": rows, "plots": {"visual and pose error": setup.rel(p1)},
             "settings": {"probe": f"motorized {probe.width}×{probe.height}, ROI {probe.roi_size[0]}×"
                                   f"{probe.roi_size[1]}, α = 1.4°, 5 frames",
-                         "gain": 1.0, "period_s": period, "smoothing_mm": FeatureConfig().smoothing[0] * 1e3,
+                         "gain": 1.0, "period_s": period, "smoothing_mm": [x * 1e3 for x in FeatureConfig().smoothing],
                          "initial_error_mm_deg": FIG6_START, "max_iter": setup.iters(2000, 1000)}}
 
 
@@ -615,7 +620,7 @@ def fig8(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=print
             "plots": {"errors": setup.rel(p1), "matrix probe, initial difference image": setup.rel(p2),
                       "matrix probe, final difference image": setup.rel(p3)},
             "settings": {"matrix_probe": f"{mp.width}×{mp.height}×{mp.depth} voxels", "gain": 1.0,
-                         "period_s": period, "smoothing_mm": FeatureConfig().smoothing[0] * 1e3,
+                         "period_s": period, "smoothing_mm": [x * 1e3 for x in FeatureConfig().smoothing],
                          "max_iter": setup.iters(2000, 1000)}}
 
 
@@ -654,7 +659,7 @@ def fig9(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=print
     dur = setup.seconds(10.0, 5.0)
     variants = FIG9_VARIANTS_QUICK if setup.quick else FIG9_VARIANTS_FULL
     probe = setup.probe("2d")
-    fc = FeatureConfig(gradient="online")
+    fc = FeatureConfig(gradient="online", smoothing=DEFAULT_SMOOTHING[-1:])  # tracking: the finest σ
     sensor = pool.get(probe, fc)
     res, runs = {}, {}
     for lam, m, k in variants:
@@ -756,7 +761,7 @@ def fig9(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=print
             "plots": {"tracking": setup.rel(p1), "Fig. 10, gz of one pixel": setup.rel(p10)},
             "settings": {"motion": FIG9_MOTION, "duration_s": dur, "period_s": 0.04,
                          "variants": " | ".join(_variant_label(*v) for v in variants),
-                         "smoothing_mm": fc.smoothing[0] * 1e3, "n_ls": fc.n_ls, "beta": fc.beta}}
+                         "smoothing_mm": fc.smoothing[-1] * 1e3, "n_ls": fc.n_ls, "beta": fc.beta}}
 
 
 # ----------------------------------------------------------------------------------------
@@ -837,7 +842,7 @@ def exvivo(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pri
     d = setup.folder("exvivo")
     dur = setup.seconds(16.0, 8.0)
     probe = setup.probe("2d")
-    fc = FeatureConfig(gradient="online")
+    fc = FeatureConfig(gradient="online", smoothing=DEFAULT_SMOOTHING[-1:])  # tracking: the finest σ
     sensor = pool.get(probe, fc)
     res, runs = {}, {}
     for k in (False, True):
@@ -878,7 +883,7 @@ def exvivo(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pri
             "figures": {"runs": runs}, "rows": rows, "plots": {"tracking": setup.rel(p1)},
             "settings": {"motion": EXVIVO_MOTION, "duration_s": dur, "period_s": 0.04, "gain": 0.4,
                          "matrix": "L_s* (5 parallel images at the desired pose)",
-                         "smoothing_mm": fc.smoothing[0] * 1e3}}
+                         "smoothing_mm": fc.smoothing[-1] * 1e3}}
 
 
 #: name → (function, one-line description)
