@@ -517,3 +517,22 @@ def test_online_keyframe_refreshes_on_in_plane_motion():
     assert np.all(est.gz == 7.0) and est.n_samples == 0  # no out-of-plane motion, gz kept
     # the keyframe was refreshed: the accumulated in-plane motion stays below the limit
     assert est._max_inplane(est._M_acc) <= est.max_inplane_px * min(scene.p.pixel_size)
+
+
+def test_sensor_unweighted_step_is_the_constant_of_the_non_weighted_filters():
+    from sonoservo.phantom import default_phantom
+    from sonoservo.probes import MotorizedProbe
+    from sonoservo.sensing import FeatureConfig, Sensor
+
+    mp = MotorizedProbe(width=60, height=60, roi_size=(30, 40), n_frames=3)
+    T = np.eye(4)
+    small_phantom = default_phantom(size="small", seed=0)
+    g0 = Sensor(small_phantom, mp, FeatureConfig(gradient="unweighted", smoothing=(2e-3,))).observe(T)
+    h = 2.5e-3
+    g1 = Sensor(small_phantom, mp, FeatureConfig(gradient="unweighted", smoothing=(2e-3,),
+                                                 unweighted_step=h)).observe(T)
+    rc = mp.rho(mp.roi.v + (mp.roi.height - 1) / 2.0)   # the default: the ROI's centre row
+    np.testing.assert_allclose(g1.gz, g0.gz * (rc * np.tan(mp.alpha) / h), rtol=2e-3, atol=1e-2)
+    np.testing.assert_array_equal(g1.gx, g0.gx)
+    with pytest.raises(ValueError, match="unweighted_step"):
+        FeatureConfig(unweighted_step=0.0)

@@ -860,22 +860,29 @@ def _warp_maps(maps, x, y, M, inv_sx, inv_sy, tmp):
         _warp_one(maps[0], x[0, 0], y[0, 0], x[0, 1] - x[0, 0], y[1, 0] - y[0, 0], M, inv_sx, inv_sy,
                   tmp[0])
         return
+    # regular pixel grid: the source position is affine in (i, k); one position, K maps
+    dx = x[0, 1] - x[0, 0]
+    dy = y[1, 0] - y[0, 0]
     x00 = x[0, 0]
     y00 = y[0, 0]
+    a00 = M[0, 0] * dx * inv_sx
+    a01 = M[0, 1] * dy * inv_sx
+    a10 = M[1, 0] * dx * inv_sy
+    a11 = M[1, 1] * dy * inv_sy
+    b0 = (M[0, 0] * x00 + M[0, 1] * y00 + M[0, 3] - x00) * inv_sx
+    b1 = (M[1, 0] * x00 + M[1, 1] * y00 + M[1, 3] - y00) * inv_sy
     for i in range(nv):
         for k in range(nu):
-            xx = x[i, k]
-            yy = y[i, k]
-            uu = (M[0, 0] * xx + M[0, 1] * yy + M[0, 3] - x00) * inv_sx
-            vv = (M[1, 0] * xx + M[1, 1] * yy + M[1, 3] - y00) * inv_sy
-            iu = int(np.floor(uu))
-            iv = int(np.floor(vv))
-            if iu < 0 or iv < 0 or iu >= nu - 1 or iv >= nv - 1:
+            uu = b0 + a01 * i + a00 * k
+            vv = b1 + a11 * i + a10 * k
+            if uu < 0.0 or vv < 0.0 or uu >= nu - 1 or vv >= nv - 1:
                 for c in range(K):
                     tmp[c, i, k] = maps[c, i, k]
                 continue
-            fu = uu - iu
-            fv = vv - iv
+            iu = int(uu)
+            iv = int(vv)
+            fu = np.float32(uu - iu)
+            fv = np.float32(vv - iv)
             w00 = (1 - fu) * (1 - fv)
             w01 = fu * (1 - fv)
             w10 = (1 - fu) * fv
@@ -883,7 +890,10 @@ def _warp_maps(maps, x, y, M, inv_sx, inv_sy, tmp):
             for c in range(K):
                 tmp[c, i, k] = (w00 * maps[c, iv, iu] + w01 * maps[c, iv, iu + 1]
                                 + w10 * maps[c, iv + 1, iu] + w11 * maps[c, iv + 1, iu + 1])
-    maps[...] = tmp
+    for c in range(K):
+        for i in range(nv):
+            for k in range(nu):
+                maps[c, i, k] = tmp[c, i, k]
 
 
 @nb.njit(cache=True, fastmath=True)

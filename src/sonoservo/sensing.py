@@ -74,6 +74,9 @@ class FeatureConfig:
         or ``"previous"`` (the paper read literally: consecutive images); see
         :class:`~sonoservo.features.OnlineGradientEstimator`.
     c2f_patience : iterations without progress before the schedule moves to the next σ.
+    unweighted_step : the constant elevation step (m) of the motorized probe's non-weighted
+        filters; None → the distance at the ROI's centre row, ρ_c·tan α (the most favourable
+        constant: unbiased at the centre, ±(ρ − ρ_c)/ρ_c off elsewhere).
     """
 
     smoothing: tuple[float, ...] = DEFAULT_SMOOTHING
@@ -89,6 +92,7 @@ class FeatureConfig:
     init_speed: float = 0.02
     c2f_patience: int = 20
     online_reference: str = "keyframe"
+    unweighted_step: float | None = None
 
     def __post_init__(self):
         s = np.atleast_1d(np.asarray(self.smoothing, dtype=float))
@@ -103,6 +107,8 @@ class FeatureConfig:
             raise ValueError(f"n_parallel must be 3 or 5, got {self.n_parallel}")
         if self.online_reference not in ("keyframe", "previous"):
             raise ValueError(f"online_reference must be 'keyframe' or 'previous', got {self.online_reference!r}")
+        if self.unweighted_step is not None and not (np.isfinite(self.unweighted_step) and self.unweighted_step > 0):
+            raise ValueError(f"unweighted_step must be > 0 m, got {self.unweighted_step}")
         if self.elevation_step is not None and not self.elevation_step > 0:
             raise ValueError(f"elevation_step must be > 0 m, got {self.elevation_step}")
 
@@ -324,8 +330,9 @@ class Sensor:
             stack = np.ascontiguousarray(imgs[:, cr[0], cr[1]])
             v_lo = self.frames.v_lo + cr[0].start
             rho = self.probe.rho(v_lo + np.arange(stack.shape[1]))
-            ft.sobel_tilted(stack, self.probe.pixel_size, rho, self.probe.alpha,
-                            weighted=(cfg.gradient == "weighted"), out=self._gout)
+            w = cfg.gradient == "weighted"
+            ft.sobel_tilted(stack, self.probe.pixel_size, rho, self.probe.alpha, weighted=w,
+                            step=None if w else cfg.unweighted_step, out=self._gout)
         elif cfg.gradient == "filters":
             stack = np.ascontiguousarray(imgs[:, cr[0], cr[1]])
             ft.sobel_parallel(stack, self.probe.pixel_size, self.dz, out=self._gout)

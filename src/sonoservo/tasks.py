@@ -384,8 +384,11 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
     t_loop = 0.0
     # warm-up outside the timed loop: the first call of each compiled kernel loads it
     wob = sensor.observe(T_des)
-    if online:
+    if online:  # the estimator's paths: no motion, then enough elevation for a sample
         wob = sensor.observe(T_des, odometry=np.eye(4))
+        step = se3.pose_from_vector(np.array([0.0, 0.0, 1e-3, 0.0, 0.0, 0.0]))
+        sensor.observe(T_des @ step, odometry=step)
+        wob = sensor.observe(T_des, odometry=se3.inv(step))
     normal_equations(wob.gx, wob.gy, wob.gz, sensor.x, sensor.y, sensor.z, np.zeros_like(e), H, b)
     sensor.reset()
     with threadpool_limits(1):

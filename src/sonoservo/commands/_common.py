@@ -74,6 +74,9 @@ def add_feature_options(p, probe_default="2d", with_probe=True):
     g.add_argument("--elevation-step", type=float, default=None, metavar="MM",
                    help="elevation step between the parallel images of the 2d 'filters' method (mm; "
                         "default: the pixel size)")
+    g.add_argument("--unweighted-step", type=float, default=None, metavar="MM",
+                   help="constant elevation step of the motorized probe's non-weighted filters (mm; "
+                        "default: the tilt distance at the ROI's centre row, ρ_c·tan α)")
     g.add_argument("--n-ls", type=int, default=3, help="on-line estimator window N_LS (default: %(default)s)")
     g.add_argument("--beta", type=float, default=0.9,
                    help="on-line estimator forgetting factor β in (0, 1] (default: %(default)s)")
@@ -136,8 +139,11 @@ def feature_config(args, probe: str) -> FeatureConfig:
     if any(np.diff(sig) > 0):
         raise ValueError(f"--smoothing: a coarse-to-fine list must be non-increasing, got {args.smoothing!r}")
     es = None if args.elevation_step is None else args.elevation_step * 1e-3
+    us = getattr(args, "unweighted_step", None)
+    if us is not None and not us > 0:
+        raise ValueError(f"--unweighted-step: the constant elevation step must be > 0 mm, got {us}")
     return FeatureConfig(smoothing=tuple(s * 1e-3 for s in sig), prefilter=args.prefilter, gradient=grad,
-                         elevation_step=es, n_ls=args.n_ls, beta=args.beta, n_init=args.n_init,
+                         elevation_step=es, unweighted_step=None if us is None else us * 1e-3, n_ls=args.n_ls, beta=args.beta, n_init=args.n_init,
                          init_return=not getattr(args, "no_init_return", False),
                          online_reference=args.online_reference)
 

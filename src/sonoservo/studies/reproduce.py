@@ -252,6 +252,14 @@ def settle_iteration(errors, final, mm: float = 1.0, deg: float = 1.0) -> int | 
     return 0 if bad.size == 0 else int(bad[-1]) + 1
 
 
+def _sign_patterns(n: int) -> list[np.ndarray]:
+    """``n`` of the 64 sign patterns of a 6-vector (±1 per axis), in a fixed
+    shuffled order (seed 0), so that a small n still mixes the axes."""
+    allp = np.array([[1.0 if (i >> b) & 1 == 0 else -1.0 for b in range(6)] for i in range(64)])
+    order = np.random.default_rng(0).permutation(64)
+    return [allp[i] for i in order[:max(1, min(int(n), 64))]]
+
+
 def directness(errors, final) -> tuple[float, float]:
     """How direct the path to the goal is: straight distance / path length of the translation
     error and of the rotation error (1 = a straight line), from the (n, 6) trace errors."""
@@ -434,6 +442,33 @@ def fig6gj(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pri
         log(f"  fig6gj {g}: {r.reason.value} after {r.iterations} iterations, within 1 mm/1° from "
             f"{_fmt_time(runs[g]['settle_1mm_1deg_iteration'], period)}")
     rw, ru = res["weighted"], res["unweighted"]
+    # one start is one sample: the same magnitudes with every sign pattern (64; quick: 8)
+    patterns = _sign_patterns(8 if setup.quick else 64)
+    mags = np.abs(np.asarray(FIG6_START, float))
+    settle = {"weighted": [], "unweighted": []}
+    for sg in patterns:
+        for g in ("weighted", "unweighted"):
+            fc = FeatureConfig(gradient=g)
+            cfg = PositioningConfig.from_mm_deg(tuple(mags * sg), probe="motorized", features=fc, n_frames=5,
+                                                control=ControlConfig(gain=1.0),
+                                                stop=StopConfig(max_iter=setup.iters(2000, 1000)), period=period)
+            r = _positioning(volume, cfg, sensor=pool.get(probe, fc))
+            k = settle_iteration(r.trace[:, 4:10], r.final_pose_error)
+            settle[g].append(np.nan if k is None else float(k))
+    kws, kus = np.array(settle["weighted"]), np.array(settle["unweighted"])
+    ok_both = np.isfinite(kws) & np.isfinite(kus)
+    signs_stats = {
+        "patterns": len(patterns), "weighted_settle_iterations": settle["weighted"],
+        "unweighted_settle_iterations": settle["unweighted"],
+        "weighted_within_1mm_1deg": int(np.isfinite(kws).sum()), "unweighted_within_1mm_1deg": int(np.isfinite(kus).sum()),
+        "weighted_mean": float(np.mean(kws[ok_both])) if ok_both.any() else None,
+        "unweighted_mean": float(np.mean(kus[ok_both])) if ok_both.any() else None,
+        "weighted_faster_in": int(np.sum(kws[ok_both] < kus[ok_both])),
+    }
+    f1 = lambda x: "–" if x is None else f"{x:.1f}"  # noqa: E731
+    log(f"  fig6gj over {len(patterns)} sign patterns: within 1 mm/1° after {f1(signs_stats['weighted_mean'])} "
+        f"(weighted) vs {f1(signs_stats['unweighted_mean'])} (non-weighted) iterations on average; weighted "
+        f"faster in {signs_stats['weighted_faster_in']}/{int(ok_both.sum())}")
     panels = [{"title": "visual error C", "ylabel": "grey levels", "logy": True,
                "series": [{"t": rw.trace[:, 1], "y": np.maximum(rw.trace[:, 2], 1e-3), "label": "weighted"},
                           {"t": ru.trace[:, 1], "y": np.maximum(ru.trace[:, 2], 1e-3), "label": "non-weighted",
@@ -460,12 +495,21 @@ def fig6gj(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pri
              f"{runs['weighted']['directness_translation']:.2f}; non-weighted {ru.reason.value}, "
              f"{_fmt_time(ku, period)}, directness {runs['unweighted']['directness_translation']:.2f}",
              st, "; ".join(note) or "directness = straight distance / path length of the translation error"),
+        _row("Fig. 6 g–j", f"the same magnitudes with {len(patterns)} sign patterns: mean iterations to stay "
+                           f"within 1 mm/1°", "weighted faster",
+             f"weighted {f1(signs_stats['weighted_mean'])}, non-weighted {f1(signs_stats['unweighted_mean'])}; "
+             f"weighted faster in {signs_stats['weighted_faster_in']}/{int(ok_both.sum())} (both within 1 mm/1° "
+             f"in {int(ok_both.sum())}/{len(patterns)})",
+             "matches" if (ok_both.any() and signs_stats["weighted_mean"] < signs_stats["unweighted_mean"]) else "MISSES",
+             "one start is one sample of a noisy comparison; non-weighted step = the centre-row distance "
+             "ρ_c·tan α, the most favourable constant (FeatureConfig.unweighted_step)"),
         _row("Fig. 6 g–j", "final error (weighted / non-weighted)", "desired pose reached in both cases",
              f"{_v6(rw.final_pose_error, 3)} / {_v6(ru.final_pose_error, 3)}",
              "matches" if both else "MISSES"),
     ]
     return {"name": "fig6gj", "title": "Fig. 6 g–j — motorized 3-D probe, weighted vs non-weighted filters",
-            "figures": {"runs": runs}, "rows": rows, "plots": {"visual and pose error": setup.rel(p1)},
+            "figures": {"runs": runs, "sign_patterns": signs_stats}, "rows": rows,
+            "plots": {"visual and pose error": setup.rel(p1)},
             "settings": {"probe": f"motorized {probe.width}×{probe.height}, ROI {probe.roi_size[0]}×"
                                   f"{probe.roi_size[1]}, α = 1.4°, 5 frames",
                          "gain": 1.0, "period_s": period, "smoothing_mm": [x * 1e3 for x in FeatureConfig().smoothing],
