@@ -536,3 +536,12 @@ def test_sensor_unweighted_step_is_the_constant_of_the_non_weighted_filters():
     np.testing.assert_array_equal(g1.gx, g0.gx)
     with pytest.raises(ValueError, match="unweighted_step"):
         FeatureConfig(unweighted_step=0.0)
+
+
+def test_coarse_to_fine_advance_stops_at_the_finest():
+    c2f = ft.CoarseToFine((8e-3, 4e-3), patience=2)
+    assert c2f.advance() and c2f.sigma == 4e-3 and c2f.at_finest
+    assert not c2f.advance() and c2f.sigma == 4e-3
+    for _ in range(5):      # a stalled error at the finest σ never moves past the end
+        assert not c2f.update(1.0)
+    assert c2f.index == 1

@@ -61,6 +61,20 @@ def test_noise_and_calibration_error(small):
     assert r.extra["noise_floor"] > 0.05
 
 
+@pytest.mark.parametrize("gradient", ["filters", "online"])
+def test_coarse_to_fine_ends_at_the_finest_sigma(small, gradient):
+    # the default kind of schedule, with pixel noise: the coarse level ends (converged or no
+    # more progress), the task goes on at the finest σ (the on-line estimator re-initialised)
+    fc = FeatureConfig(gradient=gradient, smoothing=(4e-3, 2e-3))
+    cfg = PositioningConfig.from_mm_deg(initial_error=(2, -2, 2, -2, 2, 2), probe="2d", features=fc,
+                                        stop=StopConfig(max_iter=1500), intensity_noise=3.0)
+    r = run_positioning(small, cfg, sensor=make_sensor(small, "2d", fc, probe=_probe("2d")))
+    assert r.reason == StopReason.CONVERGED, (r.reason, r.message, r.final_pose_error)
+    sig = r.trace[:, 3]
+    assert sig[0] == 4.0 and sig[-1] == 2.0 and np.all(np.diff(sig) <= 0)
+    assert np.linalg.norm(r.final_pose_error[:3]) < 0.3 and np.linalg.norm(r.final_pose_error[3:]) < 0.3
+
+
 def test_leaving_the_volume_stops_safely(small):
     # desired image near the elevation border, start beyond it: a safe stop, zero twist
     fc = FeatureConfig(gradient="filters", smoothing=(2e-3,))

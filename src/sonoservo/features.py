@@ -1155,9 +1155,15 @@ class CoarseToFine:
             self._stall = 0
             return False
         self._stall += 1
-        if self._stall >= self.patience and not self.at_finest:
-            self.index += 1
-            self._best = math.inf
-            self._stall = 0
-            return True
+        if self._stall >= self.patience:
+            return self.advance()
         return False
+
+    def advance(self) -> bool:
+        """Move to the next σ now (e.g. the coarse task converged); False at the finest."""
+        if self.at_finest:
+            return False
+        self.index += 1
+        self._best = math.inf
+        self._stall = 0
+        return True

@@ -342,25 +342,29 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
     if H_star is not None and is_singular(H_star, cfg.stop.rcond):
         raise ValueError("the desired interaction matrix is singular: the desired ROI has no texture")
 
-    # visual noise floor: two noisy looks at the desired pose
-    # and the velocity the law commands from that noise alone, λ·L⁺(s − s*), at the goal
-    noise_floor = 0.0
-    v_floor = np.zeros(2)
-    if sensor.noise is not None:
+    def noise_aware_stop(s_star, gstar):
+        """The stop tests widened by the noise floor at the current σ: two noisy looks at the
+        desired pose, and the twist the law commands from that noise alone at the goal."""
+        if sensor.noise is None:
+            return cfg.stop
         s2 = sensor.observe(T_des, gradient=False).s.copy()
-        noise_floor = visual_error(s2, s_star)
+        nf = visual_error(s2, s_star)
         g0 = gstar if gstar is not None else sensor.reference_gradient(T_des)
         L0 = interaction_matrix(*g0, sensor.x, sensor.y, sensor.z)
         vn = control_velocity(L0.T @ L0, L0.T @ (s2 - s_star), 1.0, cc.law, cc.mu)
-        v_floor = np.array([np.linalg.norm(vn[:3]), np.linalg.norm(vn[3:])])
         sensor.reset()
-    stop_cfg = cfg.stop
-    if noise_floor > 0:
+        floors[:] = (nf, float(np.linalg.norm(vn[:3])), float(np.linalg.norm(vn[3:])))
+        if not nf > 0:
+            return cfg.stop
         import dataclasses
 
-        stop_cfg = dataclasses.replace(cfg.stop, visual_tol=cfg.stop.visual_tol + 1.5 * noise_floor,
-                                       linear_tol=cfg.stop.linear_tol + 2.0 * v_floor[0],
-                                       angular_tol=cfg.stop.angular_tol + 2.0 * v_floor[1])
+        return dataclasses.replace(cfg.stop, visual_tol=cfg.stop.visual_tol + 1.5 * nf,
+                                   linear_tol=cfg.stop.linear_tol + 2.0 * floors[1],
+                                   angular_tol=cfg.stop.angular_tol + 2.0 * floors[2])
+
+    floors = [0.0, 0.0, 0.0]  # visual (grey), linear (m/s), angular (rad/s) noise floors at the current σ
+
+    stop_cfg = noise_aware_stop(s_star, gstar)
     monitor = StopMonitor(stop_cfg, cc.gain)
     robot = make_probe_robot(cfg.robot, T)
     contact = (Contact(sensor.probe, T_ee_des, cfg.force, cfg.contact_stiffness, cfg.force_noise,
@@ -459,14 +463,15 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
                 continue
             reason = monitor.update(k, C, v)
             if schedule is not None:
-                if schedule.update(C) or (reason in (StopReason.CONVERGED, StopReason.STALLED)
-                                          and not schedule.at_finest):
-                    if reason in (StopReason.CONVERGED, StopReason.STALLED):
-                        schedule.index += 1
+                switched = schedule.update(C)
+                if not switched and reason in (StopReason.CONVERGED, StopReason.STALLED):
+                    switched = schedule.advance()   # the coarse task ended: go on at the next σ
+                if switched:
                     sensor.set_sigma(schedule.sigma)
                     s_star, desired_img, L_star, gstar = desired()
                     H_star = L_star.T @ L_star if L_star is not None else None
                     e = np.empty(sensor.n_features, np.float32)
+                    stop_cfg = noise_aware_stop(s_star, gstar)
                     monitor = StopMonitor(stop_cfg, cc.gain)
                     T_prev = None  # the estimator was reset: it needs its open-loop start again
                     k_open = k + 1
@@ -500,8 +505,8 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
         final_roi=final_img,
         extra={"probe": cfg.probe, "gradient": fc.gradient, "matrix": cc.matrix, "law": cc.law,
                "gain": cc.gain, "period_s": dt, "smoothing_mm": [s * 1e3 for s in fc.smoothing],
-               "prefilter": fc.prefilter, "noise_floor": noise_floor, "robot": cfg.robot, "odometry": cfg.odometry,
-               "noise_velocity_floor": [float(v_floor[0] * 1e3), float(np.rad2deg(v_floor[1]))],
+               "prefilter": fc.prefilter, "noise_floor": floors[0], "robot": cfg.robot, "odometry": cfg.odometry,
+               "noise_velocity_floor": [float(floors[1] * 1e3), float(np.rad2deg(floors[2]))],
                "force_setpoint_n": cfg.force,
                "final_force_n": (contact.last_force if contact is not None else None),
                "intensity_noise_variance": cfg.intensity_noise,

@@ -715,6 +715,14 @@ def fig9(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=print
         runs[lab] = {"gain": lam, "matrix": m, "kalman": k, **_track_dict(r)}
         log(f"  fig9 {lab}: {'LOST' if r.lost else 'tracked'}, max ‖t‖ error "
             f"{runs[lab]['max_translation_error_mm']:.2f} mm, max C {r.max_visual_error:.1f}")
+    # the same motion from rest (phase −90°: the tissue at an extreme at t = 0), λ = 10, L_s*
+    rest = {}
+    for k in (False, True):
+        cfg = TrackingConfig(probe="2d", features=fc, control=ControlConfig(gain=10.0, matrix="desired"),
+                             motion=FIG9_MOTION + ",phase=-90deg", duration=dur, period=0.04, kalman=k)
+        rest[k] = _track_dict(run_tracking(volume, cfg, sensor=sensor))
+        log(f"  fig9 from rest, λ=10, L_s*{', Kalman' if k else ''}: max ‖t‖ error "
+            f"{rest[k]['max_translation_error_mm']:.3f} mm")
     # plots: visual error, translation error norm, the (1.5, current) pose error, Fig. 10
     panels = [{"title": "visual error C", "ylabel": "grey levels",
                "series": [{"t": r.column("time_s"), "y": r.column("visual_error"), "label": lab}
@@ -791,6 +799,25 @@ def fig9(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=print
                      "matches" if best[1]["max_translation_error_mm"] <= 0.25 else "partly"
                      if (best[1]["steady_max_translation_error_mm"] or 1e9) <= 0.25 else "MISSES",
                      "higher gain and the Kalman feed-forward of §VI (beyond the paper's Fig. 9)"))
+    k0, k1 = runs.get(_variant_label(10.0, "desired", False)), runs.get(_variant_label(10.0, "desired", True))
+    if k0 is not None and k1 is not None:
+        r0, r1 = k0["max_translation_error_mm"], k1["max_translation_error_mm"]
+        v0 = float(np.linalg.norm(res[_variant_label(10.0, "desired", True)].tracking[0, _TC["vtrue_vx_mm_s"]:
+                                                                                    _TC["vtrue_vx_mm_s"] + 3]))
+        bound = v0 * 0.04
+        rows.append(_row("Fig. 9 (λ = 10)", "Kalman feed-forward, L_s*: max ‖t‖ ≤ 0.5 mm and ≥ 3× lower than "
+                                           "without (our acceptance)", "(beyond the paper)",
+                         f"{r1:.2f} vs {r0:.2f} mm ({r0 / max(r1, 1e-9):.1f}×); after 1 s "
+                         f"{_mm(k1['steady_max_translation_error_mm'])} vs {_mm(k0['steady_max_translation_error_mm'])}",
+                         "matches" if (r1 <= 0.5 and r0 >= 3 * r1) else "partly",
+                         f"sin(ωt) starts at {v0:.1f} mm/s: the tissue moves {bound:.2f} mm during the first "
+                         f"period, before any command can act — the bound of every causal controller"))
+        rr0, rr1 = rest[False]["max_translation_error_mm"], rest[True]["max_translation_error_mm"]
+        rows.append(_row("Fig. 9 (λ = 10)", "the same from rest (phase −90°), Kalman vs none", "(beyond the paper)",
+                         f"{rr1:.3f} vs {rr0:.2f} mm ({rr0 / max(rr1, 1e-9):.0f}×); max C "
+                         f"{rest[True]['max_visual_error']:.2f} vs {rest[False]['max_visual_error']:.2f} grey levels",
+                         "matches" if (rr1 <= 0.5 and rr0 >= 3 * rr1) else "MISSES",
+                         "the paper's 0.2 mm and 4 grey levels"))
     rows.append(_row("Fig. 10", "gz updated only when the probe moves enough", "intermittent updates",
                      f"updated in {100 * upd_frac:.0f} % of the iterations; mean |v_z| "
                      f"{'–' if sp_u is None else f'{sp_u:.1f}'} mm/s when updated vs "
@@ -801,7 +828,10 @@ def fig9(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=print
                      "the estimator updates after one pixel of elevation motion since its last update "
                      "(keyframe reference, ours)"))
     return {"name": "fig9", "title": "Fig. 9–10 — tracking a moving volume with a 2-D probe",
-            "figures": {"runs": runs, "fig10": fig10}, "rows": rows,
+            "figures": {"runs": runs, "fig10": fig10,
+                        "from_rest_lambda10_desired": {"motion": FIG9_MOTION + ",phase=-90deg",
+                                                       "no_kalman": rest[False], "kalman": rest[True]}},
+            "rows": rows,
             "plots": {"tracking": setup.rel(p1), "Fig. 10, gz of one pixel": setup.rel(p10)},
             "settings": {"motion": FIG9_MOTION, "duration_s": dur, "period_s": 0.04,
                          "variants": " | ".join(_variant_label(*v) for v in variants),
