@@ -128,3 +128,23 @@ def test_cli_positioning_writes_outputs(tmp_path, small):
         assert (out / f).stat().st_size > 0, f
     header = (out / "trace.csv").read_text().splitlines()[0]
     assert header.startswith("iteration,time_s,visual_error")
+
+
+def test_force_vision_positioning_reaches_the_paper_error_in_15_s():
+    """§VI-B on the default phantom: motorized probe (α = 1.4°, 3 frames, 12 cm deep), 12 Hz,
+    λ = 0.4, the Viper arm, 1 N along y_p, from (9.9, −1.1, −13.9 mm, −2.4, 5.8, −2.1°): the
+    error at t = 15 s within the paper's (0.1, 0.2, 0.7 mm, 0.1, 0.7, 0.1°)."""
+    from sonoservo.studies.reproduce import ROBOT3D_PAPER, ROBOT3D_START, error_at_time
+
+    vol = default_phantom()
+    probe = MotorizedProbe(height=200, n_frames=3, alpha=np.deg2rad(1.4))
+    fc = FeatureConfig(gradient="weighted")      # the default pre-filter: 8 → 4 mm
+    period = 1.0 / 12.0
+    cfg = PositioningConfig.from_mm_deg(ROBOT3D_START, probe="motorized", features=fc, n_frames=3,
+                                        control=ControlConfig(gain=0.4), stop=StopConfig(max_iter=190),
+                                        period=period, robot="viper", force=1.0)
+    r = run_positioning(vol, cfg, sensor=make_sensor(vol, "motorized", fc, probe=probe))
+    e15, how = error_at_time(r, 15.0, period)
+    assert how == "trace", (r.reason, r.message)
+    assert np.all(np.abs(e15) <= np.abs(ROBOT3D_PAPER)), e15
+    assert abs(r.extra["final_force_n"] - 1.0) < 0.1

@@ -189,7 +189,7 @@ def test_results_json_holds_the_figures(small_run):
     assert rb["error_at_15s_from"] in ("final", "last") and len(rb["error_at_15s"]) == 6
     assert "ended at" in e["robot3d"]["rows"][0]["ours"]
     # the §VI-D pair
-    assert set(e["exvivo"]["figures"]["runs"]) == {"without Kalman", "with Kalman"}
+    assert set(e["exvivo"]["figures"]["runs"]) == {"without Kalman", "with Kalman", "with Kalman, Viper arm, 3 N"}
     # the table's numbers are the figures' numbers
     fin = runs["default"]["final_pose_error"]
     assert f"{fin[0]:.3f}" in e["fig6ef"]["rows"][0]["ours"]

@@ -193,6 +193,7 @@ def test_cli_writes_result_and_plots(tmp_path):
                  "--out", str(out2), "--quiet"]) == 0
     rf = json.loads((out2 / "result.json").read_text())
     assert rf["force_n"] == 2.0 and abs(rf["final_force_n"] - 2.0) < 0.3
+    assert (out2 / "force.png").stat().st_size > 0
     # a bad motion is a clear error (exit status 2)
     assert main(["tracking", "--volume", str(path), "--motion", "sin:tz=2mm", "--out", str(out)]) == 2
 

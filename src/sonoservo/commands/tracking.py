@@ -153,7 +153,8 @@ def print_summary(res, out):
     print(f"  visual error max {res.max_visual_error:.2f}, rms {res.rms_visual_error:.2f} grey levels; "
           f"{res.mean_iteration_ms:.3f} ms/iteration over {res.tracked_time:.2f} s")
     print(f"  wrote {out}/result.json, trace.csv, target_motion.png, visual_error.png, pose_error.png, "
-          f"gz_pixel.png, target_velocity.png, difference_final.png")
+          f"gz_pixel.png, target_velocity.png, difference_final.png"
+          + (", force.png" if res.extra.get("force_n", 0) > 0 else ""))
 
 
 def write_outputs(res, out: Path):
@@ -190,3 +191,8 @@ def write_outputs(res, out: Path):
                       title="Target velocity and probe command")
     plots.save_difference(difference_image(res.final_roi, res.desired_roi), out / "difference_final.png",
                           "final difference image")
+    if res.extra.get("force_n", 0) > 0:
+        plots.plot_series(t, {"measured contact force (N)": tr[:, col["force_n"]],
+                              "set point (N)": np.full(len(t), res.extra["force_n"]),
+                              "ROI shift (rows)": tr[:, col["roi_shift_px"]]},
+                          out / "force.png", "N / rows", title="Hybrid force/vision: contact force along y_p")

@@ -347,6 +347,10 @@ def _row(experiment, quantity, paper, ours, status, note="") -> dict:
             "status": status, "note": note}
 
 
+def _f2(x) -> str:
+    return "–" if x is None or not np.isfinite(x) else f"{x:.2f}"
+
+
 def _mm(x) -> str:
     return "–" if x is None or not np.isfinite(x) else f"{x:.2f} mm"
 
@@ -919,13 +923,16 @@ def exvivo(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pri
     fc = FeatureConfig(gradient="online", smoothing=DEFAULT_SMOOTHING[-1:])  # tracking: the finest σ
     sensor = pool.get(probe, fc)
     res, runs = {}, {}
-    for k in (False, True):
+    for k, force in ((False, 0.0), (True, 0.0), (True, 3.0)):
+        extra = {"robot": "viper", "force": force} if force > 0 else {}
         cfg = TrackingConfig(probe="2d", features=fc, control=ControlConfig(gain=0.4, matrix="desired"),
-                             motion=EXVIVO_MOTION, duration=dur, period=0.04, kalman=k)
+                             motion=EXVIVO_MOTION, duration=dur, period=0.04, kalman=k, **extra)
         r = run_tracking(volume, cfg, sensor=sensor)
-        lab = "with Kalman" if k else "without Kalman"
+        lab = ("with Kalman" if k else "without Kalman") + (f", Viper arm, {force:g} N" if force > 0 else "")
         res[lab] = r
-        runs[lab] = {"kalman": k, **_track_dict(r)}
+        runs[lab] = {"kalman": k, "force_n": force, **_track_dict(r),
+                     "final_force_n": r.extra.get("final_force_n"),
+                     "steady_max_force_error_n": r.extra.get("steady_max_force_error_n")}
         log(f"  exvivo {lab}: {'LOST at {:.1f} s'.format(r.extra['lost_time_s']) if r.lost else 'tracked'}, "
             f"max ‖t‖ error {runs[lab]['max_translation_error_mm']:.2f} mm")
     panels = []
@@ -951,8 +958,15 @@ def exvivo(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pri
     rows = [_row("§VI-D", "ex-vivo-like tracking: the Kalman feed-forward improves the accuracy",
                  "improved with the Kalman filter (no figure given)",
                  f"without: {desc(a)}; with: {desc(b)}", "matches" if better else "MISSES",
-                 "rigid sinusoidal motion of our phantom; no force control in the tracking simulation "
-                 "(the paper used 3 N); tracked-time statistics")]
+                 "rigid sinusoidal motion of our phantom, free-flying probe; tracked-time statistics")]
+    c = runs.get("with Kalman, Viper arm, 3 N")
+    if c is not None:
+        fe = c["steady_max_force_error_n"]
+        rows.append(_row("§VI-D", "the same with the Viper arm and hybrid force/vision control (3 N along y_p)",
+                         "tracked with 3 N of contact force", f"{desc(c)}; force {_f2(c['final_force_n'])} N at the "
+                         f"end, within {_f2(fe)} N of 3 N after 1 s", "matches" if not c["lost"] else "MISSES",
+                         "the skin moves with the volume; y_p by the force law, the ROI follows the depth "
+                         "change (F − F*)/k̂; the Kalman y from the force"))
     return {"name": "exvivo", "title": "§VI-D — ex-vivo-like tracking with the Kalman feed-forward",
             "figures": {"runs": runs}, "rows": rows, "plots": {"tracking": setup.rel(p1)},
             "settings": {"motion": EXVIVO_MOTION, "duration_s": dur, "period_s": 0.04, "gain": 0.4,
