@@ -857,12 +857,14 @@ def _warp_maps(maps, x, y, M, inv_sx, inv_sy, tmp):
     """maps[:, P] ← maps[:, (x', y')] (bilinear), P' = M·P; pixels mapped outside keep theirs."""
     K, nv, nu = maps.shape
     if K == 1:
-        _warp_one(maps[0], x[0, 0], y[0, 0], x[0, 1] - x[0, 0], y[1, 0] - y[0, 0], M, inv_sx, inv_sy,
+        _warp_one(maps[0], x[0, 0], y[0, 0], (x[0, nu - 1] - x[0, 0]) / max(nu - 1, 1),
+                  (y[nv - 1, 0] - y[0, 0]) / max(nv - 1, 1), M, inv_sx, inv_sy,
                   tmp[0])
         return
     # regular pixel grid: the source position is affine in (i, k); one position, K maps
-    dx = x[0, 1] - x[0, 0]
-    dy = y[1, 0] - y[0, 0]
+    # the grid step from the whole span: float32 neighbours differ by ~1e-5 of a step
+    dx = (x[0, nu - 1] - x[0, 0]) / max(nu - 1, 1)
+    dy = (y[nv - 1, 0] - y[0, 0]) / max(nv - 1, 1)
     x00 = x[0, 0]
     y00 = y[0, 0]
     a00 = M[0, 0] * dx * inv_sx
