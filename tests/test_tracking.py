@@ -87,6 +87,20 @@ def test_online_gradient_with_probe_odometry_loses_gz(phantom, probe):
     assert bad.extra["steady_max_pose_error"][2] > 3 * good.extra["steady_max_pose_error"][2]
 
 
+def test_compensated_odometry_keeps_the_online_gz_with_the_kalman_filter(phantom, probe):
+    # the probe odometry less the Kalman prediction of the target twist: the on-line estimator
+    # sees (an estimate of) the motion relative to the tissue, measurable on a real set-up
+    kw = dict(matrix="current", motion="sin:ty=2mm,tz=4mm,period=5s", duration=3.0, kalman=True)
+    bad = _run(phantom, probe, odometry="probe", **kw)
+    comp = _run(phantom, probe, **kw)                # auto → compensated with the Kalman filter
+    assert comp.extra["odometry"] == "compensated" and bad.extra["odometry"] == "probe"
+    assert not comp.lost, comp.message
+    assert comp.column("gz_ratio")[-1] > 0.7
+    assert comp.extra["steady_max_translation_error_mm"] < 0.3 * bad.extra["steady_max_translation_error_mm"]
+    with pytest.raises(ValueError, match="kalman"):
+        TrackingConfig(odometry="compensated")
+
+
 def test_kalman_feed_forward_divides_the_error(phantom, probe):
     # start from rest (cosine) so that no controller suffers a start-up jump
     motion = "sin:ty=2mm,tz=4mm,period=5s,phase=-90deg"

@@ -145,10 +145,14 @@ class TrackingConfig:
         chosen on the Fig. 9 motion); kalman_order : 1 or 2; kalman_ahead : periods of
         prediction (1: the period the command acts over).
     odometry : what the on-line gz estimator is told about the motion since the last
-        image: 'probe' (the robot's encoder odometry of the probe motion, blind to the
-        tissue: the paper's set-up, default), 'pose' (differences of the noisy measured
+        image: 'auto' (default: 'compensated' with the Kalman predictor, else 'probe'),
+        'probe' (the robot's encoder odometry of the probe motion, blind to the
+        tissue: the paper's set-up), 'pose' (differences of the noisy measured
         probe poses, ``pose_noise``), 'tissue' (the probe motion relative to the moving
-        volume, what H1 assumes; a diagnostic, not measurable on a real set-up).
+        volume, what H1 assumes; a diagnostic, not measurable on a real set-up), 'compensated'
+        (the probe odometry less the Kalman prediction of the target twist over the period,
+        ``T_odo · exp(−dt·v̂_target)``: an estimate of the motion relative to the tissue that
+        a real set-up can compute; needs ``kalman``).
     loss_correlation, loss_patience : the TARGET_LOST test (module docstring).
     max_outside : fraction of samples outside the volume that stops the run.
     settle_time : the ``steady_*`` statistics leave out t < settle_time (s): the start-up
@@ -181,7 +185,7 @@ class TrackingConfig:
     kalman_r: tuple = (1e-6, 1e-5)
     kalman_order: int = 2
     kalman_ahead: float = 1.0
-    odometry: str = "probe"
+    odometry: str = "auto"
     loss_correlation: float = 0.5
     loss_patience: int = 10
     max_outside: float = 0.25
@@ -225,8 +229,13 @@ class TrackingConfig:
             raise ValueError(f"kalman_ahead must be ≥ 0 periods, got {self.kalman_ahead}")
         if self.robot not in ("free", "viper"):
             raise ValueError(f"robot must be 'free' or 'viper', got {self.robot!r}")
-        if self.odometry not in ("probe", "pose", "tissue"):
-            raise ValueError(f"odometry must be 'probe', 'pose' or 'tissue', got {self.odometry!r}")
+        if self.odometry == "auto":
+            self.odometry = "compensated" if self.kalman else "probe"
+        if self.odometry not in ("probe", "pose", "tissue", "compensated"):
+            raise ValueError(f"odometry must be 'probe', 'pose', 'tissue' or 'compensated', got {self.odometry!r}")
+        if self.odometry == "compensated" and not self.kalman:
+            raise ValueError("odometry 'compensated' subtracts the Kalman estimate of the target twist: "
+                             "it needs kalman=True")
         if not (0.0 <= self.loss_correlation < 1.0):
             raise ValueError(f"loss_correlation must be in [0, 1) (0 disables), got {self.loss_correlation}")
         if int(self.loss_patience) != self.loss_patience or self.loss_patience < 1:
@@ -470,6 +479,9 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
             P = T_vol_ee if cfg.odometry == "tissue" else T_ee
             Mm = pose_noise.perturb(P) if (pose_noise is not None and cfg.odometry == "pose") else P
             odo = se3.inv(M_prev) @ Mm if M_prev is not None else None
+            if odo is not None and cfg.odometry == "compensated" and phase:
+                # the motion relative to the tissue: the probe's, less the predicted target twist
+                odo = odo @ se3.exp_twist(-dt * vhat)
             M_prev = Mm
             ob = sensor.observe(T_img, odometry=odo, gradient=use_grad)
             s = ob.s

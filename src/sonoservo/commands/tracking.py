@@ -37,11 +37,13 @@ def register(sub):
     g.add_argument("--robot", default="free", choices=["free", "viper"],
                    help="probe carrier: a free-flying probe or a simulated Adept Viper s850 arm (default: %(default)s)")
     C.add_force_options(g)
-    g.add_argument("--odometry", default="probe", choices=["probe", "pose", "tissue"],
+    g.add_argument("--odometry", default="auto", choices=["auto", "probe", "pose", "tissue", "compensated"],
                    help="motion fed to the on-line gradient estimator: the robot's encoder odometry "
                         "of the probe (blind to the tissue, as in the paper), differences of the noisy "
-                        "measured poses (--pose-noise), or the motion relative to the "
-                        "tissue (what hypothesis H1 assumes; a diagnostic) (default: %(default)s)")
+                        "measured poses (--pose-noise), the motion relative to the "
+                        "tissue (what hypothesis H1 assumes; a diagnostic), or the probe odometry less "
+                        "the Kalman prediction of the target motion (needs --kalman); auto = compensated with --kalman, "
+                        "probe without (default: %(default)s)")
     g.add_argument("--settle", type=float, default=1.0, metavar="S",
                    help="the steady_* statistics leave out the first S seconds (default: %(default)s)")
     k = p.add_argument_group("Kalman predictor of the target velocity")
