@@ -748,7 +748,10 @@ def fig9(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=print
     p1 = R.plot_panels(d / "fig9_tracking.png", panels, ncols=3,
                        title=f"Fig. 9: tracking the sinusoid ty 7 mm, tz 15 mm, period 5 s ({dur:g} s)")
     # Fig. 10: gz of one pixel, from the paper's run if it tracked, else the first tracked on-line run
-    cands = [ref_lab] + [lab for lab, r in res.items() if runs[lab]["matrix"] == "current"]
+    # (runs without the feed-forward first: with it the probe barely moves relative to the
+    # tissue, and gz rightly stops updating)
+    cands = [ref_lab] + sorted((lab for lab, r in res.items() if runs[lab]["matrix"] == "current"),
+                               key=lambda lab: runs[lab]["kalman"])
     g_lab = next((lab for lab in cands if lab in res and not res[lab].lost), ref_lab if ref_lab in res else
                  next(iter(res)))
     rg = res[g_lab]
