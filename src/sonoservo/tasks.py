@@ -28,7 +28,7 @@ from .sensing import FeatureConfig, Sensor, make_sensor
 from .stops import StopReason
 from .volume import Volume
 
-__all__ = ["PositioningConfig", "TaskResult", "run_positioning", "TRACE_COLUMNS", "FIG6_START",
+__all__ = ["SetupConfig", "PositioningConfig", "TaskResult", "run_positioning", "TRACE_COLUMNS", "FIG6_START",
            "FIG8_START"]
 
 #: the paper's Fig. 6 initial error (mm, deg)
@@ -44,36 +44,28 @@ TRACE_COLUMNS = ["iteration", "time_s", "visual_error", "sigma_mm",
 
 
 @dataclass
-class PositioningConfig:
-    """A positioning task (SI units; ``initial_error`` as (t m, θu rad) in the desired frame).
+class SetupConfig:
+    """The simulated set-up of a task (SI units), shared by positioning and tracking.
 
-    probe : '2d', 'motorized' or 'matrix'. period : control period dt (s).
-    desired_pose : (6,) (t m, θu rad) of the desired probe pose in the volume frame.
-    n_frames : 3 or 5 tilted frames of the motorized probe.
+    probe : '2d', 'motorized' or 'matrix'; n_frames : 3 or 5 tilted frames of the motorized
+        probe; seed : of every noise.
+    robot : ``"free"`` (a free-flying probe) or ``"viper"`` (the simulated Viper s850).
     intensity_noise : pixel noise variance (grey²); pose_noise : (σ_t m, σ_r rad) of the
-        Gaussian noise on the measured probe poses; calibration_error : (6,) ΔT (t m, θu rad),
-        true image frame = end effector · ΔT, the controller assuming ΔT = I.
-    odometry : the probe motion fed to the on-line gz estimator: ``"encoders"`` (default) the
-        robot's relative motion between two images (joint encoders: precise, unaffected by
-        the absolute pose noise) or ``"pose"`` the difference of two noisy measured poses
-        (with 3 mm / 1° noise this swamps the 0.01–0.4 mm motion per period).
-    robot : ``"free"`` or ``"viper"``; force : contact force set point (N), 0 = off.
+        Gaussian noise on the measured probe poses (one number: both); calibration_error :
+        (6,) ΔT (t m, θu rad), true image frame = end effector · ΔT, the controller assuming
+        ΔT = I.
+    force : contact force set point along y_p (N), 0 = vision on all 6 dof; force_gain :
+        λ_f (1/s); contact_stiffness : k = k̂ of the simulated tissue (N/m); force_noise : σ
+        of the F/T sensor's force noise (N).
     """
 
     probe: str = "2d"
-    features: FeatureConfig = field(default_factory=FeatureConfig)
-    control: ControlConfig = field(default_factory=ControlConfig)
-    stop: StopConfig = field(default_factory=StopConfig)
-    period: float = 0.04
-    initial_error: tuple = tuple(se3.vector_from_mm_deg(FIG6_START))
-    desired_pose: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     n_frames: int = 5
     seed: int = 0
+    robot: str = "free"
     intensity_noise: float = 0.0
     pose_noise: tuple = (0.0, 0.0)
     calibration_error: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    robot: str = "free"
-    odometry: str = "encoders"
     force: float = 0.0
     force_gain: float = 3.0
     contact_stiffness: float = 1000.0
@@ -82,31 +74,59 @@ class PositioningConfig:
     def __post_init__(self):
         if self.probe not in ("2d", "motorized", "matrix"):
             raise ValueError(f"probe must be '2d', 'motorized' or 'matrix', got {self.probe!r}")
+        if self.n_frames not in (3, 5):
+            raise ValueError(f"n_frames must be 3 or 5, got {self.n_frames}")
+        if self.robot not in ("free", "viper"):
+            raise ValueError(f"robot must be 'free' or 'viper', got {self.robot!r}")
+        if not self.intensity_noise >= 0:
+            raise ValueError(f"intensity_noise is a variance in grey², must be ≥ 0, got {self.intensity_noise}")
+        pn = np.atleast_1d(np.asarray(self.pose_noise, dtype=float))
+        pn = np.repeat(pn, 2) if pn.size == 1 else pn
+        if pn.shape != (2,) or not np.all(np.isfinite(pn)) or np.any(pn < 0):
+            raise ValueError(f"pose_noise must be (σ_t m, σ_r rad) ≥ 0, got {self.pose_noise!r}")
+        self.pose_noise = (float(pn[0]), float(pn[1]))
+        ce = np.asarray(self.calibration_error, float)
+        if ce.shape != (6,) or not np.all(np.isfinite(ce)):
+            raise ValueError(f"calibration_error must be 6 finite numbers (t m, θu rad), got {self.calibration_error}")
+        if not (np.isfinite(self.force) and self.force >= 0):
+            raise ValueError(f"force is the desired contact force in N, ≥ 0 (0 = no force control), got {self.force}")
+        if self.force > 0 and self.probe == "matrix":
+            raise ValueError("force control shifts the ROI inside the image: use the 2d or motorized probe")
+        if not (self.contact_stiffness > 0 and self.force_gain > 0 and self.force_noise >= 0):
+            raise ValueError("contact_stiffness (N/m) and force_gain (1/s) must be > 0, force_noise (N) ≥ 0")
+
+
+@dataclass
+class PositioningConfig(SetupConfig):
+    """A positioning task (SI units; ``initial_error`` as (t m, θu rad) in the desired frame);
+    the set-up fields (probe, robot, noises, calibration, force) are those of :class:`SetupConfig`.
+
+    period : control period dt (s).
+    desired_pose : (6,) (t m, θu rad) of the desired probe pose in the volume frame.
+    odometry : the probe motion fed to the on-line gz estimator: ``"encoders"`` (default) the
+        robot's relative motion between two images (joint encoders: precise, unaffected by
+        the absolute pose noise) or ``"pose"`` the difference of two noisy measured poses
+        (with 3 mm / 1° noise this swamps the 0.01–0.4 mm motion per period).
+    """
+
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    stop: StopConfig = field(default_factory=StopConfig)
+    period: float = 0.04
+    initial_error: tuple = tuple(se3.vector_from_mm_deg(FIG6_START))
+    desired_pose: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    odometry: str = "encoders"
+
+    def __post_init__(self):
+        super().__post_init__()
         if not (np.isfinite(self.period) and self.period > 0):
             raise ValueError(f"period must be > 0 s, got {self.period}")
         for name in ("initial_error", "desired_pose"):
             v = np.asarray(getattr(self, name), dtype=float)
             if v.shape != (6,) or not np.all(np.isfinite(v)):
                 raise ValueError(f"{name} must be 6 finite numbers (t m, θu rad), got {getattr(self, name)}")
-        if self.n_frames not in (3, 5):
-            raise ValueError(f"n_frames must be 3 or 5, got {self.n_frames}")
-        if not self.intensity_noise >= 0:
-            raise ValueError(f"intensity_noise is a variance in grey², must be ≥ 0, got {self.intensity_noise}")
-        if len(self.pose_noise) != 2 or min(self.pose_noise) < 0:
-            raise ValueError(f"pose_noise must be (σ_t m, σ_r rad) ≥ 0, got {self.pose_noise}")
         if self.odometry not in ("encoders", "pose"):
             raise ValueError(f"odometry must be 'encoders' or 'pose', got {self.odometry!r}")
-        if self.robot not in ("free", "viper"):
-            raise ValueError(f"robot must be 'free' or 'viper', got {self.robot!r}")
-        if not (np.isfinite(self.force) and self.force >= 0):
-            raise ValueError(f"force is the desired contact force in N, ≥ 0 (0 = no force control), got {self.force}")
-        if self.force > 0 and self.probe == "matrix":
-            raise ValueError("force control shifts the ROI inside the image: use the 2d or motorized probe")
-        if not self.contact_stiffness > 0 or not self.force_gain > 0:
-            raise ValueError("contact_stiffness (N/m) and force_gain (1/s) must be > 0")
-        ce = np.asarray(self.calibration_error, float)
-        if ce.shape != (6,) or not np.all(np.isfinite(ce)):
-            raise ValueError(f"calibration_error must be 6 finite numbers (t m, θu rad), got {self.calibration_error}")
 
     @staticmethod
     def from_mm_deg(initial_error=FIG6_START, desired_pose=(0, 0, 0, 0, 0, 0), **kw) -> "PositioningConfig":

@@ -77,6 +77,7 @@ from .interaction import normal_equations
 from .kalman import TargetVelocityKalman
 from .sensing import FeatureConfig, Sensor, make_sensor
 from .stops import StopReason
+from .tasks import SetupConfig
 from .volume import Volume
 from .world import (IntensityNoise, Motion, PoseNoise, SinusoidalMotion, StaticMotion, parse_motion,
                     twist_in_frame)
@@ -128,10 +129,11 @@ def _pair(value, name: str) -> tuple[float, float]:
 
 
 @dataclass
-class TrackingConfig:
-    """A tracking task (SI units: m, rad, s).
+class TrackingConfig(SetupConfig):
+    """A tracking task (SI units: m, rad, s); the set-up fields (probe, robot, noises,
+    calibration, force) are those of :class:`~sonoservo.tasks.SetupConfig`.
 
-    probe : '2d', 'motorized' or 'matrix'. features : its pre-filter is the finest σ of
+    features : its pre-filter is the finest σ of
         ``features.smoothing`` (the task starts at the desired image: no coarse-to-fine).
     motion : a :class:`~sonoservo.world.Motion` or a
         spec for :func:`~sonoservo.world.parse_motion` (e.g. :data:`FIG9_MOTION`).
@@ -160,20 +162,16 @@ class TrackingConfig:
         first command acts, whatever the controller).
     gz_pixel : (row, col) of the ROI pixel whose gz is traced (matrix probe: (layer,
         row, col)); None picks the largest |gz*| in the central third of the ROI.
-    intensity_noise : pixel noise variance (grey²); pose_noise : (σ_t m, σ_r rad) on the
-        measured probe poses; calibration_error : (6,) ΔT (t m, θu rad).
-    force : contact force set point along y_p (N), 0 = vision on 6 dof. With it, the skin
+    force : with a set point (N), the skin
         is a plane attached to the moving volume (through the transducer face at the
         desired pose, pushed in by F*/k), y_p goes to the force law (eq. 34–35) and the ROI
         is shifted by the probe's depth change relative to the skin, measured by the force
         itself: Δy = (F − F*)/k̂ (the robot's own odometry does not see the tissue move).
-        force_gain : λ_f (1/s); contact_stiffness : k = k̂ (N/m); force_noise : σ of the
-        F/T sensor's force noise (N). With ``kalman`` the predicted target twist is fed
+        With ``kalman`` the predicted target twist is fed
         forward on y_p as well (a proportional force law alone lags a skin moving at v by
         F − F* = v·k/λ_f and leaves it when that exceeds F*: ``CONTACT_LOST``).
     """
 
-    probe: str = "2d"
     features: FeatureConfig = field(default_factory=FeatureConfig)
     control: ControlConfig = field(default_factory=lambda: ControlConfig(gain=1.5))
     motion: object = FIG9_MOTION
@@ -192,20 +190,9 @@ class TrackingConfig:
     settle_time: float = 1.0
     rcond: float = 1e-12
     gz_pixel: tuple | None = None
-    n_frames: int = 5
-    seed: int = 0
-    robot: str = "free"
-    intensity_noise: float = 0.0
-    pose_noise: tuple = (0.0, 0.0)
-    calibration_error: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    force: float = 0.0
-    force_gain: float = 3.0
-    contact_stiffness: float = 1000.0
-    force_noise: float = 0.03
 
     def __post_init__(self):
-        if self.probe not in ("2d", "motorized", "matrix"):
-            raise ValueError(f"probe must be '2d', 'motorized' or 'matrix', got {self.probe!r}")
+        super().__post_init__()
         if isinstance(self.motion, str):
             self.motion = parse_motion(self.motion)
         elif self.motion is None:
@@ -227,8 +214,6 @@ class TrackingConfig:
             raise ValueError(f"kalman_order must be 1 or 2, got {self.kalman_order}")
         if not (np.isfinite(self.kalman_ahead) and self.kalman_ahead >= 0):
             raise ValueError(f"kalman_ahead must be ≥ 0 periods, got {self.kalman_ahead}")
-        if self.robot not in ("free", "viper"):
-            raise ValueError(f"robot must be 'free' or 'viper', got {self.robot!r}")
         if self.odometry == "auto":
             self.odometry = "compensated" if self.kalman else "probe"
         if self.odometry not in ("probe", "pose", "tissue", "compensated"):
@@ -244,20 +229,6 @@ class TrackingConfig:
             raise ValueError(f"max_outside must be in (0, 1], got {self.max_outside}")
         if not (np.isfinite(self.settle_time) and self.settle_time >= 0):
             raise ValueError(f"settle_time must be ≥ 0 s, got {self.settle_time}")
-        if self.n_frames not in (3, 5):
-            raise ValueError(f"n_frames must be 3 or 5, got {self.n_frames}")
-        if not self.intensity_noise >= 0:
-            raise ValueError(f"intensity_noise is a variance in grey², must be ≥ 0, got {self.intensity_noise}")
-        self.pose_noise = _pair(self.pose_noise, "pose_noise")
-        if not (np.isfinite(self.force) and self.force >= 0):
-            raise ValueError(f"force is the desired contact force in N, ≥ 0 (0 = no force control), got {self.force}")
-        if self.force > 0 and self.probe == "matrix":
-            raise ValueError("force control shifts the ROI inside the image: use the 2d or motorized probe")
-        if not (self.contact_stiffness > 0 and self.force_gain > 0 and self.force_noise >= 0):
-            raise ValueError("contact_stiffness (N/m) and force_gain (1/s) must be > 0, force_noise (N) ≥ 0")
-        ce = np.asarray(self.calibration_error, float)
-        if ce.shape != (6,) or not np.all(np.isfinite(ce)):
-            raise ValueError(f"calibration_error must be 6 finite numbers (t m, θu rad), got {self.calibration_error}")
 
     @property
     def n_iterations(self) -> int:
