@@ -454,6 +454,17 @@ def _parallel_coefs(F, dz):
 _EMPTY = np.zeros(1)
 
 
+def _stack_args(images, inplane, pixel_size):
+    """The checked (F, nv, nu) float32 stack, in-plane taps, margin m = taps // 2 and (sx, sy)."""
+    imgs = _stack(images)
+    F, nv, nu = imgs.shape
+    taps = _taps(inplane, F)
+    m = taps // 2
+    if nv < 2 * m + 1 or nu < 2 * m + 1:
+        raise ValueError(f"images of {nv}×{nu} px are too small for {taps}-tap filters")
+    return imgs, taps, m, _pixel_size(pixel_size)
+
+
 def sobel_parallel(images, pixel_size, dz, inplane=None, out=None):
     """3-D gradient from parallel images (SPEC §6.1): 3×3×3 or 5×5×5 Sobel filters.
 
@@ -473,13 +484,8 @@ def sobel_parallel(images, pixel_size, dz, inplane=None, out=None):
     (gx, gy, gz) : float32, each (nv − 2m, nu − 2m), grey levels per metre in the
     frame of the central image, m = inplane // 2.
     """
-    imgs = _stack(images)
+    imgs, taps, m, (sx, sy) = _stack_args(images, inplane, pixel_size)
     F, nv, nu = imgs.shape
-    taps = _taps(inplane, F)
-    m = taps // 2
-    if nv < 2 * m + 1 or nu < 2 * m + 1:
-        raise ValueError(f"images of {nv}×{nu} px are too small for {taps}-tap filters")
-    sx, sy = _pixel_size(pixel_size)
     dz = _pos("dz", dz)
     shape = (nv - 2 * m, nu - 2 * m)
     gx, gy, gz = _outputs(out, shape)
@@ -531,13 +537,8 @@ def sobel_tilted(images, pixel_size, rho, alpha, weighted=True, step=None, inpla
     (gx, gy, gz) : float32, each (nv − 2m, nu − 2m), grey levels per metre in the
     probe frame of I_0.
     """
-    imgs = _stack(images)
+    imgs, taps, m, (sx, sy) = _stack_args(images, inplane, pixel_size)
     F, nv, nu = imgs.shape
-    taps = _taps(inplane, F)
-    m = taps // 2
-    if nv < 2 * m + 1 or nu < 2 * m + 1:
-        raise ValueError(f"images of {nv}×{nu} px are too small for {taps}-tap filters")
-    sx, sy = _pixel_size(pixel_size)
     alpha = _pos("alpha", alpha)
     if alpha >= math.radians(20.0):
         raise ValueError(f"alpha must be in (0°, 20°), got {math.degrees(alpha):.3g}°")
