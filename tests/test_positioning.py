@@ -148,3 +148,40 @@ def test_force_vision_positioning_reaches_the_paper_error_in_15_s():
     assert how == "trace", (r.reason, r.message)
     assert np.all(np.abs(e15) <= np.abs(ROBOT3D_PAPER)), e15
     assert abs(r.extra["final_force_n"] - 1.0) < 0.1
+
+
+def test_cli_probe_geometry_on_a_real_volume(tmp_path):
+    """Positioning on PLUS's reconstruction of a real tracked sweep (73 × 53 × 52 mm, 0.5 mm
+    voxels, 71 % empty) with a probe sized for it from the command line."""
+    from conftest import shared_data_dir
+
+    from sonoservo.cli import main
+
+    d = shared_data_dir()
+    vol = None if d is None else d / "plus_spine_phantom" / "SpinePhantomFreehandReconstructed.mha"
+    if vol is None or not vol.exists():
+        pytest.skip("shared/data/plus_spine_phantom not present")
+    out = tmp_path / "spine"
+    assert main(["positioning", "--volume", str(vol), "--image-size", "100x100", "--pixel-size", "0.5",
+                 "--roi-size", "50x60", "--initial-error", "2,-2,2,-2,2,2", "--out", str(out), "--quiet"]) == 0
+    r = json.loads((out / "result.json").read_text())
+    assert r["converged"], r["reason"]
+    assert np.all(np.abs(r["final_pose_error"]) < 0.1)
+    g = r["probe_geometry"]
+    assert g["image_size"] == [100, 100] and g["pixel_size_mm"] == [0.5, 0.5] and g["roi_size"] == [50, 60]
+    # the paper's default probe does not fit in this volume: a clear error, exit status 2
+    assert main(["positioning", "--volume", str(vol), "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    # an option of another probe kind is refused
+    assert main(["positioning", "--volume", str(vol), "--block-size", "10x10x10", "--out",
+                 str(tmp_path / "y"), "--quiet"]) == 2
+
+
+def test_probe_model_in_the_config():
+    from sonoservo.tasks import SetupConfig
+
+    mp = MotorizedProbe(n_frames=3, alpha=np.deg2rad(2.0))
+    cfg = PositioningConfig(probe="motorized", probe_model=mp)
+    assert cfg.make_probe() is mp and cfg.n_frames == 3
+    assert isinstance(SetupConfig(probe="matrix").make_probe(), MatrixProbe)
+    with pytest.raises(ValueError, match="probe_model"):
+        PositioningConfig(probe="2d", probe_model=mp)

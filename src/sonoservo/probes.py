@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ROI", "Probe2D", "MotorizedProbe", "MatrixProbe", "Frames", "ProbeError"]
+__all__ = ["ROI", "Probe2D", "MotorizedProbe", "MatrixProbe", "Frames", "ProbeError", "geometry_mm"]
 
 
 class ProbeError(ValueError):
@@ -331,3 +331,24 @@ class MatrixProbe:
         du = np.tile([sx, 0.0, 0.0], (F, 1))
         dv = np.tile([0.0, sy, 0.0], (F, 1))
         return Frames(origin, du, dv, nu, nv, -margin, -margin)
+
+
+def geometry_mm(probe) -> dict:
+    """The probe's geometry in the CLI's units (pixels, mm, degrees), JSON-ready.
+
+    >>> geometry_mm(Probe2D())["pixel_size_mm"]
+    [0.6, 0.6]
+    """
+    if probe.kind == "matrix":
+        return {"kind": "matrix", "block_size": [probe.width, probe.height, probe.depth],
+                "voxel_size_mm": [round(s * 1e3, 6) for s in probe.voxel_size]}
+    d = {"kind": probe.kind, "image_size": [probe.width, probe.height],
+         "pixel_size_mm": [round(s * 1e3, 6) for s in probe.pixel_size],
+         "roi_size": [int(x) for x in probe.roi_size], "roi_offset": [int(x) for x in probe.roi_offset]}
+    if probe.convex_radius > 0:
+        d["convex_radius_mm"] = probe.convex_radius * 1e3
+        d["convex_fov_deg"] = float(np.rad2deg(probe.convex_fov))
+    if probe.kind == "motorized":
+        d.update(n_frames=int(probe.n_frames), alpha_deg=round(float(np.rad2deg(probe.alpha)), 6),
+                 motor_offset_mm=round(probe.motor_offset * 1e3, 6))
+    return d

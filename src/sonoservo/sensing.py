@@ -37,7 +37,7 @@ from .probes import MatrixProbe, MotorizedProbe, Probe2D
 from .render import render_frames
 from .volume import Volume
 
-__all__ = ["DEFAULT_SMOOTHING", "FeatureConfig", "Observation", "Sensor", "make_sensor", "GRADIENTS"]
+__all__ = ["DEFAULT_SMOOTHING", "desired_outside_message", "FeatureConfig", "Observation", "Sensor", "make_sensor", "GRADIENTS"]
 
 GRADIENTS = {
     "2d": ("online", "filters", "exact"),
@@ -377,6 +377,14 @@ class Sensor:
         if mask is not None:
             img = img * mask
         return img
+
+
+def desired_outside_message(outside: float, sensor: Sensor) -> str:
+    """The error for a desired pose whose features are partly outside the volume."""
+    ext = " × ".join(f"{e * 1e3:.0f}" for e in sensor.volume_raw.extent)
+    return (f"the desired ROI is {outside:.0%} outside the volume ({ext} mm): choose a desired pose "
+            f"inside it, or a smaller probe (--image-size, --roi-size, --pixel-size; matrix: "
+            f"--block-size, --voxel-size)")
 
 
 def make_sensor(volume: Volume, probe_kind: str, config: FeatureConfig, probe=None, noise=None) -> Sensor:

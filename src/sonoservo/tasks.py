@@ -24,7 +24,8 @@ from .control import (ControlConfig, StopConfig, StopMonitor, control_velocity, 
                       saturate, visual_error)
 from .features import CoarseToFine, init_motion_twist
 from .interaction import interaction_matrix, normal_equations
-from .sensing import FeatureConfig, Sensor, make_sensor
+from .probes import geometry_mm
+from .sensing import FeatureConfig, Sensor, desired_outside_message, make_sensor
 from .stops import StopReason
 from .volume import Volume
 
@@ -57,6 +58,9 @@ class SetupConfig:
     force : contact force set point along y_p (N), 0 = vision on all 6 dof; force_gain :
         λ_f (1/s); contact_stiffness : k = k̂ of the simulated tissue (N/m); force_noise : σ
         of the F/T sensor's force noise (N).
+    probe_model : the probe's geometry (a :class:`~sonoservo.probes.Probe2D`,
+        :class:`~sonoservo.probes.MotorizedProbe` or :class:`~sonoservo.probes.MatrixProbe`
+        of kind ``probe``); None → the paper's probe of that kind (:meth:`make_probe`).
     """
 
     probe: str = "2d"
@@ -70,10 +74,17 @@ class SetupConfig:
     force_gain: float = 3.0
     contact_stiffness: float = 1000.0
     force_noise: float = 0.03
+    probe_model: object = None
 
     def __post_init__(self):
         if self.probe not in ("2d", "motorized", "matrix"):
             raise ValueError(f"probe must be '2d', 'motorized' or 'matrix', got {self.probe!r}")
+        if self.probe_model is not None:
+            kind = getattr(self.probe_model, "kind", None)
+            if kind != self.probe:
+                raise ValueError(f"probe_model is a {kind!r} probe, the task's probe is {self.probe!r}")
+            if kind == "motorized":
+                self.n_frames = int(self.probe_model.n_frames)
         if self.n_frames not in (3, 5):
             raise ValueError(f"n_frames must be 3 or 5, got {self.n_frames}")
         if self.robot not in ("free", "viper"):
@@ -94,6 +105,17 @@ class SetupConfig:
             raise ValueError("force control shifts the ROI inside the image: use the 2d or motorized probe")
         if not (self.contact_stiffness > 0 and self.force_gain > 0 and self.force_noise >= 0):
             raise ValueError("contact_stiffness (N/m) and force_gain (1/s) must be > 0, force_noise (N) ≥ 0")
+
+
+    def make_probe(self):
+        """The probe model: ``probe_model``, or the paper's probe of kind ``probe``."""
+        if self.probe_model is not None:
+            return self.probe_model
+        from .probes import MatrixProbe, MotorizedProbe, Probe2D
+
+        if self.probe == "motorized":
+            return MotorizedProbe(n_frames=self.n_frames)
+        return Probe2D() if self.probe == "2d" else MatrixProbe()
 
 
 @dataclass
@@ -313,12 +335,7 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
     cfg = config
     fc = cfg.features
     if sensor is None:
-        probe = None
-        if cfg.probe == "motorized":
-            from .probes import MotorizedProbe
-
-            probe = MotorizedProbe(n_frames=cfg.n_frames)
-        sensor = make_sensor(volume, cfg.probe, fc, probe=probe)
+        sensor = make_sensor(volume, cfg.probe, fc, probe=cfg.make_probe())
     from .world import IntensityNoise, PoseNoise
 
     rng = np.random.default_rng(cfg.seed)
@@ -329,6 +346,7 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
                   if max(cfg.pose_noise) > 0 else None)
     dT = se3.pose_from_vector(np.asarray(cfg.calibration_error))  # true image = end effector · dT
     sensor.reset()
+    geometry = geometry_mm(sensor.probe)  # before the force control shifts the ROI
     schedule = CoarseToFine(fc.smoothing, patience=fc.c2f_patience) if len(fc.smoothing) > 1 else None
     if sensor.sigma != fc.smoothing[0]:
         sensor.set_sigma(fc.smoothing[0])
@@ -346,8 +364,7 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
     def desired():
         ob = sensor.observe(T_des, gradient=False)
         if ob.outside > 0:
-            raise ValueError(f"the desired ROI is {ob.outside:.0%} outside the volume: choose a desired "
-                             f"pose inside it")
+            raise ValueError(desired_outside_message(ob.outside, sensor))
         s_star = ob.s.copy()
         img = ob.image.copy()
         L_star = gstar = None
@@ -523,7 +540,8 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
         desired_roi=desired_img,
         initial_roi=initial_img,
         final_roi=final_img,
-        extra={"probe": cfg.probe, "gradient": fc.gradient, "matrix": cc.matrix, "law": cc.law,
+        extra={"probe": cfg.probe, "probe_geometry": geometry, "gradient": fc.gradient, "matrix": cc.matrix,
+               "law": cc.law,
                "gain": cc.gain, "period_s": dt, "smoothing_mm": [s * 1e3 for s in fc.smoothing],
                "prefilter": fc.prefilter, "noise_floor": floors[0], "robot": cfg.robot, "odometry": cfg.odometry,
                "noise_velocity_floor": [float(floors[1] * 1e3), float(np.rad2deg(floors[2]))],

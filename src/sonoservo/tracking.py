@@ -75,7 +75,8 @@ from . import se3
 from .control import ControlConfig, control_velocity, is_singular, saturate, visual_error
 from .interaction import normal_equations
 from .kalman import TargetVelocityKalman
-from .sensing import FeatureConfig, Sensor, make_sensor
+from .probes import geometry_mm
+from .sensing import FeatureConfig, Sensor, desired_outside_message, make_sensor
 from .stops import StopReason
 from .tasks import SetupConfig
 from .volume import Volume
@@ -331,16 +332,12 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
     if len(fc.smoothing) > 1:  # the task starts at the goal: the finest σ of a schedule
         fc = dataclasses.replace(fc, smoothing=(fc.smoothing[-1],))
     if sensor is None:
-        probe = None
-        if cfg.probe == "motorized":
-            from .probes import MotorizedProbe
-
-            probe = MotorizedProbe(n_frames=cfg.n_frames)
-        sensor = make_sensor(volume, cfg.probe, fc, probe=probe)
+        sensor = make_sensor(volume, cfg.probe, fc, probe=cfg.make_probe())
     elif sensor.kind != cfg.probe:
         raise ValueError(f"sensor: a {sensor.kind} probe sensor was given for a {cfg.probe} task")
     if sensor.sigma != fc.smoothing[0]:
         sensor.set_sigma(fc.smoothing[0])
+    geometry = geometry_mm(sensor.probe)  # before the force control shifts the ROI
 
     rng = np.random.default_rng(cfg.seed)
     sensor.noise = (partial(IntensityNoise(cfg.intensity_noise, seed=rng.integers(2**63)).apply, inplace=True)
@@ -361,8 +358,7 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
     # -- desired features, L_s*, reference gz, noise floor ---------------------------------
     ob = sensor.observe(T_des, gradient=False)
     if ob.outside > 0:
-        raise ValueError(f"the desired ROI is {ob.outside:.0%} outside the volume: choose a desired "
-                         f"pose inside it")
+        raise ValueError(desired_outside_message(ob.outside, sensor))
     s_star = ob.s.astype(np.float32, copy=True)
     desired_img = ob.image.copy()
     fshape = desired_img.shape if sensor.kind != "matrix" else (
@@ -606,7 +602,8 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
                       StopReason.SINGULAR, StopReason.CONTACT_LOST)
     vt = tr[:, c_vt:c_vt + 6] if len(tr) else np.zeros((1, 6))
     extra = {
-        "probe": cfg.probe, "gradient": fc.gradient, "matrix": cc.matrix, "law": cc.law,
+        "probe": cfg.probe, "probe_geometry": geometry, "gradient": fc.gradient, "matrix": cc.matrix,
+        "law": cc.law,
         "gain": cc.gain, "period_s": dt, "duration_s": cfg.duration, "motion": repr(motion),
         "kalman": bool(cfg.kalman), "odometry": cfg.odometry, "robot": cfg.robot,
         "smoothing_mm": fc.smoothing[-1] * 1e3, "prefilter": fc.prefilter,

@@ -167,6 +167,84 @@ def disturbance_kwargs(args) -> dict:
             "calibration_error": tuple(parse_calibration(args.calibration_error))}
 
 
+def add_probe_options(p):
+    """Probe geometry options (mm, degrees, pixels); unset = the paper's probe of the kind."""
+    g = p.add_argument_group("probe geometry (default: the paper's probes)")
+    g.add_argument("--image-size", default=None, metavar="WxH",
+                   help="2d/motorized: image size in pixels, width (u, lateral) x height (v, depth) "
+                        "(default: 250x250)")
+    g.add_argument("--pixel-size", default=None, metavar="MM[,MM]",
+                   help="2d/motorized: pixel size sx[,sy] in mm (default: 0.6)")
+    g.add_argument("--roi-size", default=None, metavar="WxH",
+                   help="2d/motorized: centred ROI in pixels (default: 100x150)")
+    g.add_argument("--alpha", type=float, default=None, metavar="DEG",
+                   help="motorized: motor step between the tilted frames, degrees (default: 1.4)")
+    g.add_argument("--motor-offset", type=float, default=None, metavar="MM",
+                   help="motorized: distance from the motor axis to the first image row, mm (default: 40)")
+    g.add_argument("--block-size", default=None, metavar="WxHxD",
+                   help="matrix: voxel block, width x height x depth (default: 80x60x41)")
+    g.add_argument("--voxel-size", default=None, metavar="MM[,MM,MM]",
+                   help="matrix: voxel size in mm (default: 0.6)")
+
+
+def _dims(text: str, name: str, n: int) -> tuple[int, ...]:
+    try:
+        vals = tuple(int(x) for x in str(text).lower().split("x"))
+    except ValueError:
+        raise ValueError(f"{name}: expected {'x'.join(['N'] * n)} in pixels, got {text!r}") from None
+    if len(vals) != n or min(vals) < 1:
+        raise ValueError(f"{name}: expected {n} positive integers joined by 'x', got {text!r}")
+    return vals
+
+
+def probe_from_args(args, kind: str, n_frames: int = 5):
+    """The probe model of the --image-size … --voxel-size options, or None when none is set."""
+    from ..probes import MatrixProbe, MotorizedProbe, Probe2D
+
+    names = {"image_size": "--image-size", "pixel_size": "--pixel-size", "roi_size": "--roi-size",
+             "alpha": "--alpha", "motor_offset": "--motor-offset", "block_size": "--block-size",
+             "voxel_size": "--voxel-size"}
+    given = {k for k in names if getattr(args, k, None) is not None}
+    if not given:
+        return None
+    allowed = {"2d": {"image_size", "pixel_size", "roi_size"},
+               "motorized": {"image_size", "pixel_size", "roi_size", "alpha", "motor_offset"},
+               "matrix": {"block_size", "voxel_size"}}[kind]
+    bad = sorted(names[k] for k in given - allowed)
+    if bad:
+        raise ValueError(f"{', '.join(bad)}: not an option of the {kind} probe")
+    kw = {}
+    if kind == "matrix":
+        if args.block_size is not None:
+            kw["width"], kw["height"], kw["depth"] = _dims(args.block_size, "--block-size", 3)
+        if args.voxel_size is not None:
+            vs = parse_floats(args.voxel_size, "--voxel-size")
+            if len(vs) not in (1, 3) or min(vs) <= 0:
+                raise ValueError(f"--voxel-size: one or three sizes > 0 mm, got {args.voxel_size!r}")
+            kw["voxel_size"] = tuple(x * 1e-3 for x in (vs * 3 if len(vs) == 1 else vs))
+        return MatrixProbe(**kw)
+    if args.image_size is not None:
+        kw["width"], kw["height"] = _dims(args.image_size, "--image-size", 2)
+    if args.pixel_size is not None:
+        ps = parse_floats(args.pixel_size, "--pixel-size")
+        if len(ps) not in (1, 2) or min(ps) <= 0:
+            raise ValueError(f"--pixel-size: one or two sizes > 0 mm, got {args.pixel_size!r}")
+        kw["pixel_size"] = tuple(x * 1e-3 for x in (ps * 2 if len(ps) == 1 else ps))
+    if args.roi_size is not None:
+        kw["roi_size"] = _dims(args.roi_size, "--roi-size", 2)
+    if kind == "2d":
+        return Probe2D(**kw)
+    if args.alpha is not None:
+        if not 0 < args.alpha < 20:
+            raise ValueError(f"--alpha: the motor step must be in (0, 20) degrees, got {args.alpha}")
+        kw["alpha"] = float(np.deg2rad(args.alpha))
+    if args.motor_offset is not None:
+        if args.motor_offset < 0:
+            raise ValueError(f"--motor-offset must be ≥ 0 mm, got {args.motor_offset}")
+        kw["motor_offset"] = args.motor_offset * 1e-3
+    return MotorizedProbe(n_frames=n_frames, **kw)
+
+
 def add_force_options(g):
     """--force/--force-gain/--stiffness on an argument group (hybrid force/vision, SPEC §8)."""
     g.add_argument("--force", type=float, default=0.0, metavar="NEWTONS",

@@ -22,6 +22,7 @@ def register(sub):
                     "single-threaded worker per core) or on --scheduler ADDRESS.")
     C.add_volume_options(p)
     C.add_feature_options(p)
+    C.add_probe_options(p)
     C.add_control_options(p, max_iter=1000)
     C.add_disturbance_options(p)
     C.add_odometry_option(p)
@@ -69,7 +70,8 @@ def build_settings(args):
     base = PositioningConfig(
         probe=args.probe, features=fc, control=C.control_config(args), stop=C.stop_config(args),
         period=args.period, desired_pose=tuple(C.mm_deg_to_si(parse_pose(args.desired_pose, "--desired-pose"))),
-        n_frames=args.frames, seed=0, odometry=args.odometry, **dist)
+        n_frames=args.frames, seed=0, odometry=args.odometry,
+        probe_model=C.probe_from_args(args, args.probe, args.frames), **dist)
     try:
         return DomainSettings(base=base, translations_mm=C.parse_floats(args.translations, "--translations"),
                               rotations_deg=C.parse_floats(args.rotations, "--rotations"), trials=args.trials,

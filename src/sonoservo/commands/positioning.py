@@ -22,6 +22,7 @@ def register(sub):
                     "Writes DIR/result.json, DIR/trace.csv and plots.")
     C.add_volume_options(p)
     C.add_feature_options(p)
+    C.add_probe_options(p)
     C.add_control_options(p)
     C.add_disturbance_options(p)
     C.add_odometry_option(p)
@@ -51,6 +52,7 @@ def build_config(args):
         period=args.period, initial_error=tuple(C.mm_deg_to_si(parse_pose(args.initial_error, "--initial-error"))),
         desired_pose=tuple(C.mm_deg_to_si(parse_pose(args.desired_pose, "--desired-pose"))),
         n_frames=args.frames, seed=args.seed, robot=args.robot, odometry=args.odometry,
+        probe_model=C.probe_from_args(args, args.probe, args.frames),
         **C.force_kwargs(args), **C.disturbance_kwargs(args))
 
 
@@ -77,11 +79,9 @@ def run(args) -> int:
 
 
 def _sensor(volume, cfg):
-    from ..probes import MotorizedProbe
     from ..sensing import make_sensor
 
-    probe = MotorizedProbe(n_frames=cfg.n_frames) if cfg.probe == "motorized" else None
-    return make_sensor(volume, cfg.probe, cfg.features, probe=probe)
+    return make_sensor(volume, cfg.probe, cfg.features, probe=cfg.make_probe())
 
 
 def print_summary(res, out):

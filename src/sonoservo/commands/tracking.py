@@ -23,6 +23,7 @@ def register(sub):
                     "and plots.")
     C.add_volume_options(p)
     C.add_feature_options(p)
+    C.add_probe_options(p)
     C.add_control_options(p, gain=1.5, max_iter=1_000_000)
     C.add_disturbance_options(p)
     g = p.add_argument_group("task")
@@ -113,6 +114,7 @@ def build_config(args):
         kalman_ahead=args.kalman_ahead, odometry=args.odometry,
         loss_correlation=args.loss_correlation, loss_patience=args.loss_patience,
         max_outside=args.max_outside, settle_time=args.settle, n_frames=args.frames, seed=args.seed, robot=args.robot,
+        probe_model=C.probe_from_args(args, args.probe, args.frames),
         **C.force_kwargs(args), **C.disturbance_kwargs(args))
     if cfg.n_iterations > args.max_iter:
         cfg.duration = (args.max_iter - 1) * cfg.period
@@ -127,12 +129,7 @@ def run(args) -> int:
     out = C.out_dir(args.out)
     t0 = time.time()
     volume = C.load_volume_arg(args)
-    probe = None
-    if cfg.probe == "motorized":
-        from ..probes import MotorizedProbe
-
-        probe = MotorizedProbe(n_frames=cfg.n_frames)
-    sensor = make_sensor(volume, cfg.probe, cfg.features, probe=probe)
+    sensor = make_sensor(volume, cfg.probe, cfg.features, probe=cfg.make_probe())
     prog = C.Progress(cfg.n_iterations, "tracking", enabled=None if not args.quiet else False)
     res = run_tracking(volume, cfg, sensor=sensor, progress=prog)
     prog.close()

@@ -297,18 +297,16 @@ _local = threading.local()
 
 def _sensor_for(volume: Volume, volume_id: str, cfg: PositioningConfig):
     """The worker thread's sensor for this volume and feature config (built once, ~1 s)."""
-    key = (volume_id, cfg.probe, cfg.n_frames, repr(cfg.features))
+    key = (volume_id, cfg.probe, cfg.n_frames, repr(cfg.probe_model), repr(cfg.features))
     cache = getattr(_local, "sensors", None)
     if cache is None:
         cache = _local.sensors = {}
     s = cache.get(key)
     if s is None:
-        from ..probes import MotorizedProbe
         from ..sensing import make_sensor
 
         cache.clear()  # one volume / config at a time per worker
-        probe = MotorizedProbe(n_frames=cfg.n_frames) if cfg.probe == "motorized" else None
-        s = cache[key] = make_sensor(volume, cfg.probe, cfg.features, probe=probe)
+        s = cache[key] = make_sensor(volume, cfg.probe, cfg.features, probe=cfg.make_probe())
     return s
 
 
