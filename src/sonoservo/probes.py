@@ -94,8 +94,20 @@ def _check_pos(name, value):
         raise ProbeError(f"{name} must be > 0, got {value!r}")
 
 
+class _CentredGrid:
+    """The grid centre (u0, v0) in pixel indices: the probe frame's origin."""
+
+    @property
+    def u0(self) -> float:
+        return (self.width - 1) / 2.0
+
+    @property
+    def v0(self) -> float:
+        return (self.height - 1) / 2.0
+
+
 @dataclass
-class Probe2D:
+class Probe2D(_CentredGrid):
     """A 2-D probe: one B-mode image of ``width × height`` pixels (u columns, v rows).
 
     Parameters
@@ -144,13 +156,6 @@ class Probe2D:
             raise ProbeError(f"convex_radius must be ≥ 0 (0 = linear), got {self.convex_radius}")
 
     # -- pixel geometry -------------------------------------------------------------
-    @property
-    def u0(self) -> float:
-        return (self.width - 1) / 2.0
-
-    @property
-    def v0(self) -> float:
-        return (self.height - 1) / 2.0
 
     @property
     def roi(self) -> ROI:
@@ -267,7 +272,7 @@ class MotorizedProbe(Probe2D):
 
 
 @dataclass
-class MatrixProbe:
+class MatrixProbe(_CentredGrid):
     """A matrix-array 3-D probe: a block of ``width × height × depth`` voxels.
 
     Voxel (u, v, w) ↦ (s_x (u − u0), s_y (v − v0), s_z (w − w0)) (eq. 28), with the
@@ -291,14 +296,6 @@ class MatrixProbe:
             raise ProbeError(f"voxel_size needs (sx, sy, sz), got {self.voxel_size}")
         for s in self.voxel_size:
             _check_pos("voxel_size", s)
-
-    @property
-    def u0(self) -> float:
-        return (self.width - 1) / 2.0
-
-    @property
-    def v0(self) -> float:
-        return (self.height - 1) / 2.0
 
     @property
     def w0(self) -> float:
