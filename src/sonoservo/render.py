@@ -276,6 +276,23 @@ def _interior_span(bx, by, bz, ux, uy, uz, nx, ny, nz, nu):
     return ua, ue
 
 
+@nb.njit(fastmath=True, cache=True, inline="always")
+def _row(oi, vi, ui, f, v, fast, nx, ny, nz, nu):
+    """Row v of frame f: its start (bx, by, bz) and column step (ux, uy, uz) in voxel
+    indices, and the interior columns [ua, ue) (none when the grid is too small)."""
+    bx = oi[f, 0] + v * vi[f, 0]
+    by = oi[f, 1] + v * vi[f, 1]
+    bz = oi[f, 2] + v * vi[f, 2]
+    ux = ui[f, 0]
+    uy = ui[f, 1]
+    uz = ui[f, 2]
+    if fast:
+        ua, ue = _interior_span(bx, by, bz, ux, uy, uz, nx, ny, nz, nu)
+    else:
+        ua, ue = 0, 0
+    return bx, by, bz, ux, uy, uz, ua, ue
+
+
 @nb.njit(fastmath=True, cache=True)
 def _inside_clamped(x, n):
     """Whether index x is on the grid (within EDGE_TOL) and x clamped to [0, n-1]."""
@@ -454,22 +471,8 @@ def _render_kernel(vol, T, spacing, origin, du, dv, nu, nv, W, D, q, nthreads, o
             for r in range(blk * _ROW_BLOCK, min((blk + 1) * _ROW_BLOCK, nrows)):
                 f = r // nv
                 v = r % nv
-                bx = oi[f, 0] + v * vi[f, 0]
-                by = oi[f, 1] + v * vi[f, 1]
-                bz = oi[f, 2] + v * vi[f, 2]
-                ux = ui[f, 0]
-                uy = ui[f, 1]
-                uz = ui[f, 2]
-                if fast:
-                    ua, ue = _interior_span(bx, by, bz, ux, uy, uz, nx, ny, nz, nu)
-                else:
-                    ua, ue = 0, 0
-                fbx = f32(bx)
-                fby = f32(by)
-                fbz = f32(bz)
-                fux = f32(ux)
-                fuy = f32(uy)
-                fuz = f32(uz)
+                bx, by, bz, ux, uy, uz, ua, ue = _row(oi, vi, ui, f, v, fast, nx, ny, nz, nu)
+                fbx, fby, fbz, fux, fuy, fuz = f32(bx), f32(by), f32(bz), f32(ux), f32(uy), f32(uz)
                 for u in range(ua, ue):
                     fu = f32(u)
                     x = fbx + fu * fux
@@ -573,22 +576,8 @@ def _render_grad_kernel(vol, T, spacing, origin, du, dv, nu, nv, W, D, q, qd, ou
     for r in nb.prange(F * nv):
         f = r // nv
         v = r % nv
-        bx = oi[f, 0] + v * vi[f, 0]
-        by = oi[f, 1] + v * vi[f, 1]
-        bz = oi[f, 2] + v * vi[f, 2]
-        ux = ui[f, 0]
-        uy = ui[f, 1]
-        uz = ui[f, 2]
-        if fast:
-            ua, ue = _interior_span(bx, by, bz, ux, uy, uz, nx, ny, nz, nu)
-        else:
-            ua, ue = 0, 0
-        fbx = f32(bx)
-        fby = f32(by)
-        fbz = f32(bz)
-        fux = f32(ux)
-        fuy = f32(uy)
-        fuz = f32(uz)
+        bx, by, bz, ux, uy, uz, ua, ue = _row(oi, vi, ui, f, v, fast, nx, ny, nz, nu)
+        fbx, fby, fbz, fux, fuy, fuz = f32(bx), f32(by), f32(bz), f32(ux), f32(uy), f32(uz)
         base = r * nu
         for u in range(ua, ue):
             fu = f32(u)
