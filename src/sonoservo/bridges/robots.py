@@ -346,7 +346,35 @@ def _flange_base_twist(T_b_f, T_f_probe, v, frame, max_linear, max_angular) -> n
     return twist_probe_to_base(T_b_f, twist_probe_to_tool(T_f_probe, v))
 
 
-class URRobot(RobotInterface):
+class _FlangeRobot(RobotInterface):
+    """An arm commanded by a flange (TCP / end-effector) twist in base axes, with the probe
+    at ``T_flange_probe`` on the flange; subclasses read the flange pose and wrench."""
+
+    T_flange_probe: np.ndarray
+
+    @abc.abstractmethod
+    def flange_pose(self) -> np.ndarray:
+        """T_base_flange (4×4, m)."""
+
+    @abc.abstractmethod
+    def _flange_wrench(self) -> np.ndarray:
+        """The measured wrench (6,) in base axes at the flange origin (N, N·m)."""
+
+    def pose(self) -> np.ndarray:
+        return self.flange_pose() @ self.T_flange_probe
+
+    def base_twist(self, v, frame: str = "probe", T_base_flange=None) -> np.ndarray:
+        """The flange twist in base axes (the arm's velocity command) that realises ``v``."""
+        T_b_f = self.flange_pose() if T_base_flange is None else _pose(T_base_flange)
+        return _flange_base_twist(T_b_f, self.T_flange_probe, v, self._frame(frame),
+                                  self.max_linear, self.max_angular)
+
+    def wrench(self) -> np.ndarray:
+        T_b_f = self.flange_pose()
+        return wrench_to_probe(T_b_f @ self.T_flange_probe, T_b_f[:3, 3], self._flange_wrench())
+
+
+class URRobot(_FlangeRobot):
     """A Universal Robots arm through ``ur_rtde``: ``speedL`` with the twist converted to base
     axes at the TCP, pose from ``getActualTCPPose``, wrench from ``getActualTCPForce`` (base
     axes at the TCP, as UR reports it).
@@ -385,7 +413,7 @@ class URRobot(RobotInterface):
             except RuntimeError as exc:
                 raise RobotError(f"UR robot at {host}: cannot connect ({exc})") from None
         self.control, self.receive = control, receive
-        self.T_tcp_probe = np.eye(4) if tcp_to_probe is None else _pose(tcp_to_probe, "tcp_to_probe").copy()
+        self.T_flange_probe = np.eye(4) if tcp_to_probe is None else _pose(tcp_to_probe, "tcp_to_probe").copy()
         if not np.isfinite(acceleration) or acceleration <= 0:
             raise ValueError(f"acceleration must be > 0 m/s², got {acceleration!r}")
         self.acceleration = float(acceleration)
@@ -395,30 +423,19 @@ class URRobot(RobotInterface):
             self._watchdog = bool(control.setWatchdog(float(watchdog_hz)))
         self._closed = False
 
-    def tcp_pose(self) -> np.ndarray:
+    def flange_pose(self) -> np.ndarray:
         """T_base_tcp (4×4, m) from ``getActualTCPPose`` (x, y, z, rx, ry, rz)."""
         return se3.pose_from_vector(np.asarray(self.receive.getActualTCPPose(), dtype=float))
 
-    def pose(self) -> np.ndarray:
-        return self.tcp_pose() @ self.T_tcp_probe
-
-    def base_twist(self, v, frame: str = "probe", T_base_tcp=None) -> np.ndarray:
-        """The speedL vector (TCP velocity and angular velocity in base axes) for ``v``."""
-        T_b_tcp = self.tcp_pose() if T_base_tcp is None else _pose(T_base_tcp)
-        return _flange_base_twist(T_b_tcp, self.T_tcp_probe, v, self._frame(frame),
-                                  self.max_linear, self.max_angular)
+    def _flange_wrench(self) -> np.ndarray:
+        return np.asarray(self.receive.getActualTCPForce(), dtype=float)  # base axes, at the TCP
 
     def send_twist(self, v, frame: str = "probe", dt: float | None = None) -> None:
-        xd = self.base_twist(v, frame)
+        xd = self.base_twist(v, frame)   # the speedL vector: TCP velocity in base axes
         if self._watchdog and hasattr(self.control, "kickWatchdog"):
             self.control.kickWatchdog()
         if self.control.speedL([float(x) for x in xd], self.acceleration, 0.0) is False:
             raise RobotError("UR robot refused speedL (is the robot in remote control and running?)")
-
-    def wrench(self) -> np.ndarray:
-        T_b_tcp = self.tcp_pose()
-        w = np.asarray(self.receive.getActualTCPForce(), dtype=float)
-        return wrench_to_probe(T_b_tcp @ self.T_tcp_probe, T_b_tcp[:3, 3], w)
 
     def stop(self) -> None:
         if not self._closed:
@@ -441,7 +458,7 @@ class URRobot(RobotInterface):
 # ---------------------------------------------------------------------------------------
 # Franka (franky)
 # ---------------------------------------------------------------------------------------
-class FrankaRobot(RobotInterface):
+class FrankaRobot(_FlangeRobot):
     """A Franka arm through ``franky``: each twist becomes an asynchronous
     ``CartesianVelocityMotion`` (end-effector velocity in base axes) held for ``hold``
     seconds — the watchdog: the robot stops by itself when commands stop coming.
@@ -480,25 +497,21 @@ class FrankaRobot(RobotInterface):
         self.robot.relative_dynamics_factor = float(dynamics_factor)
         if recover and hasattr(self.robot, "recover_from_errors"):
             self.robot.recover_from_errors()
-        self.T_ee_probe = np.eye(4) if ee_to_probe is None else _pose(ee_to_probe, "ee_to_probe").copy()
+        self.T_flange_probe = np.eye(4) if ee_to_probe is None else _pose(ee_to_probe, "ee_to_probe").copy()
         if not np.isfinite(hold) or hold <= 0:
             raise ValueError(f"hold must be > 0 s, got {hold!r}")
         self.hold = float(hold)
         self.max_linear, self.max_angular = _limits(max_linear, max_angular)
         self._closed = False
 
-    def ee_pose(self) -> np.ndarray:
+    def flange_pose(self) -> np.ndarray:
         """T_base_ee (4×4, m)."""
         return np.asarray(self.robot.current_cartesian_state.pose.end_effector_pose.matrix, dtype=float)
 
-    def pose(self) -> np.ndarray:
-        return self.ee_pose() @ self.T_ee_probe
-
-    def base_twist(self, v, frame: str = "probe", T_base_ee=None) -> np.ndarray:
-        """End-effector twist in base axes (franky's Cartesian velocity) for ``v``."""
-        T_b_ee = self.ee_pose() if T_base_ee is None else _pose(T_base_ee)
-        return _flange_base_twist(T_b_ee, self.T_ee_probe, v, self._frame(frame),
-                                  self.max_linear, self.max_angular)
+    def _flange_wrench(self) -> np.ndarray:
+        """External wrench estimate ``O_F_ext_hat_K`` (base axes, at the stiffness frame K =
+        the end effector)."""
+        return np.asarray(self.robot.state.O_F_ext_hat_K, dtype=float)
 
     def send_twist(self, v, frame: str = "probe", dt: float | None = None) -> None:
         fr = self._franky
@@ -506,13 +519,6 @@ class FrankaRobot(RobotInterface):
         motion = fr.CartesianVelocityMotion(fr.Twist(xd[:3], xd[3:]),
                                             duration=fr.Duration(int(round(self.hold * 1000))))
         self.robot.move(motion, asynchronous=True)
-
-    def wrench(self) -> np.ndarray:
-        """External wrench estimate ``O_F_ext_hat_K`` (base axes, at the stiffness frame K =
-        the end effector) moved to the probe."""
-        T_b_ee = self.ee_pose()
-        w = np.asarray(self.robot.state.O_F_ext_hat_K, dtype=float)
-        return wrench_to_probe(T_b_ee @ self.T_ee_probe, T_b_ee[:3, 3], w)
 
     def stop(self, timeout: float = 2.0) -> None:
         if self._closed:
