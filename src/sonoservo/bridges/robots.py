@@ -157,7 +157,16 @@ class RobotInterface(abc.ABC):
 
     def close(self) -> None:
         """Stop and release the connection (idempotent)."""
-        self.stop()
+        if getattr(self, "_closed", False):
+            return
+        try:
+            self.stop()
+        finally:
+            self._closed = True
+            self._release()
+
+    def _release(self) -> None:
+        """Free what the adapter holds (connections, threads) after the final stop."""
 
     def step(self, v_probe, dt: float) -> None:
         """``send_twist(v_probe, "probe", dt)`` — the call the safety supervisor makes."""
@@ -317,16 +326,10 @@ class IGTLRobot(RobotInterface):
         self.seq += 1
         self.link.send_string(self._igtl.VELOCITY_NAME, self._igtl.encode_twist(np.zeros(6), "probe", self.seq, None))
 
-    def close(self) -> None:
-        if self._closed:
-            return
-        try:
-            self.stop()
-        finally:
-            self._closed = True
-            if self._owns:
-                time.sleep(0.02)  # let pyigtl's thread flush the stop command
-                self.link.close()
+    def _release(self) -> None:
+        if self._owns:
+            time.sleep(0.02)  # let pyigtl's thread flush the stop command
+            self.link.close()
 
 
 # ---------------------------------------------------------------------------------------
@@ -441,15 +444,11 @@ class URRobot(_FlangeRobot):
         if not self._closed:
             self.control.speedStop(10.0 * self.acceleration)
 
-    def close(self) -> None:
-        if self._closed:
-            return
+    def _release(self) -> None:
         try:
-            self.stop()
             if hasattr(self.control, "stopScript"):
                 self.control.stopScript()
         finally:
-            self._closed = True
             for c in (self.control, self.receive):
                 if hasattr(c, "disconnect"):
                     c.disconnect()
@@ -529,13 +528,6 @@ class FrankaRobot(_FlangeRobot):
         if hasattr(self.robot, "join_motion"):
             self.robot.join_motion(timeout=timeout)
 
-    def close(self) -> None:
-        if self._closed:
-            return
-        try:
-            self.stop()
-        finally:
-            self._closed = True
 
 
 # ---------------------------------------------------------------------------------------
@@ -648,22 +640,16 @@ class ROS2Robot(RobotInterface):
         if not self._closed:
             self.send_twist(np.zeros(6), "probe")
 
-    def close(self) -> None:
-        if self._closed:
-            return
+    def _release(self) -> None:
         import rclpy
 
         try:
-            self.stop()
-        finally:
-            self._closed = True
-            try:
-                rclpy.shutdown(context=self.context)
-            except Exception as exc:
-                log.debug("ROS2Robot shutdown: %s", exc)
-            self._thread.join(timeout=2.0)
-            self.executor.shutdown(timeout_sec=1.0)
-            self.node.destroy_node()
+            rclpy.shutdown(context=self.context)
+        except Exception as exc:
+            log.debug("ROS2Robot shutdown: %s", exc)
+        self._thread.join(timeout=2.0)
+        self.executor.shutdown(timeout_sec=1.0)
+        self.node.destroy_node()
 
 
 # ---------------------------------------------------------------------------------------
