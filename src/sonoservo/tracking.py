@@ -24,7 +24,9 @@ saturated (:func:`~sonoservo.control.saturate`). ``L̂`` is
 
 - ``current``: recomputed each iteration from the sensor's gradient method (2-D probe:
   the on-line estimator by default, whose odometry is the measured *probe* motion —
-  the robot does not see the tissue move, hypothesis H1 is violated, as in the paper);
+  the robot does not see the tissue move, hypothesis H1 is violated, as in the paper;
+  with the Kalman filter the default odometry is ``compensated``, the probe motion less
+  the predicted target motion, which restores H1 to the accuracy of the prediction);
 - ``desired``: ``L_s*`` computed once at the desired pose (2-D probe: 5 parallel
   images, the small back-and-forth motion of §IV-A1); the loop then renders only the
   ROI and computes no gradient;
