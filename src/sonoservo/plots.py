@@ -23,10 +23,21 @@ def _plt():
     return plt
 
 
-def plot_visual_error(t, C, path, title="Visual error", labels=None):
-    """C (grey levels) against time (s). ``C`` may be a list of curves with ``labels``."""
+def _marks(axes, marks):
+    """Dashed vertical lines with a short label at the top: ``marks`` = [(t, text), …]."""
+    for ax in axes:
+        for tm, text in marks or ():
+            ax.axvline(tm, color="0.5", ls="--", lw=0.8)
+            ax.text(tm, 0.98, text + " ", transform=ax.get_xaxis_transform(), va="top", ha="right",
+                    fontsize=7, color="0.35")
+
+
+def plot_visual_error(t, C, path, title="Visual error", labels=None, marks=None):
+    """C (grey levels) against time (s). ``C`` may be a list of curves with ``labels``;
+    ``marks`` [(t, text), …] are annotated events (e.g. a pre-filter switch)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.5))
+    _marks([ax], marks)
     curves = C if isinstance(C, (list, tuple)) else [C]
     ts = t if isinstance(t, (list, tuple)) else [t] * len(curves)
     for i, (tt, c) in enumerate(zip(ts, curves)):
@@ -43,11 +54,13 @@ def plot_visual_error(t, C, path, title="Visual error", labels=None):
     return Path(path)
 
 
-def plot_pose_error(t, err, path, title="Pose error"):
-    """Pose error (n, 6): translations (mm) and θu rotations (deg) against time (s)."""
+def plot_pose_error(t, err, path, title="Pose error", marks=None):
+    """Pose error (n, 6): translations (mm) and θu rotations (deg) against time (s);
+    ``marks`` as for :func:`plot_visual_error`."""
     plt = _plt()
     err = np.asarray(err)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.5))
+    _marks([a1, a2], marks)
     for i, n in enumerate("xyz"):
         a1.plot(t, err[:, i], label=f"t{n}")
         a2.plot(t, err[:, 3 + i], label=f"θu{n}")
