@@ -147,6 +147,11 @@ def print_summary(res, out):
     e, r = res.max_pose_error, res.rms_pose_error
     status = "LOST" if res.lost else "tracked"
     print(f"{status} ({res.reason.value}): {res.message}")
+    lag = res.extra.get("proportional_lag_estimate")
+    if res.lost and not res.extra.get("kalman") and lag:
+        print(f"  hint: a proportional law lags this motion by about {np.linalg.norm(lag[:3]):.1f} mm at "
+              f"λ = {res.extra.get('gain'):g}; feed the target velocity forward (--kalman) or raise --gain "
+              f"(λ·period up to about 0.5)")
     print(f"  max pose error ({e[0]:.3f}, {e[1]:.3f}, {e[2]:.3f} mm, {e[3]:.3f}, {e[4]:.3f}, {e[5]:.3f} deg), "
           f"rms ({r[0]:.3f}, {r[1]:.3f}, {r[2]:.3f} mm, {r[3]:.3f}, {r[4]:.3f}, {r[5]:.3f} deg)")
     print(f"  visual error max {res.max_visual_error:.2f}, rms {res.rms_visual_error:.2f} grey levels; "
