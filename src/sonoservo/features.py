@@ -893,10 +893,7 @@ def _warp_maps(maps, x, y, M, inv_sx, inv_sy, tmp):
             for c in range(K):
                 tmp[c, i, k] = (w00 * maps[c, iv, iu] + w01 * maps[c, iv, iu + 1]
                                 + w10 * maps[c, iv + 1, iu] + w11 * maps[c, iv + 1, iu + 1])
-    for c in range(K):
-        for i in range(nv):
-            for k in range(nu):
-                maps[c, i, k] = tmp[c, i, k]
+    maps[...] = tmp
 
 
 @nb.njit(cache=True, fastmath=True)

@@ -154,9 +154,8 @@ class Sensor:
         self.sigma = None
         self._estimator = None
         if config.prefilter == "volume":  # every σ of a schedule now, not inside the servo loop
-            for sig in dict.fromkeys(config.smoothing):
-                if float(sig) not in self._volumes:
-                    self._volumes[float(sig)] = ft.gaussian_prefilter_volume(volume, float(sig))
+            for sig in config.smoothing:
+                self._smoothed_volume(sig)
         self.set_sigma(config.smoothing[0])
 
     # -- configuration ---------------------------------------------------------------
@@ -170,9 +169,16 @@ class Sensor:
     def set_sigma(self, sigma: float) -> None:
         """Switch the pre-filter σ (m); rebuilds the buffers of the window it needs."""
         self.sigma = float(sigma)
-        if self.cfg.prefilter == "volume" and self.sigma not in self._volumes:
-            self._volumes[self.sigma] = ft.gaussian_prefilter_volume(self.volume_raw, self.sigma)
+        if self.cfg.prefilter == "volume":
+            self._smoothed_volume(self.sigma)
         self._setup()
+
+    def _smoothed_volume(self, sigma: float) -> Volume:
+        """The volume smoothed by σ (m), made once and kept (shared between sensors)."""
+        sigma = float(sigma)
+        if sigma not in self._volumes:
+            self._volumes[sigma] = ft.gaussian_prefilter_volume(self.volume_raw, sigma)
+        return self._volumes[sigma]
 
     def set_roi_offset(self, du: int, dv: int) -> None:
         """Shift the ROI inside the image (pixels), e.g. to follow the force-controlled y."""

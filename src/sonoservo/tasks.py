@@ -44,6 +44,16 @@ TRACE_COLUMNS = ["iteration", "time_s", "visual_error", "sigma_mm",
 
 
 
+def pair_of(value, name: str) -> tuple[float, float]:
+    """(translation, rotation) from one number (both) or two, each finite and ≥ 0."""
+    a = np.atleast_1d(np.asarray(value, dtype=float))
+    if a.size == 1:
+        a = np.repeat(a, 2)
+    if a.shape != (2,) or not np.all(np.isfinite(a)) or np.any(a < 0):
+        raise ValueError(f"{name}: expected (translation, rotation) ≥ 0, got {value!r}")
+    return float(a[0]), float(a[1])
+
+
 @dataclass
 class SetupConfig:
     """The simulated set-up of a task (SI units), shared by positioning and tracking.
@@ -91,11 +101,7 @@ class SetupConfig:
             raise ValueError(f"robot must be 'free' or 'viper', got {self.robot!r}")
         if not self.intensity_noise >= 0:
             raise ValueError(f"intensity_noise is a variance in grey², must be ≥ 0, got {self.intensity_noise}")
-        pn = np.atleast_1d(np.asarray(self.pose_noise, dtype=float))
-        pn = np.repeat(pn, 2) if pn.size == 1 else pn
-        if pn.shape != (2,) or not np.all(np.isfinite(pn)) or np.any(pn < 0):
-            raise ValueError(f"pose_noise must be (σ_t m, σ_r rad) ≥ 0, got {self.pose_noise!r}")
-        self.pose_noise = (float(pn[0]), float(pn[1]))
+        self.pose_noise = pair_of(self.pose_noise, "pose_noise")   # (σ_t m, σ_r rad)
         ce = np.asarray(self.calibration_error, float)
         if ce.shape != (6,) or not np.all(np.isfinite(ce)):
             raise ValueError(f"calibration_error must be 6 finite numbers (t m, θu rad), got {self.calibration_error}")
@@ -381,27 +387,26 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
 
     def noise_aware_stop(s_star, gstar):
         """The stop tests widened by the noise floor at the current σ: two noisy looks at the
-        desired pose, and the twist the law commands from that noise alone at the goal."""
+        desired pose, and the twist the law commands from that noise alone at the goal.
+        Returns (stop config, (visual grey, linear m/s, angular rad/s) floors)."""
         if sensor.noise is None:
-            return cfg.stop
+            return cfg.stop, (0.0, 0.0, 0.0)
         s2 = sensor.observe(T_des, gradient=False).s.copy()
         nf = visual_error(s2, s_star)
         g0 = gstar if gstar is not None else sensor.reference_gradient(T_des)
         L0 = interaction_matrix(*g0, sensor.x, sensor.y, sensor.z)
         vn = control_velocity(L0.T @ L0, L0.T @ (s2 - s_star), 1.0, cc.law, cc.mu)
         sensor.reset()
-        floors[:] = (nf, float(np.linalg.norm(vn[:3])), float(np.linalg.norm(vn[3:])))
+        fl = (nf, float(np.linalg.norm(vn[:3])), float(np.linalg.norm(vn[3:])))
         if not nf > 0:
-            return cfg.stop
+            return cfg.stop, fl
         import dataclasses
 
-        return dataclasses.replace(cfg.stop, visual_tol=cfg.stop.visual_tol + 1.5 * nf,
-                                   linear_tol=cfg.stop.linear_tol + 2.0 * floors[1],
-                                   angular_tol=cfg.stop.angular_tol + 2.0 * floors[2])
+        return dataclasses.replace(cfg.stop, visual_tol=cfg.stop.visual_tol + 1.5 * fl[0],
+                                   linear_tol=cfg.stop.linear_tol + 2.0 * fl[1],
+                                   angular_tol=cfg.stop.angular_tol + 2.0 * fl[2]), fl
 
-    floors = [0.0, 0.0, 0.0]  # visual (grey), linear (m/s), angular (rad/s) noise floors at the current σ
-
-    stop_cfg = noise_aware_stop(s_star, gstar)
+    stop_cfg, floors = noise_aware_stop(s_star, gstar)
     monitor = StopMonitor(stop_cfg, cc.gain)
     robot = make_probe_robot(cfg.robot, T)
     contact = (Contact(sensor.probe, T_ee_des, cfg.force, cfg.contact_stiffness, cfg.force_noise,
@@ -508,7 +513,7 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
                     s_star, desired_img, L_star, gstar = desired()
                     H_star = L_star.T @ L_star if L_star is not None else None
                     e = np.empty(sensor.n_features, np.float32)
-                    stop_cfg = noise_aware_stop(s_star, gstar)
+                    stop_cfg, floors = noise_aware_stop(s_star, gstar)
                     monitor = StopMonitor(stop_cfg, cc.gain)
                     T_prev = None  # the estimator was reset: it needs its open-loop start again
                     k_open = k + 1

@@ -80,7 +80,7 @@ from .kalman import TargetVelocityKalman
 from .probes import geometry_mm
 from .sensing import FeatureConfig, Sensor, desired_outside_message, make_sensor
 from .stops import StopReason
-from .tasks import SetupConfig
+from .tasks import SetupConfig, pair_of
 from .volume import Volume
 from .world import (IntensityNoise, Motion, PoseNoise, SinusoidalMotion, StaticMotion, parse_motion,
                     twist_in_frame)
@@ -120,15 +120,6 @@ def proportional_lag(amplitude: float, period: float, gain: float) -> float:
     """
     w = 2.0 * math.pi / float(period)
     return float(amplitude) * w / math.sqrt(float(gain) ** 2 + w * w)
-
-
-def _pair(value, name: str) -> tuple[float, float]:
-    a = np.atleast_1d(np.asarray(value, dtype=float))
-    if a.size == 1:
-        a = np.repeat(a, 2)
-    if a.shape != (2,) or not np.all(np.isfinite(a)) or np.any(a < 0):
-        raise ValueError(f"{name}: expected (translation, rotation) ≥ 0, got {value!r}")
-    return float(a[0]), float(a[1])
 
 
 @dataclass
@@ -209,8 +200,8 @@ class TrackingConfig(SetupConfig):
         dp = np.asarray(self.desired_pose, dtype=float)
         if dp.shape != (6,) or not np.all(np.isfinite(dp)):
             raise ValueError(f"desired_pose must be 6 finite numbers (t m, θu rad), got {self.desired_pose}")
-        self.kalman_q = _pair(self.kalman_q, "kalman_q")
-        self.kalman_r = _pair(self.kalman_r, "kalman_r")
+        self.kalman_q = pair_of(self.kalman_q, "kalman_q")
+        self.kalman_r = pair_of(self.kalman_r, "kalman_r")
         if min(self.kalman_r) <= 0:
             raise ValueError(f"kalman_r: measurement variances must be > 0, got {self.kalman_r}")
         if self.kalman_order not in (1, 2):

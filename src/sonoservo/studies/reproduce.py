@@ -352,7 +352,8 @@ def _f2(x) -> str:
 
 
 def _mm(x) -> str:
-    return "–" if x is None or not np.isfinite(x) else f"{x:.2f} mm"
+    s = _f2(x)
+    return s if s == "–" else s + " mm"
 
 
 def _fmt_time(k, period):
@@ -452,6 +453,10 @@ def fig6gj(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pri
     settle = {"weighted": [], "unweighted": []}
     for sg in patterns:
         for g in ("weighted", "unweighted"):
+            if np.array_equal(mags * sg, FIG6_START):   # the paper's start: already run above
+                k = runs[g]["settle_1mm_1deg_iteration"]
+                settle[g].append(np.nan if k is None else float(k))
+                continue
             fc = FeatureConfig(gradient=g)
             cfg = PositioningConfig.from_mm_deg(tuple(mags * sg), probe="motorized", features=fc, n_frames=5,
                                                 control=ControlConfig(gain=1.0),
