@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from sonoservo.volume import Volume
+from sonoservo.imaging.volume import Volume
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from sonoservo.control import (ControlConfig, StopConfig, StopMonitor, control_velocity, difference_image,
+from sonoservo.servo.laws import (ControlConfig, StopConfig, StopMonitor, control_velocity, difference_image,
                                is_singular, saturate, visual_error)
-from sonoservo.stops import StopReason
+from sonoservo.servo.stops import StopReason
 
 
 def test_gauss_newton_equals_pseudo_inverse():

@@ -15,12 +15,12 @@ import pytest
 from scipy import ndimage
 
 from sonoservo import cli
-from sonoservo.control import ControlConfig, StopConfig
-from sonoservo.sensing import FeatureConfig
-from sonoservo.stops import StopReason
+from sonoservo.servo.laws import ControlConfig, StopConfig
+from sonoservo.features.sensor import FeatureConfig
+from sonoservo.servo.stops import StopReason
 from sonoservo.studies import domain as D
-from sonoservo.tasks import PositioningConfig
-from sonoservo.volume import Volume, save_volume
+from sonoservo.tasks.positioning import PositioningConfig
+from sonoservo.imaging.volume import Volume, save_volume
 
 
 @pytest.fixture(scope="module")

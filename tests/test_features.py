@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from sonoservo import features as ft
-from sonoservo.probes import MatrixProbe, MotorizedProbe, Probe2D
+from sonoservo.features import filters as ft
+from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D
 from sonoservo.se3 import exp_twist
-from sonoservo.volume import Volume
+from sonoservo.imaging.volume import Volume
 
 TWO_PI = 2.0 * np.pi
 
@@ -520,9 +520,9 @@ def test_online_keyframe_refreshes_on_in_plane_motion():
 
 
 def test_sensor_unweighted_step_is_the_constant_of_the_non_weighted_filters():
-    from sonoservo.phantom import default_phantom
-    from sonoservo.probes import MotorizedProbe
-    from sonoservo.sensing import FeatureConfig, Sensor
+    from sonoservo.imaging.phantom import default_phantom
+    from sonoservo.imaging.probes import MotorizedProbe
+    from sonoservo.features.sensor import FeatureConfig, Sensor
 
     mp = MotorizedProbe(width=60, height=60, roi_size=(30, 40), n_frames=3)
     T = np.eye(4)

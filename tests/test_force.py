@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from sonoservo import se3
-from sonoservo.probes import Probe2D
-from sonoservo.robot.force import (
+from sonoservo.imaging.probes import Probe2D
+from sonoservo.servo.force import (
     GRAVITY,
     SELECT_Y,
     ContactModel,

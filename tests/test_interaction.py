@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from sonoservo import se3
-from sonoservo.interaction import (interaction_matrix, interaction_matrix_pixels,
+from sonoservo.servo.interaction import (interaction_matrix, interaction_matrix_pixels,
                                    interaction_matrix_voxels, normal_equations)
-from sonoservo.probes import MatrixProbe, Probe2D
-from sonoservo.render import render_frames
+from sonoservo.imaging.probes import MatrixProbe, Probe2D
+from sonoservo.imaging.render import render_frames
 
 POSE = se3.pose_from_mm_deg([1.0, -2.0, 1.5, 4.0, -6.0, 8.0])
 

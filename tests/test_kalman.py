@@ -1,9 +1,9 @@
-"""Tests of the target-velocity Kalman predictor (sonoservo.kalman)."""
+"""Tests of the target-velocity Kalman predictor (sonoservo.servo.kalman)."""
 
 import numpy as np
 import pytest
 
-from sonoservo.kalman import TargetVelocityEstimator, TargetVelocityKalman, measure_target_velocity
+from sonoservo.servo.kalman import TargetVelocityEstimator, TargetVelocityKalman, measure_target_velocity
 
 DT = 0.04
 

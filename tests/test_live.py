@@ -30,11 +30,11 @@ from sonoservo.bridges.serve_sim import (
     _Motion,
 )
 from sonoservo.cli import main
-from sonoservo.control import ControlConfig, StopConfig
-from sonoservo.live import LIVE_TRACE_COLUMNS, LiveConfig, run_live
-from sonoservo.robot.safety import SafetyConfig, SafetySupervisor
-from sonoservo.sensing import FeatureConfig
-from sonoservo.stops import StopReason
+from sonoservo.servo.laws import ControlConfig, StopConfig
+from sonoservo.tasks.live import LIVE_TRACE_COLUMNS, LiveConfig, run_live
+from sonoservo.servo.safety import SafetyConfig, SafetySupervisor
+from sonoservo.features.sensor import FeatureConfig
+from sonoservo.servo.stops import StopReason
 
 # a small initial error (|t| = 1.8 mm, |θu| = 2.1°) in the basin of the in-plane-filtered
 # on-line method on the small phantom
@@ -51,13 +51,13 @@ def live_config(max_iter, **kw):
 
 @pytest.fixture(scope="module")
 def small_phantom():
-    from sonoservo.phantom import default_phantom
+    from sonoservo.imaging.phantom import default_phantom
 
     vol = default_phantom(size="small")  # also fills the disk cache the child processes read
     # compile (or load) the numba kernels here, once, and refresh their disk cache: the server
     # processes then load them instead of compiling while a client waits on them
     SimScene(vol, IMAGE, (0.6e-3, 0.6e-3)).render(np.eye(4))
-    from sonoservo.live import LiveFeatures
+    from sonoservo.tasks.live import LiveFeatures
 
     LiveFeatures((IMAGE[1], IMAGE[0]), (0.6e-3, 0.6e-3), live_config(10)).warm_up()
     return vol
@@ -331,7 +331,7 @@ def test_live_config_and_geometry_errors(small_phantom):
 def test_local_loop_with_a_given_desired_image_and_a_slow_start(small_phantom, monkeypatch):
     """A desired image given: the first frame is the first iteration; a slow start (kernel
     loading) must not trip the stale-image watchdog; no pose error is known."""
-    from sonoservo import live
+    from sonoservo.tasks import live
 
     warm = live.LiveFeatures.warm_up
 

@@ -1,4 +1,4 @@
-"""Tests of the physics-based B-mode phantom (sonoservo.phantom) and its CLI."""
+"""Tests of the physics-based B-mode phantom (sonoservo.imaging.phantom) and its CLI."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from sonoservo import phantom as ph
+from sonoservo.imaging import phantom as ph
 from sonoservo.cli import main
-from sonoservo.phantom import (
+from sonoservo.imaging.phantom import (
     PhantomConfig,
     Tissue,
     cached_phantom,
@@ -18,7 +18,7 @@ from sonoservo.phantom import (
     label_points,
     log_compress,
 )
-from sonoservo.volume import load_volume
+from sonoservo.imaging.volume import load_volume
 
 # speckle-only settings: one tissue, no attenuation/TGC/noise/heterogeneity
 CLEAN = {"attenuation": False, "tgc": False, "heterogeneity_db": 0.0, "noise_db": -300.0}

@@ -5,12 +5,12 @@ import json
 import numpy as np
 import pytest
 
-from sonoservo.control import ControlConfig, StopConfig
-from sonoservo.phantom import default_phantom
-from sonoservo.probes import MatrixProbe, MotorizedProbe, Probe2D
-from sonoservo.sensing import FeatureConfig, make_sensor
-from sonoservo.stops import StopReason
-from sonoservo.tasks import PositioningConfig, run_positioning
+from sonoservo.servo.laws import ControlConfig, StopConfig
+from sonoservo.imaging.phantom import default_phantom
+from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D
+from sonoservo.features.sensor import FeatureConfig, make_sensor
+from sonoservo.servo.stops import StopReason
+from sonoservo.tasks.positioning import PositioningConfig, run_positioning
 
 
 @pytest.fixture(scope="module")
@@ -105,7 +105,7 @@ def test_bad_config():
 
 def test_cli_positioning_writes_outputs(tmp_path, small):
     from sonoservo.cli import main
-    from sonoservo.volume import save_volume
+    from sonoservo.imaging.volume import save_volume
 
     vol_path = save_volume(small, tmp_path / "v.nrrd")
     out = tmp_path / "run"
@@ -177,7 +177,7 @@ def test_cli_probe_geometry_on_a_real_volume(tmp_path):
 
 
 def test_probe_model_in_the_config():
-    from sonoservo.tasks import SetupConfig
+    from sonoservo.tasks.positioning import SetupConfig
 
     mp = MotorizedProbe(n_frames=3, alpha=np.deg2rad(2.0))
     cfg = PositioningConfig(probe="motorized", probe_model=mp)

@@ -13,8 +13,8 @@ import pytest
 from scipy import ndimage
 
 from sonoservo import se3
-from sonoservo.probes import Frames, MatrixProbe, MotorizedProbe, Probe2D
-from sonoservo.render import (
+from sonoservo.imaging.probes import Frames, MatrixProbe, MotorizedProbe, Probe2D
+from sonoservo.imaging.render import (
     EDGE_TOL,
     INTERPOLATIONS,
     Rendered,
@@ -22,7 +22,7 @@ from sonoservo.render import (
     frames_to_index,
     render_frames,
 )
-from sonoservo.volume import Volume
+from sonoservo.imaging.volume import Volume
 
 SPACING = (0.6e-3, 0.6e-3, 0.3e-3)
 
@@ -448,7 +448,7 @@ def test_tiny_volume_uses_the_border_path_only():
 # --------------------------------------------------------------------------------------
 
 def test_bench_registry_runs_a_custom_stage(smooth):
-    from sonoservo import bench
+    from sonoservo.bench import stages as bench
 
     n0 = len(bench.STAGES)
     stage = bench.register_stage("test: tiny render", lambda ctx: bench.StageRun(

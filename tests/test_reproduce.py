@@ -16,11 +16,11 @@ import pytest
 from scipy import ndimage
 
 from sonoservo import cli
-from sonoservo.phantom import default_phantom
-from sonoservo.probes import MatrixProbe, MotorizedProbe, Probe2D
+from sonoservo.imaging.phantom import default_phantom
+from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D
 from sonoservo.studies import reproduce as RP
 from sonoservo.studies.report import ROW_KEYS, STATUSES, markdown_table, text_table
-from sonoservo.volume import Volume, save_volume
+from sonoservo.imaging.volume import Volume, save_volume
 
 TINY_PROBES = {"2d": Probe2D(width=90, height=90, roi_size=(60, 80)),
                "motorized": MotorizedProbe(width=70, height=70, roi_size=(40, 50), n_frames=5, motor_offset=0.02),

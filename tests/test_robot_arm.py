@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from sonoservo import se3
-from sonoservo.robot.arm import (
+from sonoservo.sim.arm import (
     VIPER850_READY_Q,
     ArmRobot,
     DHLink,

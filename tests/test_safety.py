@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from sonoservo import se3
-from sonoservo.robot.arm import VIPER850_READY_Q, ArmRobot, probe_mount, viper850
-from sonoservo.robot.safety import SafetyConfig, SafetySupervisor
-from sonoservo.stops import StopReason
+from sonoservo.sim.arm import VIPER850_READY_Q, ArmRobot, probe_mount, viper850
+from sonoservo.servo.safety import SafetyConfig, SafetySupervisor
+from sonoservo.servo.stops import StopReason
 
 
 class FakeRobot:
@@ -51,7 +51,7 @@ def test_nominal_command_passes_unchanged():
 def test_velocity_saturation_scales_the_whole_twist(caplog):
     s = sup()
     v = np.array([0.2, 0.0, 0.0, 0.0, 0.0, np.deg2rad(10)])  # 200 mm/s
-    with caplog.at_level(logging.WARNING, logger="sonoservo.robot.safety"):
+    with caplog.at_level(logging.WARNING, logger="sonoservo.servo.safety"):
         d = s.check(v)
     assert d.ok and d.saturated == (StopReason.VELOCITY_LIMIT,)
     assert np.linalg.norm(d.v[:3]) == pytest.approx(0.05)
@@ -149,7 +149,7 @@ def test_divergence_stop_by_error_growth_and_by_flag():
 
 def test_stop_latches_until_reset_and_is_logged(caplog):
     s = sup(max_force=5.0)
-    with caplog.at_level(logging.ERROR, logger="sonoservo.robot.safety"):
+    with caplog.at_level(logging.ERROR, logger="sonoservo.servo.safety"):
         d = s.check(V_OK, wrench=[0, 8.0, 0, 0, 0, 0])
     assert not d.ok and "force_limit" in caplog.text
     d = s.check(V_OK, wrench=np.zeros(6))  # the force went away: still stopped

@@ -1,4 +1,4 @@
-"""Tests of the tracking task (sonoservo.tracking) and of ``sonoservo tracking``.
+"""Tests of the tracking task (sonoservo.tasks.tracking) and of ``sonoservo tracking``.
 
 Everything runs on the small embedded phantom (96×96×64 voxels of 0.6 mm) with a small
 2-D probe (ROI 30×40 pixels of 0.6 mm) and motions of a few millimetres, so that each
@@ -14,13 +14,13 @@ import pytest
 from scipy import ndimage
 
 from sonoservo import se3
-from sonoservo.control import ControlConfig
-from sonoservo.probes import Probe2D
-from sonoservo.sensing import FeatureConfig, Sensor
-from sonoservo.stops import StopReason
-from sonoservo.tracking import (TRACE_COLUMNS, TrackingConfig, proportional_lag, run_tracking)
-from sonoservo.volume import Volume, save_volume
-from sonoservo.world import SinusoidalMotion, TrajectoryMotion
+from sonoservo.servo.laws import ControlConfig
+from sonoservo.imaging.probes import Probe2D
+from sonoservo.features.sensor import FeatureConfig, Sensor
+from sonoservo.servo.stops import StopReason
+from sonoservo.tasks.tracking import (TRACE_COLUMNS, TrackingConfig, proportional_lag, run_tracking)
+from sonoservo.imaging.volume import Volume, save_volume
+from sonoservo.sim.world import SinusoidalMotion, TrajectoryMotion
 
 COL = {c: i for i, c in enumerate(TRACE_COLUMNS)}
 ERR = slice(COL["tx_mm"], COL["tx_mm"] + 6)
@@ -28,7 +28,7 @@ ERR = slice(COL["tx_mm"], COL["tx_mm"] + 6)
 
 @pytest.fixture(scope="module")
 def phantom() -> Volume:
-    from sonoservo.phantom import default_phantom
+    from sonoservo.imaging.phantom import default_phantom
 
     return default_phantom(size="small", seed=0)
 
@@ -215,8 +215,8 @@ def test_cli_writes_result_and_plots(tmp_path):
 @pytest.mark.slow
 def test_fig9_acceptance_on_the_default_phantom():
     """Fig. 9 (7 mm vertical, 15 mm out of plane, 5 s, 40 ms) at λ = 10 with L_s*."""
-    from sonoservo.phantom import default_phantom
-    from sonoservo.sensing import make_sensor
+    from sonoservo.imaging.phantom import default_phantom
+    from sonoservo.features.sensor import make_sensor
 
     vol = default_phantom(size="default", seed=0)
     fc = FeatureConfig()

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from sonoservo.volume import Volume, VolumeError, load_volume, save_volume
+from sonoservo.imaging.volume import Volume, VolumeError, load_volume, save_volume
 
 
 @pytest.fixture

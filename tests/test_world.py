@@ -1,10 +1,10 @@
-"""Tests of the simulated world's disturbances (sonoservo.world)."""
+"""Tests of the simulated world's disturbances (sonoservo.sim.world)."""
 
 import numpy as np
 import pytest
 
 from sonoservo.se3 import exp_twist, inv, log_pose, pose_from_mm_deg, vector_from_pose
-from sonoservo.world import (
+from sonoservo.sim.world import (
     BreathingMotion,
     CalibrationError,
     ComposedMotion,

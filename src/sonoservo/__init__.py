@@ -7,4 +7,4 @@ interaction → control → tasks / robot → world (motion, noise, calibration)
 
 __version__ = "0.1.0"
 
-from .volume import Volume, VolumeError, load_volume, save_volume  # noqa: E402,F401
+from sonoservo.imaging.volume import Volume, VolumeError, load_volume, save_volume  # noqa: E402,F401

@@ -5,7 +5,7 @@ Optional packages (pyigtl, pynrrd, ur_rtde, franky, rclpy) are imported only whe
 that needs them is used, so ``import sonoservo.bridges`` works without any of them.
 """
 
-from .igtl import (  # noqa: F401
+from sonoservo.bridges.igtl import (  # noqa: F401
     Command,
     IGTLError,
     IGTLFrame,
@@ -15,7 +15,7 @@ from .igtl import (  # noqa: F401
     decode_command,
     encode_twist,
 )
-from .plus import (  # noqa: F401
+from sonoservo.bridges.plus import (  # noqa: F401
     Sequence,
     SequenceError,
     SequenceRecorder,
@@ -26,7 +26,7 @@ from .plus import (  # noqa: F401
     reconstruct_volume,
     write_sequence,
 )
-from .robots import (  # noqa: F401
+from sonoservo.bridges.robots import (  # noqa: F401
     ROBOT_NAMES,
     FrankaRobot,
     IGTLRobot,

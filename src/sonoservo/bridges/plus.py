@@ -33,7 +33,7 @@ the chosen reference frame (nearest voxel or trilinear weights, accumulated and 
 numba), the grid's bounding box being that of the frames' clip-rectangle corners (PLUS's
 rule: ``floor(extent / spacing) + 1`` voxels from the minimum corner), then fills the holes
 between slices (voxels inside a morphological closing of the sampled set, given the mean
-of their sampled neighbours). The result is a :class:`~sonoservo.volume.Volume` whose
+of their sampled neighbours). The result is a :class:`~sonoservo.imaging.volume.Volume` whose
 ``origin`` / ``direction`` place it in the reference frame.
 
 Checked on PLUS's own test data (``SpinePhantomFreehand.igs.mha`` with the ImageToProbe of
@@ -53,7 +53,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from ..volume import Volume
+from sonoservo.imaging.volume import Volume
 
 __all__ = [
     "Sequence",
@@ -791,7 +791,7 @@ def reconstruct_volume(sequence: Sequence, image_to_probe=None, spacing=0.5e-3,
 
     Returns
     -------
-    :class:`~sonoservo.volume.Volume` (float32, [k, j, i]) whose origin (m) and identity
+    :class:`~sonoservo.imaging.volume.Volume` (float32, [k, j, i]) whose origin (m) and identity
     direction place it in the reference frame; with ``return_mask``, ``(volume, mask)``.
     """
     if not isinstance(sequence, Sequence):

@@ -13,7 +13,7 @@ Every adapter takes probe twists and returns probe poses, in SI units:
 - ``pose()``: T_base_probe (4×4, m). ``wrench()``: (f, τ) in N and N·m acting on the probe,
   expressed in F_p at the probe origin, or None without a force sensor.
 - ``stop()``, ``close()``; ``step(v, dt)`` (= ``send_twist(v, "probe", dt)``) for the safety
-  supervisor in :mod:`sonoservo.robot.safety`.
+  supervisor in :mod:`sonoservo.servo.safety`.
 
 Frame conversions (the probe mounted at ``T_tool_probe`` on the robot's tool/flange frame):
 ``ξ_tool = Ad(T_tool_probe) ξ_probe`` (body twists) and ``(υ_b, ω_b) = (R υ, R ω)`` with R the
@@ -37,7 +37,7 @@ import time
 
 import numpy as np
 
-from .. import se3
+from sonoservo import se3
 
 __all__ = [
     "RobotInterface",
@@ -267,7 +267,7 @@ class IGTLRobot(RobotInterface):
     def __init__(self, host: str = "127.0.0.1", port: int | None = None, *, link=None, source=None,
                  pose_name: str | None = None, connect_timeout: float = 5.0, pose_timeout: float = 2.0,
                  max_linear: float | None = None, max_angular: float | None = None):
-        from . import igtl
+        from sonoservo.bridges import igtl
 
         self._igtl = igtl
         if source is not None:

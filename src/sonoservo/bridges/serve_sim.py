@@ -4,7 +4,7 @@
 in a volume renders full B-mode frames, streams each one with the probe pose, and moves the
 probe by the commands it receives back over the same connection (what
 :class:`~sonoservo.bridges.robots.IGTLRobot` sends). A servo client such as ``sonoservo run``
-(:func:`sonoservo.live.run_live`) closes the loop over it.
+(:func:`sonoservo.tasks.live.run_live`) closes the loop over it.
 
 Messages (names and units of :mod:`sonoservo.bridges.igtl`; mm on the wire):
 
@@ -49,15 +49,15 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .. import se3
-from .igtl import (
+from sonoservo import se3
+from sonoservo.bridges.igtl import (
     DEFAULT_PORT,
     IMAGE_NAME,
     IGTLFrame,
     IGTLSimServerEndpoint,
     _check_vec,
 )
-from .robots import clamp_twist, twist_base_to_probe
+from sonoservo.bridges.robots import clamp_twist, twist_base_to_probe
 
 __all__ = [
     "DEFAULT_PORT",
@@ -197,7 +197,7 @@ class SimScene:
 
     Parameters
     ----------
-    volume : :class:`~sonoservo.volume.Volume`.
+    volume : :class:`~sonoservo.imaging.volume.Volume`.
     image_size : (W, H) pixels. pixel_size : (s_u, s_v) m.
     intensity_noise : variance (grey²) of additive Gaussian noise; seed : its seed.
     dtype : ``"uint8"`` or ``"float32"`` frames.
@@ -205,8 +205,8 @@ class SimScene:
 
     def __init__(self, volume, image_size=(250, 250), pixel_size=(0.6e-3, 0.6e-3),
                  intensity_noise: float = 0.0, seed: int = 0, dtype: str = "uint8"):
-        from ..probes import Probe2D
-        from ..world import IntensityNoise
+        from sonoservo.imaging.probes import Probe2D
+        from sonoservo.sim.world import IntensityNoise
 
         W, H = (int(x) for x in image_size)
         self.volume = volume
@@ -226,7 +226,7 @@ class SimScene:
 
     def render(self, T) -> np.ndarray:
         """The frame [v, u] at probe pose ``T`` (4×4, volume frame, m); sets ``outside``."""
-        from ..render import render_frames
+        from sonoservo.imaging.render import render_frames
 
         r = render_frames(self.volume, np.asarray(T, float), self.frames, out=self._buf)
         self.outside = float(r.outside)
@@ -303,7 +303,7 @@ class SimServer:
 
     Parameters
     ----------
-    volume : the :class:`~sonoservo.volume.Volume` the probe images.
+    volume : the :class:`~sonoservo.imaging.volume.Volume` the probe images.
     config : :class:`SimServerConfig`.
     port : TCP port, 0 for a free one (read :attr:`port`).
     local_only : listen on 127.0.0.1 only; else on network interface ``iface`` (pyigtl's rule).
@@ -479,7 +479,7 @@ class SimServer:
 # an in-process source (no network): frames rendered at a robot's pose
 # ---------------------------------------------------------------------------------------
 class LocalSimSource:
-    """A frame source for :func:`sonoservo.live.run_live` without a network: each
+    """A frame source for :func:`sonoservo.tasks.live.run_live` without a network: each
     :meth:`wait_frame` renders the scene at ``robot.pose()`` (a
     :class:`~sonoservo.bridges.robots.SimRobot`, whose base frame is the volume frame).
 
@@ -533,7 +533,7 @@ def _child_main(conn, config: SimServerConfig, volume, phantom_size: str, port: 
         pass
     try:
         if volume is None:
-            from ..phantom import default_phantom
+            from sonoservo.imaging.phantom import default_phantom
 
             volume = default_phantom(size=phantom_size, seed=0)
         server = SimServer(volume, config, port=port)

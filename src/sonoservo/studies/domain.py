@@ -42,7 +42,7 @@ Execution
     (numba's OpenMP layer forbids ``fork`` after a parallel kernel ran) and
     ``NUMBA_NUM_THREADS=OPENBLAS_NUM_THREADS=OMP_NUM_THREADS=1``. The volume is sent to
     each worker once (``Client.scatter(..., broadcast=True)``) and every worker keeps one
-    :class:`~sonoservo.sensing.Sensor` (its prefiltered volumes) for all its runs.
+    :class:`~sonoservo.features.sensor.Sensor` (its prefiltered volumes) for all its runs.
 
 Files in DIR
     ``domain.json`` (the settings; a rerun with other study settings is refused — only
@@ -75,10 +75,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..se3 import vector_from_mm_deg
-from ..stops import StopReason
-from ..tasks import PositioningConfig, TaskResult, run_positioning
-from ..volume import Volume
+from sonoservo.se3 import vector_from_mm_deg
+from sonoservo.servo.stops import StopReason
+from sonoservo.tasks.positioning import PositioningConfig, TaskResult, run_positioning
+from sonoservo.imaging.volume import Volume
 
 __all__ = ["ACCEPTANCE_REGIONS", "CSV_COLUMNS", "FAILURE_REASONS", "OUTCOMES", "WORKER_ENV", "DomainSettings",
            "DomainStore", "RunSpec", "SettingsMismatch", "classify", "default_workers", "format_table",
@@ -303,7 +303,7 @@ def _sensor_for(volume: Volume, volume_id: str, cfg: PositioningConfig):
         cache = _local.sensors = {}
     s = cache.get(key)
     if s is None:
-        from ..sensing import make_sensor
+        from sonoservo.features.sensor import make_sensor
 
         cache.clear()  # one volume / config at a time per worker
         s = cache[key] = make_sensor(volume, cfg.probe, cfg.features, probe=cfg.make_probe())
@@ -692,7 +692,7 @@ def plot_domain(summary: dict, path) -> Path:
     frequent. Writes ``path`` (PNG)."""
     from matplotlib.colors import ListedColormap
 
-    from ..plots import _plt
+    from sonoservo.tasks.plots import _plt
 
     plt = _plt()
     ts, rs = summary["translations_mm"], summary["rotations_deg"]

@@ -43,7 +43,7 @@ def plot_panels(path, panels: list[dict], title: str | None = None, ncols: int |
     "label", "style" (matplotlib format, optional), "color" (optional)}], "vlines": [x …],
     "hlines": [y …], "logy": bool, "markers": [{"t", "y", "label"}]}`` (markers: scatter).
     """
-    from ..plots import _plt
+    from sonoservo.tasks.plots import _plt
 
     plt = _plt()
     n = len(panels)

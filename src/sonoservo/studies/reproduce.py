@@ -49,21 +49,21 @@ from pathlib import Path
 
 import numpy as np
 
-from ..control import ControlConfig, StopConfig, difference_image
-from ..probes import MatrixProbe, MotorizedProbe, Probe2D
-from ..sensing import DEFAULT_SMOOTHING, FeatureConfig, Sensor
-from ..stops import StopReason
-from ..tasks import (
+from sonoservo.servo.laws import ControlConfig, StopConfig, difference_image
+from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D
+from sonoservo.features.sensor import DEFAULT_SMOOTHING, FeatureConfig, Sensor
+from sonoservo.servo.stops import StopReason
+from sonoservo.tasks.positioning import (
     FIG6_START,
     FIG8_START,
     PositioningConfig,
     TaskResult,
     run_positioning,
 )
-from ..tracking import FIG9_MOTION, TrackingConfig, TrackingResult, run_tracking
-from ..tracking import TRACE_COLUMNS as TRACK_COLUMNS
-from ..volume import Volume
-from . import report as R
+from sonoservo.tasks.tracking import FIG9_MOTION, TrackingConfig, TrackingResult, run_tracking
+from sonoservo.tasks.tracking import TRACE_COLUMNS as TRACK_COLUMNS
+from sonoservo.imaging.volume import Volume
+from sonoservo.studies import report as R
 
 __all__ = [
     "ALIASES",
@@ -391,7 +391,7 @@ def fig6ef(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pri
                            title_t="translation error, σ = 0 (mm)", title_r="rotation error, σ = 0 (deg)")
     p1 = R.plot_panels(d / "fig6ef_errors.png", panels[:3], title="Fig. 6 e–f: 2-D probe, on-line gradient, λ = 1")
     p2 = R.plot_panels(d / "fig6ef_raw_pose_error.png", panels[3:], title="the same with raw intensities (σ = 0)")
-    from .. import plots
+    from sonoservo.tasks import plots
 
     p3 = plots.save_difference(difference_image(rd.final_roi, rd.desired_roi), d / "difference_final.png",
                                "final difference image")
@@ -541,7 +541,7 @@ def fig7(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=print
     """The convergence-domain sweep (:mod:`.domain`) for the 2-D filters and the 2-D on-line
     gradient, with calibration error 5 mm / 5° (random signs), intensity noise variance 3 and
     pose noise 3 mm / 1°, λ = 1. Runs on ``setup.scheduler`` / ``setup.workers``."""
-    from . import domain as D
+    from sonoservo.studies import domain as D
 
     ts, rs, trials = _fig7_grid(setup)
     period = 0.04
@@ -645,7 +645,7 @@ def fig8(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=print
                            title_t="matrix probe: translation error (mm)", title_r="matrix probe: rotation error (deg)")
     p1 = R.plot_panels(d / "fig8_errors.png", panels, ncols=3,
                        title="Fig. 8: matrix probe 80×60×41 vs single-plane methods, from the Fig. 8 start")
-    from .. import plots
+    from sonoservo.tasks import plots
 
     p2 = plots.save_difference(difference_image(rm.initial_roi, rm.desired_roi), d / "matrix_difference_initial.png",
                                "matrix probe: initial difference (central layer)")
@@ -1055,7 +1055,7 @@ def _machine() -> dict:
         pass
     import numba
 
-    from .. import __version__
+    from sonoservo import __version__
 
     info["numpy"] = np.__version__
     info["numba"] = numba.__version__
@@ -1072,7 +1072,7 @@ def run_reproduce(volume: Volume, setup: Setup, only=None, echo=print) -> dict:
     local Dask cluster of ``setup.workers`` single-threaded processes (None: one per core)
     runs the experiments as tasks, and Fig. 7 sends its runs to the same cluster.
     """
-    from . import domain as D
+    from sonoservo.studies import domain as D
 
     names = select_experiments(only)
     out = Path(setup.out)

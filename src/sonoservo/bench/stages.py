@@ -1,0 +1,419 @@
+"""Benchmarks of the hot paths, ours against a reference (scipy), as a registry of stages.
+
+A *stage* is a named piece of work with a setup and an optional speed target::
+
+    from sonoservo.bench.stages import register_stage, StageRun
+
+    def setup(ctx):                       # ctx: BenchContext (volume, pose, quick, …)
+        ...                               # allocate once, outside the timing
+        return StageRun(ours=lambda: ..., reference=lambda: ..., samples=n)
+
+    register_stage("my stage", setup, target_ms=1.0, description="what it does")
+
+:func:`run_bench` builds one :class:`BenchContext` (the volume: the embedded phantom
+when :mod:`sonoservo.imaging.phantom` is importable, else a synthetic speckle volume; a fixed
+oblique pose), runs every stage's ``ours`` and ``reference`` callables after a
+warm-up, and reports the median, p10 and p90 of the wall-clock times (ms). BLAS is
+limited to one thread (threadpoolctl) while it runs; numba keeps its thread count
+(reported). ``sonoservo bench`` prints the table and writes the JSON.
+
+The reference for the rendering stages is ``scipy.ndimage.map_coordinates(order=3,
+prefilter=False)`` on B-spline coefficients prefiltered once (the prefilter is not
+timed), including the mapping of the probe points into voxel indices, as ours does.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from sonoservo.imaging.probes import MatrixProbe, Probe2D
+from sonoservo.imaging.render import bspline_coefficients, render_frames
+from sonoservo.se3 import pose_from_mm_deg
+from sonoservo.imaging.volume import Volume
+
+__all__ = ["BenchContext", "StageRun", "Stage", "STAGES", "register_stage", "time_ms", "run_bench",
+           "machine_info", "format_report", "synthetic_volume", "BENCH_POSE_MM_DEG"]
+
+#: the oblique probe pose of the rendering stages: x, y, z (mm), θu (degrees)
+BENCH_POSE_MM_DEG = (2.0, -3.0, 1.0, 5.0, -4.0, 10.0)
+
+# full-size volume of the paper (x, y, z voxels) and its spacing (m)
+_FULL_SHAPE_XYZ = (250, 250, 335)
+_FULL_SPACING = (0.6e-3, 0.6e-3, 0.3e-3)
+# quick mode: a small volume of the same physical extent (so the probes cover as much of it)
+_QUICK_SHAPE_XYZ = (64, 64, 84)
+
+
+@dataclass
+class BenchContext:
+    """What every stage's setup receives.
+
+    volume : the raw volume (Catmull-Rom rendering); source : where it came from.
+    pose : (4, 4) probe pose in the volume frame (m) used by the rendering stages.
+    quick : smoke-test mode (small volume, few runs).
+    extras : a dict where stages may cache shared things (e.g. a servo state).
+    """
+
+    volume: Volume
+    source: str
+    pose: np.ndarray
+    quick: bool = False
+    extras: dict = field(default_factory=dict)
+    _coefficients: Volume | None = None
+
+    @property
+    def coefficients(self) -> Volume:
+        """Cubic B-spline coefficients of :attr:`volume` (computed once, on first use)."""
+        if self._coefficients is None:
+            self._coefficients = bspline_coefficients(self.volume)
+        return self._coefficients
+
+
+@dataclass
+class StageRun:
+    """The callables a stage's setup returns: ``ours()`` and, optionally, ``reference()``.
+
+    samples : size of the work (e.g. number of interpolated samples), for the table.
+    reference_name : what the reference is (shown in the table).
+    """
+
+    ours: Callable[[], Any]
+    reference: Callable[[], Any] | None = None
+    samples: int | None = None
+    reference_name: str = "scipy"
+
+
+@dataclass
+class Stage:
+    """A registered benchmark stage: ``setup(ctx) -> StageRun``; target median in ms (or None)."""
+
+    name: str
+    setup: Callable[[BenchContext], StageRun]
+    target_ms: float | None = None
+    description: str = ""
+
+
+#: the registry, in run order; append with :func:`register_stage`
+STAGES: list[Stage] = []
+
+
+def register_stage(name: str, setup: Callable[[BenchContext], StageRun], target_ms: float | None = None,
+                   description: str = "", replace: bool = False) -> Stage:
+    """Add a stage to :data:`STAGES` (run in registration order) and return it.
+
+    A name already registered raises ``ValueError`` unless ``replace=True`` (then the
+    stage keeps its place).
+    """
+    if not name or not isinstance(name, str):
+        raise ValueError(f"stage name must be a non-empty string, got {name!r}")
+    if not callable(setup):
+        raise ValueError(f"stage {name!r}: setup must be callable, got {type(setup).__name__}")
+    if target_ms is not None and not (np.isfinite(target_ms) and target_ms > 0):
+        raise ValueError(f"stage {name!r}: target_ms must be > 0 or None, got {target_ms!r}")
+    stage = Stage(name, setup, None if target_ms is None else float(target_ms), description)
+    for i, s in enumerate(STAGES):
+        if s.name == name:
+            if not replace:
+                raise ValueError(f"stage {name!r} is already registered (pass replace=True)")
+            STAGES[i] = stage
+            return stage
+    STAGES.append(stage)
+    return stage
+
+
+# --------------------------------------------------------------------------------------
+# timing and machine
+# --------------------------------------------------------------------------------------
+
+def time_ms(fn: Callable[[], Any], repeat: int, warmup: int = 5) -> np.ndarray:
+    """Wall-clock times (ms, shape (repeat,)) of ``repeat`` calls of ``fn`` after ``warmup`` calls."""
+    for _ in range(warmup):
+        fn()
+    ts = np.empty(repeat)
+    clock = time.perf_counter
+    for i in range(repeat):
+        t0 = clock()
+        fn()
+        ts[i] = clock() - t0
+    return ts * 1e3
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_info() -> dict:
+    """CPU model, cores, numba version/threads/threading layer, library versions, load average."""
+    import numba
+    import scipy
+
+    info = {
+        "cpu_model": _cpu_model(),
+        "llvm_cpu": None,
+        "logical_cpus": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": sys.version.split()[0],
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "numba": numba.__version__,
+        "numba_threads": numba.get_num_threads(),
+        "numba_threading_layer": None,
+        "blas_threads": 1,
+        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+    }
+    try:
+        import llvmlite.binding as ll
+
+        info["llvm_cpu"] = ll.get_host_cpu_name()
+    except (ImportError, RuntimeError):  # pragma: no cover - informative only
+        info["llvm_cpu"] = None
+    try:
+        info["numba_threading_layer"] = numba.threading_layer()
+    except ValueError:  # no parallel function has run yet
+        pass
+    return info
+
+
+# --------------------------------------------------------------------------------------
+# volumes
+# --------------------------------------------------------------------------------------
+
+def synthetic_volume(shape_xyz=_FULL_SHAPE_XYZ, spacing=_FULL_SPACING, seed: int = 0) -> Volume:
+    """A speckle-like float32 volume (0–255): Rayleigh speckle modulated by a smooth
+    echogenicity map, blurred by a small PSF and log-compressed.
+
+    shape_xyz : voxels along x, y, z; spacing : (sx, sy, sz) in m.
+    """
+    from scipy.ndimage import gaussian_filter
+
+    nx, ny, nz = (int(n) for n in shape_xyz)
+    rng = np.random.default_rng(seed)
+    shape = (nz, ny, nx)
+    sp = np.asarray(spacing, float)
+    sig_mm = 8.0  # correlation length of the echogenicity map
+    sig = tuple(max(sig_mm * 1e-3 / s, 0.5) for s in sp[::-1])
+    echo = gaussian_filter(rng.standard_normal(shape, dtype=np.float32), sig)
+    echo *= 1.5 / (echo.std() + 1e-12)
+    np.exp(echo, out=echo)
+    speckle = rng.rayleigh(1.0, size=shape).astype(np.float32)
+    speckle *= echo
+    psf = tuple(max(f * 1e-3 / s, 0.3) for f, s in zip((0.3, 0.25, 0.4), sp[::-1]))
+    env = gaussian_filter(speckle, psf)
+    env = np.log1p(env / np.median(env))
+    env *= 255.0 / env.max()
+    return Volume(env.astype(np.float32), sp, source=f"synthetic speckle (seed {seed})")
+
+
+def _bench_volume(quick: bool) -> tuple[Volume, str]:
+    if quick:
+        ext = (np.array(_FULL_SHAPE_XYZ) - 1) * np.array(_FULL_SPACING)
+        sp = ext / (np.array(_QUICK_SHAPE_XYZ) - 1)
+        v = synthetic_volume(_QUICK_SHAPE_XYZ, sp)
+        return v, f"{v.source}, quick {_QUICK_SHAPE_XYZ[0]}×{_QUICK_SHAPE_XYZ[1]}×{_QUICK_SHAPE_XYZ[2]}"
+    try:
+        from sonoservo.imaging.phantom import default_phantom
+    except ImportError:
+        v = synthetic_volume()
+        return v, v.source + " (sonoservo.imaging.phantom not importable)"
+    v = default_phantom()
+    return v, "phantom (sonoservo.imaging.phantom.default_phantom())"
+
+
+# --------------------------------------------------------------------------------------
+# the rendering stages
+# --------------------------------------------------------------------------------------
+
+def _scipy_render(coef: Volume, T: np.ndarray, points: np.ndarray):
+    """Reference render: points (N, 3) in the probe frame → map_coordinates on coefficients."""
+    from scipy.ndimage import map_coordinates
+
+    R, t = T[:3, :3], T[:3, 3]
+    inv_s = 1.0 / coef.spacing
+    center = coef.center_index
+    out = np.empty(points.shape[0], np.float32)
+
+    def run():
+        idx = (points @ R.T + t) * inv_s + center          # (N, 3) in (i, j, k)
+        map_coordinates(coef.data, idx[:, ::-1].T, output=out, order=3, mode="nearest",
+                        prefilter=False)
+        return out
+
+    return run
+
+
+def _render_setup(make_frames: Callable[[], Any], interpolation: str = "catmull-rom",
+                  gradient: bool = False, reference: bool = True):
+    def setup(ctx: BenchContext) -> StageRun:
+        frames = make_frames()
+        vol = ctx.volume if interpolation == "catmull-rom" else ctx.coefficients
+        shape = (frames.n_frames, frames.nv, frames.nu)
+        out = np.empty(shape, np.float32)
+        gout = np.empty(shape + (3,), np.float32) if gradient else None
+        T = ctx.pose
+
+        def ours():
+            return render_frames(vol, T, frames, out=out, gradient=gradient, grad_out=gout,
+                                 interpolation=interpolation)
+
+        ref = _scipy_render(ctx.coefficients, T, frames.points().reshape(-1, 3)) if reference else None
+        return StageRun(ours, ref, samples=int(np.prod(shape)),
+                        reference_name="scipy map_coordinates order=3" if reference else "")
+
+    return setup
+
+
+def _roi3():
+    return Probe2D().frames(margin=1, z_offsets=[-0.3e-3, 0.0, 0.3e-3])
+
+
+register_stage("render ROI 100×150+1, 3 slices", _render_setup(_roi3), target_ms=0.6,
+               description="Probe2D ROI with a 1-px margin and its two parallel side slices (±0.3 mm), "
+                           "Catmull-Rom")
+register_stage("render full 250×250 plane", _render_setup(lambda: Probe2D().frames(full=True)),
+               target_ms=1.2, description="the whole oblique 2-D image, Catmull-Rom")
+register_stage("render block 80×60×41", _render_setup(lambda: MatrixProbe().frames()), target_ms=2.5,
+               description="matrix-probe voxel block, Catmull-Rom")
+register_stage("render ROI 3 slices, B-spline", _render_setup(_roi3, interpolation="bspline"),
+               description="as the first stage, cubic B-spline on the prefiltered coefficients "
+                           "(the same interpolant as the scipy reference)")
+register_stage("render ROI 3 slices + exact gradient", _render_setup(_roi3, gradient=True, reference=False),
+               description="value and exact gradient of the interpolant in the probe frame")
+
+
+# --------------------------------------------------------------------------------------
+# running and reporting
+# --------------------------------------------------------------------------------------
+
+def _stats(ts: np.ndarray) -> dict:
+    p10, med, p90 = np.percentile(ts, [10, 50, 90])
+    return {"median": float(med), "p10": float(p10), "p90": float(p90)}
+
+
+def run_bench(repeat: int | None = None, quick: bool = False, stages: list[Stage] | None = None,
+              volume: Volume | None = None, progress: Callable[[str], None] | None = None) -> dict:
+    """Run the stages and return the report (a JSON-ready dict).
+
+    repeat : timed runs of ``ours`` per stage (default 200, 5 with ``quick``), with the
+        configured numba threads and again with one thread (``ours_1thread_ms``: robust
+        when other processes load the machine); the reference runs ``max(3, repeat // 10)``
+        times (it is 10–50× slower; once in quick mode).
+    quick : small synthetic volume and few runs — a smoke test, timings not meaningful.
+    stages : subset to run (default :data:`STAGES`); volume : override the volume.
+    progress : called with a line of text per stage (e.g. ``print``).
+    """
+    import numba
+    from threadpoolctl import threadpool_limits
+
+    if repeat is None:
+        repeat = 5 if quick else 200
+    if int(repeat) != repeat or repeat < 1:
+        raise ValueError(f"repeat must be an integer ≥ 1, got {repeat!r}")
+    repeat = int(repeat)
+    stages = list(STAGES if stages is None else stages)
+    if volume is None:
+        volume, source = _bench_volume(quick)
+    else:
+        source = volume.source
+    ctx = BenchContext(volume, source, pose_from_mm_deg(list(BENCH_POSE_MM_DEG)), quick)
+    warm = 2 if quick else 10
+    ref_repeat = 1 if quick else max(3, repeat // 10)
+    ref_warm = 0 if quick else 2
+    nthreads = numba.get_num_threads()
+    rows = []
+    with threadpool_limits(limits=1):
+        for st in stages:
+            run = st.setup(ctx)
+            ours = _stats(time_ms(run.ours, repeat, warmup=warm))
+            one = None
+            if nthreads > 1:
+                numba.set_num_threads(1)
+                try:
+                    one = _stats(time_ms(run.ours, repeat, warmup=warm))
+                finally:
+                    numba.set_num_threads(nthreads)
+            ref = None
+            if run.reference is not None:
+                ref = _stats(time_ms(run.reference, ref_repeat, warmup=ref_warm))
+            row = {
+                "name": st.name,
+                "description": st.description,
+                "samples": run.samples,
+                "ours_ms": ours["median"], "ours_p10_ms": ours["p10"], "ours_p90_ms": ours["p90"],
+                "threads": nthreads,
+                "ours_1thread_ms": one["median"] if one else ours["median"],
+                "ours_1thread_p10_ms": one["p10"] if one else ours["p10"],
+                "ours_1thread_p90_ms": one["p90"] if one else ours["p90"],
+                "reference": run.reference_name if ref else None,
+                "scipy_ms": ref["median"] if ref else None,
+                "scipy_p10_ms": ref["p10"] if ref else None,
+                "scipy_p90_ms": ref["p90"] if ref else None,
+                "speedup": (ref["median"] / ours["median"]) if ref and ours["median"] > 0 else None,
+                "target_ms": st.target_ms,
+                "meets_target": None if st.target_ms is None else bool(ours["median"] <= st.target_ms),
+                "repeat": repeat,
+                "reference_repeat": ref_repeat if ref else 0,
+            }
+            rows.append(row)
+            if progress is not None:
+                progress(_format_row(row))
+        info = machine_info()
+    return {
+        "machine": info,
+        "volume": {"source": source, "shape_xyz": list(volume.shape_xyz),
+                   "spacing_mm": [float(s) * 1e3 for s in volume.spacing]},
+        "pose_mm_deg": list(BENCH_POSE_MM_DEG),
+        "quick": bool(quick),
+        "repeat": repeat,
+        "stages": rows,
+    }
+
+
+def _fmt_ms(med, p10, p90) -> str:
+    if med is None:
+        return "—"
+    return f"{med:8.3f} ({p10:.3f}–{p90:.3f})"
+
+
+def _format_row(r: dict) -> str:
+    ours = _fmt_ms(r["ours_ms"], r["ours_p10_ms"], r["ours_p90_ms"])
+    one = _fmt_ms(r["ours_1thread_ms"], r["ours_1thread_p10_ms"], r["ours_1thread_p90_ms"])
+    ref = _fmt_ms(r["scipy_ms"], r["scipy_p10_ms"], r["scipy_p90_ms"])
+    sp = f"{r['speedup']:6.1f}×" if r["speedup"] else "      —"
+    tg = f"{r['target_ms']:.2f}" if r["target_ms"] else "—"
+    ok = "" if r["meets_target"] is None else ("ok" if r["meets_target"] else "MISSED")
+    return f"{r['name']:<38} {ours:>26} {one:>26} {ref:>28} {sp} {tg:>6} {ok}"
+
+
+def format_report(report: dict) -> str:
+    """The report as a text table: median (p10–p90) in ms per stage, ours and scipy."""
+    m = report["machine"]
+    v = report["volume"]
+    spacing = "×".join(f"{s:.3g}" for s in v["spacing_mm"])
+    load = ", ".join(f"{x:.2f}" for x in m["load_average"]) if m.get("load_average") else "n/a"
+    nx, ny, nz = v["shape_xyz"]
+    lines = [
+        f"volume: {v['source']}, {nx}×{ny}×{nz} voxels of {spacing} mm",
+        (f"machine: {m['cpu_model']} ({m['logical_cpus']} logical CPUs), numba {m['numba']} with "
+         f"{m['numba_threads']} threads ({m['numba_threading_layer']}), BLAS 1 thread, load average {load}"),
+        (f"{'stage':<38} {'ours ms median (p10–p90)':>26} {'ours, 1 thread':>26} "
+         f"{'scipy ms median (p10–p90)':>28} {'speedup':>7} {'target':>6}"),
+    ]
+    lines += [_format_row(r) for r in report["stages"]]
+    if report.get("quick"):
+        lines.append("(quick mode: small volume and few runs — the timings are a smoke test, not a measurement)")
+    return "\n".join(lines)

@@ -1,0 +1,310 @@
+"""Options shared by the servo subcommands (positioning, tracking, domain, reproduce).
+
+CLI units are mm and degrees; everything is converted to SI here, once.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sonoservo.servo.laws import ControlConfig, StopConfig
+from sonoservo.se3 import vector_from_mm_deg
+from sonoservo.features.sensor import GRADIENTS, FeatureConfig
+
+DEFAULT_GRADIENT = {"2d": "online", "motorized": "weighted", "matrix": "filters"}
+
+
+mm_deg_to_si = vector_from_mm_deg
+
+
+def parse_floats(text: str, name: str, n: int | None = None) -> list[float]:
+    try:
+        vals = [float(x) for x in str(text).replace(" ", "").split(",") if x != ""]
+    except ValueError:
+        raise ValueError(f"{name}: expected comma-separated numbers, got {text!r}") from None
+    if n is not None and len(vals) != n:
+        raise ValueError(f"{name}: expected {n} comma-separated numbers, got {text!r}")
+    if not all(np.isfinite(vals)):
+        raise ValueError(f"{name}: non-finite value in {text!r}")
+    return vals
+
+
+def add_volume_options(p):
+    g = p.add_argument_group("volume")
+    g.add_argument("--volume", metavar="FILE",
+                   help="3-D US volume (.nrrd, .mha/.mhd, .nii[.gz]); default: the embedded phantom")
+    g.add_argument("--phantom-size", default="default", choices=["default", "small"],
+                   help="size of the embedded phantom when --volume is not given (default: %(default)s)")
+
+
+def load_volume_arg(args):
+    from sonoservo.imaging.volume import load_volume
+
+    if getattr(args, "volume", None):
+        return load_volume(args.volume)
+    from sonoservo.imaging.phantom import default_phantom
+
+    return default_phantom(size=getattr(args, "phantom_size", "default"), seed=0)
+
+
+def add_feature_options(p, probe_default="2d", with_probe=True):
+    g = p.add_argument_group("features and gradient")
+    if with_probe:
+        g.add_argument("--probe", default=probe_default, choices=["2d", "motorized", "matrix"],
+                       help="probe model (default: %(default)s)")
+    g.add_argument("--gradient", default=None,
+                   choices=["online", "filters", "weighted", "unweighted", "exact"],
+                   help="3-D gradient method: 2d → online|filters, motorized → weighted|unweighted, "
+                        "matrix → filters; exact = analytic gradient of the interpolant (reference). "
+                        "Default: online / weighted / filters")
+    g.add_argument("--frames", type=int, default=5, choices=[3, 5],
+                   help="tilted frames of the motorized probe (default: %(default)s)")
+    g.add_argument("--smoothing", default="8,4",
+                   help="Gaussian pre-filter σ in mm; a comma list (e.g. 8,4) is a coarse-to-fine "
+                        "schedule, the next σ when the visual error stops decreasing (positioning; "
+                        "tracking, which starts at the goal, uses the finest); 0 = the paper's raw "
+                        "intensities (default: %(default)s)")
+    g.add_argument("--prefilter", default="volume", choices=["volume", "image"],
+                   help="smooth the volume once (fast) or each rendered image in-plane (default: %(default)s)")
+    g.add_argument("--elevation-step", type=float, default=None, metavar="MM",
+                   help="elevation step between the parallel images of the 2d 'filters' method (mm; "
+                        "default: the pixel size)")
+    g.add_argument("--unweighted-step", type=float, default=None, metavar="MM",
+                   help="constant elevation step of the motorized probe's non-weighted filters (mm; "
+                        "default: the tilt distance at the ROI's centre row, ρ_c·tan α)")
+    g.add_argument("--n-ls", type=int, default=3, help="on-line estimator window N_LS (default: %(default)s)")
+    g.add_argument("--beta", type=float, default=0.9,
+                   help="on-line estimator forgetting factor β in (0, 1] (default: %(default)s)")
+    g.add_argument("--online-reference", default="keyframe", choices=["keyframe", "previous"],
+                   help="on-line gz estimator: compare with the image at the last update (keyframe, "
+                        "ours) or with the previous image (the paper read literally) (default: %(default)s)")
+    g.add_argument("--no-init-return", action="store_true",
+                   help="do not move back after the open-loop elevation start (the paper moves one way only)")
+    g.add_argument("--n-init", type=int, default=5,
+                   help="open-loop elevation iterations that initialise the on-line estimator (default: %(default)s)")
+
+
+def add_control_options(p, gain=1.0, max_iter=2000, period=0.04, matrix_choices=("current", "desired", "mean")):
+    g = p.add_argument_group("control law")
+    g.add_argument("--matrix", default="current", choices=list(matrix_choices),
+                   help="interaction matrix estimate: current, desired (L_s* once) or mean (default: %(default)s)")
+    g.add_argument("--law", default="gn", choices=["gn", "lm"],
+                   help="Gauss-Newton (the paper's) or Levenberg-Marquardt (default: %(default)s)")
+    g.add_argument("--mu", type=float, default=0.01, help="LM damping μ (default: %(default)s)")
+    g.add_argument("--gain", type=float, default=gain, help="gain λ in 1/s (default: %(default)s)")
+    g.add_argument("--period", type=float, default=period,
+                   help="control period in s (default: %(default)s, the paper's 25 Hz)")
+    g.add_argument("--max-speed", default="50,30", metavar="MM_S,DEG_S",
+                   help="velocity saturation: linear mm/s, angular deg/s (default: %(default)s)")
+    g.add_argument("--max-iter", type=int, default=max_iter, help="iteration limit (default: %(default)s)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the noises (default: %(default)s)")
+
+
+def add_disturbance_options(p):
+    g = p.add_argument_group("noise and calibration (SPEC §2)")
+    g.add_argument("--intensity-noise", type=float, default=0.0, metavar="VAR",
+                   help="variance of the Gaussian pixel noise, grey levels² (paper: 3; default 0)")
+    g.add_argument("--pose-noise", default="0,0", metavar="MM,DEG",
+                   help="std of the noise on measured probe poses, mm and deg (paper: 3,1; default 0,0)")
+    g.add_argument("--calibration-error", default="0", metavar="MM,DEG|6 VALUES",
+                   help="end-effector-to-image calibration error: 'mm,deg' on every axis (signs "
+                        "alternate +,−,+), or 6 values tx,ty,tz,rx,ry,rz (mm, deg) (paper: 5,5; default 0)")
+
+
+def parse_calibration(text: str) -> np.ndarray:
+    vals = parse_floats(text, "--calibration-error")
+    if len(vals) == 1 and vals[0] == 0:
+        return np.zeros(6)
+    if len(vals) == 2:
+        s = np.array([1, -1, 1, -1, 1, -1], float)
+        return mm_deg_to_si(s * np.array([vals[0]] * 3 + [vals[1]] * 3))
+    if len(vals) == 6:
+        return mm_deg_to_si(vals)
+    raise ValueError(f"--calibration-error: expected 'mm,deg' or 6 values, got {text!r}")
+
+
+def feature_config(args, probe: str) -> FeatureConfig:
+    grad = args.gradient or DEFAULT_GRADIENT[probe]
+    if grad not in GRADIENTS[probe]:
+        raise ValueError(f"--gradient {grad} is not available for --probe {probe}; choose one of "
+                         f"{', '.join(GRADIENTS[probe])}")
+    sig = parse_floats(args.smoothing, "--smoothing")
+    if any(s < 0 for s in sig):
+        raise ValueError(f"--smoothing: σ must be ≥ 0 mm, got {args.smoothing!r}")
+    if any(np.diff(sig) > 0):
+        raise ValueError(f"--smoothing: a coarse-to-fine list must be non-increasing, got {args.smoothing!r}")
+    es = None if args.elevation_step is None else args.elevation_step * 1e-3
+    us = getattr(args, "unweighted_step", None)
+    if us is not None and not us > 0:
+        raise ValueError(f"--unweighted-step: the constant elevation step must be > 0 mm, got {us}")
+    return FeatureConfig(smoothing=tuple(s * 1e-3 for s in sig), prefilter=args.prefilter, gradient=grad,
+                         elevation_step=es, unweighted_step=None if us is None else us * 1e-3, n_ls=args.n_ls, beta=args.beta, n_init=args.n_init,
+                         init_return=not getattr(args, "no_init_return", False),
+                         online_reference=args.online_reference)
+
+
+def control_config(args) -> ControlConfig:
+    ms = parse_floats(args.max_speed, "--max-speed", 2)
+    return ControlConfig(gain=args.gain, law=args.law, mu=args.mu, matrix=args.matrix,
+                         max_linear_speed=ms[0] * 1e-3, max_angular_speed=np.deg2rad(ms[1]))
+
+
+def stop_config(args) -> StopConfig:
+    return StopConfig(max_iter=args.max_iter)
+
+
+def disturbance_kwargs(args) -> dict:
+    pn = parse_floats(args.pose_noise, "--pose-noise", 2)
+    if args.intensity_noise < 0:
+        raise ValueError(f"--intensity-noise is a variance, must be ≥ 0, got {args.intensity_noise}")
+    return {"intensity_noise": args.intensity_noise,
+            "pose_noise": (pn[0] * 1e-3, float(np.deg2rad(pn[1]))),
+            "calibration_error": tuple(parse_calibration(args.calibration_error))}
+
+
+def add_probe_options(p):
+    """Probe geometry options (mm, degrees, pixels); unset = the paper's probe of the kind."""
+    g = p.add_argument_group("probe geometry (default: the paper's probes)")
+    g.add_argument("--image-size", default=None, metavar="WxH",
+                   help="2d/motorized: image size in pixels, width (u, lateral) x height (v, depth) "
+                        "(default: 250x250)")
+    g.add_argument("--pixel-size", default=None, metavar="MM[,MM]",
+                   help="2d/motorized: pixel size sx[,sy] in mm (default: 0.6)")
+    g.add_argument("--roi-size", default=None, metavar="WxH",
+                   help="2d/motorized: centred ROI in pixels (default: 100x150)")
+    g.add_argument("--alpha", type=float, default=None, metavar="DEG",
+                   help="motorized: motor step between the tilted frames, degrees (default: 1.4)")
+    g.add_argument("--motor-offset", type=float, default=None, metavar="MM",
+                   help="motorized: distance from the motor axis to the first image row, mm (default: 40)")
+    g.add_argument("--block-size", default=None, metavar="WxHxD",
+                   help="matrix: voxel block, width x height x depth (default: 80x60x41)")
+    g.add_argument("--voxel-size", default=None, metavar="MM[,MM,MM]",
+                   help="matrix: voxel size in mm (default: 0.6)")
+
+
+def _dims(text: str, name: str, n: int) -> tuple[int, ...]:
+    try:
+        vals = tuple(int(x) for x in str(text).lower().split("x"))
+    except ValueError:
+        raise ValueError(f"{name}: expected {'x'.join(['N'] * n)} in pixels, got {text!r}") from None
+    if len(vals) != n or min(vals) < 1:
+        raise ValueError(f"{name}: expected {n} positive integers joined by 'x', got {text!r}")
+    return vals
+
+
+def probe_from_args(args, kind: str, n_frames: int = 5):
+    """The probe model of the --image-size … --voxel-size options, or None when none is set."""
+    from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D
+
+    names = {"image_size": "--image-size", "pixel_size": "--pixel-size", "roi_size": "--roi-size",
+             "alpha": "--alpha", "motor_offset": "--motor-offset", "block_size": "--block-size",
+             "voxel_size": "--voxel-size"}
+    given = {k for k in names if getattr(args, k, None) is not None}
+    if not given:
+        return None
+    allowed = {"2d": {"image_size", "pixel_size", "roi_size"},
+               "motorized": {"image_size", "pixel_size", "roi_size", "alpha", "motor_offset"},
+               "matrix": {"block_size", "voxel_size"}}[kind]
+    bad = sorted(names[k] for k in given - allowed)
+    if bad:
+        raise ValueError(f"{', '.join(bad)}: not an option of the {kind} probe")
+    kw = {}
+    if kind == "matrix":
+        if args.block_size is not None:
+            kw["width"], kw["height"], kw["depth"] = _dims(args.block_size, "--block-size", 3)
+        if args.voxel_size is not None:
+            vs = parse_floats(args.voxel_size, "--voxel-size")
+            if len(vs) not in (1, 3) or min(vs) <= 0:
+                raise ValueError(f"--voxel-size: one or three sizes > 0 mm, got {args.voxel_size!r}")
+            kw["voxel_size"] = tuple(x * 1e-3 for x in (vs * 3 if len(vs) == 1 else vs))
+        return MatrixProbe(**kw)
+    if args.image_size is not None:
+        kw["width"], kw["height"] = _dims(args.image_size, "--image-size", 2)
+    if args.pixel_size is not None:
+        ps = parse_floats(args.pixel_size, "--pixel-size")
+        if len(ps) not in (1, 2) or min(ps) <= 0:
+            raise ValueError(f"--pixel-size: one or two sizes > 0 mm, got {args.pixel_size!r}")
+        kw["pixel_size"] = tuple(x * 1e-3 for x in (ps * 2 if len(ps) == 1 else ps))
+    if args.roi_size is not None:
+        kw["roi_size"] = _dims(args.roi_size, "--roi-size", 2)
+    if kind == "2d":
+        return Probe2D(**kw)
+    if args.alpha is not None:
+        if not 0 < args.alpha < 20:
+            raise ValueError(f"--alpha: the motor step must be in (0, 20) degrees, got {args.alpha}")
+        kw["alpha"] = float(np.deg2rad(args.alpha))
+    if args.motor_offset is not None:
+        if args.motor_offset < 0:
+            raise ValueError(f"--motor-offset must be ≥ 0 mm, got {args.motor_offset}")
+        kw["motor_offset"] = args.motor_offset * 1e-3
+    return MotorizedProbe(n_frames=n_frames, **kw)
+
+
+def add_force_options(g):
+    """--force/--force-gain/--stiffness on an argument group (hybrid force/vision, SPEC §8)."""
+    g.add_argument("--force", type=float, default=0.0, metavar="NEWTONS",
+                   help="hybrid force/vision control with this contact force along y_p (N; paper: 1 on "
+                        "the phantom, 3 ex vivo); 0 = vision on all 6 dof (default)")
+    g.add_argument("--force-gain", type=float, default=3.0, help="force-control gain λ_f in 1/s (default: %(default)s)")
+    g.add_argument("--stiffness", type=float, default=1000.0,
+                   help="simulated tissue contact stiffness, N/m (default: %(default)s)")
+
+
+def force_kwargs(args) -> dict:
+    return {"force": args.force, "force_gain": args.force_gain, "contact_stiffness": args.stiffness}
+
+
+def add_odometry_option(p):
+    p.add_argument("--odometry", default="encoders", choices=["encoders", "pose"],
+                   help="probe motion fed to the on-line gz estimator: the robot's encoder odometry "
+                        "(precise relative motion) or differences of the noisy measured poses "
+                        "(--pose-noise) (default: %(default)s)")
+
+
+def out_dir(path) -> Path:
+    d = Path(path)
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def write_json(path, obj):
+    Path(path).write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if hasattr(o, "value"):
+        return o.value
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def write_trace(path, columns, rows):
+    header = ",".join(columns)
+    np.savetxt(path, np.asarray(rows), delimiter=",", header=header, comments="", fmt="%.6g")
+
+
+class Progress:
+    """A light progress line on stderr (only when attached to a terminal or asked)."""
+
+    def __init__(self, total: int, label: str, enabled: bool | None = None):
+        self.total = total
+        self.label = label
+        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        self.t0 = time.time()
+
+    def __call__(self, k, C):
+        if self.enabled:
+            print(f"\r{self.label}: iteration {k}/{self.total}  C = {C:7.3f} grey  "
+                  f"({time.time() - self.t0:5.1f} s)", end="", file=sys.stderr, flush=True)
+
+    def close(self):
+        if self.enabled:
+            print(file=sys.stderr)

@@ -1,0 +1,153 @@
+"""``sonoservo positioning``: servo the probe back to a desired image (SPEC §7)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sonoservo.servo.laws import difference_image
+from sonoservo.se3 import parse_pose
+from sonoservo.cli import _common as C
+
+
+def register(sub):
+    p = sub.add_parser(
+        "positioning",
+        help="positioning task: servo a free-flying probe back to a desired image",
+        description="Positioning task (paper Fig. 6 and 8). The desired image is recorded at "
+                    "--desired-pose; the probe starts at that pose composed with --initial-error "
+                    "(expressed in the desired probe frame) and is servoed back. Units: mm, degrees, s. "
+                    "Writes DIR/result.json, DIR/trace.csv and plots.")
+    C.add_volume_options(p)
+    C.add_feature_options(p)
+    C.add_probe_options(p)
+    C.add_control_options(p)
+    C.add_disturbance_options(p)
+    C.add_odometry_option(p)
+    g = p.add_argument_group("task")
+    g.add_argument("--initial-error", default="10,-8,10,-10,-10,6", metavar="TX,TY,TZ,RX,RY,RZ",
+                   help="initial pose error in the desired probe frame, mm and θu degrees "
+                        "(default: the paper's Fig. 6 start %(default)s)")
+    g.add_argument("--desired-pose", default="0,0,0,0,0,0", metavar="X,Y,Z,RX,RY,RZ",
+                   help="desired probe pose in the volume frame, mm and θu degrees (default: the volume centre)")
+    g.add_argument("--robot", default="free", choices=["free", "viper"],
+                   help="probe carrier: a free-flying probe, or a simulated Adept Viper s850 arm "
+                        "(q̇ = J⁻¹ eW_p v, damped, joint limits) (default: %(default)s)")
+    C.add_force_options(g)
+    g.add_argument("--out", default="out/positioning", metavar="DIR", help="output folder (default: %(default)s)")
+    g.add_argument("--video", default=None, metavar="FILE",
+                   help="write an animation (.mp4 or .gif): probe image with its ROI beside the difference image")
+    g.add_argument("--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=run)
+
+
+def build_config(args):
+    from sonoservo.tasks.positioning import PositioningConfig
+
+    fc = C.feature_config(args, args.probe)
+    return PositioningConfig(
+        probe=args.probe, features=fc, control=C.control_config(args), stop=C.stop_config(args),
+        period=args.period, initial_error=tuple(C.mm_deg_to_si(parse_pose(args.initial_error, "--initial-error"))),
+        desired_pose=tuple(C.mm_deg_to_si(parse_pose(args.desired_pose, "--desired-pose"))),
+        n_frames=args.frames, seed=args.seed, robot=args.robot, odometry=args.odometry,
+        probe_model=C.probe_from_args(args, args.probe, args.frames),
+        **C.force_kwargs(args), **C.disturbance_kwargs(args))
+
+
+def run(args) -> int:
+    from sonoservo.tasks.positioning import run_positioning
+
+    cfg = build_config(args)
+    if args.video and Path(args.video).suffix.lower() not in (".mp4", ".gif", ".m4v", ".mov"):
+        raise ValueError(f"--video: unsupported format {Path(args.video).suffix!r}; use .mp4 or .gif")
+    out = C.out_dir(args.out)
+    t0 = time.time()
+    volume = C.load_volume_arg(args)
+    sensor = _sensor(volume, cfg)
+    prog = C.Progress(cfg.stop.max_iter, "positioning", enabled=None if not args.quiet else False)
+    res = run_positioning(volume, cfg, sensor=sensor, progress=prog)
+    prog.close()
+    write_outputs(res, sensor, out, video=args.video, period=cfg.period)
+    s = res.summary()
+    s["volume"] = volume.source
+    s["wall_time_s"] = round(time.time() - t0, 2)
+    C.write_json(out / "result.json", s)
+    print_summary(res, out)
+    return 0
+
+
+def _sensor(volume, cfg):
+    from sonoservo.features.sensor import make_sensor
+
+    return make_sensor(volume, cfg.probe, cfg.features, probe=cfg.make_probe())
+
+
+def print_summary(res, out):
+    e = res.final_pose_error
+    print(f"{res.reason.value}: {res.message}")
+    print(f"  iterations {res.iterations}, final pose error "
+          f"({e[0]:.3f}, {e[1]:.3f}, {e[2]:.3f} mm, {e[3]:.3f}, {e[4]:.3f}, {e[5]:.3f} deg), "
+          f"visual error {res.final_visual_error:.3f} grey levels, {res.mean_iteration_ms:.3f} ms/iteration")
+    print(f"  wrote {out}/result.json, trace.csv, visual_error.png, pose_error.png, "
+          f"difference_initial.png, difference_final.png")
+
+
+def write_outputs(res, sensor, out: Path, video=None, period=0.04):
+    """result files of a positioning run: trace.csv, the plots, the difference images, video."""
+    from sonoservo.tasks import plots
+    from sonoservo.tasks.positioning import TRACE_COLUMNS
+
+    out = Path(out)
+    C.write_trace(out / "trace.csv", TRACE_COLUMNS, res.trace)
+    t = res.trace[:, 1]
+    sig = res.trace[:, 3]
+    online = res.extra.get("probe") == "2d" and res.extra.get("gradient") == "online"
+    marks = [(t[k], f"σ {sig[k - 1]:g} → {sig[k]:g} mm" + (", gz re-initialised" if online else ""))
+             for k in np.flatnonzero(np.diff(sig)) + 1]
+    plots.plot_visual_error(t, res.trace[:, 2], out / "visual_error.png",
+                            title=f"Visual error ({res.reason.value})", marks=marks)
+    plots.plot_pose_error(t, res.trace[:, 4:10], out / "pose_error.png",
+                          title="Pose error (current relative to desired)", marks=marks)
+    plots.save_difference(difference_image(res.initial_roi, res.desired_roi), out / "difference_initial.png",
+                          "initial difference image")
+    plots.save_difference(difference_image(res.final_roi, res.desired_roi), out / "difference_final.png",
+                          "final difference image")
+    if video:
+        write_run_video(res, sensor, video, period)
+
+
+def _roi_rgb(full, roi):
+    a = np.clip(full, 0, 255).astype(np.uint8)
+    rgb = np.repeat(a[:, :, None], 3, axis=2)
+    if roi is not None:
+        v0, u0, h, w = roi.v, roi.u, roi.height, roi.width
+        red = np.array([255, 0, 0], np.uint8)
+        rgb[v0, u0:u0 + w] = red
+        rgb[v0 + h - 1, u0:u0 + w] = red
+        rgb[v0:v0 + h, u0] = red
+        rgb[v0:v0 + h, u0 + w - 1] = red
+    return rgb
+
+
+def write_run_video(res, sensor, path, period=0.04, max_frames=200):
+    """Animation of a run from its pose trace: probe image + ROI | difference image."""
+    from sonoservo.tasks import plots
+
+    n = len(res.poses)
+    step = max(1, n // max_frames)
+    frames = []
+    for k in list(range(0, n, step)) + [n - 1]:
+        T = res.poses[k]
+        full = sensor.full_image(T)
+        ob = sensor.observe(T, gradient=False)
+        diff = np.clip(difference_image(ob.image, res.desired_roi), 0, 255).astype(np.uint8)
+        left = _roi_rgb(full, sensor.probe.roi if sensor.kind != "matrix" else None)
+        H = max(left.shape[0], diff.shape[0])
+        canvas = np.zeros((H, left.shape[1] + diff.shape[1] + 8, 3), np.uint8)
+        canvas[:left.shape[0], :left.shape[1]] = left
+        canvas[:diff.shape[0], left.shape[1] + 8:] = diff[:, :, None]
+        frames.append(canvas)
+    sensor.reset()
+    return plots.write_video(frames, path, fps=max(1, int(round(1.0 / (period * step)))))

@@ -1,0 +1,76 @@
+"""``sonoservo reproduce``: the paper's simulations (Fig. 6–10) and robotic experiments (§VI)
+in simulation, in one command, with a report."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from sonoservo.cli import _common as C
+
+
+def register(sub):
+    from sonoservo.studies.reproduce import ALIASES, EXPERIMENTS
+
+    names = "; ".join(f"{n} — {d}" for n, (_, d) in EXPERIMENTS.items())
+    p = sub.add_parser(
+        "reproduce",
+        help="the paper's simulation section and robotic experiments (in simulation), with a report",
+        description="Run the analogues of the paper's Fig. 6, 7, 8, 9 and 10 and of its robotic "
+                    "experiments (§VI: force/vision positioning with the motorized probe, ex-vivo-like "
+                    "tracking with the Kalman feed-forward) on the default phantom (or --volume), and "
+                    "write DIR/report.md (a table: the paper's figure, its reported value, ours, a note; "
+                    "the plots; settings; wall times; the machine) and DIR/results.json (every figure). "
+                    f"Experiments: {names}.")
+    p.add_argument("--quick", action="store_true",
+                   help="small Fig. 7 grid (1,5,10 mm × 2,8,14°, 2 trials), fewer tracking variants, "
+                        "shorter runs: a few minutes on 2 cores")
+    p.add_argument("--out", default="out/reproduce", metavar="DIR", help="output folder (default: %(default)s)")
+    p.add_argument("--only", default=None, metavar="NAMES",
+                   help=f"comma list of experiments to run ({', '.join(EXPERIMENTS)}; groups: "
+                        f"{', '.join(ALIASES)}); default: all")
+    p.add_argument("--volume", metavar="FILE",
+                   help="3-D US volume (.nrrd, .mha/.mhd, .nii[.gz]); default: the embedded phantom")
+    p.add_argument("--workers", type=int, default=None,
+                   help="local Dask worker processes, single-threaded (default: one per core; 0 = all in "
+                        "this process, one experiment after the other)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="an existing Dask scheduler to run on instead of a local cluster")
+    p.add_argument("--quiet", action="store_true", help="no Fig. 7 progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from sonoservo.studies.report import text_table
+    from sonoservo.studies.reproduce import Setup, run_reproduce, select_experiments
+
+    names = select_experiments(args.only)  # bad names fail before any work
+    if args.workers is not None and args.workers < 0:
+        raise ValueError(f"--workers must be ≥ 0, got {args.workers}")
+    if args.volume:
+        from sonoservo.imaging.volume import load_volume
+
+        volume = load_volume(args.volume)
+        vid = str(Path(args.volume).resolve())
+    else:
+        from sonoservo.imaging.phantom import default_phantom
+
+        volume = default_phantom(size="default", seed=0)
+        vid = "phantom:default"
+    out = C.out_dir(args.out)
+    setup = Setup(out=out, quick=args.quick, workers=args.workers, scheduler=args.scheduler, volume_id=vid,
+                  progress=(not args.quiet) and sys.stderr.isatty())
+    res = run_reproduce(volume, setup, only=names)
+    rows = [r for n in res["order"] for r in res["experiments"][n].get("rows", [])]
+    print()
+    print(text_table(rows))
+    print()
+    print(f"total wall time {res['wall_s']:.1f} s (machine shared with other work: elapsed time, not a "
+          f"benchmark); wrote {out}/report.md, results.json")
+    if res["failed"]:
+        print(f"failed: {', '.join(res['failed'])} (see report.md)", file=sys.stderr)
+        return 1
+    return 0
+
+
+__all__ = ["register", "run"]

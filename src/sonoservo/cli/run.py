@@ -1,0 +1,296 @@
+"""``sonoservo run``: close the servo loop on external images (OpenIGTLink) through a safety
+supervisor to a robot."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sonoservo.cli import _common as C
+
+DESCRIPTION = """\
+Closes the intensity-based servo loop on the images of an OpenIGTLink server (PLUS, 3D
+Slicer, a scanner bridge, or `sonoservo serve-sim`), with a safety supervisor between the
+controller and the robot. Units: mm, degrees, seconds (SI in result.json where named).
+
+Images: IMAGE messages (--image-name, any by default); the image size and pixel size come
+from each message (--pixel-size overrides the size). The probe pose paired with each image
+(TRANSFORM --pose-name, "ProbeToReference", mm) gives the odometry of the on-line gradient
+estimator, else the robot's pose does (--odometry). The desired image is the first one
+received, unless --desired FILE.npy gives one (a full frame [v, u], e.g. from
+`serve-sim --save-desired`).
+
+Each frame: ROI (--roi-size, centred, clipped to the image minus the filter margin) →
+in-plane Gaussian pre-filter (--smoothing σ mm) → features and on-line 3-D gradient (the
+first --n-init frames move the probe open-loop along its elevation axis at --init-speed, and
+as many back unless --no-init-return) →
+Gauss-Newton control law on the current interaction matrix → safety supervisor (velocity
+and acceleration limits, workspace box, contact force, stale-image watchdog, "no echo"
+ROI fraction, divergence) → robot.
+
+Robots (--robot): igtl = velocity commands over the same OpenIGTLink connection (STRING
+"ProbeVelocity", as serve-sim takes them); ur = Universal Robots through ur_rtde (speedL);
+franka = franky; ros2 = geometry_msgs/TwistStamped on --ros2-twist-topic; sim = a local
+free-flying probe (a dry run: the images do not follow it).
+
+Every run ends with a reason (converged, iteration_limit, stalled, diverged, stale_image,
+velocity/workspace/force limits, roi_out_of_volume, singular_interaction_matrix, error),
+logged, written to DIR/result.json with the trace DIR/trace.csv (positioning's columns —
+pose error = the true error if the server publishes TRANSFORM "ErrorToDesired", else the
+measured pose relative to the desired frame's — then the frame index and timestamp, the
+measured pose and the published true error), and the robot is commanded to zero velocity.
+Exit status: 0 when converged or at the iteration/duration limit, 1 on any other stop, 2
+on bad options or when the server cannot be reached.
+"""
+
+
+def register(sub):
+    p = sub.add_parser("run", help="servo loop on external images (OpenIGTLink) to a robot, with safety",
+                       description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = p.add_argument_group("images (OpenIGTLink)")
+    g.add_argument("--igtl", required=True, metavar="HOST:PORT",
+                   help="the OpenIGTLink server sending the images (a bare PORT means 127.0.0.1)")
+    g.add_argument("--image-name", default=None, metavar="NAME", help="IMAGE device name (default: any)")
+    g.add_argument("--pose-name", default="ProbeToReference", metavar="NAME",
+                   help="TRANSFORM with the probe pose (mm); 'none' to ignore poses (default: %(default)s)")
+    g.add_argument("--pixel-size", default=None, metavar="SU,SV",
+                   help="pixel size in mm overriding the IMAGE's (PLUS sends 1 mm unless configured)")
+    g.add_argument("--connect-timeout", type=float, default=5.0, metavar="S",
+                   help="s to wait for the server (default: %(default)s)")
+    g.add_argument("--first-frame-timeout", type=float, default=10.0, metavar="S",
+                   help="s to wait for the first image (default: %(default)s)")
+    g.add_argument("--frame-timeout", type=float, default=None, metavar="S",
+                   help="s to wait for each next image before a no-image safety check "
+                        "(default: 1.5 × --period)")
+    g.add_argument("--desired", default=None, metavar="FILE.npy",
+                   help="desired full frame [v, u] (default: the first image received)")
+    g.add_argument("--odometry", default="auto", choices=["auto", "image", "robot"],
+                   help="measured poses for the gradient estimator: the images' TRANSFORMs, the robot's "
+                        "pose, or the first available (default: %(default)s)")
+    g = p.add_argument_group("robot")
+    g.add_argument("--robot", default="igtl", choices=["sim", "igtl", "ur", "franka", "ros2"],
+                   help="robot adapter (default: %(default)s)")
+    g.add_argument("--robot-host", default=None, metavar="HOST", help="address of the ur / franka robot")
+    g.add_argument("--ros2-twist-topic", default="/sonoservo/probe_twist", metavar="TOPIC",
+                   help="ros2: TwistStamped topic (default: %(default)s)")
+    g.add_argument("--ros2-pose-topic", default="/sonoservo/probe_pose", metavar="TOPIC",
+                   help="ros2: PoseStamped topic of the probe pose (default: %(default)s)")
+    g = p.add_argument_group("features and gradient")
+    g.add_argument("--roi-size", default="100,150", metavar="W,H",
+                   help="ROI size in pixels, centred in the image, clipped to fit (default: %(default)s)")
+    g.add_argument("--roi-offset", default="0,0", metavar="DU,DV", help="ROI shift in pixels (default: %(default)s)")
+    g.add_argument("--smoothing", type=float, default=4.0, metavar="MM",
+                   help="σ of the in-plane Gaussian pre-filter in mm, 0 = raw (default: %(default)s)")
+    g.add_argument("--n-ls", type=int, default=3, help="on-line estimator window N_LS (default: %(default)s)")
+    g.add_argument("--beta", type=float, default=0.9,
+                   help="on-line estimator forgetting factor β in (0, 1] (default: %(default)s)")
+    g.add_argument("--d0", type=float, default=None, metavar="MM",
+                   help="on-line estimator: elevation motion (mm) between gz samples (default: one pixel)")
+    g.add_argument("--online-reference", default="keyframe", choices=["keyframe", "previous"],
+                   help="on-line gz estimator reference image (default: %(default)s)")
+    g.add_argument("--n-init", type=int, default=5,
+                   help="open-loop elevation frames that initialise the estimator (default: %(default)s)")
+    g.add_argument("--init-speed", type=float, default=20.0, metavar="MM_S",
+                   help="elevation speed of the open-loop start, mm/s (default: %(default)s)")
+    g.add_argument("--no-init-return", action="store_true",
+                   help="do not move back after the open-loop elevation start (the paper moves one way only)")
+    C.add_control_options(p, matrix_choices=("current",))
+    g = p.add_argument_group("stop criteria")
+    g.add_argument("--visual-tol", type=float, default=1.0, metavar="GREY",
+                   help="converged: visual error (RMS grey levels) below this ... (default: %(default)s)")
+    g.add_argument("--speed-tol", default="0.02,0.02", metavar="MM,DEG",
+                   help="... and |v|/λ, |ω|/λ below these (mm, deg) for 5 frames (default: %(default)s)")
+    g.add_argument("--duration", type=float, default=None, metavar="S", help="servo at most S seconds")
+    g = p.add_argument_group("safety supervisor")
+    g.add_argument("--safety-speed", default="50,30", metavar="MM_S,DEG_S",
+                   help="velocity limits, linear mm/s and angular deg/s (default: %(default)s)")
+    g.add_argument("--safety-accel", default="500,300", metavar="MM_S2,DEG_S2",
+                   help="acceleration limits, mm/s² and deg/s² (default: %(default)s)")
+    g.add_argument("--workspace", default=None, metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
+                   help="allowed box of the probe position in the robot base frame, mm (default: none)")
+    g.add_argument("--max-force", type=float, default=10.0, metavar="N",
+                   help="contact force limit in N, 0 = off (default: %(default)s)")
+    g.add_argument("--stale-periods", type=int, default=5, metavar="N",
+                   help="stop when no new image came for N periods (default: %(default)s)")
+    g.add_argument("--max-black", type=float, default=0.5, metavar="FRACTION",
+                   help="stop when more than this fraction of the ROI is 'no echo' (default: %(default)s)")
+    g.add_argument("--black-level", type=float, default=0.0, metavar="GREY",
+                   help="grey level at or below which a pixel is 'no echo' (default: %(default)s)")
+    g.add_argument("--divergence", default="3,10", metavar="RATIO,FRAMES",
+                   help="stop when the visual error stays above RATIO × its minimum for FRAMES frames "
+                        "(default: %(default)s)")
+    g = p.add_argument_group("output")
+    g.add_argument("--out", default="out/run", metavar="DIR", help="output folder (default: %(default)s)")
+    g.add_argument("--no-plots", action="store_true", help="write result.json and trace.csv only")
+    g.add_argument("--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=run)
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """'HOST:PORT' or 'PORT' → (host, port)."""
+    s = str(text).strip()
+    host, _, port = s.rpartition(":")
+    host = host or "127.0.0.1"
+    try:
+        p = int(port)
+    except ValueError:
+        raise ValueError(f"--igtl: expected HOST:PORT (e.g. 127.0.0.1:18944), got {text!r}") from None
+    if not 1 <= p <= 65535:
+        raise ValueError(f"--igtl: port must be in 1..65535, got {p}")
+    return host, p
+
+
+def build_config(args):
+    from sonoservo.servo.laws import StopConfig
+    from sonoservo.tasks.live import LiveConfig
+    from sonoservo.servo.safety import SafetyConfig
+    from sonoservo.features.sensor import FeatureConfig
+
+    def ints(text, name):
+        v = C.parse_floats(text, name, 2)
+        if any(int(x) != x for x in v):
+            raise ValueError(f"{name}: expected two integers, got {text!r}")
+        return int(v[0]), int(v[1])
+
+    if args.smoothing < 0:
+        raise ValueError(f"--smoothing: σ must be ≥ 0 mm, got {args.smoothing}")
+    if args.init_speed == 0:
+        raise ValueError("--init-speed must be non-zero (mm/s)")
+    if args.d0 is not None and not args.d0 > 0:
+        raise ValueError(f"--d0 must be > 0 mm, got {args.d0}")
+    fc = FeatureConfig(smoothing=(args.smoothing * 1e-3,), prefilter="image", gradient="online",
+                       n_ls=args.n_ls, beta=args.beta, d0=None if args.d0 is None else args.d0 * 1e-3,
+                       n_init=args.n_init, init_speed=args.init_speed * 1e-3, init_return=not args.no_init_return,
+                       online_reference=args.online_reference)
+    st = C.parse_floats(args.speed_tol, "--speed-tol", 2)
+    stop = StopConfig(max_iter=args.max_iter, visual_tol=args.visual_tol, linear_tol=st[0] * 1e-3,
+                      angular_tol=float(np.deg2rad(st[1])))
+    live = LiveConfig(features=fc, control=C.control_config(args), stop=stop, period=args.period,
+                      roi_size=ints(args.roi_size, "--roi-size"), roi_offset=ints(args.roi_offset, "--roi-offset"),
+                      first_frame_timeout=args.first_frame_timeout, frame_timeout=args.frame_timeout,
+                      max_duration=args.duration, black_level=args.black_level, odometry=args.odometry)
+    sv = C.parse_floats(args.safety_speed, "--safety-speed", 2)
+    sa = C.parse_floats(args.safety_accel, "--safety-accel", 2)
+    dv = C.parse_floats(args.divergence, "--divergence", 2)
+    if int(dv[1]) != dv[1] or dv[1] < 1:
+        raise ValueError(f"--divergence: FRAMES must be an integer ≥ 1, got {args.divergence!r}")
+    ws_min = ws_max = None
+    if args.workspace:
+        w = np.array(C.parse_floats(args.workspace, "--workspace", 6)) * 1e-3
+        ws_min, ws_max = tuple(w[:3]), tuple(w[3:])
+    if not 0 <= args.max_black <= 1:
+        raise ValueError(f"--max-black: a fraction in [0, 1], got {args.max_black}")
+    safety = SafetyConfig(max_linear_speed=sv[0] * 1e-3, max_angular_speed=float(np.deg2rad(sv[1])),
+                          max_linear_accel=sa[0] * 1e-3, max_angular_accel=float(np.deg2rad(sa[1])),
+                          workspace_min=ws_min, workspace_max=ws_max,
+                          max_force=None if args.max_force == 0 else args.max_force,
+                          period=args.period, stale_periods=args.stale_periods, max_roi_outside=args.max_black,
+                          divergence_ratio=dv[0], divergence_patience=int(dv[1]))
+    return live, safety
+
+
+def make_robot_arg(args, source, period):
+    from sonoservo.bridges.robots import make_robot
+
+    name = args.robot
+    if name == "igtl":
+        return make_robot("igtl", source=source)
+    if name == "sim":
+        T0 = source.latest_pose() if source.pose_name else None
+        return make_robot("sim", pose=T0, dt=period)
+    if name in ("ur", "franka"):
+        if not args.robot_host:
+            raise ValueError(f"--robot {name} needs --robot-host (the robot's address)")
+        return make_robot(name, host=args.robot_host)
+    return make_robot("ros2", twist_topic=args.ros2_twist_topic, pose_topic=args.ros2_pose_topic)
+
+
+def load_desired(path):
+    if path is None:
+        return None
+    p = Path(path)
+    if p.suffix.lower() != ".npy":
+        raise ValueError(f"--desired: expected a .npy file with a 2-D frame [v, u], got {path!r}")
+    img = np.load(p)
+    if img.ndim != 2:
+        raise ValueError(f"--desired: {path} holds an array of shape {img.shape}; a 2-D frame [v, u] expected")
+    return img.astype(np.float32)
+
+
+def run(args) -> int:
+    from sonoservo.bridges.igtl import IGTLError, IGTLImageSource
+    from sonoservo.bridges.robots import RobotError
+    from sonoservo.tasks.live import LIVE_TRACE_COLUMNS, run_live
+    from sonoservo.servo.safety import SafetySupervisor
+    from sonoservo.servo.stops import StopReason
+
+    live, safety = build_config(args)
+    host, port = parse_address(args.igtl)
+    desired = load_desired(args.desired)
+    ps = None
+    if args.pixel_size:
+        v = C.parse_floats(args.pixel_size, "--pixel-size", 2)
+        if min(v) <= 0:
+            raise ValueError(f"--pixel-size must be > 0 mm, got {args.pixel_size!r}")
+        ps = (v[0] * 1e-3, v[1] * 1e-3)
+    pose_name = None if str(args.pose_name).lower() == "none" else args.pose_name
+    out = C.out_dir(args.out)
+    t0 = time.time()
+    try:
+        source = IGTLImageSource(host, port, image_name=args.image_name, pose_name=pose_name,
+                                 pixel_spacing=ps, connect_timeout=args.connect_timeout)
+    except IGTLError as exc:
+        raise ValueError(str(exc)) from None
+    robot = None
+    try:
+        try:
+            robot = make_robot_arg(args, source, live.period)
+        except RobotError as exc:
+            raise ValueError(str(exc)) from None
+        prog = C.Progress(live.stop.max_iter, "run", enabled=None if not args.quiet else False)
+        res = run_live(source, robot, live, SafetySupervisor(safety), desired=desired, progress=prog)
+        prog.close()
+    finally:
+        if robot is not None:
+            try:
+                robot.close()
+            except Exception as exc:  # already reported by the loop
+                print(f"sonoservo run: warning: closing the robot: {exc}")
+        source.close()
+    C.write_trace(out / "trace.csv", LIVE_TRACE_COLUMNS, res.trace)
+    s = res.summary()
+    s["igtl"] = f"{host}:{port}"
+    s["desired_source"] = args.desired or "first image"
+    s["wall_time_s"] = round(time.time() - t0, 2)
+    C.write_json(out / "result.json", s)
+    if not args.no_plots and len(res.trace):
+        write_plots(res, out)
+    print(f"{res.reason.value}: {res.message}")
+    e = res.final_pose_error
+    pe = ("n/a" if not np.all(np.isfinite(e)) else
+          f"({e[0]:.3f}, {e[1]:.3f}, {e[2]:.3f} mm, {e[3]:.3f}, {e[4]:.3f}, {e[5]:.3f} deg, "
+          f"{res.extra.get('pose_error_source')})")
+    print(f"  {res.iterations} frames, visual error {s.get('initial_visual_error') or float('nan'):.3f} → "
+          f"{res.final_visual_error:.3f} grey levels, pose error {pe}, {res.mean_iteration_ms:.2f} ms/frame")
+    print(f"  wrote {out}/result.json, trace.csv" + ("" if args.no_plots else ", plots"))
+    return 0 if res.reason in (StopReason.CONVERGED, StopReason.ITERATION_LIMIT) else 1
+
+
+def write_plots(res, out: Path):
+    from sonoservo.tasks import plots
+    from sonoservo.servo.laws import difference_image
+
+    t = res.trace[:, 1]
+    plots.plot_visual_error(t, res.trace[:, 2], out / "visual_error.png", title=f"Visual error ({res.reason.value})")
+    if np.any(np.isfinite(res.trace[:, 4:10])):
+        plots.plot_pose_error(t, res.trace[:, 4:10], out / "pose_error.png",
+                              title=f"Pose error ({res.extra.get('pose_error_source')})")
+    if res.desired_roi is not None and res.initial_roi is not None:
+        plots.save_difference(difference_image(res.initial_roi, res.desired_roi), out / "difference_initial.png",
+                              "initial difference image")
+    if res.desired_roi is not None and res.final_roi is not None:
+        plots.save_difference(difference_image(res.final_roi, res.desired_roi), out / "difference_final.png",
+                              "final difference image")

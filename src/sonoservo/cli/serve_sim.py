@@ -1,0 +1,153 @@
+"""``sonoservo serve-sim``: a simulated probe, scanner and robot behind an OpenIGTLink server."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from sonoservo.se3 import parse_pose
+from sonoservo.cli import _common as C
+
+DESCRIPTION = """\
+Plays a whole simulated set-up at the other end of an OpenIGTLink connection: a virtual
+linear 2-D probe in the volume streams its B-mode frames and its pose, and moves by the
+velocity commands it receives back over the same connection (what `sonoservo run --robot
+igtl` sends). Units: mm, degrees, seconds, Hz (lengths are mm on the wire, as in
+OpenIGTLink, PLUS and 3D Slicer).
+
+Messages sent, once per frame, with the frame's timestamp:
+  TRANSFORM "ErrorToDesired"    true pose error T_desired^-1 T_probe (mm; simulation only)
+  TRANSFORM "ProbeToReference"  probe pose in the volume frame (the reference), mm
+  IMAGE     "Image"             the frame [rows = depth v, columns = lateral u], uint8 by
+                                default; its matrix carries the pixel size and places it
+                                in the volume; header v2, message id = frame counter
+Messages received:
+  STRING    "ProbeVelocity"     JSON {"linear_mm_s": [vx, vy, vz], "angular_rad_s": [wx, wy,
+                                wz], "frame": "probe"|"base", "seq": n, "duration_s": s|null}
+                                a probe twist (frame "base" = the volume axes); a zero twist
+                                stops the probe
+  TRANSFORM "TargetToReference" a target probe pose (mm), reached along the geodesic at the
+                                clamped speeds
+
+Motion: each twist is held from its arrival until the next command, or for its duration_s
+(then the probe stops by itself); the pose is integrated over the elapsed time before each
+frame (--integration realtime), or each command moves the probe at once by duration_s (or one
+frame period) (--integration step). Speeds are clamped to --max-speed.
+
+With a non-zero --initial-error the first frame(s) (--desired-frames, default 1) show the
+desired view at --pose; the probe is then at --pose composed with --initial-error, so that
+`sonoservo run`, which takes its first image as the desired one, has something to servo.
+
+The port 0 picks a free port; the line "serve-sim: listening on HOST:PORT" is printed (and
+flushed) once the server listens. The run ends after --duration / --max-frames, when the
+client leaves with --once, or on Ctrl-C.
+"""
+
+
+def register(sub):
+    p = sub.add_parser("serve-sim", help="simulated probe + scanner + robot behind an OpenIGTLink server",
+                       description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = p.add_argument_group("connection")
+    g.add_argument("--igtl", type=int, default=18944, metavar="PORT",
+                   help="TCP port to listen on; 0 = pick a free one and print it (default: %(default)s)")
+    g.add_argument("--iface", default=None, metavar="NAME",
+                   help="listen on this network interface (e.g. eth0) instead of 127.0.0.1 only")
+    g.add_argument("--client-timeout", type=float, default=None, metavar="S",
+                   help="give up if no client connects within S seconds (default: wait forever)")
+    g.add_argument("--once", action="store_true", help="end when the client disconnects")
+    C.add_volume_options(p)
+    g = p.add_argument_group("probe and images")
+    g.add_argument("--pose", default="0,0,0,0,0,0", metavar="X,Y,Z,RX,RY,RZ",
+                   help="desired probe pose in the volume frame, mm and θu degrees (default: the volume centre)")
+    g.add_argument("--initial-error", default="0,0,0,0,0,0", metavar="TX,TY,TZ,RX,RY,RZ",
+                   help="start offset from --pose, in the desired probe frame, mm and θu degrees (default: none)")
+    g.add_argument("--desired-frames", type=int, default=None, metavar="N",
+                   help="frames showing the desired view before the probe is at the start pose "
+                        "(default: 1 with a non-zero --initial-error, else 0)")
+    g.add_argument("--rate", type=float, default=25.0, metavar="HZ", help="frame rate in Hz (default: %(default)s)")
+    g.add_argument("--image-size", default="250,250", metavar="W,H",
+                   help="frame size in pixels, columns × rows (default: %(default)s)")
+    g.add_argument("--pixel-size", default="0.6,0.6", metavar="SU,SV",
+                   help="pixel size in mm, lateral × depth (default: %(default)s)")
+    g.add_argument("--intensity-noise", type=float, default=0.0, metavar="VAR",
+                   help="variance of the Gaussian pixel noise, grey levels² (default: 0)")
+    g.add_argument("--dtype", default="uint8", choices=["uint8", "float32"],
+                   help="pixel type sent (default: %(default)s)")
+    g.add_argument("--seed", type=int, default=0, help="noise seed (default: %(default)s)")
+    g.add_argument("--save-desired", default=None, metavar="FILE.npy",
+                   help="write the noise-free frame at --pose (float32 [v, u]) for `run --desired`")
+    g = p.add_argument_group("motion")
+    g.add_argument("--max-speed", default="50,30", metavar="MM_S,DEG_S",
+                   help="clamp on the received twists: linear mm/s, angular deg/s (default: %(default)s)")
+    g.add_argument("--integration", default="realtime", choices=["realtime", "step"],
+                   help="how commands move the probe (see above; default: %(default)s)")
+    g = p.add_argument_group("bounds and logs")
+    g.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stream for S seconds from the first client (default: unbounded)")
+    g.add_argument("--max-frames", type=int, default=None, metavar="N", help="stream N frames (default: unbounded)")
+    g.add_argument("--linger", type=float, default=0.0, metavar="S",
+                   help="keep receiving commands S seconds after the stream ended (default: 0)")
+    g.add_argument("--log-commands", default=None, metavar="FILE.jsonl",
+                   help="append every received command (SI units) to this JSON-lines file")
+    g.add_argument("--quiet", action="store_true", help="print only the listening line and the summary")
+    p.set_defaults(func=run)
+
+
+def build_config(args):
+    from sonoservo.bridges.serve_sim import SimServerConfig
+
+    ims = C.parse_floats(args.image_size, "--image-size", 2)
+    if any(int(x) != x for x in ims):
+        raise ValueError(f"--image-size: expected two integers W,H, got {args.image_size!r}")
+    ps = C.parse_floats(args.pixel_size, "--pixel-size", 2)
+    ms = C.parse_floats(args.max_speed, "--max-speed", 2)
+    if args.igtl != 0 and not 1 <= args.igtl <= 65535:
+        raise ValueError(f"--igtl: port must be 0 (any free port) or in 1..65535, got {args.igtl}")
+    return SimServerConfig(
+        pose=tuple(C.mm_deg_to_si(parse_pose(args.pose, "--pose"))),
+        initial_error=tuple(C.mm_deg_to_si(parse_pose(args.initial_error, "--initial-error"))),
+        desired_frames=args.desired_frames, rate=args.rate, intensity_noise=args.intensity_noise,
+        image_size=(int(ims[0]), int(ims[1])), pixel_size=(ps[0] * 1e-3, ps[1] * 1e-3),
+        max_linear_speed=ms[0] * 1e-3, max_angular_speed=float(np.deg2rad(ms[1])),
+        duration=args.duration, max_frames=args.max_frames, linger=args.linger,
+        integration=args.integration, dtype=args.dtype, seed=args.seed,
+        client_timeout=args.client_timeout, once=args.once, command_log=args.log_commands)
+
+
+def run(args) -> int:
+    import logging
+
+    from sonoservo.bridges.serve_sim import SimServer
+
+    cfg = build_config(args)
+    if not args.quiet:
+        logging.basicConfig(level=logging.INFO, format="serve-sim: %(message)s")
+    volume = C.load_volume_arg(args)
+    server = SimServer(volume, cfg, port=args.igtl, local_only=args.iface is None, iface=args.iface)
+    try:
+        if args.save_desired:
+            np.save(args.save_desired, server.desired_image().astype(np.float32))
+        W, H = cfg.image_size
+        print(f"serve-sim: listening on {server.host}:{server.port}", flush=True)
+        if not args.quiet:
+            print(f"serve-sim: {W}×{H} frames of {cfg.pixel_size[0] * 1e3:g}×{cfg.pixel_size[1] * 1e3:g} mm "
+                  f"at {cfg.rate:g} Hz from {volume.source or 'the volume'}; waiting for a client", flush=True)
+
+        def started(_):
+            if not args.quiet:
+                print("serve-sim: client connected, streaming", flush=True)
+
+        t0 = time.time()
+        stats = server.serve(on_start=started)
+    finally:
+        server.close()
+    e = stats.final_error
+    print(f"serve-sim: {stats.reason}: {stats.frames_sent} frames, {stats.commands} commands "
+          f"({stats.invalid_commands} invalid) in {time.time() - t0:.1f} s; final error to the desired pose "
+          + (f"({e[0]:.3f}, {e[1]:.3f}, {e[2]:.3f} mm, {e[3]:.3f}, {e[4]:.3f}, {e[5]:.3f} deg)" if e else "n/a"),
+          flush=True)
+    sys.stdout.flush()
+    return 0 if stats.reason != "no_client" else 1

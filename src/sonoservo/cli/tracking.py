@@ -1,0 +1,202 @@
+"""``sonoservo tracking``: keep the desired image while the volume moves (SPEC §7, Fig. 9–10)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sonoservo.servo.laws import difference_image
+from sonoservo.se3 import parse_pose
+from sonoservo.cli import _common as C
+
+
+def register(sub):
+    p = sub.add_parser(
+        "tracking",
+        help="tracking task: the probe compensates the motion of the volume",
+        description="Tracking task (paper Fig. 9 and 10). The initial image is the desired one (at "
+                    "--desired-pose); the volume moves rigidly along --motion and the probe servoes "
+                    "to keep the image, optionally with a Kalman predictor of the target velocity fed "
+                    "forward (--kalman). Units: mm, degrees, s. Writes DIR/result.json, DIR/trace.csv "
+                    "and plots.")
+    C.add_volume_options(p)
+    C.add_feature_options(p)
+    C.add_probe_options(p)
+    C.add_control_options(p, gain=1.5, max_iter=1_000_000)
+    C.add_disturbance_options(p)
+    g = p.add_argument_group("task")
+    g.add_argument("--motion", default="sin:ty=7mm,tz=15mm,period=5s",
+                   help="motion of the volume: 'none', 'sin:AXIS=VALUE,...,period=Ts[,phase=Ddeg]', "
+                        "'breath:ty=10mm,period=4s', profiles joined by '+', or a trajectory CSV "
+                        "(t,tx,ty,tz,rx,ry,rz in s, mm, deg) (default: the paper's Fig. 9 %(default)s)")
+    g.add_argument("--duration", type=float, default=12.0, help="tracked time in s (default: %(default)s)")
+    g.add_argument("--desired-pose", default="0,0,0,0,0,0", metavar="X,Y,Z,RX,RY,RZ",
+                   help="desired probe pose in the volume frame at t = 0, mm and θu degrees "
+                        "(default: the volume centre)")
+    g.add_argument("--robot", default="free", choices=["free", "viper"],
+                   help="probe carrier: a free-flying probe or a simulated Adept Viper s850 arm (default: %(default)s)")
+    C.add_force_options(g)
+    g.add_argument("--odometry", default="auto", choices=["auto", "probe", "pose", "tissue", "compensated"],
+                   help="motion fed to the on-line gradient estimator: the robot's encoder odometry "
+                        "of the probe (blind to the tissue, as in the paper), differences of the noisy "
+                        "measured poses (--pose-noise), the motion relative to the "
+                        "tissue (what hypothesis H1 assumes; a diagnostic), or the probe odometry less "
+                        "the Kalman prediction of the target motion (needs --kalman); auto = compensated with --kalman, "
+                        "probe without (default: %(default)s)")
+    g.add_argument("--settle", type=float, default=1.0, metavar="S",
+                   help="the steady_* statistics leave out the first S seconds (default: %(default)s)")
+    k = p.add_argument_group("Kalman predictor of the target velocity")
+    k.add_argument("--kalman", action="store_true",
+                   help="feed the Kalman prediction of the target twist forward: "
+                        "v = −λ L̂⁺(s − s*) + v̂_target")
+    k.add_argument("--kalman-q", default=_si_pair_text("kalman_q"), metavar="MM,DEG",
+                   help="process-noise densities of the white jerk (order 2) or acceleration (order 1): "
+                        "translation (mm/s³)²·s, rotation (deg/s³)²·s (default: %(default)s)")
+    k.add_argument("--kalman-r", default=_si_pair_text("kalman_r"), metavar="MM,DEG",
+                   help="variances of one velocity measurement: (mm/s)², (deg/s)² (default: %(default)s)")
+    k.add_argument("--kalman-order", type=int, default=2, choices=[1, 2],
+                   help="2: velocity + acceleration state; 1: velocity random walk (default: %(default)s)")
+    k.add_argument("--kalman-ahead", type=float, default=1.0, metavar="PERIODS",
+                   help="prediction horizon in control periods (default: %(default)s)")
+    s = p.add_argument_group("losing the target")
+    s.add_argument("--loss-correlation", type=float, default=0.5, metavar="RHO",
+                   help="the target is lost when the normalised correlation between the ROI and the "
+                        "desired ROI stays below RHO for --loss-patience iterations; 0 disables "
+                        "(default: %(default)s)")
+    s.add_argument("--loss-patience", type=int, default=10, metavar="N",
+                   help="iterations below --loss-correlation before stopping (default: %(default)s)")
+    s.add_argument("--max-outside", type=float, default=0.25, metavar="FRACTION",
+                   help="stop when more than this fraction of the ROI samples is outside the volume "
+                        "(default: %(default)s)")
+    o = p.add_argument_group("output")
+    o.add_argument("--out", default="out/tracking", metavar="DIR", help="output folder (default: %(default)s)")
+    o.add_argument("--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=run)
+
+
+def _si_pair_text(name):
+    """The TrackingConfig default of a (translation, rotation) variance pair in mm and deg units."""
+    import dataclasses
+
+    from sonoservo.tasks.tracking import TrackingConfig
+
+    a, b = next(f.default for f in dataclasses.fields(TrackingConfig) if f.name == name)
+    return f"{a * 1e6:.6g},{b * np.rad2deg(1.0) ** 2:.4g}"
+
+
+def _mm_deg_pair(text, name, power):
+    """'a,b' in mm-based and deg-based units → SI (power: 1 for m, 2 for variances)."""
+    a, b = C.parse_floats(text, name, 2)
+    if a < 0 or b < 0:
+        raise ValueError(f"{name}: expected two values ≥ 0, got {text!r}")
+    return a * 1e-3 ** power, b * np.deg2rad(1.0) ** power
+
+
+def build_config(args):
+    from sonoservo.tasks.tracking import TrackingConfig
+    from sonoservo.sim.world import parse_motion
+
+    if not (args.duration >= 0 and np.isfinite(args.duration)):
+        raise ValueError(f"--duration must be ≥ 0 s, got {args.duration}")
+    fc = C.feature_config(args, args.probe)
+    motion = parse_motion(args.motion)
+    q = _mm_deg_pair(args.kalman_q, "--kalman-q", 2)
+    r = _mm_deg_pair(args.kalman_r, "--kalman-r", 2)
+    if min(r) <= 0:
+        raise ValueError(f"--kalman-r: variances must be > 0, got {args.kalman_r!r}")
+    cfg = TrackingConfig(
+        probe=args.probe, features=fc, control=C.control_config(args), motion=motion,
+        duration=args.duration, period=args.period,
+        desired_pose=tuple(C.mm_deg_to_si(parse_pose(args.desired_pose, "--desired-pose"))),
+        kalman=args.kalman, kalman_q=q, kalman_r=r, kalman_order=args.kalman_order,
+        kalman_ahead=args.kalman_ahead, odometry=args.odometry,
+        loss_correlation=args.loss_correlation, loss_patience=args.loss_patience,
+        max_outside=args.max_outside, settle_time=args.settle, n_frames=args.frames, seed=args.seed, robot=args.robot,
+        probe_model=C.probe_from_args(args, args.probe, args.frames),
+        **C.force_kwargs(args), **C.disturbance_kwargs(args))
+    if cfg.n_iterations > args.max_iter:
+        cfg.duration = (args.max_iter - 1) * cfg.period
+    return cfg
+
+
+def run(args) -> int:
+    from sonoservo.features.sensor import make_sensor
+    from sonoservo.tasks.tracking import run_tracking
+
+    cfg = build_config(args)
+    out = C.out_dir(args.out)
+    t0 = time.time()
+    volume = C.load_volume_arg(args)
+    sensor = make_sensor(volume, cfg.probe, cfg.features, probe=cfg.make_probe())
+    prog = C.Progress(cfg.n_iterations, "tracking", enabled=None if not args.quiet else False)
+    res = run_tracking(volume, cfg, sensor=sensor, progress=prog)
+    prog.close()
+    write_outputs(res, out)
+    s = res.summary()
+    s["volume"] = volume.source
+    s["motion_spec"] = args.motion
+    s["wall_time_s"] = round(time.time() - t0, 2)
+    C.write_json(out / "result.json", s)
+    print_summary(res, out)
+    return 0
+
+
+def print_summary(res, out):
+    e, r = res.max_pose_error, res.rms_pose_error
+    status = "LOST" if res.lost else "tracked"
+    print(f"{status} ({res.reason.value}): {res.message}")
+    lag = res.extra.get("proportional_lag_estimate")
+    if res.lost and not res.extra.get("kalman") and lag:
+        print(f"  hint: a proportional law lags this motion by about {np.linalg.norm(lag[:3]):.1f} mm at "
+              f"λ = {res.extra.get('gain'):g}; feed the target velocity forward (--kalman) or raise --gain "
+              f"(λ·period up to about 0.5)")
+    print(f"  max pose error ({e[0]:.3f}, {e[1]:.3f}, {e[2]:.3f} mm, {e[3]:.3f}, {e[4]:.3f}, {e[5]:.3f} deg), "
+          f"rms ({r[0]:.3f}, {r[1]:.3f}, {r[2]:.3f} mm, {r[3]:.3f}, {r[4]:.3f}, {r[5]:.3f} deg)")
+    print(f"  visual error max {res.max_visual_error:.2f}, rms {res.rms_visual_error:.2f} grey levels; "
+          f"{res.mean_iteration_ms:.3f} ms/iteration over {res.tracked_time:.2f} s")
+    print(f"  wrote {out}/result.json, trace.csv, target_motion.png, visual_error.png, pose_error.png, "
+          f"gz_pixel.png, target_velocity.png, difference_final.png"
+          + (", force.png" if res.extra.get("force_n", 0) > 0 else ""))
+
+
+def write_outputs(res, out: Path):
+    """Result files of a tracking run: trace.csv and the plots of the paper's Fig. 9 and 10."""
+    from sonoservo.tasks import plots
+    from sonoservo.tasks.tracking import TRACE_COLUMNS
+
+    out = Path(out)
+    C.write_trace(out / "trace.csv", TRACE_COLUMNS, res.trace)
+    tr = res.trace
+    t = tr[:, TRACE_COLUMNS.index("time_s")]
+    col = {c: i for i, c in enumerate(TRACE_COLUMNS)}
+    tag = "lost: " + res.reason.value if res.lost else res.reason.value
+    tgt = {n: tr[:, col["target_" + n]] for n in ("tx_mm", "ty_mm", "tz_mm", "rx_deg", "ry_deg", "rz_deg")
+           if np.any(tr[:, col["target_" + n]] != 0)} or {"tx_mm": tr[:, col["target_tx_mm"]]}
+    plots.plot_series(t, tgt, out / "target_motion.png", "volume motion (mm, deg)",
+                      title="Motion of the volume (object motion)")
+    plots.plot_visual_error(t, tr[:, col["visual_error"]], out / "visual_error.png",
+                            title=f"Visual error ({tag})")
+    i0 = col["tx_mm"]
+    plots.plot_pose_error(t, tr[:, i0:i0 + 6], out / "pose_error.png",
+                          title="Probe pose relative to the moving target")
+    gz = {"gz used by the controller": tr[:, col["gz_pixel"]],
+          "gz* (5 parallel images at the desired pose)": np.full(len(t), res.gz_reference)}
+    plots.plot_series(t, gz, out / "gz_pixel.png", "gz (grey level / mm)",
+                      title=f"Out-of-plane gradient of ROI pixel {tuple(res.gz_pixel)}")
+    vel = {}
+    for a, lab in (("vy_mm_s", "vy"), ("vz_mm_s", "vz")):
+        vel[f"{lab} true target"] = tr[:, col["vtrue_" + a]]
+        if res.extra.get("kalman"):
+            vel[f"{lab} Kalman v̂"] = tr[:, col["vhat_" + a]]
+        vel[f"{lab} probe command"] = tr[:, col[a]]
+    plots.plot_series(t, vel, out / "target_velocity.png", "velocity (mm/s, probe frame)",
+                      title="Target velocity and probe command")
+    plots.save_difference(difference_image(res.final_roi, res.desired_roi), out / "difference_final.png",
+                          "final difference image")
+    if res.extra.get("force_n", 0) > 0:
+        plots.plot_series(t, {"measured contact force (N)": tr[:, col["force_n"]],
+                              "set point (N)": np.full(len(t), res.extra["force_n"]),
+                              "ROI shift (rows)": tr[:, col["roi_shift_px"]]},
+                          out / "force.png", "N / rows", title="Hybrid force/vision: contact force along y_p")

@@ -1,1 +1,0 @@
-"""Subcommands of the ``sonoservo`` CLI: one module each, with ``register(subparsers)``."""

@@ -1,0 +1,402 @@
+"""What a probe measures at a pose: the intensity features and their 3-D gradient.
+
+A *sensor* ties a probe model, the volume and a gradient method together:
+render (``render``) → optional intensity noise → Gaussian pre-filter → features s
+(the ROI pixels, or the block voxels) → ∇I by the chosen estimator (``features``),
+with every buffer allocated once. The control law then builds L̂ from (∇I, x, y, z)
+(``interaction``).
+
+Gradient methods (``FeatureConfig.gradient``):
+
+=============  ======================  ==============================================
+name           probes                  ∇I from
+=============  ======================  ==============================================
+``filters``    2d, matrix              3×3×3 Sobel on the current image and parallel
+                                       images at ±dz (2d: rendered each iteration),
+                                       3-D Sobel on the block (matrix)
+``online``     2d                      2-D Sobel + sliding least squares on gz
+``weighted``   motorized               tilted-frame filters divided by d(v) = ρ tan α
+``unweighted`` motorized               the same with one constant step
+``exact``      any                     the analytic gradient of the interpolant
+                                       (reference; not available on a real scanner)
+=============  ======================  ==============================================
+
+Pre-filter (``FeatureConfig.prefilter``): ``"volume"`` smooths the volume once per σ
+(3-D Gaussian, the fastest in simulation), ``"image"`` smooths each rendered frame
+in-plane (what a real scanner pipeline does). σ = 0 gives the paper's raw intensities.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sonoservo.features import filters as ft
+from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D
+from sonoservo.imaging.render import render_frames
+from sonoservo.imaging.volume import Volume
+
+__all__ = ["DEFAULT_SMOOTHING", "desired_outside_message", "FeatureConfig", "Observation", "Sensor", "make_sensor", "GRADIENTS"]
+
+GRADIENTS = {
+    "2d": ("online", "filters", "exact"),
+    "motorized": ("weighted", "unweighted", "exact"),
+    "matrix": ("filters", "exact"),
+}
+
+
+#: default pre-filter schedule (m): σ = 8 mm until the visual error stops decreasing (or
+#: the coarse task converges), then 4 mm (docs/METHOD.md §1 for the measurements)
+DEFAULT_SMOOTHING = (8e-3, 4e-3)
+
+
+@dataclass
+class FeatureConfig:
+    """How features and gradients are computed (SI units).
+
+    smoothing : σ of the Gaussian pre-filter in m; a tuple is a coarse-to-fine
+        schedule (non-increasing); (0,) = the paper's raw intensities. Default
+        :data:`DEFAULT_SMOOTHING`, 8 then 4 mm: positioning starts coarse (wide basin)
+        and finishes at 4 mm; tasks that start at the desired image (tracking, the live
+        loop) use the finest σ of the schedule.
+    prefilter : ``"volume"`` or ``"image"``.
+    gradient : see the module table.
+    elevation_step : dz (m) between the parallel images of the 2-D ``filters`` method
+        (None → the in-plane pixel size s_y).
+    n_parallel : 3 or 5 parallel images for the 2-D ``filters`` method.
+    n_ls, beta, d0 : on-line estimator (window, forgetting factor, threshold distance m;
+        ε = d0², None → one pixel).
+    n_init, init_speed, init_return : open-loop elevation translation of the first n_init
+        iterations (then, with init_return, as many back to the start)
+        (m/s) that initialises the on-line estimator.
+    online_reference : ``"keyframe"`` (ours: compare with the image at the last gz update)
+        or ``"previous"`` (the paper read literally: consecutive images); see
+        :class:`~sonoservo.features.filters.OnlineGradientEstimator`.
+    c2f_patience : iterations without progress before the schedule moves to the next σ.
+    unweighted_step : the constant elevation step (m) of the motorized probe's non-weighted
+        filters; None → the distance at the ROI's centre row, ρ_c·tan α (the most favourable
+        constant: unbiased at the centre, ±(ρ − ρ_c)/ρ_c off elsewhere).
+    """
+
+    smoothing: tuple[float, ...] = DEFAULT_SMOOTHING
+    prefilter: str = "volume"
+    gradient: str = "online"
+    elevation_step: float | None = None
+    n_parallel: int = 3
+    n_ls: int = 3
+    beta: float = 0.9
+    d0: float | None = None
+    n_init: int = 5
+    init_return: bool = True
+    init_speed: float = 0.02
+    c2f_patience: int = 20
+    online_reference: str = "keyframe"
+    unweighted_step: float | None = None
+
+    def __post_init__(self):
+        s = np.atleast_1d(np.asarray(self.smoothing, dtype=float))
+        if s.size == 0 or np.any(~np.isfinite(s)) or np.any(s < 0):
+            raise ValueError(f"smoothing: σ values must be ≥ 0 (m), got {self.smoothing}")
+        if np.any(np.diff(s) > 0):
+            raise ValueError(f"smoothing: a coarse-to-fine list must be non-increasing, got {self.smoothing}")
+        self.smoothing = tuple(float(x) for x in s)
+        if self.prefilter not in ("volume", "image"):
+            raise ValueError(f"prefilter must be 'volume' or 'image', got {self.prefilter!r}")
+        if self.n_parallel not in (3, 5):
+            raise ValueError(f"n_parallel must be 3 or 5, got {self.n_parallel}")
+        if self.online_reference not in ("keyframe", "previous"):
+            raise ValueError(f"online_reference must be 'keyframe' or 'previous', got {self.online_reference!r}")
+        if self.unweighted_step is not None and not (np.isfinite(self.unweighted_step) and self.unweighted_step > 0):
+            raise ValueError(f"unweighted_step must be > 0 m, got {self.unweighted_step}")
+        if self.elevation_step is not None and not self.elevation_step > 0:
+            raise ValueError(f"elevation_step must be > 0 m, got {self.elevation_step}")
+
+
+@dataclass
+class Observation:
+    """One measurement. Arrays are views into the sensor's buffers (copy to keep).
+
+    s : float32 (N,) features; gx, gy, gz : float32 (N,) grey/m in the probe frame
+    (None when not computed); outside : fraction of rendered samples outside the volume;
+    image : float32 (h, w) the ROI of the central image (or central block layer).
+    """
+
+    s: np.ndarray
+    gx: np.ndarray | None
+    gy: np.ndarray | None
+    gz: np.ndarray | None
+    outside: float
+    image: np.ndarray
+
+
+class Sensor:
+    """Renders features and gradients of one probe in one volume (state: buffers, σ, estimator)."""
+
+    def __init__(self, volume: Volume, probe, config: FeatureConfig, noise=None,
+                 volumes: dict | None = None):
+        kind = probe.kind
+        if config.gradient not in GRADIENTS[kind]:
+            raise ValueError(
+                f"gradient {config.gradient!r} is not available for the {kind} probe; "
+                f"choose one of {GRADIENTS[kind]}")
+        self.volume_raw = volume
+        self.probe = probe
+        self.cfg = config
+        self.noise = noise
+        self.kind = kind
+        if config.gradient == "exact" and config.prefilter == "image" and max(config.smoothing) > 0:
+            raise ValueError("the exact gradient needs prefilter='volume' (the gradient of the "
+                             "smoothed interpolant); use prefilter='volume' or smoothing 0")
+        # prefiltered volumes by σ; may be shared between sensors of the same volume
+        self._volumes: dict[float, Volume] = {} if volumes is None else volumes
+        self._nbuf = None
+        self.sigma = None
+        self._estimator = None
+        if config.prefilter == "volume":  # every σ of a schedule now, not inside the servo loop
+            for sig in config.smoothing:
+                self._smoothed_volume(sig)
+        self.set_sigma(config.smoothing[0])
+
+    # -- configuration ---------------------------------------------------------------
+    @property
+    def volume(self) -> Volume:
+        """The volume rendered from (smoothed once when prefilter='volume')."""
+        if self.cfg.prefilter == "volume":
+            return self._volumes[self.sigma]
+        return self.volume_raw
+
+    def set_sigma(self, sigma: float) -> None:
+        """Switch the pre-filter σ (m); rebuilds the buffers of the window it needs."""
+        self.sigma = float(sigma)
+        if self.cfg.prefilter == "volume":
+            self._smoothed_volume(self.sigma)
+        self._setup()
+
+    def _smoothed_volume(self, sigma: float) -> Volume:
+        """The volume smoothed by σ (m), made once and kept (shared between sensors)."""
+        sigma = float(sigma)
+        if sigma not in self._volumes:
+            self._volumes[sigma] = ft.gaussian_prefilter_volume(self.volume_raw, sigma)
+        return self._volumes[sigma]
+
+    def set_roi_offset(self, du: int, dv: int) -> None:
+        """Shift the ROI inside the image (pixels), e.g. to follow the force-controlled y."""
+        if self.kind == "matrix":
+            raise ValueError("the matrix probe has no ROI to shift")
+        if tuple(self.probe.roi_offset) == (int(du), int(dv)):
+            return
+        import copy
+
+        p = copy.copy(self.probe)
+        p.roi_offset = (int(du), int(dv))
+        p.__post_init__()
+        self.probe = p
+        self._setup()
+
+    def _filter_margin(self) -> int:
+        if self.cfg.gradient == "exact":
+            return 0
+        if self.kind == "2d" and self.cfg.gradient == "filters":
+            return ft.sobel_margin(self.cfg.n_parallel)
+        if self.kind == "motorized":
+            return ft.sobel_margin(self.probe.n_frames)
+        if self.kind == "2d" and self.cfg.gradient == "online":
+            return ft.online_margin(self.cfg.online_reference)
+        return 1
+
+    def _setup(self) -> None:
+        cfg, probe = self.cfg, self.probe
+        fm = self._filter_margin()
+        self.fm = fm
+        if cfg.prefilter == "image" and self.sigma > 0:
+            ps = probe.voxel_size if self.kind == "matrix" else probe.pixel_size
+            m = ft.margin_for(self.sigma, ps, fm)
+        else:
+            m = fm
+        self.margin = m
+        dz = cfg.elevation_step or probe.pixel_size[1]
+        self.dz = dz
+        if self.kind == "matrix":
+            frames = probe.frames(margin=m)
+            x, y, z = probe.voxel_xyz()
+        elif self.kind == "motorized":
+            frames = probe.frames(margin=m)
+            x, y = probe.roi_xy()
+            z = None
+        else:
+            if cfg.gradient == "filters":
+                h = cfg.n_parallel // 2
+                zs = dz * np.arange(-h, h + 1)
+            else:
+                zs = (0.0,)
+            frames = probe.frames(margin=m, z_offsets=zs)
+            x, y = probe.roi_xy()
+            z = None
+        self.frames = frames
+        self.x = np.ascontiguousarray(x, np.float32).reshape(-1)
+        self.y = np.ascontiguousarray(y, np.float32).reshape(-1)
+        self.z = None if z is None else np.ascontiguousarray(z, np.float32).reshape(-1)
+        shape = (frames.n_frames, frames.nv, frames.nu)
+        self._buf = np.empty(shape, np.float32)
+        self._fbuf = np.empty(shape, np.float32) if (cfg.prefilter == "image" and self.sigma > 0) else None
+        self._gbuf = np.empty(shape + (3,), np.float32) if cfg.gradient == "exact" else None
+        # centre frame index and the crop from the rendered window to window - (m - fm)
+        self.c = frames.n_frames // 2
+        k = m - fm
+        self._crop = (slice(k, frames.nv - k), slice(k, frames.nu - k))
+        n = self.x.size
+        self._s = np.empty(n, np.float32)
+        self._g = np.empty((3, n), np.float32)
+        # the filters write straight into the gradient buffer (views of the feature shape)
+        fshape = (probe.depth, probe.height, probe.width) if self.kind == "matrix" else \
+            (probe.roi.height, probe.roi.width)
+        self._gout = tuple(self._g[a].reshape(fshape) for a in range(3))
+        if cfg.gradient == "online" and self.kind == "2d":
+            xr, yr = probe.roi_xy()
+            old = self._estimator
+            self._estimator = ft.OnlineGradientEstimator(xr, yr, probe.pixel_size, n_ls=cfg.n_ls,
+                                                         beta=cfg.beta, d0=cfg.d0,
+                                                         reference=cfg.online_reference)
+            if old is not None and old.shape == self._estimator.shape:
+                self._estimator._gz[...] = old.gz  # keep what was learnt
+        # reference estimator for L_s* with a 2-D probe: 5 parallel images
+        self._ref = None
+
+    # -- measurement -----------------------------------------------------------------
+    @property
+    def n_features(self) -> int:
+        return self.x.size
+
+    @property
+    def estimator(self):
+        return self._estimator
+
+    def reset(self) -> None:
+        """Reset the on-line estimator (new task)."""
+        if self._estimator is not None:
+            self._estimator.reset()
+
+    def _render(self, T, want_grad=False):
+        r = render_frames(self.volume, T, self.frames, out=self._buf, gradient=want_grad,
+                          grad_out=self._gbuf)
+        imgs = r.images
+        if self.noise is not None:
+            if self.cfg.prefilter == "volume" and self.sigma > 0:
+                # the image noise of a real scanner goes through the pre-filter too
+                if self._nbuf is None or self._nbuf.shape != imgs.shape:
+                    self._nbuf = np.zeros(imgs.shape, np.float32)
+                    self._nfbuf = np.empty(imgs.shape, np.float32)
+                self._nbuf.fill(0.0)
+                self.noise(self._nbuf)
+                ps = self.probe.voxel_size[:2] if self.kind == "matrix" else self.probe.pixel_size
+                imgs += ft.gaussian_prefilter_images(self._nbuf, ps, self.sigma, out=self._nfbuf)
+            else:
+                self.noise(imgs)
+        if self._fbuf is not None:
+            ps = self.probe.voxel_size[:2] if self.kind == "matrix" else self.probe.pixel_size
+            imgs = ft.gaussian_prefilter_images(imgs, ps, self.sigma, out=self._fbuf)
+        return imgs, r
+
+    def observe(self, T: np.ndarray, odometry: np.ndarray | None = None, gradient: bool = True) -> Observation:
+        """Measure at the true image pose ``T`` (4×4, volume frame).
+
+        ``odometry`` is the measured motion of the image frame since the previous call
+        (T_k_k1, 4×4), used by the on-line estimator. ``gradient=False`` skips ∇I (and
+        does not feed the on-line estimator).
+        """
+        cfg = self.cfg
+        exact = cfg.gradient == "exact" and gradient
+        imgs, r = self._render(T, want_grad=exact)
+        cr = self._crop
+        fm = self.fm
+        if self.kind == "matrix":
+            k = self.margin
+            inner = imgs[k:imgs.shape[0] - k, k:imgs.shape[1] - k, k:imgs.shape[2] - k]
+            self._s.reshape(inner.shape)[...] = inner
+            image = inner[inner.shape[0] // 2]
+        else:
+            win = imgs[self.c][cr]
+            roi = win[fm:win.shape[0] - fm, fm:win.shape[1] - fm]
+            self._s.reshape(roi.shape)[...] = roi
+            image = self._s.reshape(roi.shape)
+        if not gradient:
+            return Observation(self._s, None, None, None, r.outside, image)
+        g = self._g
+        if exact:
+            G = r.gradient
+            Gi = G if self.kind == "matrix" else G[self.c]  # margin 0 with the exact gradient
+            for a in range(3):
+                g[a].reshape(Gi.shape[:-1])[...] = Gi[..., a]
+        elif self.kind == "matrix":
+            k = self.margin - fm
+            blk = imgs[k:imgs.shape[0] - k, k:imgs.shape[1] - k, k:imgs.shape[2] - k]
+            ft.sobel_3d(np.ascontiguousarray(blk), self.probe.voxel_size, out=self._gout)
+        elif self.kind == "motorized":
+            stack = np.ascontiguousarray(imgs[:, cr[0], cr[1]])
+            v_lo = self.frames.v_lo + cr[0].start
+            rho = self.probe.rho(v_lo + np.arange(stack.shape[1]))
+            w = cfg.gradient == "weighted"
+            ft.sobel_tilted(stack, self.probe.pixel_size, rho, self.probe.alpha, weighted=w,
+                            step=None if w else cfg.unweighted_step, out=self._gout)
+        elif cfg.gradient == "filters":
+            stack = np.ascontiguousarray(imgs[:, cr[0], cr[1]])
+            ft.sobel_parallel(stack, self.probe.pixel_size, self.dz, out=self._gout)
+        else:  # online
+            win = np.ascontiguousarray(imgs[self.c][cr])
+            gx, gy, gz = self._estimator.update(win, odometry)
+            g[0], g[1], g[2] = gx.reshape(-1), gy.reshape(-1), gz.reshape(-1)
+        return Observation(self._s, g[0], g[1], g[2], r.outside, image)
+
+    def reference_gradient(self, T: np.ndarray):
+        """∇I at pose T by 3-D filters (for L_s*): 2-D probes use 5 parallel images.
+
+        Returns (gx, gy, gz) float32 (N,) copies. This is the paper's L_s* "computed once
+        at the desired pose" (a small back-and-forth elevation motion of a 2-D probe).
+        """
+        if self.kind == "2d" and self.cfg.gradient in ("online", "filters"):
+            import copy
+
+            cfg = copy.copy(self.cfg)
+            cfg.gradient, cfg.n_parallel = "filters", 5
+            ref = Sensor(self.volume_raw, self.probe, cfg, noise=self.noise, volumes=self._volumes)
+            ref.set_sigma(self.sigma)
+            ob = ref.observe(T)
+        else:
+            ob = self.observe(T) if self.cfg.gradient != "online" else None
+        return ob.gx.copy(), ob.gy.copy(), ob.gz.copy()
+
+    def full_image(self, T: np.ndarray) -> np.ndarray:
+        """The whole central image (H, W) at pose T, for display (not in the hot loop)."""
+        if self.kind == "matrix":
+            p = self.probe
+            fr = p.frames(margin=0)
+            r = render_frames(self.volume, T, fr)
+            return r.images[p.depth // 2]
+        p = self.probe
+        if isinstance(p, MotorizedProbe):
+            fr = MotorizedProbe.frames(p, full=True, angles=[0.0])
+        else:
+            fr = p.frames(full=True)
+        img = render_frames(self.volume, T, fr).images[0]
+        mask = p.fan_mask()
+        if mask is not None:
+            img = img * mask
+        return img
+
+
+def desired_outside_message(outside: float, sensor: Sensor) -> str:
+    """The error for a desired pose whose features are partly outside the volume."""
+    ext = " × ".join(f"{e * 1e3:.0f}" for e in sensor.volume_raw.extent)
+    return (f"the desired ROI is {outside:.0%} outside the volume ({ext} mm): choose a desired pose "
+            f"inside it, or a smaller probe (--image-size, --roi-size, --pixel-size; matrix: "
+            f"--block-size, --voxel-size)")
+
+
+def make_sensor(volume: Volume, probe_kind: str, config: FeatureConfig, probe=None, noise=None) -> Sensor:
+    """A sensor for ``probe_kind`` in {'2d', 'motorized', 'matrix'} (default probe geometry)."""
+    if probe is None:
+        probe = {"2d": Probe2D, "motorized": MotorizedProbe, "matrix": MatrixProbe}[probe_kind]()
+    elif probe.kind != probe_kind:
+        raise ValueError(f"probe kind {probe.kind!r} does not match {probe_kind!r}")
+    return Sensor(volume, probe, config, noise=noise)

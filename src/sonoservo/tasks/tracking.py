@@ -1,0 +1,648 @@
+"""Tracking task: keep the desired image while the volume (the patient) moves (SPEC §7, §8).
+
+World model
+-----------
+The volume moves rigidly: ``T_world_volume(t) = motion.pose(t)`` (a
+:class:`~sonoservo.sim.world.Motion`). The free-flying end effector has pose ``T_world_ee``;
+the true image frame is ``T_world_ee · ΔT`` (ΔT the calibration error, identity when
+there is none), so the image rendered at time t is taken at
+
+    T_vol_image(t) = motion.pose(t)⁻¹ · T_world_ee · ΔT.
+
+The probe starts where the image is the desired one, ``T_vol_image(0) = T_des``: the
+initial image is the desired image s*. The control twist v (end-effector frame) is
+integrated over each period: ``T_world_ee ← T_world_ee · exp(dt·v)`` while the volume
+moves from ``motion.pose(t_k)`` to ``motion.pose(t_k+1)`` (sample and hold, no
+computation delay). The target pose is ``T_world_target(t) = motion.pose(t) · T_des``
+and the pose error reported is ``T_world_target⁻¹ · T_world_image = T_des⁻¹ ·
+T_vol_image`` as (tx, ty, tz) mm and θu degrees.
+
+Control law
+-----------
+``v = −λ L̂⁺ (s − s*) + v̂_target`` (the feed-forward only with the Kalman predictor), then
+saturated (:func:`~sonoservo.servo.laws.saturate`). ``L̂`` is
+
+- ``current``: recomputed each iteration from the sensor's gradient method (2-D probe:
+  the on-line estimator by default, whose odometry is the measured *probe* motion —
+  the robot does not see the tissue move, hypothesis H1 is violated, as in the paper;
+  with the Kalman filter the default odometry is ``compensated``, the probe motion less
+  the predicted target motion, which restores H1 to the accuracy of the prediction);
+- ``desired``: ``L_s*`` computed once at the desired pose (2-D probe: 5 parallel
+  images, the small back-and-forth motion of §IV-A1); the loop then renders only the
+  ROI and computes no gradient;
+- ``mean``: (L̂ + L_s*)/2.
+
+On-line estimator initialisation (2-D probe, ``online`` gradient, matrix current or
+mean): before the motion starts (t < 0, the volume held at ``motion.pose(0)``) the probe
+makes ``n_init`` open-loop elevation steps out at ``init_speed`` and ``n_init`` back, so
+it is back at the desired pose at t = 0 with a learnt gz. These rows are in the trace
+with phase 0 and negative times; the statistics cover the tracking phase (t ≥ 0) only.
+
+Kalman predictor (``kalman=True``; :mod:`sonoservo.servo.kalman`): each iteration measures the
+target twist from the feature variation and the twist applied during the last period,
+``v_meas = v_applied − (L̂ᵀL̂)⁻¹ L̂ᵀ (s_k − s_k−1) / dt``, filters it with a per-axis
+constant-velocity model and feeds forward its prediction one period ahead.
+
+Losing the target
+-----------------
+The run stops safely (zero twist, ``lost = True``) when
+
+- ``ROI_OUT_OF_VOLUME``: more than ``max_outside`` of the rendered samples fall outside
+  the volume (they read 0: no echo);
+- ``TARGET_LOST``: the zero-mean normalised cross-correlation ρ between s and s* stays
+  below ``loss_correlation`` for ``loss_patience`` consecutive tracking iterations. ρ is
+  1 at the target and ≈ 0 for an unrelated image of the same tissue, so the test does
+  not depend on the contrast or the pre-filter (C² ≈ 2 var(s*)(1 − ρ) when the means
+  and variances agree). 0 disables it;
+- ``DIVERGED``: a non-finite visual error or twist; ``SINGULAR``: L̂ᵀL̂ singular.
+
+A run that lasts its whole duration ends with ``ITERATION_LIMIT`` and ``lost = False``.
+
+Speed: every per-iteration buffer (errors, feature copies, the trace) is allocated
+before the loop; BLAS runs single-threaded inside it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from functools import partial
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from sonoservo import se3
+from sonoservo.servo.laws import ControlConfig, control_velocity, is_singular, saturate, visual_error
+from sonoservo.servo.interaction import normal_equations
+from sonoservo.servo.kalman import TargetVelocityKalman
+from sonoservo.imaging.probes import geometry_mm
+from sonoservo.features.sensor import FeatureConfig, Sensor, desired_outside_message, make_sensor
+from sonoservo.servo.stops import StopReason
+from sonoservo.tasks.positioning import SetupConfig, pair_of
+from sonoservo.imaging.volume import Volume
+from sonoservo.sim.world import (IntensityNoise, Motion, PoseNoise, SinusoidalMotion, StaticMotion, parse_motion,
+                    twist_in_frame)
+
+__all__ = ["TrackingConfig", "TrackingResult", "run_tracking", "TRACE_COLUMNS", "FIG9_MOTION",
+           "proportional_lag"]
+
+#: the paper's Fig. 9 disturbance: 7 mm vertical (y) and 15 mm out-of-plane (z), period 5 s
+FIG9_MOTION = "sin:ty=7mm,tz=15mm,period=5s"
+
+_AX = ("tx_mm", "ty_mm", "tz_mm", "rx_deg", "ry_deg", "rz_deg")
+_TW = ("vx_mm_s", "vy_mm_s", "vz_mm_s", "wx_deg_s", "wy_deg_s", "wz_deg_s")
+
+#: columns of :attr:`TrackingResult.trace` (and trace.csv). ``phase`` 0 = estimator
+#: initialisation (t < 0, static volume), 1 = tracking. ``target_*``: the volume's motion
+#: ``motion.pose(t)``; ``tx_mm…``: pose error of the image w.r.t. the target; ``v*``: the
+#: commanded twist (end-effector frame); ``vhat_*``: the Kalman feed-forward (0 without);
+#: ``vtrue_*``: the true twist that follows the tissue, in the end-effector frame;
+#: ``gz_pixel``: gz (grey/mm) used at the monitored ROI pixel; ``gz_updated``: 1 when the
+#: on-line estimator re-estimated it this iteration; ``gz_ratio``: ⟨gz, gz*⟩/⟨gz*, gz*⟩ over the
+#: ROI, how much of the reference gz* (5 parallel images at the desired pose) the gz used
+#: by the controller carries (1 for L_s*). ``force_n``: the measured contact force along y_p
+#: (0 without force control); ``roi_shift_px``: rows the ROI was moved to follow the anatomy.
+TRACE_COLUMNS = (["iteration", "time_s", "phase", "visual_error", "correlation"]
+                 + ["target_" + a for a in _AX] + list(_AX) + list(_TW)
+                 + ["vhat_" + a for a in _TW] + ["vtrue_" + a for a in _TW]
+                 + ["gz_pixel", "gz_updated", "gz_ratio", "saturated", "outside", "iteration_ms",
+                    "force_n", "roi_shift_px"])
+_COL = {c: i for i, c in enumerate(TRACE_COLUMNS)}
+
+
+
+def proportional_lag(amplitude: float, period: float, gain: float) -> float:
+    """Steady lag amplitude A·ω/√(λ² + ω²) of a proportional law on a sinusoid (same unit as A).
+
+    ``period`` in s, ``gain`` λ in 1/s (continuous-time first-order loop, SPEC §7 note).
+    """
+    w = 2.0 * math.pi / float(period)
+    return float(amplitude) * w / math.sqrt(float(gain) ** 2 + w * w)
+
+
+@dataclass
+class TrackingConfig(SetupConfig):
+    """A tracking task (SI units: m, rad, s); the set-up fields (probe, robot, noises,
+    calibration, force) are those of :class:`~sonoservo.tasks.positioning.SetupConfig`.
+
+    features : its pre-filter is the finest σ of
+        ``features.smoothing`` (the task starts at the desired image: no coarse-to-fine).
+    motion : a :class:`~sonoservo.sim.world.Motion` or a
+        spec for :func:`~sonoservo.sim.world.parse_motion` (e.g. :data:`FIG9_MOTION`).
+    duration : tracked time (s); iterations at t = 0, dt, …, ≤ duration.
+    period : control period dt (s). desired_pose : (6,) (t m, θu rad) of the desired image
+        in the volume frame (at t = 0).
+    kalman : feed the Kalman prediction of the target twist forward.
+    kalman_q : process-noise densities (translation (m/s³)²·s, rotation (rad/s³)²·s) of
+        the white jerk (order 2) or acceleration (order 1); kalman_r : measurement
+        variances ((m/s)², (rad/s)²); only q/r matters without noise (default 10⁴ s⁻³,
+        chosen on the Fig. 9 motion); kalman_order : 1 or 2; kalman_ahead : periods of
+        prediction (1: the period the command acts over).
+    odometry : what the on-line gz estimator is told about the motion since the last
+        image: 'auto' (default: 'compensated' with the Kalman predictor, else 'probe'),
+        'probe' (the robot's encoder odometry of the probe motion, blind to the
+        tissue: the paper's set-up), 'pose' (differences of the noisy measured
+        probe poses, ``pose_noise``), 'tissue' (the probe motion relative to the moving
+        volume, what H1 assumes; a diagnostic, not measurable on a real set-up), 'compensated'
+        (the probe odometry less the Kalman prediction of the target twist over the period,
+        ``T_odo · exp(−dt·v̂_target)``: an estimate of the motion relative to the tissue that
+        a real set-up can compute; needs ``kalman``).
+    loss_correlation, loss_patience : the TARGET_LOST test (module docstring).
+    max_outside : fraction of samples outside the volume that stops the run.
+    settle_time : the ``steady_*`` statistics leave out t < settle_time (s): the start-up
+        transient (a motion already at speed at t = 0 moves the target by v·dt before the
+        first command acts, whatever the controller).
+    gz_pixel : (row, col) of the ROI pixel whose gz is traced (matrix probe: (layer,
+        row, col)); None picks the largest |gz*| in the central third of the ROI.
+    force : with a set point (N), the skin
+        is a plane attached to the moving volume (through the transducer face at the
+        desired pose, pushed in by F*/k), y_p goes to the force law (eq. 34–35) and the ROI
+        is shifted by the probe's depth change relative to the skin, measured by the force
+        itself: Δy = (F − F*)/k̂ (the robot's own odometry does not see the tissue move).
+        With ``kalman`` the predicted target twist is fed
+        forward on y_p as well (a proportional force law alone lags a skin moving at v by
+        F − F* = v·k/λ_f and leaves it when that exceeds F*: ``CONTACT_LOST``).
+    """
+
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    control: ControlConfig = field(default_factory=lambda: ControlConfig(gain=1.5))
+    motion: object = FIG9_MOTION
+    duration: float = 12.0
+    period: float = 0.04
+    desired_pose: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    kalman: bool = False
+    kalman_q: tuple = (1e-2, 1e-1)
+    kalman_r: tuple = (1e-6, 1e-5)
+    kalman_order: int = 2
+    kalman_ahead: float = 1.0
+    odometry: str = "auto"
+    loss_correlation: float = 0.5
+    loss_patience: int = 10
+    max_outside: float = 0.25
+    settle_time: float = 1.0
+    rcond: float = 1e-12
+    gz_pixel: tuple | None = None
+
+    def __post_init__(self):
+        super().__post_init__()
+        if isinstance(self.motion, str):
+            self.motion = parse_motion(self.motion)
+        elif self.motion is None:
+            self.motion = StaticMotion()
+        if not isinstance(self.motion, Motion):
+            raise ValueError(f"motion must be a Motion or a motion spec string, got {type(self.motion).__name__}")
+        if not (np.isfinite(self.duration) and self.duration >= 0):
+            raise ValueError(f"duration must be ≥ 0 s, got {self.duration}")
+        if not (np.isfinite(self.period) and self.period > 0):
+            raise ValueError(f"period must be > 0 s, got {self.period}")
+        dp = np.asarray(self.desired_pose, dtype=float)
+        if dp.shape != (6,) or not np.all(np.isfinite(dp)):
+            raise ValueError(f"desired_pose must be 6 finite numbers (t m, θu rad), got {self.desired_pose}")
+        self.kalman_q = pair_of(self.kalman_q, "kalman_q")
+        self.kalman_r = pair_of(self.kalman_r, "kalman_r")
+        if min(self.kalman_r) <= 0:
+            raise ValueError(f"kalman_r: measurement variances must be > 0, got {self.kalman_r}")
+        if self.kalman_order not in (1, 2):
+            raise ValueError(f"kalman_order must be 1 or 2, got {self.kalman_order}")
+        if not (np.isfinite(self.kalman_ahead) and self.kalman_ahead >= 0):
+            raise ValueError(f"kalman_ahead must be ≥ 0 periods, got {self.kalman_ahead}")
+        if self.odometry == "auto":
+            self.odometry = "compensated" if self.kalman else "probe"
+        if self.odometry not in ("probe", "pose", "tissue", "compensated"):
+            raise ValueError(f"odometry must be 'probe', 'pose', 'tissue' or 'compensated', got {self.odometry!r}")
+        if self.odometry == "compensated" and not self.kalman:
+            raise ValueError("odometry 'compensated' subtracts the Kalman estimate of the target twist: "
+                             "it needs kalman=True")
+        if not (0.0 <= self.loss_correlation < 1.0):
+            raise ValueError(f"loss_correlation must be in [0, 1) (0 disables), got {self.loss_correlation}")
+        if int(self.loss_patience) != self.loss_patience or self.loss_patience < 1:
+            raise ValueError(f"loss_patience must be an integer ≥ 1 iterations, got {self.loss_patience}")
+        if not (0.0 < self.max_outside <= 1.0):
+            raise ValueError(f"max_outside must be in (0, 1], got {self.max_outside}")
+        if not (np.isfinite(self.settle_time) and self.settle_time >= 0):
+            raise ValueError(f"settle_time must be ≥ 0 s, got {self.settle_time}")
+
+    @property
+    def n_iterations(self) -> int:
+        """Tracking iterations (t = 0 … duration)."""
+        return int(math.floor(self.duration / self.period + 1e-9)) + 1
+
+
+@dataclass
+class TrackingResult:
+    """Outcome of a tracking run. Pose errors in mm and degrees, visual errors in grey levels.
+
+    ``max_pose_error`` and ``rms_pose_error`` (6,) are per axis over the tracking phase
+    (max of the absolute value); ``trace`` (rows, len(TRACE_COLUMNS)) includes the
+    initialisation rows (phase 0).
+    """
+
+    lost: bool
+    reason: StopReason
+    message: str
+    iterations: int
+    tracked_time: float
+    max_pose_error: np.ndarray
+    rms_pose_error: np.ndarray
+    max_visual_error: float
+    rms_visual_error: float
+    mean_iteration_ms: float
+    trace: np.ndarray
+    desired_roi: np.ndarray
+    final_roi: np.ndarray
+    gz_pixel: tuple
+    gz_reference: float
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def tracking(self) -> np.ndarray:
+        """The trace rows of the tracking phase (t ≥ 0)."""
+        return self.trace[self.trace[:, _COL["phase"]] == 1]
+
+    def column(self, name: str, tracking_only: bool = True) -> np.ndarray:
+        """One trace column by name (see :data:`TRACE_COLUMNS`)."""
+        rows = self.tracking if tracking_only else self.trace
+        return rows[:, _COL[name]]
+
+    def summary(self) -> dict:
+        """A JSON-ready dict (result.json)."""
+        r6 = lambda a: [round(float(x), 6) for x in a]
+        tr = self.tracking
+        et = np.linalg.norm(tr[:, [_COL[a] for a in _AX[:3]]], axis=1) if len(tr) else np.zeros(1)
+        er = np.linalg.norm(tr[:, [_COL[a] for a in _AX[3:]]], axis=1) if len(tr) else np.zeros(1)
+        return {
+            "lost": bool(self.lost),
+            "reason": self.reason.value,
+            "message": self.message,
+            "iterations": int(self.iterations),
+            "tracked_time_s": float(self.tracked_time),
+            "max_pose_error": r6(self.max_pose_error),
+            "rms_pose_error": r6(self.rms_pose_error),
+            "pose_error_units": ["mm", "mm", "mm", "deg", "deg", "deg"],
+            "max_translation_error_mm": float(et.max()),
+            "max_rotation_error_deg": float(er.max()),
+            "max_visual_error": float(self.max_visual_error),
+            "rms_visual_error": float(self.rms_visual_error),
+            "mean_iteration_ms": float(self.mean_iteration_ms),
+            "gz_pixel": [int(i) for i in self.gz_pixel],
+            "gz_reference_grey_per_mm": float(self.gz_reference),
+            **self.extra,
+        }
+
+
+def _pick_pixel(gz: np.ndarray, shape: tuple) -> tuple:
+    """Largest |gz| in the central third of the feature grid (index tuple in ``shape``)."""
+    g = np.abs(np.asarray(gz).reshape(shape))
+    sl = tuple(slice(n // 3, max(n // 3 + 1, 2 * n // 3)) for n in shape)
+    sub = g[sl]
+    idx = np.unravel_index(int(np.argmax(sub)), sub.shape)
+    return tuple(int(i + s.start) for i, s in zip(idx, sl, strict=True))
+
+
+def _solve(H: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x = H⁻¹ b with unit-diagonal scaling (translation and rotation columns differ a lot)."""
+    d = np.sqrt(np.maximum(np.diag(H), 1e-300))
+    try:
+        x = np.linalg.solve(H / np.outer(d, d), b / d) / d
+    except np.linalg.LinAlgError:
+        x = np.linalg.lstsq(H, b, rcond=None)[0]
+    return x
+
+
+def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None = None,
+                 progress=None) -> TrackingResult:
+    """Run a tracking task; returns a :class:`TrackingResult`.
+
+    ``sensor`` may be given to reuse the prefiltered volumes and buffers across runs (it
+    must match ``config``; its noise is replaced). ``progress(k, C)`` is called every 25
+    iterations if given.
+    """
+    cfg = config
+    fc = cfg.features
+    cc = cfg.control
+    if len(fc.smoothing) > 1:  # the task starts at the goal: the finest σ of a schedule
+        fc = dataclasses.replace(fc, smoothing=(fc.smoothing[-1],))
+    if sensor is None:
+        sensor = make_sensor(volume, cfg.probe, fc, probe=cfg.make_probe())
+    elif sensor.kind != cfg.probe:
+        raise ValueError(f"sensor: a {sensor.kind} probe sensor was given for a {cfg.probe} task")
+    if sensor.sigma != fc.smoothing[0]:
+        sensor.set_sigma(fc.smoothing[0])
+    geometry = geometry_mm(sensor.probe)  # before the force control shifts the ROI
+
+    rng = np.random.default_rng(cfg.seed)
+    sensor.noise = (partial(IntensityNoise(cfg.intensity_noise, seed=rng.integers(2**63)).apply, inplace=True)
+                    if cfg.intensity_noise > 0 else None)
+    pose_noise = (PoseNoise(*cfg.pose_noise, seed=rng.integers(2**63))
+                  if max(cfg.pose_noise) > 0 else None)
+    motion = cfg.motion
+    dt = cfg.period
+    dT = se3.pose_from_vector(np.asarray(cfg.calibration_error, float))  # true image = ee · ΔT
+    dT_inv = se3.inv(dT)
+    T_des = se3.pose_from_vector(np.asarray(cfg.desired_pose, float))    # desired image in F_v
+    T_des_inv = se3.inv(T_des)
+    online = sensor.kind == "2d" and fc.gradient == "online"
+    use_grad = cc.matrix != "desired"
+    n_pre = 2 * fc.n_init if (online and use_grad and fc.n_init > 0) else 0
+    sensor.reset()
+
+    # -- desired features, L_s*, reference gz, noise floor ---------------------------------
+    ob = sensor.observe(T_des, gradient=False)
+    if ob.outside > 0:
+        raise ValueError(desired_outside_message(ob.outside, sensor))
+    s_star = ob.s.astype(np.float32, copy=True)
+    desired_img = ob.image.copy()
+    fshape = desired_img.shape if sensor.kind != "matrix" else (
+        sensor.n_features // desired_img.size,) + desired_img.shape
+    gstar = sensor.reference_gradient(T_des)
+    sensor.reset()
+    n = sensor.n_features
+    zeros_z = np.zeros(n, np.float32)
+    zz = sensor.z if sensor.z is not None else zeros_z
+    if cc.matrix in ("desired", "mean"):
+        H_star, _ = normal_equations(*gstar, sensor.x, sensor.y, zz, zeros_z)
+        if is_singular(H_star, cfg.rcond):
+            raise ValueError("the desired interaction matrix is singular: the desired ROI has no texture")
+    if cfg.gz_pixel is None:
+        pix = _pick_pixel(gstar[2], fshape)
+    else:
+        pix = tuple(int(i) for i in cfg.gz_pixel)
+        if len(pix) != len(fshape) or any(not (0 <= i < m) for i, m in zip(pix, fshape, strict=True)):
+            raise ValueError(f"gz_pixel {cfg.gz_pixel} is outside the feature grid {fshape}")
+    pflat = int(np.ravel_multi_index(pix, fshape))
+    gz_ref = float(gstar[2][pflat]) * 1e-3
+    gzs_norm2 = float(np.dot(gstar[2], gstar[2])) + 1e-30
+    noise_floor = 0.0
+    if sensor.noise is not None:
+        noise_floor = visual_error(sensor.observe(T_des, gradient=False).s, s_star)
+        sensor.reset()
+    sc = (s_star - s_star.mean()).astype(np.float32)
+    sc_norm = float(np.sqrt(np.dot(sc, sc)))
+
+    # -- state -------------------------------------------------------------------------------
+    M0 = motion.pose(0.0)
+    T_ee = M0 @ T_des @ dT_inv               # the image is the desired one at t = 0
+    from sonoservo.tasks.positioning import make_probe_robot
+
+    carrier = make_probe_robot(cfg.robot, T_ee)  # free-flying probe or the Viper arm
+    contact = None
+    if cfg.force > 0:
+        from sonoservo.tasks.positioning import Contact, _roi_shift
+
+        # the skin moves with the volume: the contact is evaluated in the volume frame
+        contact = Contact(sensor.probe, T_des @ dT_inv, cfg.force, cfg.contact_stiffness, cfg.force_noise,
+                          cfg.force_gain, seed=int(rng.integers(2**31)))
+        roi_u0, roi_v0 = (int(x) for x in sensor.probe.roi_offset)
+    kf = (TargetVelocityKalman(dt, q=np.repeat(cfg.kalman_q, 3), r=np.repeat(cfg.kalman_r, 3),
+                               predict_ahead=cfg.kalman_ahead, order=cfg.kalman_order)
+          if cfg.kalman else None)
+    n_track = cfg.n_iterations
+    nmax = n_pre + n_track
+    trace = np.zeros((nmax, len(TRACE_COLUMNS)))
+    e = np.empty(n, np.float32)
+    ds = np.empty(n, np.float32)
+    s_prev = np.empty(n, np.float32)
+    has_prev = False
+    gm = np.empty((3, n), np.float32) if cc.matrix == "mean" else None
+    H = np.empty((6, 6))
+    b = np.empty(6)
+    H2 = np.empty((6, 6))
+    b2 = np.empty(6)
+    v_prev = np.zeros(6)
+    vhat = np.zeros(6)
+    M_prev = None
+    reason = None
+    message = ""
+    n_low = 0
+    n_free = 0
+    f_prev = cfg.force    # the last measured contact force (N); at t = 0 the set point holds
+    shifted = False       # the ROI moved inside the image since the last image
+    k = -1
+    t_loop = 0.0
+    n_loop = 0
+    t_lost = None
+    n_sat = 0
+    col = _COL
+    c_tgt, c_err = col["target_tx_mm"], col["tx_mm"]
+    c_v, c_vh, c_vt = col["vx_mm_s"], col["vhat_vx_mm_s"], col["vtrue_vx_mm_s"]
+    with threadpool_limits(1):
+        for k in range(nmax):
+            phase = 0 if k < n_pre else 1
+            t = (k - n_pre) * dt
+            Mt = motion.pose(t) if phase else M0
+            T_vol_ee = se3.inv(Mt) @ T_ee
+            T_img = T_vol_ee @ dT
+            t0 = time.perf_counter()
+            # odometry: measured probe motion (robot side) or relative to the tissue
+            P = T_vol_ee if cfg.odometry == "tissue" else T_ee
+            Mm = pose_noise.perturb(P) if (pose_noise is not None and cfg.odometry == "pose") else P
+            odo = se3.inv(M_prev) @ Mm if M_prev is not None else None
+            if odo is not None and cfg.odometry == "compensated" and phase:
+                # the motion relative to the tissue: the probe's, less the predicted target twist
+                odo = odo @ se3.exp_twist(-dt * vhat)
+            M_prev = Mm
+            ob = sensor.observe(T_img, odometry=odo, gradient=use_grad)
+            s = ob.s
+            np.subtract(s, s_star, out=e)
+            C = float(np.sqrt(np.dot(e, e) / n))
+            ms = float(s.mean())
+            var_s = float(np.dot(s, s)) - n * ms * ms
+            rho = float(np.dot(s, sc)) / (math.sqrt(max(var_s, 1e-30)) * sc_norm + 1e-30)
+            sat = False
+            v = np.zeros(6)
+            if ob.outside > cfg.max_outside:
+                reason = StopReason.ROI_OUT_OF_VOLUME
+                message = (f"{ob.outside:.0%} of the ROI samples are outside the volume at t = {t:.2f} s "
+                           f"(limit {cfg.max_outside:.0%})")
+            elif not math.isfinite(C):
+                reason = StopReason.DIVERGED
+                message = f"non-finite visual error at t = {t:.2f} s"
+            elif phase == 0:
+                v[2] = fc.init_speed if k < fc.n_init else -fc.init_speed
+            else:
+                if contact is not None:   # the F/T reading of this image's pose
+                    v_rel = v_prev - twist_in_frame(motion.twist(t), T_vol_ee)  # relative to the skin
+                    Hc = contact.measure(T_vol_ee, T_world=T_ee, v_rel=v_rel)
+                if cc.matrix == "current":
+                    gL = (ob.gx, ob.gy, ob.gz)
+                elif cc.matrix == "desired":
+                    gL = gstar
+                else:
+                    np.add(ob.gx, gstar[0], out=gm[0])
+                    np.add(ob.gy, gstar[1], out=gm[1])
+                    np.add(ob.gz, gstar[2], out=gm[2])
+                    gm *= 0.5
+                    gL = (gm[0], gm[1], gm[2])
+                normal_equations(*gL, sensor.x, sensor.y, zz, e, H, b)
+                if cc.matrix != "desired" and is_singular(H, cfg.rcond):
+                    reason = StopReason.SINGULAR
+                    message = f"L̂ᵀL̂ is singular at t = {t:.2f} s (no image gradient in the ROI)"
+                else:
+                    v = control_velocity(H, b, cc.gain, cc.law, cc.mu)
+                    if kf is not None:
+                        if has_prev:
+                            # v_meas = v_applied − (L̂ᵀL̂)⁻¹ L̂ᵀ ds / dt (kalman.measure_target_velocity,
+                            # with L̂ᵀds from the fused normal equations: L̂ is never formed)
+                            np.subtract(s, s_prev, out=ds)
+                            normal_equations(*gL, sensor.x, sensor.y, zz, ds, H2, b2)
+                            vm = v_prev - _solve(H, b2) / dt
+                            if contact is not None:
+                                # y_p is under force control and the ROI follows the depth:
+                                # the image no longer sees the target's y motion, the force
+                                # does: skin velocity = probe velocity − d(penetration)/dt
+                                vm[1] = v_prev[1] - (contact.last_force - f_prev) / (contact.k_hat * dt)
+                                if shifted:   # the ROI moved: ds mixes two windows
+                                    vm[[0, 2, 3, 4, 5]] = np.nan
+                            vhat = kf.update(vm)
+                        v = v + vhat
+                    v, sat = saturate(v, cc.max_linear_speed, cc.max_angular_speed)
+                    if not np.all(np.isfinite(v)):
+                        reason = StopReason.DIVERGED
+                        message = f"non-finite twist at t = {t:.2f} s"
+                        v = np.zeros(6)
+                    elif cfg.loss_correlation > 0:
+                        n_low = n_low + 1 if rho < cfg.loss_correlation else 0
+                        if n_low >= cfg.loss_patience:
+                            reason = StopReason.TARGET_LOST
+                            message = (f"image correlation to the desired one ρ = {rho:.2f} stayed below "
+                                       f"{cfg.loss_correlation} for {cfg.loss_patience} iterations "
+                                       f"(t = {t:.2f} s, visual error {C:.1f} grey levels)")
+                            v = np.zeros(6)
+            if reason is not None:
+                v = np.zeros(6)
+            elif contact is not None and phase:
+                v = contact.law(Hc, v)
+                if kf is not None:  # the predicted target twist is fed forward on y_p too
+                    v[1] += vhat[1]
+                n_free = n_free + 1 if contact.last_force < 0.1 * cfg.force else 0
+                if n_free >= cfg.loss_patience:
+                    reason = StopReason.CONTACT_LOST
+                    message = (f"contact lost at t = {t:.2f} s: the measured force stayed below "
+                               f"{0.1 * cfg.force:.2g} N (10 % of the {cfg.force:g} N set point) for "
+                               f"{cfg.loss_patience} iterations; the proportional force law needs "
+                               f"F − F* = v·k/λ_f to follow a skin moving at v: raise --force-gain or "
+                               f"feed the target velocity forward (--kalman)")
+                    v = np.zeros(6)
+                # the anatomy stays in the ROI: follow the depth change relative to the skin
+                dv_roi = roi_v0 + _roi_shift(contact.depth_change(), sensor.probe)
+                shifted = dv_roi != sensor.probe.roi_offset[1]
+                sensor.set_roi_offset(roi_u0, dv_roi)
+                f_prev = contact.last_force
+            np.copyto(s_prev, s)
+            has_prev = True
+            T_ee = carrier.step(v, dt)
+            v_prev = v
+            dt_it = time.perf_counter() - t0
+            if phase:
+                t_loop += dt_it
+                n_loop += 1
+                n_sat += int(sat)
+            # ground truth bookkeeping (not timed)
+            row = trace[k]
+            row[0] = k
+            row[1] = t
+            row[2] = phase
+            row[3] = C
+            row[4] = rho
+            row[c_tgt:c_tgt + 6] = se3.mm_deg_from_pose(Mt)
+            row[c_err:c_err + 6] = se3.mm_deg_from_pose(T_des_inv @ T_img)
+            row[c_v:c_v + 6] = se3.mm_deg_from_vector(v)
+            row[c_vh:c_vh + 6] = se3.mm_deg_from_vector(vhat) if kf is not None else 0.0
+            xi = motion.twist(t) if phase else np.zeros(6)
+            row[c_vt:c_vt + 6] = se3.mm_deg_from_vector(twist_in_frame(xi, T_vol_ee))
+            if use_grad and ob.gz is not None:
+                row[col["gz_pixel"]] = float(ob.gz[pflat]) * 1e-3
+                row[col["gz_ratio"]] = float(np.dot(ob.gz, gstar[2])) / gzs_norm2
+                if online:
+                    row[col["gz_updated"]] = float(sensor.estimator.updated.reshape(-1)[pflat])
+            else:
+                row[col["gz_pixel"]] = gz_ref
+                row[col["gz_ratio"]] = 1.0
+            row[col["saturated"]] = float(sat)
+            row[col["outside"]] = ob.outside
+            row[col["iteration_ms"]] = dt_it * 1e3
+            if contact is not None:
+                row[col["force_n"]] = contact.last_force
+                row[col["roi_shift_px"]] = sensor.probe.roi_offset[1] - roi_v0
+            if reason is not None:
+                if reason in (StopReason.TARGET_LOST, StopReason.ROI_OUT_OF_VOLUME, StopReason.CONTACT_LOST):
+                    t_lost = t
+                break
+            if progress is not None and k % 25 == 0:
+                progress(k, C)
+    nrows = k + 1
+    if reason is None:
+        reason = StopReason.ITERATION_LIMIT
+        message = f"tracked the whole duration ({cfg.duration:g} s, {n_track} iterations)"
+    trace = trace[:nrows].copy()
+    tr = trace[trace[:, col["phase"]] == 1]
+    if len(tr):
+        err = tr[:, c_err:c_err + 6]
+        max_err = np.abs(err).max(axis=0)
+        rms_err = np.sqrt(np.mean(err * err, axis=0))
+        Cs = tr[:, col["visual_error"]]
+        max_C, rms_C = float(Cs.max()), float(np.sqrt(np.mean(Cs * Cs)))
+        tracked = float(tr[-1, col["time_s"]])
+    else:
+        max_err = rms_err = np.zeros(6)
+        max_C = rms_C = 0.0
+        tracked = 0.0
+    final_img = sensor.observe(T_img, gradient=False).image.copy()   # the last image seen
+    sensor.reset()
+    lost = reason in (StopReason.TARGET_LOST, StopReason.ROI_OUT_OF_VOLUME, StopReason.DIVERGED,
+                      StopReason.SINGULAR, StopReason.CONTACT_LOST)
+    vt = tr[:, c_vt:c_vt + 6] if len(tr) else np.zeros((1, 6))
+    extra = {
+        "probe": cfg.probe, "probe_geometry": geometry, "gradient": fc.gradient, "matrix": cc.matrix,
+        "law": cc.law,
+        "gain": cc.gain, "period_s": dt, "duration_s": cfg.duration, "motion": repr(motion),
+        "kalman": bool(cfg.kalman), "odometry": cfg.odometry, "robot": cfg.robot,
+        "smoothing_mm": fc.smoothing[-1] * 1e3, "prefilter": fc.prefilter,
+        "init_iterations": n_pre, "lost_time_s": t_lost,
+        "min_correlation": float(tr[:, col["correlation"]].min()) if len(tr) else None,
+        "loss_correlation": cfg.loss_correlation, "loss_patience": cfg.loss_patience,
+        "noise_floor": noise_floor, "intensity_noise_variance": cfg.intensity_noise,
+        "pose_noise": [cfg.pose_noise[0] * 1e3, float(np.rad2deg(cfg.pose_noise[1]))],
+        "calibration_error": [float(x) for x in se3.mm_deg_from_vector(cfg.calibration_error)],
+        "saturated_fraction": n_sat / max(n_loop, 1),
+        "force_n": cfg.force,
+        "median_iteration_ms": float(np.median(tr[:, col["iteration_ms"]])) if len(tr) else None,
+        "max_target_speed_mm_s": float(np.linalg.norm(vt[:, :3], axis=1).max()),
+    }
+    st = tr[tr[:, col["time_s"]] >= cfg.settle_time - 1e-9] if len(tr) else tr
+    extra["settle_time_s"] = cfg.settle_time
+    if len(st):
+        es = st[:, c_err:c_err + 6]
+        extra["steady_max_pose_error"] = [round(float(x), 6) for x in np.abs(es).max(axis=0)]
+        extra["steady_rms_pose_error"] = [round(float(x), 6) for x in np.sqrt(np.mean(es * es, axis=0))]
+        extra["steady_max_translation_error_mm"] = float(np.linalg.norm(es[:, :3], axis=1).max())
+        extra["steady_max_visual_error"] = float(st[:, col["visual_error"]].max())
+    else:
+        extra["steady_max_pose_error"] = extra["steady_rms_pose_error"] = None
+        extra["steady_max_translation_error_mm"] = extra["steady_max_visual_error"] = None
+    if contact is not None and len(tr):
+        f = tr[:, col["force_n"]]
+        fs = st[:, col["force_n"]] if len(st) else f
+        extra["final_force_n"] = float(f[-1])
+        extra["max_force_error_n"] = float(np.abs(f - cfg.force).max())
+        extra["steady_max_force_error_n"] = float(np.abs(fs - cfg.force).max())
+        extra["max_roi_shift_px"] = int(np.abs(tr[:, col["roi_shift_px"]]).max())
+    if cfg.kalman and len(tr) > 1:
+        dv = tr[1:, c_vh:c_vh + 6] - tr[1:, c_vt:c_vt + 6]
+        extra["kalman_rms_velocity_error"] = [round(float(x), 6) for x in np.sqrt(np.mean(dv * dv, axis=0))]
+        extra["kalman_q"] = list(cfg.kalman_q)
+        extra["kalman_r"] = list(cfg.kalman_r)
+        extra["kalman_order"] = cfg.kalman_order
+    if isinstance(motion, SinusoidalMotion):   # A·ω/√(λ² + ω²) per axis (mm, deg)
+        amp = np.abs(motion.amplitude)
+        per = motion.period
+        extra["proportional_lag_estimate"] = [
+            round(proportional_lag(a, p, cc.gain) * (1e3 if j < 3 else float(np.rad2deg(1.0))), 4)
+            for j, (a, p) in enumerate(zip(amp, per, strict=True))]
+    return TrackingResult(
+        lost=lost, reason=reason, message=message, iterations=nrows, tracked_time=tracked,
+        max_pose_error=max_err, rms_pose_error=rms_err, max_visual_error=max_C, rms_visual_error=rms_C,
+        mean_iteration_ms=t_loop / max(n_loop, 1) * 1e3, trace=trace, desired_roi=desired_img,
+        final_roi=final_img, gz_pixel=pix, gz_reference=gz_ref, extra=extra)
