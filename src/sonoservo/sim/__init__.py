@@ -32,8 +32,11 @@ from .arm import (  # noqa: F401
     inverse_kinematics,
     ArmRobot,
 )
+from .carriers import CARRIERS, ArmProbe, FreeProbe, ProbeCarrier, make_probe_robot  # noqa: F401
+from .contact import Contact, roi_shift  # noqa: F401
 
 __all__ = [
+    "CARRIERS", "ArmProbe", "FreeProbe", "ProbeCarrier", "make_probe_robot", "Contact", "roi_shift",
     "AXES",
     "Motion",
     "StaticMotion",

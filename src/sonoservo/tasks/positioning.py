@@ -28,6 +28,8 @@ from sonoservo.imaging.probes import geometry_mm
 from sonoservo.features.sensor import FeatureConfig, Sensor, desired_outside_message, make_sensor
 from sonoservo.servo.stops import StopReason
 from sonoservo.imaging.volume import Volume
+from sonoservo.sim.carriers import make_probe_robot
+from sonoservo.sim.contact import Contact, roi_shift
 
 __all__ = ["SetupConfig", "PositioningConfig", "TaskResult", "run_positioning", "TRACE_COLUMNS", "FIG6_START",
            "FIG8_START"]
@@ -216,121 +218,6 @@ def open_loop_init_twist(k: int, fc: FeatureConfig) -> np.ndarray:
     return -init_motion_twist(k - fc.n_init, fc.n_init, fc.init_speed)
 
 
-def _roi_shift(dy, probe):
-    from sonoservo.servo.force import roi_shift_pixels
-
-    return roi_shift_pixels(dy, probe.pixel_size[1])
-
-
-class FreeProbe:
-    """A free-flying probe: its twist is integrated exactly, ``T ← T·exp(dt·v)``."""
-
-    def __init__(self, T):
-        self.T = np.array(T, dtype=float)
-
-    def step(self, v, dt):
-        self.T = self.T @ se3.exp_twist(np.asarray(v) * dt)
-        return self.T
-
-    def pose(self):
-        return self.T
-
-
-class ArmProbe:
-    """The probe held by a simulated Viper s850 arm, placed so that its ready configuration
-    puts the probe at the initial pose; twists go through q̇ = J⁻¹ eW_p v (damped)."""
-
-    def __init__(self, T):
-        from sonoservo.sim.arm import VIPER850_READY_Q, ArmRobot, probe_mount, viper850
-
-        arm = viper850()
-        eMp = probe_mount()
-        T_b_p = arm.fkine(VIPER850_READY_Q) @ eMp
-        self.robot = ArmRobot(arm, VIPER850_READY_Q, eMp=eMp, T_world_base=np.asarray(T) @ se3.inv(T_b_p))
-
-    def step(self, v, dt):
-        return self.robot.step(v, dt)
-
-    def pose(self):
-        return self.robot.pose()
-
-
-def make_probe_robot(name, T):
-    """'free' or 'viper' probe carrier starting at pose T (volume frame)."""
-    if name == "free":
-        return FreeProbe(T)
-    if name == "viper":
-        return ArmProbe(T)
-    raise ValueError(f"robot must be 'free' or 'viper', got {name!r}")
-
-
-class Contact:
-    """Simulated contact with the tissue and the hybrid force/vision law (eq. 32–35).
-
-    The skin is the plane through the transducer face at the desired pose, pushed in by
-    F*/k so that the desired pose is the force equilibrium; a force/torque sensor above
-    the probe measures gravity (probe mass 0.3 kg, gravity along +y of the volume, the
-    depth axis) + the contact wrench + noise; the controller compensates gravity, expresses
-    the wrench at the contact point (eq. 32–33) and commands y_p by eq. 34, the other five
-    dof by vision (eq. 35, M_s = diag(0, 1, 0, 0, 0, 0)).
-    """
-
-    def __init__(self, probe, T_des, force, stiffness, noise, gain, seed=0):
-        from sonoservo.servo import force as fm
-
-        self.fm = fm
-        self.tip = fm.transducer_face(probe)
-        n = -np.asarray(T_des)[:3, 1]  # out of the tissue, towards the probe
-        tip_w = T_des[:3, :3] @ self.tip + T_des[:3, 3]
-        self.model = fm.ContactModel(point=tip_w + n * (force / stiffness), normal=n,
-                                     stiffness=stiffness, damping=2.0, tip_p=self.tip)
-        self.g = np.array([0.0, 9.81, 0.0])
-        self.T_p_s = np.eye(4)
-        self.T_p_s[1, 3] = self.tip[1] - 0.05  # the sensor 5 cm above the transducer face
-        self.T_s_pc = se3.inv(self.T_p_s) @ fm.contact_frame(self.tip)
-        self.com_s = np.array([0.0, 0.03, 0.0])
-        self.mass = 0.3
-        self.sensor = fm.ForceTorqueSensor(mass=self.mass, com_s=self.com_s, force_noise=noise,
-                                           g_world=self.g, seed=seed)
-        self.H_star = np.array([0.0, force, 0.0, 0.0, 0.0, 0.0])
-        self.gain = gain
-        self.k_hat = stiffness
-        self.last_force = 0.0
-        self.v_prev = np.zeros(6)
-
-    def fuse(self, T_p, v_vision, T_world=None, v_rel=None):
-        """The fused twist (6,) for the probe at ``T_p`` (in the frame of the skin plane).
-
-        T_world : the probe pose in the world (gravity; default ``T_p``, a static tissue);
-        v_rel : the probe twist relative to the tissue over the last period (damping;
-        default the last fused twist).
-        """
-        return self.law(self.measure(T_p, T_world, v_rel), v_vision)
-
-    def measure(self, T_p, T_world=None, v_rel=None) -> np.ndarray:
-        """The contact wrench (6,) at the contact point as the controller measures it: F/T
-        sensor reading, gravity compensated, moved to the contact point (eq. 32–33)."""
-        fm = self.fm
-        H_pc = self.model.wrench(T_p, self.v_prev if v_rel is None else v_rel)
-        R_s = ((T_p if T_world is None else T_world) @ self.T_p_s)[:3, :3]
-        H_s = self.sensor.measure(R_s, H_pc, self.T_s_pc)
-        H = fm.contact_wrench(H_s, self.T_s_pc, R_s, self.mass, self.com_s, self.g)
-        self.last_force = float(H[1])
-        return H
-
-    def law(self, H, v_vision) -> np.ndarray:
-        """Eq. 34–35: y_p from the force law on the measured wrench H, the rest from vision."""
-        fm = self.fm
-        v = fm.fuse(fm.force_control_velocity(H, self.H_star, self.gain, self.k_hat), v_vision)
-        self.v_prev = v
-        return v
-
-    def depth_change(self) -> float:
-        """The probe's y displacement relative to the skin (m, + = deeper) since it was at the
-        set-point force, from the last measured force: (F − F*)/k̂."""
-        return (self.last_force - float(self.H_star[1])) / self.k_hat
-
-
 def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | None = None,
                     progress=None) -> TaskResult:
     """Run a positioning task; returns a :class:`TaskResult`.
@@ -483,7 +370,7 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
                 v = contact.fuse(T, v)
                 # the same anatomy stays in the ROI: shift it by the probe's y displacement
                 dy = (se3.inv(T_meas_des) @ M)[1, 3]
-                sensor.set_roi_offset(sensor.probe.roi_offset[0], roi_v0 + _roi_shift(dy, sensor.probe))
+                sensor.set_roi_offset(sensor.probe.roi_offset[0], roi_v0 + roi_shift(dy, sensor.probe))
             T_prev = T
             T = robot.step(v, dt)
             dt_it = time.perf_counter() - t0

@@ -384,12 +384,12 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
     # -- state -------------------------------------------------------------------------------
     M0 = motion.pose(0.0)
     T_ee = M0 @ T_des @ dT_inv               # the image is the desired one at t = 0
-    from sonoservo.tasks.positioning import make_probe_robot
+    from sonoservo.sim.carriers import make_probe_robot
 
     carrier = make_probe_robot(cfg.robot, T_ee)  # free-flying probe or the Viper arm
     contact = None
     if cfg.force > 0:
-        from sonoservo.tasks.positioning import Contact, _roi_shift
+        from sonoservo.sim.contact import Contact, roi_shift
 
         # the skin moves with the volume: the contact is evaluated in the volume frame
         contact = Contact(sensor.probe, T_des @ dT_inv, cfg.force, cfg.contact_stiffness, cfg.force_noise,
@@ -526,7 +526,7 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
                                f"feed the target velocity forward (--kalman)")
                     v = np.zeros(6)
                 # the anatomy stays in the ROI: follow the depth change relative to the skin
-                dv_roi = roi_v0 + _roi_shift(contact.depth_change(), sensor.probe)
+                dv_roi = roi_v0 + roi_shift(contact.depth_change(), sensor.probe)
                 shifted = dv_roi != sensor.probe.roi_offset[1]
                 sensor.set_roi_offset(roi_u0, dv_roi)
                 f_prev = contact.last_force
