@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from sonoservo.servo.laws import (ControlConfig, StopConfig, StopMonitor, control_velocity, difference_image,
-                               is_singular, saturate, visual_error)
+from sonoservo.servo.laws import ControlConfig, control_velocity, difference_image, is_singular, saturate, visual_error
+from sonoservo.servo.stops import StopConfig, StopMonitor
 from sonoservo.servo.stops import StopReason
 
 

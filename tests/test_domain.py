@@ -15,7 +15,8 @@ import pytest
 from scipy import ndimage
 
 from sonoservo import cli
-from sonoservo.servo.laws import ControlConfig, StopConfig
+from sonoservo.servo.laws import ControlConfig
+from sonoservo.servo.stops import StopConfig
 from sonoservo.features.sensor import FeatureConfig
 from sonoservo.servo.stops import StopReason
 from sonoservo.studies import domain as D

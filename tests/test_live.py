@@ -30,7 +30,8 @@ from sonoservo.bridges.serve_sim import (
     _Motion,
 )
 from sonoservo.cli import main
-from sonoservo.servo.laws import ControlConfig, StopConfig
+from sonoservo.servo.laws import ControlConfig
+from sonoservo.servo.stops import StopConfig
 from sonoservo.tasks.live import LIVE_TRACE_COLUMNS, LiveConfig, run_live
 from sonoservo.servo.safety import SafetyConfig, SafetySupervisor
 from sonoservo.features.sensor import FeatureConfig

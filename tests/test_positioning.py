@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from sonoservo.servo.laws import ControlConfig, StopConfig
+from sonoservo.servo.laws import ControlConfig
+from sonoservo.servo.stops import StopConfig
 from sonoservo.imaging.phantom import default_phantom
 from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D
 from sonoservo.features.sensor import FeatureConfig, make_sensor

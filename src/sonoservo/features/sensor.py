@@ -21,6 +21,12 @@ name           probes                  ∇I from
                                        (reference; not available on a real scanner)
 =============  ======================  ==============================================
 
+Frame sources: a sensor made from a volume renders its frames at the probe pose it is given
+(the simulator); one made by :meth:`Sensor.for_images` takes the B-mode images of a real
+scanner (OpenIGTLink, PLUS files) instead: the same crop (ROI + the margins of the filters),
+pre-filter, on-line estimator and :class:`Observation`. Its ``outside`` is the fraction of
+"no echo" ROI pixels (at or below ``black_level``: out of the volume, lost contact).
+
 Pre-filter (``FeatureConfig.prefilter``): ``"volume"`` smooths the volume once per σ
 (3-D Gaussian, the fastest in simulation), ``"image"`` smooths each rendered frame
 in-plane (what a real scanner pipeline does). σ = 0 gives the paper's raw intensities.
@@ -32,12 +38,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sonoservo.features import filters as ft
+from sonoservo import features as ft  # the package re-exports prefilter, sobel, online
 from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D
 from sonoservo.imaging.render import render_frames
 from sonoservo.imaging.volume import Volume
 
-__all__ = ["DEFAULT_SMOOTHING", "desired_outside_message", "FeatureConfig", "Observation", "Sensor", "make_sensor", "GRADIENTS"]
+__all__ = ["FrameError", "DEFAULT_SMOOTHING", "desired_outside_message", "FeatureConfig", "Observation", "Sensor", "make_sensor", "GRADIENTS"]
 
 GRADIENTS = {
     "2d": ("online", "filters", "exact"),
@@ -133,9 +139,15 @@ class Observation:
 class Sensor:
     """Renders features and gradients of one probe in one volume (state: buffers, σ, estimator)."""
 
-    def __init__(self, volume: Volume, probe, config: FeatureConfig, noise=None,
-                 volumes: dict | None = None):
+    def __init__(self, volume: Volume | None, probe, config: FeatureConfig, noise=None,
+                 volumes: dict | None = None, black_level: float = 0.0):
         kind = probe.kind
+        self.external = volume is None   # frames come from outside (Sensor.for_images)
+        self.black_level = float(black_level)
+        self.revision = 0   # +1 whenever the feature geometry changes (σ, ROI shift)
+        if self.external and (kind != "2d" or config.gradient != "online" or config.prefilter != "image"):
+            raise ValueError("external images need a 2d probe, gradient='online' and prefilter='image' "
+                             "(there is no volume to filter or to take parallel images from)")
         if config.gradient not in GRADIENTS[kind]:
             raise ValueError(
                 f"gradient {config.gradient!r} is not available for the {kind} probe; "
@@ -153,23 +165,78 @@ class Sensor:
         self._nbuf = None
         self.sigma = None
         self._estimator = None
-        if config.prefilter == "volume":  # every σ of a schedule now, not inside the servo loop
+        if config.prefilter == "volume" and not self.external:  # every σ of a schedule now, not inside the loop
             for sig in config.smoothing:
                 self._smoothed_volume(sig)
         self.set_sigma(config.smoothing[0])
+
+    @classmethod
+    def for_images(cls, shape, spacing, config: FeatureConfig | None = None, roi_size=(100, 150),
+                   roi_offset=(0, 0), black_level: float = 0.0) -> "Sensor":
+        """A sensor for external B-mode images of ``shape`` (H, W) pixels of ``spacing``
+        (s_u, s_v) m: features of the ROI (``roi_size`` (w, h) pixels, centred, shifted by
+        ``roi_offset`` (du, dv); clipped so that the ROI and the margin of the pre-filter and
+        the on-line estimator fit), in-plane pre-filter at ``config.smoothing[0]``, gz by the
+        on-line estimator. :meth:`observe` then takes an image (H, W) instead of a pose.
+
+        >>> import numpy as np
+        >>> s = Sensor.for_images((120, 100), (0.5e-3, 0.5e-3), FeatureConfig(smoothing=(1e-3,)),
+        ...                       roi_size=(40, 60))
+        >>> img = np.random.default_rng(0).uniform(0, 255, (120, 100)).astype(np.float32)
+        >>> ob = s.observe(img)
+        >>> ob.s.shape, ob.outside
+        ((2400,), 0.0)
+        """
+        from sonoservo.imaging.probes import ProbeError
+
+        import dataclasses
+
+        fc = dataclasses.replace(config or FeatureConfig(), gradient="online", prefilter="image")
+        if len(fc.smoothing) != 1:   # no coarse-to-fine without a volume to re-render: the finest σ
+            fc = dataclasses.replace(fc, smoothing=(fc.smoothing[-1],))
+        H, W = (int(n) for n in shape)
+        sp = np.asarray(spacing, float).reshape(-1)
+        if sp.shape != (2,) or not np.all(np.isfinite(sp)) or np.any(sp <= 0):
+            raise ValueError(f"pixel spacing must be (s_u, s_v) > 0 m, got {spacing!r}")
+        sp = (float(sp[0]), float(sp[1]))
+        m = ft.margin_for(fc.smoothing[0], sp, ft.online_margin(fc.online_reference))
+        rw, rh = min(int(roi_size[0]), W - 2 * m), min(int(roi_size[1]), H - 2 * m)
+        if rw < 3 or rh < 3:
+            raise ValueError(f"the {W}×{H} image is too small: the ROI needs a {m}-pixel margin on each "
+                             f"side (on-line estimator and pre-filter at σ = {fc.smoothing[0] * 1e3:g} mm)")
+        try:
+            probe = Probe2D(width=W, height=H, pixel_size=sp, roi_size=(rw, rh), roi_offset=tuple(roi_offset))
+        except ProbeError as exc:
+            raise ValueError(f"roi_offset {tuple(roi_offset)}: {exc}") from None
+        u_lo, v_lo, nu, nv = probe.window(m)
+        if u_lo < 0 or v_lo < 0 or u_lo + nu > W or v_lo + nv > H:
+            raise ValueError(f"roi_offset {tuple(roi_offset)} moves the ROI {rw}×{rh} and its {m}-pixel "
+                             f"margin out of the {W}×{H} image")
+        return cls(None, probe, fc, black_level=black_level)
+
+    @property
+    def noisy(self) -> bool:
+        """Whether the simulated images carry intensity noise (two looks differ)."""
+        return self.noise is not None
+
+    def desired_error(self, outside: float) -> str | None:
+        """Why a desired observation with this ``outside`` fraction is unusable (None: fine)."""
+        if self.external or outside <= 0:
+            return None
+        return desired_outside_message(outside, self)
 
     # -- configuration ---------------------------------------------------------------
     @property
     def volume(self) -> Volume:
         """The volume rendered from (smoothed once when prefilter='volume')."""
-        if self.cfg.prefilter == "volume":
+        if self.cfg.prefilter == "volume" and not self.external:
             return self._volumes[self.sigma]
         return self.volume_raw
 
     def set_sigma(self, sigma: float) -> None:
         """Switch the pre-filter σ (m); rebuilds the buffers of the window it needs."""
         self.sigma = float(sigma)
-        if self.cfg.prefilter == "volume":
+        if self.cfg.prefilter == "volume" and not self.external:
             self._smoothed_volume(self.sigma)
         self._setup()
 
@@ -260,8 +327,11 @@ class Sensor:
                                                          reference=cfg.online_reference)
             if old is not None and old.shape == self._estimator.shape:
                 self._estimator._gz[...] = old.gz  # keep what was learnt
-        # reference estimator for L_s* with a 2-D probe: 5 parallel images
-        self._ref = None
+        if self.external:   # where the window lies in the external image, and the raw ROI
+            u_lo, v_lo, nu, nv = probe.window(m)
+            self._win = (slice(v_lo, v_lo + nv), slice(u_lo, u_lo + nu))
+            self._roi_slices = probe.roi.slices
+        self.revision += 1
 
     # -- measurement -----------------------------------------------------------------
     @property
@@ -277,7 +347,22 @@ class Sensor:
         if self._estimator is not None:
             self._estimator.reset()
 
+    def _image_frames(self, image):
+        """The external image's window as a (1, nv, nu) stack, and the "no echo" fraction."""
+        img = np.asarray(image)
+        if img.shape != (self.probe.height, self.probe.width):
+            raise FrameError(f"image of shape {img.shape}, expected {(self.probe.height, self.probe.width)} "
+                             f"(the geometry this sensor was made for): the image size changed")
+        self._buf[0] = img[self._win]
+        roi = img[self._roi_slices]
+        return self._buf, float(np.count_nonzero(roi <= self.black_level)) / roi.size
+
     def _render(self, T, want_grad=False):
+        if self.external:
+            imgs, outside = self._image_frames(T)
+            if self._fbuf is not None:
+                imgs = ft.gaussian_prefilter_images(imgs, self.probe.pixel_size, self.sigma, out=self._fbuf)
+            return imgs, _Rendered(outside)
         r = render_frames(self.volume, T, self.frames, out=self._buf, gradient=want_grad,
                           grad_out=self._gbuf)
         imgs = r.images
@@ -299,7 +384,8 @@ class Sensor:
         return imgs, r
 
     def observe(self, T: np.ndarray, odometry: np.ndarray | None = None, gradient: bool = True) -> Observation:
-        """Measure at the true image pose ``T`` (4×4, volume frame).
+        """Measure at the true image pose ``T`` (4×4, volume frame) — or, for a sensor of
+        external images (:meth:`for_images`), on the image ``T`` (H, W).
 
         ``odometry`` is the measured motion of the image frame since the previous call
         (T_k_k1, 4×4), used by the on-line estimator. ``gradient=False`` skips ∇I (and
@@ -354,6 +440,9 @@ class Sensor:
         Returns (gx, gy, gz) float32 (N,) copies. This is the paper's L_s* "computed once
         at the desired pose" (a small back-and-forth elevation motion of a 2-D probe).
         """
+        if self.external:
+            raise ValueError("no reference gradient from external images: L_s* needs parallel images of a "
+                             "volume; use the current interaction matrix")
         if self.kind == "2d" and self.cfg.gradient in ("online", "filters"):
             import copy
 
@@ -383,6 +472,19 @@ class Sensor:
         if mask is not None:
             img = img * mask
         return img
+
+
+class FrameError(ValueError):
+    """An external image does not fit the geometry of the sensor (size changed)."""
+
+
+class _Rendered:
+    """What :meth:`Sensor._render` returns for an external image: only ``outside``."""
+
+    __slots__ = ("outside",)
+
+    def __init__(self, outside):
+        self.outside = outside
 
 
 def desired_outside_message(outside: float, sensor: Sensor) -> str:

@@ -6,15 +6,16 @@ the safety supervisor, and :class:`IntensityServo`, the one servo iteration ever
 from .stops import (  # noqa: F401
     StopReason,
     SAFE_STOPS,
+    StopConfig,
+    StopMonitor,
 )
 from .laws import (  # noqa: F401
     ControlConfig,
-    StopConfig,
     control_velocity,
     saturate,
     visual_error,
-    StopMonitor,
     is_singular,
+    spectrum,
     difference_image,
 )
 from .interaction import (  # noqa: F401
@@ -27,7 +28,6 @@ from .interaction import (  # noqa: F401
 from .kalman import (  # noqa: F401
     measure_target_velocity,
     TargetVelocityKalman,
-    TargetVelocityEstimator,
 )
 from .force import (  # noqa: F401
     GRAVITY,
@@ -44,6 +44,14 @@ from .force import (  # noqa: F401
     fuse,
     roi_shift_pixels,
 )
+from .servo import (  # noqa: F401
+    ServoConfig,
+    Command,
+    ServoHistory,
+    IntensityServo,
+    open_loop_init_twist,
+    HISTORY_COLUMNS,
+)
 from .safety import (  # noqa: F401
     SafetyConfig,
     Decision,
@@ -51,8 +59,15 @@ from .safety import (  # noqa: F401
     SafetySupervisor,
     SupervisedRobot,
 )
+from .schedule import CoarseToFine  # noqa: F401
 
 __all__ = [
+    "ServoConfig",
+    "Command",
+    "ServoHistory",
+    "IntensityServo",
+    "open_loop_init_twist",
+    "HISTORY_COLUMNS",
     "StopReason",
     "SAFE_STOPS",
     "ControlConfig",
@@ -62,6 +77,7 @@ __all__ = [
     "visual_error",
     "StopMonitor",
     "is_singular",
+    "spectrum",
     "difference_image",
     "interaction_matrix",
     "interaction_matrix_pixels",
@@ -70,7 +86,6 @@ __all__ = [
     "normal_equations_mean",
     "measure_target_velocity",
     "TargetVelocityKalman",
-    "TargetVelocityEstimator",
     "GRAVITY",
     "force_transform",
     "contact_frame",
@@ -89,4 +104,5 @@ __all__ = [
     "SafetyEvent",
     "SafetySupervisor",
     "SupervisedRobot",
+    "CoarseToFine",
 ]

@@ -7,8 +7,7 @@ L̂ is the current interaction matrix, the desired one L_s* (computed once) or t
 mean. Only the 6×6 normal equations are solved. The twist is then saturated
 (linear and angular norms) keeping its direction.
 
-:class:`StopMonitor` decides, iteration by iteration, whether the run ends and why
-(:class:`sonoservo.servo.stops.StopReason`).
+The stop criteria are in :mod:`sonoservo.servo.stops`.
 """
 
 from __future__ import annotations
@@ -17,10 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sonoservo.servo.stops import StopReason
 
-__all__ = ["ControlConfig", "StopConfig", "control_velocity", "saturate", "visual_error",
-           "StopMonitor", "is_singular", "difference_image"]
+__all__ = ["ControlConfig", "control_velocity", "saturate", "visual_error", "is_singular",
+           "spectrum", "difference_image"]
 
 
 @dataclass
@@ -52,10 +50,35 @@ class ControlConfig:
             raise ValueError("max_linear_speed and max_angular_speed must be > 0")
 
 
-def is_singular(H: np.ndarray, rcond: float = 1e-12) -> bool:
-    """Whether the 6×6 ``H = LᵀL`` is numerically singular (eigenvalue ratio below rcond)."""
+def spectrum(H: np.ndarray, rcond: float = 1e-12) -> tuple[bool, float]:
+    """(singular, condition number) of the 6×6 ``H = L̂ᵀL̂`` from one eigen-decomposition.
+
+    Singular when an eigenvalue is not finite, the largest is ≤ 0, or the smallest is
+    ≤ ``rcond`` × the largest: the test is relative to the matrix's own scale, so that
+    H and c·H (another grey-level range, another unit) get the same answer
+    (docs/MODEL.md §5). The condition number is λ_max/λ_min (inf when singular).
+
+    >>> import numpy as np
+    >>> spectrum(np.diag([1.0, 2, 3, 4, 5, 6]))
+    (False, 6.0)
+    >>> spectrum(1e-30 * np.eye(6))[0]      # tiny but well conditioned: not singular
+    False
+    """
     w = np.linalg.eigvalsh(H)
-    return (not np.all(np.isfinite(w))) or w[-1] <= 0 or w[0] <= rcond * w[-1]
+    if (not np.all(np.isfinite(w))) or w[-1] <= 0 or w[0] <= rcond * w[-1]:
+        return True, float("inf")
+    return False, float(w[-1] / w[0])
+
+
+def is_singular(H: np.ndarray, rcond: float = 1e-12) -> bool:
+    """Whether the 6×6 ``H = L̂ᵀL̂`` is numerically singular (eigenvalue ratio below rcond;
+    see :func:`spectrum`).
+
+    >>> import numpy as np
+    >>> is_singular(np.diag([1.0, 1, 1, 1, 1, 0]))
+    True
+    """
+    return spectrum(H, rcond)[0]
 
 
 def control_velocity(H: np.ndarray, b: np.ndarray, gain: float, law: str = "gn", mu: float = 0.01) -> np.ndarray:
@@ -92,96 +115,3 @@ def visual_error(s: np.ndarray, s_star: np.ndarray) -> float:
 def difference_image(image: np.ndarray, desired: np.ndarray) -> np.ndarray:
     """I_diff = (I − I*)/2 + 127.5, the paper's difference image (uniform grey at the goal)."""
     return (np.asarray(image, np.float32) - np.asarray(desired, np.float32)) / 2.0 + 127.5
-
-
-@dataclass
-class StopConfig:
-    """When a servo run ends.
-
-    converged: C ≤ visual_tol and the twist below (linear_tol m/s, angular_tol rad/s) per
-    unit gain (‖v‖/λ, i.e. roughly the remaining pose error) for ``hold`` iterations; the
-    twist is averaged (exponential moving average over ~``velocity_window`` iterations) so
-    that image-noise jitter, which averages out, does not prevent convergence.
-    stalled: the same velocity test holds but C stays above visual_tol (a local minimum).
-    diverged: C above ``diverge_factor`` × its minimum (+ 1 grey level) for ``diverge_patience``
-    iterations. roi_out: more than ``max_outside`` of the samples outside the volume.
-    """
-
-    max_iter: int = 2000
-    visual_tol: float = 1.0
-    linear_tol: float = 2e-5
-    angular_tol: float = np.deg2rad(0.02)
-    hold: int = 5
-    velocity_window: int = 20
-    stall_patience: int = 100
-    diverge_factor: float = 2.0
-    diverge_patience: int = 20
-    max_outside: float = 0.25
-    rcond: float = 1e-12
-
-    def __post_init__(self):
-        if int(self.max_iter) < 1:
-            raise ValueError(f"max_iter must be ≥ 1, got {self.max_iter}")
-        if not (0 < self.max_outside <= 1):
-            raise ValueError(f"max_outside must be in (0, 1], got {self.max_outside}")
-        if self.visual_tol < 0:
-            raise ValueError(f"visual_tol must be ≥ 0 grey levels, got {self.visual_tol}")
-
-
-class StopMonitor:
-    """Tracks a run and returns a :class:`StopReason` when it must end, else None."""
-
-    def __init__(self, config: StopConfig, gain: float):
-        self.cfg = config
-        self.gain = gain
-        self.c_min = np.inf
-        self.n_small = 0
-        self.n_grow = 0
-        self.message = ""
-        self.v_avg = None
-
-    def check_safety(self, outside: float, H: np.ndarray | None = None) -> StopReason | None:
-        """Stops that must be taken *before* a velocity is applied."""
-        if outside > self.cfg.max_outside:
-            self.message = (f"{outside:.0%} of the ROI samples are outside the volume "
-                            f"(limit {self.cfg.max_outside:.0%})")
-            return StopReason.ROI_OUT_OF_VOLUME
-        if H is not None and is_singular(H, self.cfg.rcond):
-            self.message = "the interaction matrix L̂ᵀL̂ is singular (no image gradient in the ROI?)"
-            return StopReason.SINGULAR
-        return None
-
-    def update(self, k: int, C: float, v: np.ndarray) -> StopReason | None:
-        """After iteration k with visual error C (grey) and commanded twist v (6,)."""
-        cfg = self.cfg
-        if not np.isfinite(C) or not np.all(np.isfinite(v)):
-            self.message = "non-finite visual error or velocity"
-            return StopReason.DIVERGED
-        self.c_min = min(self.c_min, C)
-        if C > cfg.diverge_factor * self.c_min + 1.0:
-            self.n_grow += 1
-            if self.n_grow >= cfg.diverge_patience:
-                self.message = (f"visual error {C:.2f} grey levels stayed above {cfg.diverge_factor}× "
-                                f"its minimum {self.c_min:.2f} for {cfg.diverge_patience} iterations")
-                return StopReason.DIVERGED
-        else:
-            self.n_grow = 0
-        # the velocity test runs on a short moving average of the twist, so that noise-driven
-        # jitter (which averages out) does not hide a converged run
-        a = 2.0 / (cfg.velocity_window + 1.0)
-        self.v_avg = np.array(v, dtype=float) if self.v_avg is None else (1 - a) * self.v_avg + a * v
-        va = self.v_avg
-        small = (np.linalg.norm(va[:3]) / self.gain <= cfg.linear_tol
-                 and np.linalg.norm(va[3:]) / self.gain <= cfg.angular_tol)
-        self.n_small = self.n_small + 1 if small else 0
-        if small and C <= cfg.visual_tol and self.n_small >= cfg.hold:
-            self.message = f"visual error {C:.3f} ≤ {cfg.visual_tol} grey levels and velocity below tolerance"
-            return StopReason.CONVERGED
-        if self.n_small >= cfg.stall_patience:
-            self.message = (f"velocity ~0 for {cfg.stall_patience} iterations with visual error "
-                            f"{C:.2f} > {cfg.visual_tol} grey levels (local minimum)")
-            return StopReason.STALLED
-        if k + 1 >= cfg.max_iter:
-            self.message = f"iteration limit {cfg.max_iter} reached (visual error {C:.3f})"
-            return StopReason.ITERATION_LIMIT
-        return None

@@ -1,10 +1,19 @@
-"""Why a servo run (or a supervised robot) stopped. Every run ends with one of these."""
+"""Why a servo run (or a supervised robot) stopped, and the tests that decide it.
+
+Every run ends with one :class:`StopReason`; :class:`StopMonitor` applies the tests of a
+:class:`StopConfig` iteration by iteration (docs/MODEL.md §5).
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from enum import Enum
 
-__all__ = ["StopReason", "SAFE_STOPS"]
+import numpy as np
+
+from sonoservo.servo.laws import is_singular
+
+__all__ = ["StopReason", "SAFE_STOPS", "StopConfig", "StopMonitor"]
 
 
 class StopReason(str, Enum):
@@ -29,3 +38,109 @@ class StopReason(str, Enum):
 
 
 SAFE_STOPS = frozenset(r for r in StopReason if r not in (StopReason.CONVERGED, StopReason.ITERATION_LIMIT))
+
+
+@dataclass
+class StopConfig:
+    """When a servo run ends.
+
+    converged: C ≤ visual_tol and the twist below (linear_tol m/s, angular_tol rad/s) per
+    unit gain (‖v‖/λ, i.e. roughly the remaining pose error) for ``hold`` iterations; the
+    twist is averaged (exponential moving average over ~``velocity_window`` iterations) so
+    that image-noise jitter, which averages out, does not prevent convergence.
+    stalled: the same velocity test holds but C stays above visual_tol (a local minimum).
+    diverged: C above ``diverge_factor`` × its minimum (+ 1 grey level) for ``diverge_patience``
+    iterations. roi_out: more than ``max_outside`` of the samples outside the volume.
+    target lost (tracking): the zero-mean normalised cross-correlation ρ(s, s*) below
+    ``loss_correlation`` for ``loss_patience`` iterations (0 disables). ρ is 1 at the target
+    and ≈ 0 for an unrelated image of the same tissue, whatever the contrast.
+    rcond : the singularity test of L̂ᵀL̂, relative to its largest eigenvalue.
+
+    >>> StopConfig(max_iter=500).visual_tol
+    1.0
+    """
+
+    max_iter: int = 2000
+    visual_tol: float = 1.0
+    linear_tol: float = 2e-5
+    angular_tol: float = np.deg2rad(0.02)
+    hold: int = 5
+    velocity_window: int = 20
+    stall_patience: int = 100
+    diverge_factor: float = 2.0
+    diverge_patience: int = 20
+    max_outside: float = 0.25
+    rcond: float = 1e-12
+    loss_correlation: float = 0.0
+    loss_patience: int = 10
+
+    def __post_init__(self):
+        if int(self.max_iter) < 1:
+            raise ValueError(f"max_iter must be ≥ 1, got {self.max_iter}")
+        if not (0 < self.max_outside <= 1):
+            raise ValueError(f"max_outside must be in (0, 1], got {self.max_outside}")
+        if not (0.0 <= self.loss_correlation < 1.0):
+            raise ValueError(f"loss_correlation must be in [0, 1) (0 disables), got {self.loss_correlation}")
+        if int(self.loss_patience) != self.loss_patience or self.loss_patience < 1:
+            raise ValueError(f"loss_patience must be an integer ≥ 1 iterations, got {self.loss_patience}")
+        if self.visual_tol < 0:
+            raise ValueError(f"visual_tol must be ≥ 0 grey levels, got {self.visual_tol}")
+
+
+class StopMonitor:
+    """Tracks a run and returns a :class:`StopReason` when it must end, else None."""
+
+    def __init__(self, config: StopConfig, gain: float):
+        self.cfg = config
+        self.gain = gain
+        self.c_min = np.inf
+        self.n_small = 0
+        self.n_grow = 0
+        self.message = ""
+        self.v_avg = None
+
+    def check_safety(self, outside: float, H: np.ndarray | None = None) -> StopReason | None:
+        """Stops that must be taken *before* a velocity is applied."""
+        if outside > self.cfg.max_outside:
+            self.message = (f"{outside:.0%} of the ROI samples are outside the volume "
+                            f"(limit {self.cfg.max_outside:.0%})")
+            return StopReason.ROI_OUT_OF_VOLUME
+        if H is not None and is_singular(H, self.cfg.rcond):
+            self.message = "the interaction matrix L̂ᵀL̂ is singular (no image gradient in the ROI?)"
+            return StopReason.SINGULAR
+        return None
+
+    def update(self, k: int, C: float, v: np.ndarray) -> StopReason | None:
+        """After iteration k with visual error C (grey) and commanded twist v (6,)."""
+        cfg = self.cfg
+        if not np.isfinite(C) or not np.all(np.isfinite(v)):
+            self.message = "non-finite visual error or velocity"
+            return StopReason.DIVERGED
+        self.c_min = min(self.c_min, C)
+        if C > cfg.diverge_factor * self.c_min + 1.0:
+            self.n_grow += 1
+            if self.n_grow >= cfg.diverge_patience:
+                self.message = (f"visual error {C:.2f} grey levels stayed above {cfg.diverge_factor}× "
+                                f"its minimum {self.c_min:.2f} for {cfg.diverge_patience} iterations")
+                return StopReason.DIVERGED
+        else:
+            self.n_grow = 0
+        # the velocity test runs on a short moving average of the twist, so that noise-driven
+        # jitter (which averages out) does not hide a converged run
+        a = 2.0 / (cfg.velocity_window + 1.0)
+        self.v_avg = np.array(v, dtype=float) if self.v_avg is None else (1 - a) * self.v_avg + a * v
+        va = self.v_avg
+        small = (np.linalg.norm(va[:3]) / self.gain <= cfg.linear_tol
+                 and np.linalg.norm(va[3:]) / self.gain <= cfg.angular_tol)
+        self.n_small = self.n_small + 1 if small else 0
+        if small and C <= cfg.visual_tol and self.n_small >= cfg.hold:
+            self.message = f"visual error {C:.3f} ≤ {cfg.visual_tol} grey levels and velocity below tolerance"
+            return StopReason.CONVERGED
+        if self.n_small >= cfg.stall_patience:
+            self.message = (f"velocity ~0 for {cfg.stall_patience} iterations with visual error "
+                            f"{C:.2f} > {cfg.visual_tol} grey levels (local minimum)")
+            return StopReason.STALLED
+        if k + 1 >= cfg.max_iter:
+            self.message = f"iteration limit {cfg.max_iter} reached (visual error {C:.3f})"
+            return StopReason.ITERATION_LIMIT
+        return None

@@ -50,21 +50,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from sonoservo.features import filters as ft
+from sonoservo import features as ft
 from sonoservo import se3
-from sonoservo.servo.laws import (
-    ControlConfig,
-    StopConfig,
-    StopMonitor,
-    control_velocity,
-    is_singular,
-    saturate,
-)
+from sonoservo.servo.laws import ControlConfig, control_velocity, is_singular, saturate
+from sonoservo.servo.stops import StopConfig, StopMonitor
 from sonoservo.servo.interaction import normal_equations
 from sonoservo.servo.safety import SafetyConfig, SafetySupervisor
 from sonoservo.features.sensor import FeatureConfig
 from sonoservo.servo.stops import StopReason
-from sonoservo.tasks.positioning import TRACE_COLUMNS, TaskResult, open_loop_init_twist
+from sonoservo.servo.servo import open_loop_init_twist
+from sonoservo.tasks.positioning import TRACE_COLUMNS, TaskResult
 
 __all__ = [
     "ERROR_NAME",

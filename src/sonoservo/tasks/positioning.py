@@ -20,16 +20,17 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from sonoservo import se3
-from sonoservo.servo.laws import (ControlConfig, StopConfig, StopMonitor, control_velocity, is_singular,
-                      saturate, visual_error)
-from sonoservo.features.filters import CoarseToFine, init_motion_twist
-from sonoservo.servo.interaction import interaction_matrix, normal_equations
+from sonoservo.features.sensor import FeatureConfig, Sensor, make_sensor
 from sonoservo.imaging.probes import geometry_mm
-from sonoservo.features.sensor import FeatureConfig, Sensor, desired_outside_message, make_sensor
-from sonoservo.servo.stops import StopReason
 from sonoservo.imaging.volume import Volume
+from sonoservo.servo.interaction import normal_equations
+from sonoservo.servo.laws import ControlConfig, visual_error
+from sonoservo.servo.servo import IntensityServo, ServoConfig
+from sonoservo.servo.stops import StopConfig, StopReason
+from sonoservo.sim.calibration import CalibrationError
 from sonoservo.sim.carriers import make_probe_robot
 from sonoservo.sim.contact import Contact, roi_shift
+from sonoservo.tasks.trace import Trace
 
 __all__ = ["SetupConfig", "PositioningConfig", "TaskResult", "run_positioning", "TRACE_COLUMNS", "FIG6_START",
            "FIG8_START"]
@@ -39,10 +40,15 @@ FIG6_START = (10.0, -8.0, 10.0, -10.0, -10.0, 6.0)
 #: the paper's Fig. 8 initial error (mm, deg)
 FIG8_START = (-10.0, 12.0, -14.0, 10.0, 20.0, -14.0)
 
-TRACE_COLUMNS = ["iteration", "time_s", "visual_error", "sigma_mm",
-                 "tx_mm", "ty_mm", "tz_mm", "rx_deg", "ry_deg", "rz_deg",
-                 "vx_mm_s", "vy_mm_s", "vz_mm_s", "wx_deg_s", "wy_deg_s", "wz_deg_s",
-                 "outside", "iteration_ms"]
+POSE_ERROR_COLUMNS = ["tx_mm", "ty_mm", "tz_mm", "rx_deg", "ry_deg", "rz_deg"]
+TWIST_COLUMNS = ["vx_mm_s", "vy_mm_s", "vz_mm_s", "wx_deg_s", "wy_deg_s", "wz_deg_s"]
+#: columns of :attr:`TaskResult.trace` and trace.csv: the pose error is T_des⁻¹·T (mm, deg),
+#: the twist the one commanded (mm/s, deg/s, probe frame), outside the fraction of samples
+#: outside the volume
+TRACE_COLUMNS = (["iteration", "time_s", "visual_error", "sigma_mm"] + POSE_ERROR_COLUMNS + TWIST_COLUMNS
+                 + ["outside", "iteration_ms"])
+#: named groups of trace columns
+TRACE_GROUPS = {"pose_error": POSE_ERROR_COLUMNS, "twist": TWIST_COLUMNS}
 
 
 
@@ -197,7 +203,7 @@ class TaskResult:
             "final_translation_error_mm": float(np.linalg.norm(e[:3])),
             "final_rotation_error_deg": float(np.linalg.norm(e[3:])),
             "final_visual_error": float(self.final_visual_error),
-            "initial_visual_error": float(self.trace[0, 2]) if len(self.trace) else None,
+            "initial_visual_error": float(self.trace[0, TRACE_COLUMNS.index("visual_error")]) if len(self.trace) else None,
             "mean_iteration_ms": float(self.mean_iteration_ms),
             "median_iteration_ms": (float(np.median(self.trace[:, TRACE_COLUMNS.index("iteration_ms")]))
                                     if len(self.trace) else None),
@@ -205,125 +211,91 @@ class TaskResult:
         }
 
 
-def open_loop_init_twist(k: int, fc: FeatureConfig) -> np.ndarray:
-    """The open-loop elevation motion that initialises the on-line estimator.
+def _noise_models(cfg, sensor, rng):
+    """The pixel noise (set on the sensor) and the pose-measurement noise of a set-up."""
+    from sonoservo.sim.noise import IntensityNoise, PoseNoise
 
-    ``n_init`` periods at +init_speed along z_p (the paper's start), then, with
-    ``init_return``, ``n_init`` periods back at −init_speed so that the probe ends where it
-    started (otherwise the start adds n_init·speed·dt, 4 mm by default, to the elevation
-    error, and doubles it when that error has the same sign).
-    """
-    if k < fc.n_init:
-        return init_motion_twist(k, fc.n_init, fc.init_speed)
-    return -init_motion_twist(k - fc.n_init, fc.n_init, fc.init_speed)
+    sensor.noise = (functools.partial(IntensityNoise(cfg.intensity_noise, seed=rng.integers(2**63)).apply,
+                                      inplace=True)
+                    if cfg.intensity_noise > 0 else None)
+    return PoseNoise(*cfg.pose_noise, seed=rng.integers(2**63)) if max(cfg.pose_noise) > 0 else None
+
+
+def _warm_up(sensor, servo, T_des) -> None:
+    """Load every compiled kernel of the loop once, outside the timed loop (the first call of a
+    numba kernel loads it), including the on-line estimator's sample path."""
+    sensor.reset()
+    ob = sensor.observe(T_des)
+    if servo.online:
+        sensor.observe(T_des, odometry=np.eye(4))
+        step = se3.pose_from_vector(np.array([0.0, 0.0, 1e-3, 0.0, 0.0, 0.0]))
+        sensor.observe(T_des @ step, odometry=step)
+        ob = sensor.observe(T_des, odometry=se3.inv(step))
+    e = np.zeros(sensor.n_features, np.float32)
+    z = sensor.z if sensor.z is not None else e
+    if ob.gx is not None:
+        normal_equations(ob.gx, ob.gy, ob.gz, sensor.x, sensor.y, z, e)
+    sensor.reset()
+
+
+def _record(trace, k, cmd, err, dt, dt_it):
+    trace[k, "iteration"] = k
+    trace[k, "time_s"] = k * dt
+    trace[k, "visual_error"] = cmd.visual_error
+    trace[k, "sigma_mm"] = cmd.sigma * 1e3
+    trace[k, "pose_error"] = err
+    trace[k, "twist"] = se3.mm_deg_from_vector(cmd.twist)
+    trace[k, "outside"] = cmd.outside
+    trace[k, "iteration_ms"] = dt_it * 1e3
 
 
 def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | None = None,
                     progress=None) -> TaskResult:
-    """Run a positioning task; returns a :class:`TaskResult`.
+    """Run a positioning task (module docstring); returns a :class:`TaskResult`.
 
     ``sensor`` may be given to reuse the prefiltered volumes and buffers across runs (it
     must match ``config``). ``progress(k, C)`` is called every 25 iterations if given.
+
+    >>> from sonoservo.imaging.phantom import default_phantom
+    >>> from sonoservo.imaging.probes import Probe2D
+    >>> from sonoservo.features.sensor import FeatureConfig
+    >>> cfg = PositioningConfig.from_mm_deg(initial_error=(1, -1, 1, 1, -1, 1),
+    ...     features=FeatureConfig(gradient="filters", smoothing=(2e-3,)),
+    ...     probe_model=Probe2D(width=90, height=90, roi_size=(60, 80)))
+    >>> r = run_positioning(default_phantom("small"), cfg)
+    >>> r.reason.value, bool(abs(r.final_pose_error).max() < 0.1)
+    ('converged', True)
     """
     cfg = config
     fc = cfg.features
     if sensor is None:
         sensor = make_sensor(volume, cfg.probe, fc, probe=cfg.make_probe())
-    from sonoservo.sim.world import IntensityNoise, PoseNoise
-
     rng = np.random.default_rng(cfg.seed)
-    sensor.noise = (functools.partial(IntensityNoise(cfg.intensity_noise, seed=rng.integers(2**63)).apply,
-                                      inplace=True)
-                    if cfg.intensity_noise > 0 else None)
-    pose_noise = (PoseNoise(*cfg.pose_noise, seed=rng.integers(2**63))
-                  if max(cfg.pose_noise) > 0 else None)
-    dT = se3.pose_from_vector(np.asarray(cfg.calibration_error))  # true image = end effector · dT
+    pose_noise = _noise_models(cfg, sensor, rng)
     sensor.reset()
     geometry = geometry_mm(sensor.probe)  # before the force control shifts the ROI
-    schedule = CoarseToFine(fc.smoothing, patience=fc.c2f_patience) if len(fc.smoothing) > 1 else None
-    if sensor.sigma != fc.smoothing[0]:
-        sensor.set_sigma(fc.smoothing[0])
-    cc = cfg.control
     dt = cfg.period
-    online = cfg.probe == "2d" and fc.gradient == "online"
-    n_open = fc.n_init * (2 if fc.init_return else 1)
-    k_open = 0  # first iteration of the current open-loop start (re-run after a σ switch)
-
+    calib = CalibrationError(tuple(cfg.calibration_error))   # true image = end effector · ΔT
     T_des = se3.pose_from_vector(np.asarray(cfg.desired_pose))       # desired (true) image pose
-    T_ee_des = T_des @ se3.inv(dT)
+    T_ee_des = calib.ee_pose(T_des)
     # T: the end-effector pose (= the image pose the controller believes, nominal calibration)
     T = T_ee_des @ se3.pose_from_vector(np.asarray(cfg.initial_error))
-
-    def desired():
-        ob = sensor.observe(T_des, gradient=False)
-        if ob.outside > 0:
-            raise ValueError(desired_outside_message(ob.outside, sensor))
-        s_star = ob.s.copy()
-        img = ob.image.copy()
-        L_star = gstar = None
-        if cc.matrix in ("desired", "mean"):
-            gstar = sensor.reference_gradient(T_des)
-            L_star = interaction_matrix(*gstar, sensor.x, sensor.y, sensor.z)
-        sensor.reset()
-        return s_star, img, L_star, gstar
-
-    s_star, desired_img, L_star, gstar = desired()
-    H_star = L_star.T @ L_star if L_star is not None else None
-    if H_star is not None and is_singular(H_star, cfg.stop.rcond):
-        raise ValueError("the desired interaction matrix is singular: the desired ROI has no texture")
-
-    def noise_aware_stop(s_star, gstar):
-        """The stop tests widened by the noise floor at the current σ: two noisy looks at the
-        desired pose, and the twist the law commands from that noise alone at the goal.
-        Returns (stop config, (visual grey, linear m/s, angular rad/s) floors)."""
-        if sensor.noise is None:
-            return cfg.stop, (0.0, 0.0, 0.0)
-        s2 = sensor.observe(T_des, gradient=False).s.copy()
-        nf = visual_error(s2, s_star)
-        g0 = gstar if gstar is not None else sensor.reference_gradient(T_des)
-        L0 = interaction_matrix(*g0, sensor.x, sensor.y, sensor.z)
-        vn = control_velocity(L0.T @ L0, L0.T @ (s2 - s_star), 1.0, cc.law, cc.mu)
-        sensor.reset()
-        fl = (nf, float(np.linalg.norm(vn[:3])), float(np.linalg.norm(vn[3:])))
-        if not nf > 0:
-            return cfg.stop, fl
-        import dataclasses
-
-        return dataclasses.replace(cfg.stop, visual_tol=cfg.stop.visual_tol + 1.5 * fl[0],
-                                   linear_tol=cfg.stop.linear_tol + 2.0 * fl[1],
-                                   angular_tol=cfg.stop.angular_tol + 2.0 * fl[2]), fl
-
-    stop_cfg, floors = noise_aware_stop(s_star, gstar)
-    monitor = StopMonitor(stop_cfg, cc.gain)
+    servo = IntensityServo(sensor, ServoConfig(control=cfg.control, stop=cfg.stop, period=dt))
+    servo.set_desired(T_des)
     robot = make_probe_robot(cfg.robot, T)
     contact = (Contact(sensor.probe, T_ee_des, cfg.force, cfg.contact_stiffness, cfg.force_noise,
                        cfg.force_gain, seed=int(rng.integers(2**31)))
                if cfg.force > 0 else None)
-    T_meas_des = T_ee_des
     roi_v0 = sensor.probe.roi_offset[1] if contact is not None else 0
     nmax = cfg.stop.max_iter
-    trace = np.zeros((nmax, len(TRACE_COLUMNS)))
+    trace = Trace(TRACE_COLUMNS, nmax, groups=TRACE_GROUPS)
     poses = np.zeros((nmax + 1, 4, 4))
-    poses[0] = T @ dT
-    M_prev = None
-    e = np.empty(sensor.n_features, np.float32)
-    gm = np.empty((3, sensor.n_features), np.float32) if cc.matrix == "mean" else None
-    H = np.empty((6, 6))
-    b = np.empty(6)
-    T_prev = None
-    reason = None
+    poses[0] = calib.true_image_pose(T)
+    M_prev = T_prev = None
     initial_img = None
-    k = -1
+    cmd = None
     t_loop = 0.0
-    # warm-up outside the timed loop: the first call of each compiled kernel loads it
-    wob = sensor.observe(T_des)
-    if online:  # the estimator's paths: no motion, then enough elevation for a sample
-        wob = sensor.observe(T_des, odometry=np.eye(4))
-        step = se3.pose_from_vector(np.array([0.0, 0.0, 1e-3, 0.0, 0.0, 0.0]))
-        sensor.observe(T_des @ step, odometry=step)
-        wob = sensor.observe(T_des, odometry=se3.inv(step))
-    normal_equations(wob.gx, wob.gy, wob.gz, sensor.x, sensor.y, sensor.z, np.zeros_like(e), H, b)
-    sensor.reset()
+    _warm_up(sensor, servo, T_des)
     with threadpool_limits(1):
         for k in range(nmax):
             t0 = time.perf_counter()
@@ -335,106 +307,48 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
             else:
                 odo = se3.inv(T_prev) @ T        # the robot's own (encoder) odometry
             M_prev = M
-            ob = sensor.observe(T @ dT, odometry=odo)
+            cmd = servo.step(calib.true_image_pose(T), odometry=odo)
             if initial_img is None:
-                initial_img = ob.image.copy()
-            np.subtract(ob.s, s_star, out=e)
-            C = float(np.sqrt(np.dot(e, e) / e.size))
-            reason = monitor.check_safety(ob.outside)
-            if reason is not None:
-                v = np.zeros(6)
-            elif online and k - k_open < n_open:
-                v = open_loop_init_twist(k - k_open, fc)
-            else:
-                if cc.matrix == "current":
-                    normal_equations(ob.gx, ob.gy, ob.gz, sensor.x, sensor.y, sensor.z, e, H, b)
-                    Hk = H
-                elif cc.matrix == "desired":
-                    Hk = H_star
-                    b[:] = L_star.T @ e
-                else:
-                    np.add(ob.gx, gstar[0], out=gm[0])
-                    np.add(ob.gy, gstar[1], out=gm[1])
-                    np.add(ob.gz, gstar[2], out=gm[2])
-                    gm *= 0.5
-                    normal_equations(gm[0], gm[1], gm[2], sensor.x, sensor.y, sensor.z, e, H, b)
-                    Hk = H
-                if cc.matrix != "desired" and is_singular(Hk, cfg.stop.rcond):
-                    reason = StopReason.SINGULAR
-                    monitor.message = "L̂ᵀL̂ is singular (no image gradient in the ROI)"
-                    v = np.zeros(6)
-                else:
-                    v = control_velocity(Hk, b, cc.gain, cc.law, cc.mu)
-                    v, _ = saturate(v, cc.max_linear_speed, cc.max_angular_speed)
-            if contact is not None:
+                initial_img = servo.observation.image.copy()
+            v = cmd.twist
+            if contact is not None and not cmd.stop:
                 v = contact.fuse(T, v)
                 # the same anatomy stays in the ROI: shift it by the probe's y displacement
-                dy = (se3.inv(T_meas_des) @ M)[1, 3]
+                dy = (se3.inv(T_ee_des) @ M)[1, 3]
                 sensor.set_roi_offset(sensor.probe.roi_offset[0], roi_v0 + roi_shift(dy, sensor.probe))
             T_prev = T
             T = robot.step(v, dt)
             dt_it = time.perf_counter() - t0
             t_loop += dt_it
-            poses[k + 1] = T @ dT
-            err = se3.mm_deg_from_pose(se3.inv(T_des) @ T_prev @ dT)
-            row = trace[k]
-            row[0] = k
-            row[1] = k * dt
-            row[2] = C
-            row[3] = sensor.sigma * 1e3
-            row[4:10] = err
-            row[10:16] = se3.mm_deg_from_vector(v)
-            row[16] = ob.outside
-            row[17] = dt_it * 1e3
-            if reason is not None:
-                break
-            if online and k - k_open < n_open:
-                continue
-            reason = monitor.update(k, C, v)
-            if schedule is not None:
-                switched = schedule.update(C)
-                if not switched and reason in (StopReason.CONVERGED, StopReason.STALLED):
-                    switched = schedule.advance()   # the coarse task ended: go on at the next σ
-                if switched:
-                    sensor.set_sigma(schedule.sigma)
-                    s_star, desired_img, L_star, gstar = desired()
-                    H_star = L_star.T @ L_star if L_star is not None else None
-                    e = np.empty(sensor.n_features, np.float32)
-                    stop_cfg, floors = noise_aware_stop(s_star, gstar)
-                    monitor = StopMonitor(stop_cfg, cc.gain)
-                    T_prev = None  # the estimator was reset: it needs its open-loop start again
-                    k_open = k + 1
-                    reason = None if reason != StopReason.ITERATION_LIMIT else reason
-            if reason is not None:
+            poses[k + 1] = calib.true_image_pose(T)
+            _record(trace, k, cmd, se3.mm_deg_from_pose(se3.inv(T_des) @ poses[k]), dt, dt_it)
+            if cmd.stop:
                 break
             if progress is not None and k % 25 == 0:
-                progress(k, C)
-    n = k + 1
-    if reason is None:  # the loop ended inside the open-loop start
-        reason = StopReason.ITERATION_LIMIT
-        monitor.message = f"iteration limit {nmax} reached during the open-loop start"
+                progress(k, cmd.visual_error)
+    n = cmd.iteration + 1
     final_T = poses[n - 1]  # the image pose of the last observation
     final_err = se3.mm_deg_from_pose(se3.inv(T_des) @ final_T)
     last = sensor.observe(final_T, gradient=False)
-    final_C = visual_error(last.s, s_star)
-    final_img = last.image.copy()
+    final_C = visual_error(last.s, servo.s_star)
+    floors = servo.floors
     return TaskResult(
-        converged=reason == StopReason.CONVERGED,
-        reason=reason,
-        message=monitor.message,
+        converged=cmd.reason == StopReason.CONVERGED,
+        reason=cmd.reason,
+        message=cmd.message,
         iterations=n,
         final_pose_error=final_err,
         final_visual_error=final_C,
         mean_iteration_ms=t_loop / max(n, 1) * 1e3,
-        trace=trace[:n].copy(),
+        trace=trace.rows(n),
         poses=poses[: n + 1].copy(),
         desired_pose=T_des,
-        desired_roi=desired_img,
+        desired_roi=servo.desired_image,
         initial_roi=initial_img,
-        final_roi=final_img,
-        extra={"probe": cfg.probe, "probe_geometry": geometry, "gradient": fc.gradient, "matrix": cc.matrix,
-               "law": cc.law,
-               "gain": cc.gain, "period_s": dt, "smoothing_mm": [s * 1e3 for s in fc.smoothing],
+        final_roi=last.image.copy(),
+        extra={"probe": cfg.probe, "probe_geometry": geometry, "gradient": fc.gradient,
+               "matrix": cfg.control.matrix, "law": cfg.control.law,
+               "gain": cfg.control.gain, "period_s": dt, "smoothing_mm": [s * 1e3 for s in fc.smoothing],
                "prefilter": fc.prefilter, "noise_floor": floors[0], "robot": cfg.robot, "odometry": cfg.odometry,
                "noise_velocity_floor": [float(floors[1] * 1e3), float(np.rad2deg(floors[2]))],
                "force_setpoint_n": cfg.force,

@@ -1,0 +1,522 @@
+"""The intensity-based visual servo: one iteration, ``IntensityServo.step()``, that every loop
+calls (positioning, tracking, the live loop on external images, the benchmark).
+
+One step (docs/MODEL.md §5–§7):
+
+1. the sensor measures the frame (a pose in simulation, an image from a scanner): features
+   s and, when the law needs it, ∇I (the on-line estimator gets the odometry);
+2. visual error e = s − s*, C = √(eᵀe/N), correlation ρ(s, s*);
+3. safety first: too much of the ROI outside the volume (``ROI_OUT_OF_VOLUME``), a
+   non-finite error (``DIVERGED``);
+4. the open-loop elevation start of the on-line estimator (``n_init`` periods out and, with
+   ``init_return``, as many back; repeated, at most 4 times, until the estimator has its
+   first gz sample), or the law: L̂ = L(∇I) (current), L_s* (desired) or L((∇I + ∇I*)/2)
+   (mean), the fused normal equations H = L̂ᵀL̂, b = L̂ᵀe (L̂ is never formed), the
+   scale-relative singularity test, Gauss–Newton v = −λH⁻¹b or Levenberg–Marquardt
+   v = −λ(H + μ diag H)⁻¹b (eq. 1), an optional feed-forward of the predicted target twist
+   (tracking: ``predictor``, e.g. the Kalman filter of :mod:`sonoservo.servo.kalman`), and the
+   saturation of the twist keeping its direction;
+5. the stop monitor: positioning stops on convergence, a local minimum, divergence or the
+   iteration limit; tracking on losing the target (ρ below ``loss_correlation``);
+6. the coarse-to-fine schedule of the pre-filter (positioning): at a level switch the
+   sensor changes σ, s* (and L_s*) are re-measured at the desired frame, the stop tests
+   start again and the on-line estimator restarts with its open-loop motion.
+
+The servo never moves anything: it returns a :class:`Command` whose twist the caller applies
+for one period (a carrier's ``step(v, dt)``, a robot's ``send_twist``), and it records every
+step in :attr:`IntensityServo.history`.
+
+Example: servo a simulated probe back to the desired image (your own loop, SI units).
+
+>>> import numpy as np
+>>> from sonoservo import se3
+>>> from sonoservo.imaging.phantom import default_phantom
+>>> from sonoservo.features.sensor import FeatureConfig, make_sensor
+>>> from sonoservo.imaging.probes import Probe2D
+>>> from sonoservo.servo import IntensityServo, ServoConfig
+>>> from sonoservo.sim.carriers import FreeProbe
+>>> volume = default_phantom("small")                  # 57 × 57 × 38 mm
+>>> probe_model = Probe2D(width=90, height=90, roi_size=(60, 80))
+>>> sensor = make_sensor(volume, "2d", FeatureConfig(gradient="filters", smoothing=(2e-3,)), probe=probe_model)
+>>> servo = IntensityServo(sensor, ServoConfig(period=0.04))
+>>> servo.set_desired(np.eye(4))                       # s* at the desired pose
+>>> probe = FreeProbe(se3.pose_from_mm_deg([2, -1, 1, 1, -2, 1]))
+>>> for _ in range(400):
+...     cmd = servo.step(probe.pose())
+...     if cmd.stop:
+...         break
+...     _ = probe.step(cmd.twist, 0.04)
+>>> cmd.reason.value
+'converged'
+>>> bool(np.abs(se3.mm_deg_from_pose(probe.pose())).max() < 0.1)
+True
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sonoservo.features.online import init_motion_twist
+from sonoservo.servo.interaction import normal_equations
+from sonoservo.servo.laws import ControlConfig, control_velocity, saturate, spectrum, visual_error
+from sonoservo.servo.schedule import CoarseToFine
+from sonoservo.servo.stops import StopConfig, StopMonitor, StopReason
+
+__all__ = ["ServoConfig", "Command", "ServoHistory", "IntensityServo", "open_loop_init_twist",
+           "HISTORY_COLUMNS"]
+
+_OPEN_LOOP_REPEATS = 4   # open-loop starts tried before closing the loop without a gz sample
+
+
+@dataclass
+class ServoConfig:
+    """Settings of :class:`IntensityServo` (SI units).
+
+    control : gain λ (1/s), law ('gn' or 'lm'), μ, matrix ('current', 'desired', 'mean'),
+        twist saturation (m/s, rad/s).
+    stop : the stop tests (:class:`~sonoservo.servo.stops.StopConfig`).
+    period : control period dt (s): the time one command acts; used by the feed-forward's
+        measurement of the target twist.
+    task : ``"positioning"`` (reach the desired image: stops on convergence, a local minimum,
+        divergence, the iteration limit; coarse-to-fine schedule) or ``"tracking"`` (hold
+        it while the tissue moves: no convergence stop, ``TARGET_LOST`` by correlation,
+        the finest σ of the schedule).
+    noise_aware_stop : widen the convergence tolerances by the noise floor measured at the
+        desired frame (two looks at it, and the twist that noise alone commands).
+
+    >>> ServoConfig(task="tracking").task
+    'tracking'
+    """
+
+    control: ControlConfig = field(default_factory=ControlConfig)
+    stop: StopConfig = field(default_factory=StopConfig)
+    period: float = 0.04
+    task: str = "positioning"
+    noise_aware_stop: bool = True
+
+    def __post_init__(self):
+        if not (math.isfinite(self.period) and self.period > 0):
+            raise ValueError(f"period must be > 0 s, got {self.period!r}")
+        if self.task not in ("positioning", "tracking"):
+            raise ValueError(f"task must be 'positioning' or 'tracking', got {self.task!r}")
+
+
+@dataclass(slots=True)
+class Command:
+    """What one :meth:`IntensityServo.step` returns.
+
+    twist : (6,) probe-frame twist (v m/s, ω rad/s) to apply for one period (zero on a stop).
+    reason : the :class:`~sonoservo.servo.stops.StopReason` when the run must end, else None;
+        ``message`` says why. ``stop`` is ``reason is not None``.
+    visual_error : C (grey levels); correlation : ρ(s, s*) ∈ [−1, 1]; condition : cond(L̂ᵀL̂)
+        (NaN during the open-loop start); sigma : the pre-filter σ of this step (m);
+        outside : fraction of the ROI outside the volume (or "no echo"); open_loop : this
+        step is the estimator's open-loop start; saturated : the twist was scaled down;
+        feedforward : (6,) predicted target twist added (zeros without a predictor);
+        iteration : step index (0-based); switched : the coarse-to-fine schedule moved to
+        the next σ after this step.
+    """
+
+    twist: np.ndarray
+    reason: StopReason | None
+    message: str
+    visual_error: float
+    correlation: float
+    condition: float
+    sigma: float
+    outside: float
+    open_loop: bool
+    saturated: bool
+    feedforward: np.ndarray
+    iteration: int
+    switched: bool = False
+
+    @property
+    def stop(self) -> bool:
+        return self.reason is not None
+
+
+#: columns of :class:`ServoHistory` (CSV units: mm, deg, s, grey levels)
+HISTORY_COLUMNS = ("iteration", "visual_error", "correlation", "condition", "sigma_mm", "outside",
+                   "open_loop", "saturated", "vx_mm_s", "vy_mm_s", "vz_mm_s", "wx_deg_s", "wy_deg_s",
+                   "wz_deg_s", "ffx_mm_s", "ffy_mm_s", "ffz_mm_s", "ffwx_deg_s", "ffwy_deg_s", "ffwz_deg_s")
+_HC = {c: i for i, c in enumerate(HISTORY_COLUMNS)}
+_MMDEG = np.array([1e3, 1e3, 1e3, 180 / np.pi, 180 / np.pi, 180 / np.pi])
+
+
+class ServoHistory:
+    """Every step of a servo, as named columns (:data:`HISTORY_COLUMNS`, mm/deg units).
+
+    Rows are stored in one growing array (amortised O(1) per step); ``history["visual_error"]``
+    is a column, ``len(history)`` the number of steps, :meth:`to_csv` writes them.
+
+    >>> h = ServoHistory()
+    >>> len(h), h.columns[:3]
+    (0, ('iteration', 'visual_error', 'correlation'))
+    """
+
+    columns = HISTORY_COLUMNS
+
+    def __init__(self, capacity: int = 1024):
+        self._a = np.zeros((max(int(capacity), 1), len(HISTORY_COLUMNS)))
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def clear(self) -> None:
+        self._n = 0
+
+    def append(self, cmd: Command) -> None:
+        if self._n == len(self._a):
+            self._a = np.concatenate([self._a, np.zeros_like(self._a)])
+        r = self._a[self._n]
+        r[0] = cmd.iteration
+        r[1] = cmd.visual_error
+        r[2] = cmd.correlation
+        r[3] = cmd.condition
+        r[4] = cmd.sigma * 1e3
+        r[5] = cmd.outside
+        r[6] = cmd.open_loop
+        r[7] = cmd.saturated
+        np.multiply(cmd.twist, _MMDEG, out=r[8:14])
+        np.multiply(cmd.feedforward, _MMDEG, out=r[14:20])
+        self._n += 1
+
+    @property
+    def array(self) -> np.ndarray:
+        """(steps, len(columns)) view of the rows."""
+        return self._a[: self._n]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self._a[: self._n, _HC[name]]
+
+    def to_csv(self, path) -> None:
+        """Write the rows with a header line (comma separated)."""
+        np.savetxt(path, self.array, delimiter=",", header=",".join(self.columns), comments="", fmt="%.9g")
+
+
+def open_loop_init_twist(k: int, fc) -> np.ndarray:
+    """The open-loop elevation motion that initialises the on-line estimator (step k ≥ 0).
+
+    ``n_init`` periods at +init_speed along z_p (the paper's start), then, with
+    ``init_return``, ``n_init`` periods back at −init_speed so that the probe ends where it
+    started (otherwise the start adds n_init·speed·dt, 4 mm by default, to the elevation
+    error).
+
+    >>> from sonoservo.features.sensor import FeatureConfig
+    >>> fc = FeatureConfig(n_init=2, init_speed=0.02)
+    >>> [float(open_loop_init_twist(k, fc)[2]) for k in range(4)]
+    [0.02, 0.02, -0.02, -0.02]
+    """
+    if k < fc.n_init:
+        return init_motion_twist(k, fc.n_init, fc.init_speed)
+    return -init_motion_twist(k - fc.n_init, fc.n_init, fc.init_speed)
+
+
+def _solve(H: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x = H⁻¹ b with unit-diagonal scaling (translation and rotation columns differ a lot)."""
+    d = np.sqrt(np.maximum(np.diag(H), 1e-300))
+    try:
+        return np.linalg.solve(H / np.outer(d, d), b / d) / d
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(H, b, rcond=None)[0]
+
+
+class IntensityServo:
+    """The servo iteration (module docstring) on one sensor.
+
+    Parameters
+    ----------
+    sensor : a :class:`~sonoservo.features.sensor.Sensor` (simulated renders, or external
+        images with :meth:`~sonoservo.features.sensor.Sensor.for_images`).
+    config : :class:`ServoConfig`.
+    predictor : optional target-twist predictor with ``update(v_meas (6,)) -> (6,)`` and
+        ``reset()`` (e.g. :class:`~sonoservo.servo.kalman.TargetVelocityKalman`); its
+        prediction is fed forward (tracking).
+
+    Use: :meth:`set_desired` once (the frame of the desired image), then :meth:`step` once
+    per period with the current frame; apply ``Command.twist`` until ``Command.stop``.
+    """
+
+    def __init__(self, sensor, config: ServoConfig | None = None, predictor=None):
+        self.sensor = sensor
+        self.cfg = config or ServoConfig()
+        self.predictor = predictor
+        fc = sensor.cfg
+        cc = self.cfg.control
+        tracking = self.cfg.task == "tracking"
+        sm = fc.smoothing
+        self.schedule = (CoarseToFine(sm, patience=fc.c2f_patience)
+                         if (len(sm) > 1 and not tracking) else None)
+        sigma0 = sm[-1] if tracking else sm[0]
+        if sensor.sigma != sigma0:
+            sensor.set_sigma(sigma0)
+        self.need_gradient = cc.matrix != "desired"
+        self.online = sensor.kind == "2d" and fc.gradient == "online" and self.need_gradient
+        self.n_open = fc.n_init * (2 if fc.init_return else 1) if self.online else 0
+        self.history = ServoHistory()
+        self.s_star = None
+        self.desired_image = None
+        self.floors = (0.0, 0.0, 0.0)
+        self.feedforward = np.zeros(6)
+        self.observation = None
+        self._frame_star = None
+        self._g_star = None
+        self.k = 0
+        self._H = np.empty((6, 6))
+        self._b = np.empty(6)
+        self._H2 = np.empty((6, 6))
+        self._b2 = np.empty(6)
+
+    # -- the desired image ----------------------------------------------------------------
+    def set_desired(self, frame) -> None:
+        """Measure s* (and, for the desired/mean matrix, ∇I*) at ``frame``; reset the stop
+        tests and the on-line estimator. Raises ValueError when the desired ROI is unusable."""
+        sensor = self.sensor
+        self._frame_star = frame
+        ob = sensor.observe(frame, gradient=False)
+        msg = sensor.desired_error(ob.outside)
+        if msg:
+            raise ValueError(msg)
+        self.s_star = ob.s.astype(np.float32, copy=True)
+        self.desired_image = ob.image.copy()
+        n = self.s_star.size
+        sc = self.s_star - self.s_star.mean()
+        self._sc = sc.astype(np.float32)
+        self._sc_norm = float(np.sqrt(np.dot(self._sc, self._sc)))
+        self._e = np.empty(n, np.float32)
+        self._ds = np.empty(n, np.float32)
+        self._s_prev = np.empty(n, np.float32)
+        self._zeros = np.zeros(n, np.float32)
+        self._g_star = None
+        if self.cfg.control.matrix != "current":
+            gs = self.desired_gradient
+            self._H_star = normal_equations(*gs, sensor.x, sensor.y, self._z(), self._zeros)[0]
+            singular, self._cond_star = spectrum(self._H_star, self.cfg.stop.rcond)
+            if singular:
+                raise ValueError("the desired interaction matrix is singular: the desired ROI has no texture")
+            self._gm = np.empty((3, n), np.float32) if self.cfg.control.matrix == "mean" else None
+        self.monitor = StopMonitor(self._stop_config(), self.cfg.control.gain)
+        self._restart()
+
+    @property
+    def desired_gradient(self):
+        """(gx, gy, gz) float32 (N,) ∇I at the desired frame by 3-D filters (L_s*), made once."""
+        if self._g_star is None:
+            self._g_star = self.sensor.reference_gradient(self._frame_star)
+            self.sensor.reset()
+        return self._g_star
+
+    def _z(self):
+        z = self.sensor.z
+        return z if z is not None else self._zeros
+
+    def _stop_config(self) -> StopConfig:
+        """The stop tests, widened by the noise floor at the desired frame (positioning)."""
+        cfg = self.cfg
+        self.floors = (0.0, 0.0, 0.0)
+        if not (self.sensor.noisy and cfg.noise_aware_stop):
+            return cfg.stop
+        sensor = self.sensor
+        s2 = sensor.observe(self._frame_star, gradient=False).s.copy()
+        nf = visual_error(s2, self.s_star)
+        if cfg.task == "tracking":
+            self.floors = (nf, 0.0, 0.0)
+            return cfg.stop
+        g0 = self.desired_gradient
+        H0, b0 = normal_equations(*g0, sensor.x, sensor.y, self._z(), (s2 - self.s_star).astype(np.float32))
+        vn = control_velocity(H0, b0, 1.0, cfg.control.law, cfg.control.mu)
+        self.floors = (nf, float(np.linalg.norm(vn[:3])), float(np.linalg.norm(vn[3:])))
+        if not nf > 0:
+            return cfg.stop
+        return dataclasses.replace(cfg.stop, visual_tol=cfg.stop.visual_tol + 1.5 * nf,
+                                   linear_tol=cfg.stop.linear_tol + 2.0 * self.floors[1],
+                                   angular_tol=cfg.stop.angular_tol + 2.0 * self.floors[2])
+
+    def _restart(self) -> None:
+        """A new start for the estimator: its open-loop motion, no odometry on the first step."""
+        self.sensor.reset()
+        self._k_open = self.k
+        self._fresh = True
+        self._has_prev = False
+        self._n_low = 0
+
+    def reset(self) -> None:
+        """Forget the run (steps, history, predictor); keep the desired image."""
+        self.k = 0
+        self.history.clear()
+        self.feedforward = np.zeros(6)
+        if self.predictor is not None:
+            self.predictor.reset()
+        if self.schedule is not None:
+            self.schedule = CoarseToFine(self.sensor.cfg.smoothing, patience=self.sensor.cfg.c2f_patience)
+            self.sensor.set_sigma(self.schedule.sigma)
+        if self._frame_star is not None:
+            self.set_desired(self._frame_star)
+
+    # -- one iteration ----------------------------------------------------------------------
+    def step(self, frame, odometry=None, applied_twist=None, target_twist=None) -> Command:
+        """One servo iteration on ``frame`` (a true image pose for a simulated sensor, an
+        image (H, W) for external frames); returns the :class:`Command` for this period.
+
+        odometry : (4, 4) measured motion of the probe since the previous frame (on-line
+            estimator), ignored on the first step after a (re)start.
+        applied_twist : (6,) the twist actually applied over the last period when it differs
+            from the last command (force fusion, a safety clamp); the feed-forward measures the
+            target twist against it.
+        target_twist : (6,) external measurement of the target twist (m/s, rad/s; e.g. from a
+            force sensor); its finite entries replace the image-based measurement.
+        """
+        if self.s_star is None:
+            raise RuntimeError("set_desired() must be called before step()")
+        sensor = self.sensor
+        k = self.k
+        ob = sensor.observe(frame, odometry=None if self._fresh else odometry, gradient=self.need_gradient)
+        self.observation = ob
+        self._fresh = False
+        s = ob.s
+        e = self._e
+        np.subtract(s, self.s_star, out=e)
+        C = float(np.sqrt(np.dot(e, e) / e.size))
+        rho = self._correlation(s)
+        j = k - self._k_open
+        open_loop = self.online and (j < self.n_open or (sensor.estimator.n_samples == 0
+                                                         and j < _OPEN_LOOP_REPEATS * self.n_open))
+        reason, message, cond, sat = None, "", float("nan"), False
+        v = None
+        if applied_twist is not None and self._has_prev:
+            self._v_prev = np.asarray(applied_twist, float)
+        reason = self.monitor.check_safety(ob.outside)
+        if reason is None and not math.isfinite(C):
+            reason, self.monitor.message = StopReason.DIVERGED, "non-finite visual error"
+        if reason is None and open_loop:
+            v = open_loop_init_twist(j % self.n_open, sensor.cfg)
+        elif reason is None:
+            v, reason, cond, sat = self._law(ob, e, target_twist)
+        if reason is None and not open_loop:
+            reason = self._closed_loop_stops(k, C, rho, v)
+        message = self.monitor.message if reason is not None else ""
+        if reason is None and open_loop and k + 1 >= self.cfg.stop.max_iter:
+            reason = StopReason.ITERATION_LIMIT
+            message = f"iteration limit {self.cfg.stop.max_iter} reached during the open-loop start"
+        sigma = sensor.sigma
+        switched = False
+        if self.schedule is not None and not open_loop and reason in (None, StopReason.CONVERGED,
+                                                                     StopReason.STALLED,
+                                                                     StopReason.ITERATION_LIMIT):
+            switched = self._schedule(C, reason)
+            if switched and reason != StopReason.ITERATION_LIMIT:
+                reason, message = None, ""
+        if reason is not None or v is None:
+            v = np.zeros(6)
+        np.copyto(self._s_prev, s)
+        self._rev_prev = sensor.revision
+        self._has_prev = True
+        self._v_prev = v
+        cmd = Command(v, reason, message, C, rho, cond, sigma, ob.outside, bool(open_loop), bool(sat),
+                      self.feedforward.copy() if self.predictor is not None else _ZERO6, k, switched)
+        self.history.append(cmd)
+        self.k = k + 1
+        return cmd
+
+    def _correlation(self, s) -> float:
+        """Zero-mean normalised cross-correlation ρ between s and s* (1 at the target)."""
+        n = s.size
+        ms = float(s.mean())
+        var_s = float(np.dot(s, s)) - n * ms * ms
+        return float(np.dot(s, self._sc)) / (math.sqrt(max(var_s, 1e-30)) * self._sc_norm + 1e-30)
+
+    def _gradient_for_law(self, ob):
+        """(gx, gy, gz) of L̂: the current ∇I, ∇I* or their mean."""
+        m = self.cfg.control.matrix
+        if m == "current":
+            return ob.gx, ob.gy, ob.gz
+        gs = self._g_star
+        if m == "desired":
+            return gs
+        gm = self._gm
+        np.add(ob.gx, gs[0], out=gm[0])
+        np.add(ob.gy, gs[1], out=gm[1])
+        np.add(ob.gz, gs[2], out=gm[2])
+        gm *= 0.5
+        return gm[0], gm[1], gm[2]
+
+    def _law(self, ob, e, target_twist):
+        """(v, reason, condition, saturated) of the control law with the optional feed-forward."""
+        cc = self.cfg.control
+        sensor = self.sensor
+        gL = self._gradient_for_law(ob)
+        H, b = self._H, self._b
+        normal_equations(*gL, sensor.x, sensor.y, self._z(), e, H, b)
+        if cc.matrix == "desired":
+            cond = self._cond_star
+        else:
+            singular, cond = spectrum(H, self.cfg.stop.rcond)
+            if singular:
+                self.monitor.message = "L̂ᵀL̂ is singular (no image gradient in the ROI)"
+                return None, StopReason.SINGULAR, cond, False
+        v = control_velocity(H, b, cc.gain, cc.law, cc.mu)
+        if self.predictor is not None:
+            v = v + self._predict(gL, H, target_twist)
+        v, sat = saturate(v, cc.max_linear_speed, cc.max_angular_speed)
+        if not np.all(np.isfinite(v)):
+            self.monitor.message = "non-finite twist"
+            return None, StopReason.DIVERGED, cond, sat
+        return v, None, cond, sat
+
+    def _predict(self, gL, H, target_twist) -> np.ndarray:
+        """The predicted target twist: measured as v_meas = v_applied − (L̂ᵀL̂)⁻¹L̂ᵀ(s_k − s_k−1)/dt
+        (docs/MODEL.md §7), filtered by the predictor."""
+        if self._has_prev:
+            sensor = self.sensor
+            if self._rev_prev == sensor.revision:   # the same feature geometry as the last step
+                np.subtract(self.observation.s, self._s_prev, out=self._ds)
+                normal_equations(*gL, sensor.x, sensor.y, self._z(), self._ds, self._H2, self._b2)
+                vm = self._v_prev - _solve(H, self._b2) / self.cfg.period
+            else:                                    # the ROI moved: s_k − s_k−1 mixes two windows
+                vm = np.full(6, np.nan)
+            if target_twist is not None:
+                tt = np.asarray(target_twist, float)
+                vm = np.where(np.isfinite(tt), tt, vm)
+            self.feedforward = np.asarray(self.predictor.update(vm), float)
+        return self.feedforward
+
+    def _closed_loop_stops(self, k, C, rho, v) -> StopReason | None:
+        """The task's stop tests after a closed-loop step."""
+        st = self.cfg.stop
+        if self.cfg.task == "tracking":
+            if st.loss_correlation > 0:
+                self._n_low = self._n_low + 1 if rho < st.loss_correlation else 0
+                if self._n_low >= st.loss_patience:
+                    self.monitor.message = (f"image correlation to the desired one ρ = {rho:.2f} stayed below "
+                                            f"{st.loss_correlation} for {st.loss_patience} iterations "
+                                            f"(visual error {C:.1f} grey levels)")
+                    return StopReason.TARGET_LOST
+            if k + 1 >= st.max_iter:
+                self.monitor.message = f"iteration limit {st.max_iter} reached"
+                return StopReason.ITERATION_LIMIT
+            return None
+        return self.monitor.update(k, C, v)
+
+    def _schedule(self, C, reason) -> bool:
+        """Advance the coarse-to-fine schedule; on a switch re-measure the desired image."""
+        sch = self.schedule
+        switched = sch.update(C)
+        if not switched and reason in (StopReason.CONVERGED, StopReason.STALLED):
+            switched = sch.advance()   # the coarse task ended: go on at the next σ
+        if switched:
+            k = self.k
+            self.sensor.set_sigma(sch.sigma)
+            self.k = k + 1             # the estimator's restart counts from the next step
+            self.set_desired(self._frame_star)
+            self.k = k
+        return switched
+
+
+_ZERO6 = np.zeros(6)
+_ZERO6.flags.writeable = False
