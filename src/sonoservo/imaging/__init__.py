@@ -1,6 +1,9 @@
 """Imaging: the volume (:mod:`.volume`), probe geometries (:mod:`.probes`), the
-renderer that slices a volume along a probe's frames (:mod:`.render`) and the B-mode
-phantom generator (:mod:`.phantom`). First stage of the data flow: volume → probe → image.
+renderer that slices a volume along a probe's frames (:mod:`.render`, its numba kernels
+in :mod:`.render_kernels` and LLVM-IR intrinsics in :mod:`.render_ir`) and the B-mode
+phantom generator (:mod:`.phantom`, with the tissues and label geometry in
+:mod:`.anatomy` and the image formation in :mod:`.bmode`). First stage of the data
+flow: volume → probe → image.
 """
 
 from .volume import (  # noqa: F401
@@ -27,19 +30,21 @@ from .render import (  # noqa: F401
     INTERPOLATIONS,
     EDGE_TOL,
 )
+from .anatomy import (  # noqa: F401
+    Tissue,
+    default_tissues,
+    label_points,
+)
+from .bmode import log_compress  # noqa: F401
 from .phantom import (  # noqa: F401
     FORMAT_VERSION,
     PhantomConfig,
     PhantomResult,
-    Tissue,
     cache_dir,
     cache_path,
     cached_phantom,
     default_phantom,
-    default_tissues,
     generate_phantom,
-    label_points,
-    log_compress,
 )
 
 __all__ = [
