@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sonoservo.servo.kalman import TargetVelocityEstimator, TargetVelocityKalman, measure_target_velocity
+from sonoservo.servo.kalman import TargetVelocityKalman, measure_target_velocity
 
 DT = 0.04
 
@@ -182,34 +182,3 @@ def test_feed_forward_reduces_tracking_error_of_first_order_plant():
     assert ff_clean < no_ff / 50, (no_ff, ff_clean)
     assert ff_noisy < no_ff / 3, (no_ff, ff_noisy)
 
-
-def test_estimator_in_a_six_dof_linear_feature_loop():
-    """Features linear in the probe-to-target pose: s = L (x_p − x_t); the estimator's feed-forward
-    cuts the steady tracking error of a 6-dof sinusoidal target."""
-    rng = np.random.default_rng(3)
-    L = rng.normal(size=(300, 6)) * [1e4, 1e4, 1e4, 300, 300, 300]  # grey/m, grey/rad
-    Lpinv = np.linalg.pinv(L)
-    lam, n = 10.0, 500
-    t = np.arange(n + 1) * DT
-    amp = np.array([0.007, 0.012, 0.015, 0.05, 0.03, 0.07])
-    x_t = amp * np.sin(2 * np.pi * t[:, None] / 5.0)
-
-    sigma_pix = np.sqrt(3.0)  # grey levels (the paper's variance 3)
-    r = np.diag(2 * sigma_pix**2 * np.linalg.inv(L.T @ L)) / DT**2  # variance of v_meas
-
-    def run(ff):
-        est = TargetVelocityEstimator(TargetVelocityKalman(DT, q=[1e-4] * 3 + [1e-3] * 3, r=r, predict_ahead=1))
-        x_p = np.zeros(6)
-        v_prev = np.zeros(6)
-        errs = []
-        for k in range(n):
-            s = L @ (x_p - x_t[k]) + sigma_pix * rng.standard_normal(300)  # grey-level noise
-            vhat = est.update(s, L, v_prev)
-            v = -lam * (Lpinv @ s) + (vhat if ff else 0.0)
-            x_p = x_p + DT * v
-            v_prev = v
-            errs.append(x_p - x_t[k + 1])
-        return np.abs(np.array(errs)[150:]).max(axis=0)
-
-    e_ff, e_p = run(True), run(False)
-    assert np.all(e_ff < e_p / 3), e_p / e_ff  # measured 19-34x (translation), 4-5x (rotation)

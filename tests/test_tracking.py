@@ -20,7 +20,7 @@ from sonoservo.features.sensor import FeatureConfig, Sensor
 from sonoservo.servo.stops import StopReason
 from sonoservo.tasks.tracking import (TRACE_COLUMNS, TrackingConfig, proportional_lag, run_tracking)
 from sonoservo.imaging.volume import Volume, save_volume
-from sonoservo.sim.world import SinusoidalMotion, TrajectoryMotion
+from sonoservo.sim.motion import SinusoidalMotion, TrajectoryMotion
 
 COL = {c: i for i, c in enumerate(TRACE_COLUMNS)}
 ERR = slice(COL["tx_mm"], COL["tx_mm"] + 6)

@@ -1,26 +1,23 @@
-"""Tests of the simulated world's disturbances (sonoservo.sim.world)."""
+"""Tests of the simulated world's disturbances: tissue motions (sonoservo.sim.motion,
+sonoservo.sim.motion_spec), noise (sonoservo.sim.noise), calibration error (sonoservo.sim.calibration)."""
 
 import numpy as np
 import pytest
 
+from sonoservo import se3
 from sonoservo.se3 import exp_twist, inv, log_pose, pose_from_mm_deg, vector_from_pose
-from sonoservo.sim.world import (
+from sonoservo.sim.calibration import CalibrationError
+from sonoservo.sim.motion import (
     BreathingMotion,
-    CalibrationError,
     ComposedMotion,
-    Disturbances,
-    IntensityNoise,
-    PoseNoise,
     SinusoidalMotion,
     StaticMotion,
     TrajectoryMotion,
     finite_difference_twist,
-    parse_motion,
-    random_calibration_error,
-    true_calibration,
-    true_image_pose,
     twist_in_frame,
 )
+from sonoservo.sim.motion_spec import parse_motion
+from sonoservo.sim.noise import IntensityNoise, PoseNoise
 
 DEG = np.pi / 180
 
@@ -291,34 +288,44 @@ def test_pose_noise_statistics():
 # --------------------------------------------------------------------------------------
 
 
-def test_calibration_error_composition():
-    err = CalibrationError.from_mm_deg([5, -5, 5, 5, 5, -5])
-    np.testing.assert_allclose(err.translation, [5e-3, -5e-3, 5e-3])
-    np.testing.assert_allclose(err.as_mm_deg(), [5, -5, 5, 5, 5, -5])
-    np.testing.assert_allclose(err.T, pose_from_mm_deg([5, -5, 5, 5, 5, -5]))
-    np.testing.assert_allclose(err.T_true_nominal @ err.T_nominal_true, np.eye(4), atol=1e-15)
-    eMi = pose_from_mm_deg([0, 0, 120, 180, 0, 0])
-    T_we = pose_from_mm_deg([400, 100, 300, 10, 20, 30])
-    T_true = true_image_pose(T_we, eMi, err)
-    np.testing.assert_allclose(T_true, T_we @ eMi @ err.T)
-    np.testing.assert_allclose(true_calibration(eMi, err), eMi @ err.T)
-    # the true image frame expressed in the nominal one is ΔT
-    np.testing.assert_allclose(inv(T_we @ eMi) @ T_true, err.T, atol=1e-12)
-    np.testing.assert_allclose(true_image_pose(T_we, eMi, CalibrationError.none()), T_we @ eMi)
-    d = CalibrationError()  # the paper's default: 5 mm and 5 degrees on each axis
-    np.testing.assert_allclose(d.as_mm_deg(), [5, 5, 5, 5, 5, 5])
-    with pytest.raises(ValueError, match="translation"):
-        CalibrationError(translation=(1, 2))
+def test_calibration_error_transform_and_poses():
+    v = se3.vector_from_mm_deg([5, -5, 5, 5, 5, -5])
+    err = CalibrationError(v)
+    assert err.vector == tuple(float(x) for x in v)
+    # bit-identical to the tasks' own ΔT = se3.pose_from_vector(calibration_error)
+    np.testing.assert_array_equal(err.transform, se3.pose_from_vector(np.asarray(v)))
+    np.testing.assert_allclose(err.transform, pose_from_mm_deg([5, -5, 5, 5, 5, -5]))
+    T_ee = pose_from_mm_deg([400, 100, 300, 10, 20, 30])
+    T_img = err.true_image_pose(T_ee)
+    np.testing.assert_array_equal(T_img, T_ee @ se3.pose_from_vector(np.asarray(v)))
+    # the true image frame expressed in the end-effector frame is ΔT
+    np.testing.assert_allclose(inv(T_ee) @ T_img, err.transform, atol=1e-12)
+    np.testing.assert_array_equal(err.ee_pose(T_img), T_img @ se3.inv(err.transform))
+    np.testing.assert_allclose(err.ee_pose(T_img), T_ee, atol=1e-12)
+    np.testing.assert_array_equal(CalibrationError().transform, np.eye(4))
+    np.testing.assert_array_equal(CalibrationError().true_image_pose(T_ee), T_ee)
+    err.transform[0, 3] = 1.0  # a copy: the error is immutable
+    np.testing.assert_array_equal(err.transform, se3.pose_from_vector(np.asarray(v)))
+    assert CalibrationError(list(v)) == err and hash(CalibrationError(list(v))) == hash(err)
+    with pytest.raises(ValueError, match="6 finite numbers"):
+        CalibrationError((1, 2))
+    with pytest.raises(ValueError, match="6 finite numbers"):
+        CalibrationError([0, 0, np.nan, 0, 0, 0])
 
 
 def test_random_calibration_error():
-    errs = [random_calibration_error(5e-3, 5 * DEG, seed=s) for s in range(40)]
+    errs = [CalibrationError.random(np.random.default_rng(s), 5e-3, 5 * DEG) for s in range(40)]
     for e in errs:
-        np.testing.assert_allclose(np.abs(e.as_mm_deg()), 5.0)
-    signs = np.sign([e.as_mm_deg() for e in errs])
+        np.testing.assert_allclose(np.abs(se3.mm_deg_from_vector(e.vector)), 5.0)
+    signs = np.sign([e.vector for e in errs])
     assert np.all((signs > 0).any(axis=0)) and np.all((signs < 0).any(axis=0))
-    assert random_calibration_error(seed=3) == random_calibration_error(seed=3)
-    d = Disturbances.paper_robustness(seed=1)
-    np.testing.assert_allclose(np.abs(d.calibration.as_mm_deg()), 5.0)
-    assert d.intensity_noise.variance == 3.0 and d.pose_noise.sigma_translation == 3e-3
-    assert isinstance(Disturbances().motion, StaticMotion)
+    assert CalibrationError.random(3, 5e-3, 5 * DEG) == CalibrationError.random(3, 5e-3, 5 * DEG)
+    # the signs are those of random_signs, drawn as the domain study always drew them
+    rng_a, rng_b, rng_c = (np.random.default_rng([0, 5000, 8000, 1]) for _ in range(3))
+    s = CalibrationError.random_signs(rng_a)
+    assert s == tuple(int(x) for x in rng_b.choice([-1, 1], size=6)) and all(type(x) is int for x in s)
+    e = CalibrationError.random(rng_c, [1e-3, 2e-3, 3e-3], 0.01)
+    np.testing.assert_array_equal(e.vector, np.asarray(s) * [1e-3, 2e-3, 3e-3, 0.01, 0.01, 0.01])
+    assert rng_a.integers(2**62) == rng_c.integers(2**62)  # same draws consumed
+    with pytest.raises(ValueError, match="≥ 0"):
+        CalibrationError.random(0, -1e-3, 0.0)

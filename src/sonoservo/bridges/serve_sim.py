@@ -206,7 +206,7 @@ class SimScene:
     def __init__(self, volume, image_size=(250, 250), pixel_size=(0.6e-3, 0.6e-3),
                  intensity_noise: float = 0.0, seed: int = 0, dtype: str = "uint8"):
         from sonoservo.imaging.probes import Probe2D
-        from sonoservo.sim.world import IntensityNoise
+        from sonoservo.sim.noise import IntensityNoise
 
         W, H = (int(x) for x in image_size)
         self.volume = volume

@@ -96,7 +96,7 @@ def _mm_deg_pair(text, name, power):
 
 def build_config(args):
     from sonoservo.tasks.tracking import TrackingConfig
-    from sonoservo.sim.world import parse_motion
+    from sonoservo.sim.motion_spec import parse_motion
 
     if not (args.duration >= 0 and np.isfinite(args.duration)):
         raise ValueError(f"--duration must be ≥ 0 s, got {args.duration}")

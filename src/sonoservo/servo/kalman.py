@@ -44,7 +44,7 @@ import math
 
 import numpy as np
 
-__all__ = ["measure_target_velocity", "TargetVelocityKalman", "TargetVelocityEstimator"]
+__all__ = ["measure_target_velocity", "TargetVelocityKalman"]
 
 
 def measure_target_velocity(
@@ -262,34 +262,3 @@ class TargetVelocityKalman:
             f"predict_ahead={self.predict_ahead}, order={self.order})"
         )
 
-
-class TargetVelocityEstimator:
-    """Glue for a servo loop: features and applied probe velocity in, ``v̂_target`` out.
-
-    Call :meth:`update` once per iteration with the current features ``s_k``, the
-    interaction-matrix estimate used by the controller and the probe twist applied since
-    the previous iteration; it forms :func:`measure_target_velocity` from ``s_k − s_{k−1}``
-    and feeds the Kalman filter. The first call only stores ``s`` and returns zeros.
-    """
-
-    def __init__(self, kalman: TargetVelocityKalman, damping: float = 0.0):
-        self.kalman = kalman
-        self.damping = float(damping)
-        self._s_prev: np.ndarray | None = None
-
-    def reset(self) -> None:
-        self.kalman.reset()
-        self._s_prev = None
-
-    def update(self, s: np.ndarray, L: np.ndarray, v_probe_applied: np.ndarray, LtL: np.ndarray | None = None) -> np.ndarray:
-        """Return ``v̂_target`` (6,) for the command of this iteration."""
-        s = np.asarray(s, dtype=np.float64).reshape(-1)
-        if self._s_prev is None:
-            self._s_prev = s.copy()
-            return self.kalman.estimate()
-        if s.shape != self._s_prev.shape:
-            raise ValueError(f"s: {s.size} features, the previous iteration had {self._s_prev.size}")
-        v = measure_target_velocity(L, s - self._s_prev, self.kalman.dt, v_probe_applied,
-                                    LtL=LtL, damping=self.damping)
-        self._s_prev = s.copy()
-        return self.kalman.update(v)

@@ -1,8 +1,8 @@
-"""The simulated world: rigid tissue motions, image and pose noise, calibration errors,
+"""The simulated world: rigid tissue motions, image and pose noise, the calibration error,
 probe carriers (a free-flying probe, the Viper s850 arm) and the tissue contact.
 """
 
-from .world import (  # noqa: F401
+from .motion import (  # noqa: F401
     AXES,
     Motion,
     StaticMotion,
@@ -10,17 +10,12 @@ from .world import (  # noqa: F401
     BreathingMotion,
     TrajectoryMotion,
     ComposedMotion,
-    parse_motion,
     finite_difference_twist,
     twist_in_frame,
-    IntensityNoise,
-    PoseNoise,
-    CalibrationError,
-    random_calibration_error,
-    true_calibration,
-    true_image_pose,
-    Disturbances,
 )
+from .motion_spec import parse_motion  # noqa: F401
+from .noise import IntensityNoise, PoseNoise  # noqa: F401
+from .calibration import CalibrationError  # noqa: F401
 from .arm import (  # noqa: F401
     DHLink,
     SerialArm,
@@ -50,10 +45,6 @@ __all__ = [
     "IntensityNoise",
     "PoseNoise",
     "CalibrationError",
-    "random_calibration_error",
-    "true_calibration",
-    "true_image_pose",
-    "Disturbances",
     "DHLink",
     "SerialArm",
     "viper850",

@@ -79,6 +79,7 @@ from sonoservo.se3 import vector_from_mm_deg
 from sonoservo.servo.stops import StopReason
 from sonoservo.tasks.positioning import PositioningConfig, TaskResult, run_positioning
 from sonoservo.imaging.volume import Volume
+from sonoservo.sim.calibration import CalibrationError
 
 __all__ = ["ACCEPTANCE_REGIONS", "CSV_COLUMNS", "FAILURE_REASONS", "OUTCOMES", "WORKER_ENV", "DomainSettings",
            "DomainStore", "RunSpec", "SettingsMismatch", "classify", "default_workers", "format_table",
@@ -222,7 +223,7 @@ def make_spec(seed: int, t_mm: float, r_deg: float, trial: int) -> RunSpec:
     """The run of cell (t_mm, r_deg), trial ``trial``; its draws depend on these values only."""
     rng = np.random.default_rng([int(seed), round(t_mm * 1000), round(r_deg * 1000), int(trial)])
     signs = tuple(int(s) for s in rng.choice([-1, 1], size=6))
-    calib = tuple(int(s) for s in rng.choice([-1, 1], size=6))
+    calib = CalibrationError.random_signs(rng)
     run_seed = int(rng.integers(2**62))
     return RunSpec(run_key(t_mm, r_deg, trial), float(t_mm), float(r_deg), int(trial), signs, calib, run_seed)
 

@@ -82,8 +82,9 @@ from sonoservo.features.sensor import FeatureConfig, Sensor, desired_outside_mes
 from sonoservo.servo.stops import StopReason
 from sonoservo.tasks.positioning import SetupConfig, pair_of
 from sonoservo.imaging.volume import Volume
-from sonoservo.sim.world import (IntensityNoise, Motion, PoseNoise, SinusoidalMotion, StaticMotion, parse_motion,
-                    twist_in_frame)
+from sonoservo.sim.motion import Motion, SinusoidalMotion, StaticMotion, twist_in_frame
+from sonoservo.sim.motion_spec import parse_motion
+from sonoservo.sim.noise import IntensityNoise, PoseNoise
 
 __all__ = ["TrackingConfig", "TrackingResult", "run_tracking", "TRACE_COLUMNS", "FIG9_MOTION",
            "proportional_lag"]

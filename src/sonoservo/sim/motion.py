@@ -1,10 +1,10 @@
-"""The simulated world's disturbances (SPEC §2 "Disturbances"): patient motion, noise, calibration.
+"""Rigid motions of the tissue volume (SPEC §2 "Disturbances": patient motion).
 
-Motion of the volume
---------------------
-A motion profile gives the rigid pose ``M(t)`` (4×4, m) of the volume frame F_v relative
-to its initial pose: the simulator renders with ``T_world_volume(t) = T_world_volume(0) @
-motion.pose(t)``. Every profile exposes
+Units: m and rad for poses, m/s and rad/s for twists, s for times.
+
+Frames: a motion profile gives the rigid pose ``M(t)`` (4×4) of the volume frame F_v
+relative to its initial pose: the simulator renders with ``T_world_volume(t) =
+T_world_volume(0) @ motion.pose(t)``. Every profile exposes
 
 - ``pose(t) -> (4, 4)``: ``M(t)``;
 - ``twist(t) -> (6,)``: the body velocity ``xi = (v, ω)`` (m/s, rad/s) of the volume at
@@ -19,36 +19,26 @@ volume origin (the grid centre) is translated by ``t`` in the initial volume fra
 volume rotates about its origin by the θu vector. Their twist is analytic:
 ``v = Rᵀ ṫ`` and ``ω = J_r(θu) θu̇`` (``J_r`` the right Jacobian of SO(3)).
 
-:class:`TrajectoryMotion` interpolates recorded samples: linearly in translation and by
-slerp (constant body angular velocity) in rotation; its twist is piecewise constant.
+:class:`TrajectoryMotion` interpolates recorded samples (a CSV in s, mm and degrees):
+linearly in translation and by slerp (constant body angular velocity) in rotation; its
+twist is piecewise constant. :class:`ComposedMotion` multiplies profiles.
 
-Noise and calibration
----------------------
-:class:`IntensityNoise` adds N(0, σ²) to rendered images. The paper gives "a variance of 3
-grey levels": it is taken literally as σ² = 3 grey² (σ ≈ 1.73 grey). :class:`PoseNoise`
-perturbs a measured pose as ``T · exp(n)``, ``n`` Gaussian per axis in the body frame; the
-paper's "3 mm and 1°" are used as *standard deviations* (a variance in mm would not be a
-length). :class:`CalibrationError` is the error ``ΔT = T_nominal_true`` between the
-nominal end-effector-to-image calibration ``eMi`` the controller uses and the true one
-``eMi · ΔT`` the simulator renders with (the paper: 5 mm on each translation axis and 5°
-on each θu component).
+The CLI's text form of a motion (``"sin:ty=7mm,period=5s"``, ``"breath:…"``, a CSV path)
+is read by :func:`sonoservo.sim.motion_spec.parse_motion`.
 """
 
 from __future__ import annotations
 
 import csv
 import math
-import os
-import re
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from sonoservo.se3 import adjoint, exp_twist, inv, log_pose, pose_from_mm_deg, pose_from_vector, rot_from_thetau, skew
+from sonoservo.se3 import adjoint, inv, log_pose, pose_from_mm_deg, pose_from_vector, rot_from_thetau, skew
 
 __all__ = [
     "AXES",
@@ -58,16 +48,8 @@ __all__ = [
     "BreathingMotion",
     "TrajectoryMotion",
     "ComposedMotion",
-    "parse_motion",
     "finite_difference_twist",
     "twist_in_frame",
-    "IntensityNoise",
-    "PoseNoise",
-    "CalibrationError",
-    "random_calibration_error",
-    "true_calibration",
-    "true_image_pose",
-    "Disturbances",
 ]
 
 #: Names of the six pose axes, in order: translations (m), then θu rotations (rad).
@@ -581,365 +563,4 @@ class TrajectoryMotion(Motion):
         return (
             f"TrajectoryMotion({self.times.size} samples over [{self.times[0]}, {self.times[-1]}] s "
             f"from {self.source}, outside={self.outside!r})"
-        )
-
-
-# ---------------------------------------------------------------------------------------
-# parsing the CLI motion spec
-# ---------------------------------------------------------------------------------------
-
-_UNIT = re.compile(r"^([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*([a-zA-Zµ]*)$")
-_LENGTH = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6, "µm": 1e-6}
-_ANGLE = {"rad": 1.0, "deg": np.pi / 180.0}
-_TIME = {"s": 1.0, "ms": 1e-3}
-
-_MOTION_HELP = (
-    "expected 'none', 'sin:AXIS=VALUE,...,period=Ts[,phase=Ddeg][,start=Ts]', "
-    "'breath:AXIS=VALUE,...,period=Ts[,n=2][,inhale=0.4][,phase=Ddeg][,start=Ts]', "
-    "several joined by '+', or a trajectory CSV path (optionally 'csv:PATH'); AXIS in "
-    "tx,ty,tz (units mm|cm|m) or rx,ry,rz (units deg|rad), e.g. 'sin:ty=7mm,tz=15mm,period=5s'"
-)
-
-
-def _quantity(spec: str, key: str, text: str, units: dict, what: str) -> float:
-    m = _UNIT.match(text.strip())
-    if not m:
-        raise ValueError(f"motion {spec!r}: {key}={text!r} is not a number with a unit ({what}: {'|'.join(units)})")
-    value, unit = float(m.group(1)), m.group(2)
-    if unit not in units:
-        raise ValueError(
-            f"motion {spec!r}: {key}={text!r} needs a unit for {what}: one of {'|'.join(units)}"
-            + (" (a unit is required)" if unit == "" else f", got {unit!r}")
-        )
-    return value * units[unit]
-
-
-def _parse_profile(spec: str, kind: str, body: str) -> Motion:
-    amplitude = np.zeros(6)
-    period = np.full(6, np.nan)
-    phase = np.zeros(6)
-    opts: dict[str, float] = {}
-    seen: set[str] = set()
-    axis_phase: set[int] = set()
-    if not body.strip():
-        raise ValueError(f"motion {spec!r}: no parameters after '{kind}:'; {_MOTION_HELP}")
-    for item in body.split(","):
-        item = item.strip()
-        if not item:
-            continue
-        if "=" not in item:
-            raise ValueError(f"motion {spec!r}: {item!r} is not KEY=VALUE; {_MOTION_HELP}")
-        key, val = (x.strip() for x in item.split("=", 1))
-        key = key.lower()
-        if key in seen:
-            raise ValueError(f"motion {spec!r}: {key!r} given twice")
-        seen.add(key)
-        if key in AXES:
-            j = AXES.index(key)
-            units, what = (_LENGTH, "a translation") if j < 3 else (_ANGLE, "a rotation")
-            amplitude[j] = _quantity(spec, key, val, units, what)
-        elif key == "period" or (kind == "sin" and key.startswith("period_") and key[7:] in AXES):
-            p = _quantity(spec, key, val, _TIME, "a period")
-            if not p > 0:
-                raise ValueError(f"motion {spec!r}: {key}={val!r} must be > 0")
-            if key == "period":
-                period[np.isnan(period)] = p
-                opts["period"] = p
-            else:
-                period[AXES.index(key[7:])] = p
-        elif key == "phase" or (kind == "sin" and key.startswith("phase_") and key[6:] in AXES):
-            ph = _quantity(spec, key, val, _ANGLE, "a phase")
-            if key == "phase":
-                opts["phase"] = ph
-            else:
-                phase[AXES.index(key[6:])] = ph
-                axis_phase.add(AXES.index(key[6:]))
-        elif key == "start":
-            opts["start"] = _quantity(spec, key, val, _TIME, "a start time")
-        elif kind == "breath" and key in ("n", "inhale"):
-            try:
-                opts[key] = float(val)
-            except ValueError:
-                raise ValueError(f"motion {spec!r}: {key}={val!r} is not a number") from None
-        else:
-            allowed = list(AXES) + ["period", "phase", "start"]
-            allowed += ["period_AXIS", "phase_AXIS"] if kind == "sin" else ["n", "inhale"]
-            raise ValueError(f"motion {spec!r}: unknown key {key!r} for '{kind}:' (allowed: {', '.join(allowed)})")
-    if not np.any(amplitude != 0):
-        raise ValueError(f"motion {spec!r}: no non-zero amplitude on any axis {AXES}")
-    if "period" not in opts and (kind == "breath" or np.any(np.isnan(period[amplitude != 0]))):
-        raise ValueError(f"motion {spec!r}: missing period=…s")
-    start = opts.get("start", 0.0)
-    if kind == "sin":
-        if "phase" in opts:
-            for j in range(6):
-                if j not in axis_phase:
-                    phase[j] = opts["phase"]
-        period[np.isnan(period)] = 1.0  # axes with zero amplitude: irrelevant
-        return SinusoidalMotion(amplitude, period, phase, start=start)
-    n = opts.get("n", 2)
-    if n != int(n) or n < 1:
-        raise ValueError(f"motion {spec!r}: n={n} must be an integer ≥ 1")
-    f = opts.get("inhale", 0.4)
-    if not 0 < f < 1:
-        raise ValueError(f"motion {spec!r}: inhale={f} must be a fraction of the period in (0, 1)")
-    return BreathingMotion(amplitude, opts["period"], n=int(n), inhale_fraction=f,
-                           phase=opts.get("phase", 0.0), start=start)
-
-
-def parse_motion(spec: str) -> Motion:
-    """Parse a CLI motion spec into a :class:`Motion`.
-
-    Forms: ``"none"`` (static); ``"sin:ty=7mm,tz=15mm,period=5s"`` (amplitudes with units
-    mm|cm|m for tx/ty/tz, deg|rad for rx/ry/rz; ``period`` in s|ms; optional ``phase=…deg``,
-    per-axis ``period_tz=…``/``phase_tz=…``, ``start=…s``); ``"breath:ty=10mm,period=4s"``
-    (optional ``n=2``, ``inhale=0.4`` the inhale fraction, ``phase``, ``start``); a path to a
-    trajectory CSV (or ``"csv:PATH"``; see :meth:`TrajectoryMotion.from_csv`); several
-    profiles joined by ``+`` compose (``M = M_1 @ M_2``). Raises ``ValueError`` with the
-    offending part on bad input.
-    """
-    if not isinstance(spec, str):
-        raise ValueError(f"motion: expected a string, got {type(spec).__name__}")
-    text = spec.strip()
-    if text.lower() in ("none", "static", "0", ""):
-        return StaticMotion()
-    if text.lower().startswith("csv:"):
-        return TrajectoryMotion.from_csv(text[4:].strip())
-    if os.path.isfile(text) or text.lower().endswith(".csv"):
-        if not os.path.isfile(text):
-            raise ValueError(f"motion {spec!r}: trajectory file not found")
-        return TrajectoryMotion.from_csv(text)
-    parts = [p.strip() for p in text.split("+")]
-    motions = []
-    for part in parts:
-        kind, sep, body = part.partition(":")
-        kind = kind.strip().lower()
-        if not sep or kind not in ("sin", "breath"):
-            raise ValueError(f"motion {spec!r}: cannot read {part!r}; {_MOTION_HELP}")
-        motions.append(_parse_profile(spec, kind, body))
-    return motions[0] if len(motions) == 1 else ComposedMotion(*motions)
-
-
-# ---------------------------------------------------------------------------------------
-# noise
-# ---------------------------------------------------------------------------------------
-
-
-class IntensityNoise:
-    """Additive Gaussian noise N(0, σ²) on rendered grey levels.
-
-    Parameters
-    ----------
-    variance : float
-        σ² in grey² (≥ 0). The paper's "variance of 3 grey levels" is taken as σ² = 3
-        (σ ≈ 1.73 grey levels). 0 disables the noise.
-    seed : int, numpy Generator or None
-        Seed of the generator (deterministic for a given seed and call sequence).
-    clip : (lo, hi) or None
-        Optionally clip the noisy grey levels, e.g. (0, 255); default none.
-    """
-
-    def __init__(self, variance: float = 3.0, seed=None, clip: tuple[float, float] | None = None):
-        variance = float(variance)
-        if not (math.isfinite(variance) and variance >= 0):
-            raise ValueError(f"variance: must be ≥ 0 grey², got {variance}")
-        if clip is not None:
-            lo, hi = (float(c) for c in clip)
-            if not lo < hi:
-                raise ValueError(f"clip: expected (lo, hi) with lo < hi, got {clip}")
-            clip = (lo, hi)
-        self.variance = variance
-        self.sigma = math.sqrt(variance)
-        self.clip = clip
-        self.rng = np.random.default_rng(seed)
-        self._buf: np.ndarray | None = None
-
-    def _noise(self, shape, dtype) -> np.ndarray:
-        dt = np.float32 if dtype == np.float32 else np.float64
-        if self._buf is None or self._buf.shape != tuple(shape) or self._buf.dtype != dt:
-            self._buf = np.empty(shape, dtype=dt)
-        self.rng.standard_normal(dtype=dt, out=self._buf)
-        self._buf *= dt(self.sigma)
-        return self._buf
-
-    def apply(self, images: np.ndarray, inplace: bool = False, out: np.ndarray | None = None) -> np.ndarray:
-        """Return ``images + noise`` (same shape; float32 stays float32).
-
-        ``inplace=True`` adds the noise into ``images`` (a float array) and returns it;
-        ``out`` writes the result into a given float array of the same shape. The noise is
-        drawn into a buffer kept between calls (no allocation in a loop of equal shapes).
-        """
-        images = np.asarray(images)
-        if inplace and out is not None:
-            raise ValueError("IntensityNoise.apply: give either inplace=True or out, not both")
-        if inplace:
-            if not np.issubdtype(images.dtype, np.floating):
-                raise ValueError(f"IntensityNoise.apply: inplace needs a float array, got {images.dtype}")
-            out = images
-        elif out is None:
-            out = np.array(images, dtype=images.dtype if images.dtype == np.float64 else np.float32)
-        else:
-            if out.shape != images.shape or not np.issubdtype(out.dtype, np.floating):
-                raise ValueError(
-                    f"IntensityNoise.apply: out must be a float array of shape {images.shape}, "
-                    f"got {out.dtype} {out.shape}"
-                )
-            if out is not images:
-                out[...] = images
-        if self.sigma > 0:
-            out += self._noise(out.shape, out.dtype)
-        if self.clip is not None:
-            np.clip(out, self.clip[0], self.clip[1], out=out)
-        return out
-
-    __call__ = apply
-
-    def __repr__(self) -> str:
-        return f"IntensityNoise(variance={self.variance}, clip={self.clip})"
-
-
-class PoseNoise:
-    """Gaussian noise on a measured pose: ``T_measured = T · exp(n)``.
-
-    ``n = (n_v, n_ω)`` with each translation component N(0, σ_t²) and each rotation
-    component N(0, σ_r²), in the body frame of ``T``. The paper's "3 mm and 1°" are used as
-    the standard deviations σ_t = 3e-3 m and σ_r = 1° (in rad).
-    """
-
-    def __init__(self, sigma_translation: float = 3e-3, sigma_rotation: float = float(np.deg2rad(1.0)), seed=None):
-        for name, v in (("sigma_translation (m)", sigma_translation), ("sigma_rotation (rad)", sigma_rotation)):
-            if not (math.isfinite(float(v)) and float(v) >= 0):
-                raise ValueError(f"{name}: must be ≥ 0, got {v}")
-        self.sigma_translation = float(sigma_translation)
-        self.sigma_rotation = float(sigma_rotation)
-        self.rng = np.random.default_rng(seed)
-
-    def sample(self) -> np.ndarray:
-        """One noise twist (6,) (m, rad)."""
-        z = self.rng.standard_normal(6)
-        z[:3] *= self.sigma_translation
-        z[3:] *= self.sigma_rotation
-        return z
-
-    def perturb(self, T: np.ndarray) -> np.ndarray:
-        """The noisy measurement (4×4) of the pose ``T``."""
-        T = np.asarray(T, dtype=float)
-        if T.shape != (4, 4):
-            raise ValueError(f"PoseNoise.perturb: expected a 4×4 pose, got shape {T.shape}")
-        return T @ exp_twist(self.sample())
-
-    __call__ = perturb
-
-    def __repr__(self) -> str:
-        return f"PoseNoise(sigma_translation={self.sigma_translation}, sigma_rotation={self.sigma_rotation})"
-
-
-# ---------------------------------------------------------------------------------------
-# calibration error
-# ---------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class CalibrationError:
-    """Error between the nominal and the true end-effector-to-image calibration.
-
-    ``translation`` (m, 3) and ``rotation`` (θu, rad, 3) define ``ΔT = T_nominal_true =
-    pose_from_vector(translation, rotation)``: the true image frame expressed in the
-    nominal one, so that ``eMi_true = eMi_nominal @ ΔT``. Defaults: the paper's 5 mm on
-    each translation and 5° on each θu component.
-    """
-
-    translation: tuple[float, float, float] = (5e-3, 5e-3, 5e-3)
-    rotation: tuple[float, float, float] = (float(np.deg2rad(5.0)),) * 3
-
-    def __post_init__(self):
-        for name in ("translation", "rotation"):
-            a = np.asarray(getattr(self, name), dtype=float)
-            if a.shape != (3,) or not np.all(np.isfinite(a)):
-                raise ValueError(f"CalibrationError.{name}: expected 3 finite values, got {getattr(self, name)!r}")
-            object.__setattr__(self, name, tuple(float(x) for x in a))
-        if np.linalg.norm(self.rotation) >= np.pi:
-            raise ValueError(f"CalibrationError.rotation: |θu| must be < π rad, got {self.rotation}")
-
-    @classmethod
-    def from_mm_deg(cls, vec) -> "CalibrationError":
-        """From ``(tx, ty, tz, θux, θuy, θuz)`` in mm and degrees."""
-        v = np.asarray(vec, dtype=float)
-        if v.shape != (6,):
-            raise ValueError(f"calibration error: expected 6 values (mm, deg), got shape {v.shape}")
-        return cls(tuple(v[:3] * 1e-3), tuple(np.deg2rad(v[3:])))
-
-    @classmethod
-    def none(cls) -> "CalibrationError":
-        """No calibration error (ΔT = I)."""
-        return cls((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
-
-    @property
-    def T(self) -> np.ndarray:
-        """``ΔT`` (4×4) with ``eMi_true = eMi_nominal @ ΔT``: the true image frame in the nominal one."""
-        return pose_from_vector(np.concatenate([self.translation, self.rotation]))
-
-    @property
-    def T_nominal_true(self) -> np.ndarray:
-        """Pose (4×4) of the true image frame in the nominal one (= :attr:`T`, ΔT)."""
-        return self.T
-
-    @property
-    def T_true_nominal(self) -> np.ndarray:
-        """Pose (4×4) of the nominal image frame in the true one (= ΔT⁻¹)."""
-        return inv(self.T)
-
-    def as_mm_deg(self) -> np.ndarray:
-        """``(tx, ty, tz, θux, θuy, θuz)`` in mm and degrees."""
-        return np.concatenate([np.asarray(self.translation) * 1e3, np.rad2deg(self.rotation)])
-
-
-def random_calibration_error(
-    translation: float = 5e-3, rotation: float = float(np.deg2rad(5.0)), seed=None
-) -> CalibrationError:
-    """A calibration error of the given magnitudes on each axis with random signs.
-
-    ``translation`` (m) on each of x, y, z and ``rotation`` (rad) on each θu component,
-    each sign drawn ±1 with equal probability (the paper: 5 mm and 5°).
-    """
-    if not (translation >= 0 and rotation >= 0):
-        raise ValueError(f"magnitudes must be ≥ 0, got translation={translation}, rotation={rotation}")
-    signs = np.random.default_rng(seed).choice([-1.0, 1.0], size=6)
-    return CalibrationError(tuple(signs[:3] * translation), tuple(signs[3:] * rotation))
-
-
-def true_calibration(eMi_nominal: np.ndarray, error: CalibrationError) -> np.ndarray:
-    """The true end-effector-to-image transform ``eMi_nominal @ ΔT`` (4×4)."""
-    return np.asarray(eMi_nominal, dtype=float) @ error.T
-
-
-def true_image_pose(T_world_ee: np.ndarray, eMi_nominal: np.ndarray, error: CalibrationError) -> np.ndarray:
-    """Pose (4×4) of the true image frame in the world: ``T_world_ee @ eMi_nominal @ ΔT``.
-
-    The controller believes the image is at ``T_world_ee @ eMi_nominal``; the simulator
-    renders from this true pose.
-    """
-    return np.asarray(T_world_ee, dtype=float) @ true_calibration(eMi_nominal, error)
-
-
-@dataclass
-class Disturbances:
-    """All disturbances of one simulated run (defaults: none)."""
-
-    motion: Motion = field(default_factory=StaticMotion)
-    intensity_noise: IntensityNoise | None = None
-    pose_noise: PoseNoise | None = None
-    calibration: CalibrationError = field(default_factory=CalibrationError.none)
-
-    @classmethod
-    def paper_robustness(cls, seed=None) -> "Disturbances":
-        """The paper's Fig. 7 setting: 5 mm / 5° calibration error (random signs), pixel
-        noise of variance 3 grey², pose noise 3 mm / 1°; no motion."""
-        ss = np.random.SeedSequence(seed)
-        s_cal, s_img, s_pose = ss.spawn(3)
-        return cls(
-            motion=StaticMotion(),
-            intensity_noise=IntensityNoise(3.0, seed=np.random.default_rng(s_img)),
-            pose_noise=PoseNoise(3e-3, float(np.deg2rad(1.0)), seed=np.random.default_rng(s_pose)),
-            calibration=random_calibration_error(seed=np.random.default_rng(s_cal)),
         )
