@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from sonoservo.features import filters as ft
+from sonoservo import features as ft
+from sonoservo.features.prefilter import _gauss_weights
+from sonoservo.servo.schedule import CoarseToFine
 from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D
 from sonoservo.se3 import exp_twist
 from sonoservo.imaging.volume import Volume
@@ -396,8 +398,8 @@ def test_prefilter_matches_scipy_and_reduces_variance():
     f2 = ft.gaussian_prefilter_images(im[1], ps, sigma)  # a single 2-D frame
     np.testing.assert_allclose(f2, f[1], atol=1e-4)
     # white noise: variance × Σw_v² Σw_u² (about 1/(4π σu σv) in pixels²)
-    wv = ft._gauss_weights(sigma / ps[1], ft.TRUNCATE).astype(float)
-    wu = ft._gauss_weights(sigma / ps[0], ft.TRUNCATE).astype(float)
+    wv = _gauss_weights(sigma / ps[1], ft.TRUNCATE).astype(float)
+    wu = _gauss_weights(sigma / ps[0], ft.TRUNCATE).astype(float)
     inner = (slice(None), slice(10, -10), slice(10, -10))
     ratio = f[inner].var() / im[inner].var()
     assert ratio == pytest.approx((wv ** 2).sum() * (wu ** 2).sum(), rel=0.15)
@@ -450,7 +452,7 @@ def test_prefilter_volume_is_metric_and_anisotropic():
 
 
 def test_coarse_to_fine():
-    c2f = ft.CoarseToFine((2e-3, 1e-3, 0.0), patience=3, min_rel_decrease=0.05)
+    c2f = CoarseToFine((2e-3, 1e-3, 0.0), patience=3, min_rel_decrease=0.05)
     assert c2f.sigma == 2e-3 and not c2f.at_finest
     changed = [c2f.update(e) for e in (10.0, 9.0, 8.0, 7.9, 7.8, 7.7)]
     assert changed == [False, False, False, False, False, True]
@@ -462,9 +464,9 @@ def test_coarse_to_fine():
     c2f.reset()
     assert c2f.sigma == 2e-3
     with pytest.raises(ValueError, match="non-increasing"):
-        ft.CoarseToFine((1e-3, 2e-3))
+        CoarseToFine((1e-3, 2e-3))
     with pytest.raises(ValueError, match="patience"):
-        ft.CoarseToFine((1e-3,), patience=0)
+        CoarseToFine((1e-3,), patience=0)
     with pytest.raises(ValueError, match="visual_error"):
         c2f.update(float("nan"))
 
@@ -539,7 +541,7 @@ def test_sensor_unweighted_step_is_the_constant_of_the_non_weighted_filters():
 
 
 def test_coarse_to_fine_advance_stops_at_the_finest():
-    c2f = ft.CoarseToFine((8e-3, 4e-3), patience=2)
+    c2f = CoarseToFine((8e-3, 4e-3), patience=2)
     assert c2f.advance() and c2f.sigma == 4e-3 and c2f.at_finest
     assert not c2f.advance() and c2f.sigma == 4e-3
     for _ in range(5):      # a stalled error at the finest σ never moves past the end

@@ -1,0 +1,86 @@
+"""The coarse-to-fine schedule of the Gaussian pre-filter during a servo run.
+
+:class:`CoarseToFine` holds a non-increasing sequence of pre-filter σ (m, see
+:mod:`sonoservo.features.prefilter`) and moves to the next, finer σ once the visual
+error (grey levels, one scalar per iteration) has stopped decreasing for ``patience``
+iterations. Starting coarse widens the convergence domain; ending at σ = 0 (or the
+finest σ) gives the accuracy of the raw intensities.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["CoarseToFine"]
+
+
+class CoarseToFine:
+    """Coarse-to-fine schedule of the pre-filter σ during a servo run.
+
+    Parameters
+    ----------
+    sigmas : non-increasing sequence of σ (m, ≥ 0), e.g. (2e-3, 1e-3, 0.5e-3).
+    patience : number of consecutive updates without enough decrease before moving on.
+    min_rel_decrease : an error counts as a decrease when below best·(1 − this).
+
+    :meth:`update` takes the visual error of the current iteration (grey levels) and
+    returns True when it switched to the next σ (the caller then re-filters, and
+    recomputes s* and the desired-pose gradient if it uses them). The best error is
+    reset at each switch since errors at different σ are not comparable.
+    """
+
+    def __init__(self, sigmas, patience=20, min_rel_decrease=0.01):
+        s = np.asarray(sigmas, dtype=float).reshape(-1)
+        if s.size == 0 or np.any(~np.isfinite(s)) or np.any(s < 0):
+            raise ValueError(f"sigmas must be a non-empty sequence of σ ≥ 0 (m), got {sigmas!r}")
+        if np.any(np.diff(s) > 0):
+            raise ValueError(f"sigmas must be non-increasing (coarse to fine), got {sigmas!r}")
+        if int(patience) != patience or patience < 1:
+            raise ValueError(f"patience must be an integer ≥ 1, got {patience!r}")
+        min_rel_decrease = float(min_rel_decrease)
+        if not (0.0 <= min_rel_decrease < 1.0):
+            raise ValueError(f"min_rel_decrease must be in [0, 1), got {min_rel_decrease!r}")
+        self.sigmas = tuple(float(x) for x in s)
+        self.patience = int(patience)
+        self.min_rel_decrease = min_rel_decrease
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the coarsest σ."""
+        self.index = 0
+        self._best = math.inf
+        self._stall = 0
+
+    @property
+    def sigma(self) -> float:
+        """Current σ (m)."""
+        return self.sigmas[self.index]
+
+    @property
+    def at_finest(self) -> bool:
+        return self.index == len(self.sigmas) - 1
+
+    def update(self, visual_error) -> bool:
+        """Record this iteration's visual error; True when the schedule moved to the next σ."""
+        e = float(visual_error)
+        if not math.isfinite(e) or e < 0:
+            raise ValueError(f"visual_error must be a finite number ≥ 0, got {visual_error!r}")
+        if e < self._best * (1.0 - self.min_rel_decrease):
+            self._best = e
+            self._stall = 0
+            return False
+        self._stall += 1
+        if self._stall >= self.patience:
+            return self.advance()
+        return False
+
+    def advance(self) -> bool:
+        """Move to the next σ now (e.g. the coarse task converged); False at the finest."""
+        if self.at_finest:
+            return False
+        self.index += 1
+        self._best = math.inf
+        self._stall = 0
+        return True
