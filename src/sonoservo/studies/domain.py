@@ -57,13 +57,16 @@ CSV columns
     (elapsed time of the run in its worker, the first run of a worker includes building
     its sensor); cpu_s (CPU time of the worker thread: the cost of the run on a machine
     shared with other work).
+
+Modules
+    this one (settings, plan, classification, one run, execution, summary),
+    :mod:`.domain_store` (the files in DIR, resume, settings check) and
+    :mod:`.domain_plot` (the text table and the heat maps); their names are re-exported here.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -75,11 +78,20 @@ from pathlib import Path
 
 import numpy as np
 
+from sonoservo.imaging.volume import Volume
 from sonoservo.se3 import vector_from_mm_deg
 from sonoservo.servo.stops import StopReason
-from sonoservo.tasks.positioning import PositioningConfig, TaskResult, run_positioning
-from sonoservo.imaging.volume import Volume
 from sonoservo.sim.calibration import CalibrationError
+from sonoservo.studies.domain_plot import format_table, plot_domain  # noqa: F401 (re-exported)
+from sonoservo.studies.domain_store import (  # noqa: F401 (re-exported)
+    _AX,
+    CSV_COLUMNS,
+    DomainStore,
+    SettingsMismatch,
+    volume_fingerprint,
+)
+from sonoservo.tasks.positioning import PositioningConfig, TaskResult, run_positioning
+
 
 __all__ = ["ACCEPTANCE_REGIONS", "CSV_COLUMNS", "FAILURE_REASONS", "OUTCOMES", "WORKER_ENV", "DomainSettings",
            "DomainStore", "RunSpec", "SettingsMismatch", "classify", "default_workers", "format_table",
@@ -87,24 +99,16 @@ __all__ = ["ACCEPTANCE_REGIONS", "CSV_COLUMNS", "FAILURE_REASONS", "OUTCOMES", "
            "run_key", "run_one", "summarize", "time_to_converge", "volume_fingerprint"]
 
 OUTCOMES = ("converged", "local_minimum", "diverged")
+
 #: stop reasons that make a run "diverged" whatever its final error
 FAILURE_REASONS = frozenset({StopReason.DIVERGED, StopReason.ROI_OUT_OF_VOLUME, StopReason.SINGULAR})
+
 #: cells (t ≤ mm, r ≤ deg) whose converged fraction the acceptance criteria name (SPEC §7 Fig. 7)
 ACCEPTANCE_REGIONS = ((10.0, 14.0), (5.0, 8.0))
+
 #: environment of the local worker processes (one thread each)
 WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
               "MKL_NUM_THREADS": "1"}
-
-_AX = ("tx_mm", "ty_mm", "tz_mm", "rx_deg", "ry_deg", "rz_deg")
-CSV_COLUMNS = (["key", "t_mm", "r_deg", "trial", "signs", "calib_signs"]
-               + [f"e0_{a}" for a in _AX]
-               + ["outcome", "reason", "iterations", "time_to_converge_s"]
-               + [f"ef_{a}" for a in _AX]
-               + ["wall_s", "cpu_s"])
-
-
-class SettingsMismatch(ValueError):
-    """DIR already holds a study made with other settings."""
 
 
 # ----------------------------------------------------------------------------------------
@@ -352,128 +356,6 @@ def _sign_str(signs) -> str:
 
 
 # ----------------------------------------------------------------------------------------
-# storage
-# ----------------------------------------------------------------------------------------
-def volume_fingerprint(volume: Volume) -> str:
-    """A content hash of a volume (grey levels, shape, spacing): 20 hex digits."""
-    h = hashlib.blake2b(digest_size=10)
-    h.update(np.asarray(volume.data.shape, np.int64).tobytes())
-    h.update(np.round(np.asarray(volume.spacing, float), 12).tobytes())
-    h.update(np.ascontiguousarray(volume.data).data)
-    return h.hexdigest()
-
-
-def _fmt(v) -> str:
-    if isinstance(v, float):
-        return "" if math.isnan(v) else f"{v:.6g}"
-    return str(v)
-
-
-class DomainStore:
-    """DIR/domain.json (settings), DIR/domain.csv (rows, appended and flushed one by one)."""
-
-    def __init__(self, out):
-        self.dir = Path(out)
-        self.csv = self.dir / "domain.csv"
-        self.json = self.dir / "domain.json"
-
-    def check_settings(self, settings: DomainSettings, volume_info: dict) -> None:
-        """Write domain.json, or check the existing one; SettingsMismatch if it differs."""
-        self.dir.mkdir(parents=True, exist_ok=True)
-        new = {"study": settings.study_dict(), "volume": volume_info}
-        if self.json.is_file():
-            try:
-                old = json.loads(self.json.read_text())
-            except json.JSONDecodeError as exc:
-                raise SettingsMismatch(f"{self.json}: unreadable ({exc}); remove it or use another --out") from None
-            diffs = _diff("study", old.get("study"), new["study"])
-            ov, nv = old.get("volume", {}), volume_info
-            if ov.get("fingerprint") != nv.get("fingerprint"):
-                diffs.append(f"volume: {ov.get('id')} ({ov.get('fingerprint')}) ≠ {nv.get('id')} "
-                             f"({nv.get('fingerprint')})")
-            if diffs:
-                raise SettingsMismatch(
-                    f"{self.dir} holds a study made with other settings; use another --out or remove "
-                    f"{self.json.name} and {self.csv.name}. Differences (stored ≠ now): " + "; ".join(diffs[:8])
-                    + (f" … ({len(diffs)} in all)" if len(diffs) > 8 else ""))
-        elif self.csv.is_file() and self.csv.stat().st_size > 0:
-            raise SettingsMismatch(f"{self.csv} exists without {self.json.name}: cannot tell its settings; "
-                                   f"use another --out or remove it")
-        new.update({"grid": {"translations_mm": list(settings.translations_mm),
-                             "rotations_deg": list(settings.rotations_deg), "trials": settings.trials},
-                    "csv_columns": CSV_COLUMNS})
-        tmp = self.json.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(new, indent=2) + "\n")
-        os.replace(tmp, self.json)
-
-    def read(self) -> list[dict]:
-        """The rows written so far (first row of each key; a truncated last line is dropped)."""
-        if not self.csv.is_file():
-            return []
-        raw = self.csv.read_bytes()
-        if raw and not raw.endswith(b"\n"):  # killed in the middle of a row: cut it off
-            raw = raw[: raw.rfind(b"\n") + 1]
-            self.csv.write_bytes(raw)
-        lines = raw.decode().splitlines()
-        if not lines:
-            return []
-        header = next(csv.reader([lines[0]]))
-        if header != CSV_COLUMNS:
-            raise SettingsMismatch(f"{self.csv}: unexpected header (not written by this version of the "
-                                   f"domain study)")
-        rows, seen = [], set()
-        for rec in csv.reader(lines[1:]):
-            if len(rec) != len(CSV_COLUMNS) or rec[0] in seen:
-                continue
-            seen.add(rec[0])
-            rows.append(_parse_row(dict(zip(CSV_COLUMNS, rec))))
-        return rows
-
-    def open_append(self):
-        """A writer ``write(row)`` that appends and flushes one row; call ``.close()``."""
-        return _Appender(self.csv)
-
-
-class _Appender:
-    def __init__(self, path: Path):
-        new = not path.is_file() or path.stat().st_size == 0
-        self.fh = open(path, "a", newline="")  # noqa: SIM115 (closed by close())
-        self.w = csv.writer(self.fh)
-        if new:
-            self.w.writerow(CSV_COLUMNS)
-            self.fh.flush()
-
-    def write(self, row: dict) -> None:
-        self.w.writerow([_fmt(row[c]) for c in CSV_COLUMNS])
-        self.fh.flush()
-        os.fsync(self.fh.fileno())
-
-    def close(self):
-        self.fh.close()
-
-
-def _parse_row(d: dict) -> dict:
-    out = dict(d)
-    for c in CSV_COLUMNS:
-        if c in ("key", "signs", "calib_signs", "outcome", "reason"):
-            continue
-        v = d[c]
-        out[c] = float(v) if v != "" else float("nan")
-    out["trial"] = int(out["trial"])
-    out["iterations"] = int(out["iterations"])
-    return out
-
-
-def _diff(path, a, b) -> list[str]:
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for k in sorted(set(a) | set(b)):
-            out += _diff(f"{path}.{k}", a.get(k, "<missing>"), b.get(k, "<missing>"))
-        return out
-    return [] if a == b else [f"{path}: {a!r} ≠ {b!r}"]
-
-
-# ----------------------------------------------------------------------------------------
 # execution
 # ----------------------------------------------------------------------------------------
 def default_workers() -> int:
@@ -605,7 +487,7 @@ def run_domain(settings: DomainSettings, volume: Volume, out, volume_id: str | N
 
 
 # ----------------------------------------------------------------------------------------
-# summary, table, heat map
+# summary
 # ----------------------------------------------------------------------------------------
 def summarize(rows: list[dict], settings: DomainSettings) -> dict:
     """Per-cell counts and times, the acceptance fractions and the overall figures."""
@@ -654,98 +536,3 @@ def summarize(rows: list[dict], settings: DomainSettings) -> dict:
         "acceptance": acc,
         "cells": cells,
     }
-
-
-def format_table(summary: dict) -> str:
-    """A text table: rotations (rows, largest on top) × translations (columns) of
-    'rate% mean-time' per cell, then the acceptance fractions."""
-    ts, rs = summary["translations_mm"], summary["rotations_deg"]
-    cells = {(c["t_mm"], c["r_deg"]): c for c in summary["cells"]}
-    w = 12
-    lines = [(f"convergence domain: probe {summary['probe']}, gradient {summary['gradient']}, "
-              f"{summary['runs']}/{summary['expected_runs']} runs "
-              f"({summary['converged']} converged, {summary['local_minimum']} local minimum, "
-              f"{summary['diverged']} diverged)"),
-             ("cell: converged % (mean time to converge s); rows: rotation per axis (deg), "
-              "columns: translation per axis (mm)"),
-             "r\\t".rjust(6) + "".join(f"{t:g}".rjust(w) for t in ts)]
-    for r in reversed(rs):
-        s = f"{r:g}".rjust(6)
-        for t in ts:
-            c = cells[(t, r)]
-            if not c["n"]:
-                s += "-".rjust(w)
-                continue
-            tm = f"({c['mean_time_s']:.1f})" if c["mean_time_s"] is not None else "(-)"
-            s += f"{100 * c['rate']:.0f}% {tm}".rjust(w)
-        lines.append(s)
-    for name, a in summary["acceptance"].items():
-        fr = "n/a" if a["fraction"] is None else f"{100 * a['fraction']:.1f} %"
-        lines.append(f"converged {name.replace('_', ' ')}: {fr} ({a['converged']}/{a['n']} runs, "
-                     f"{a['cells']} cells)")
-    return "\n".join(lines)
-
-
-def plot_domain(summary: dict, path) -> Path:
-    """Heat maps of the domain (as Fig. 7): (a) convergence rate annotated with the mean
-    time to converge; (b) the mean time to converge (colour) in cells where at least half
-    the runs converged, else orange (local minimum) or brown (diverged), whichever is more
-    frequent. Writes ``path`` (PNG)."""
-    from matplotlib.colors import ListedColormap
-
-    from sonoservo.tasks.plots import _plt
-
-    plt = _plt()
-    ts, rs = summary["translations_mm"], summary["rotations_deg"]
-    nt, nr = len(ts), len(rs)
-    rate = np.full((nr, nt), np.nan)
-    mtime = np.full((nr, nt), np.nan)
-    major = np.full((nr, nt), -1)
-    for c in summary["cells"]:
-        i, j = rs.index(c["r_deg"]), ts.index(c["t_mm"])
-        if c["n"]:
-            rate[i, j] = c["rate"]
-            if c["converged"] >= 0.5 * c["n"]:
-                major[i, j] = 0
-            else:
-                major[i, j] = 1 if c["local_minimum"] >= c["diverged"] else 2
-            if c["mean_time_s"] is not None:
-                mtime[i, j] = c["mean_time_s"]
-    fig, axes = plt.subplots(1, 2, figsize=(max(10.0, 4.0 + 1.1 * nt), max(3.8, 1.8 + 0.45 * nr)), squeeze=False)
-    ax = axes[0, 0]
-    im = ax.imshow(rate * 100, origin="lower", cmap="RdYlGn", vmin=0, vmax=100, aspect="auto")
-    fig.colorbar(im, ax=ax, label="converged (%)")
-    fs = 8 if max(nt, nr) <= 8 else 6
-    for i in range(nr):
-        for j in range(nt):
-            if np.isfinite(rate[i, j]):
-                txt = f"{100 * rate[i, j]:.0f}%"
-                if np.isfinite(mtime[i, j]):
-                    txt += f"\n{mtime[i, j]:.1f}s"
-                ax.text(j, i, txt, ha="center", va="center", fontsize=fs)
-    ax.set_title("(a) converged (%), mean time to converge (s)", fontsize=9)
-    ax2 = axes[0, 1]
-    tmax = np.nanmax(mtime) if np.any(np.isfinite(mtime)) else 1.0
-    tim = np.where(major == 0, mtime, np.nan)
-    im2 = ax2.imshow(tim, origin="lower", cmap="viridis", vmin=0, vmax=max(tmax, 1e-3), aspect="auto")
-    fig.colorbar(im2, ax=ax2, label="time to converge (s)")
-    cat = np.where(major == 1, 0.0, np.where(major == 2, 1.0, np.nan))
-    ax2.imshow(cat, origin="lower", cmap=ListedColormap(["#ff8c00", "#8b4513"]), vmin=0, vmax=1, aspect="auto")
-    ax2.set_title("(b) time to converge where ≥ 50 % of the runs converge,\nelse the more frequent failure",
-                  fontsize=9)
-    from matplotlib.patches import Patch
-
-    ax2.legend(handles=[Patch(color="#ff8c00", label="local minimum"), Patch(color="#8b4513", label="diverged")],
-               loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, fontsize=8, frameon=False)
-    for a in (ax, ax2):
-        a.set_xticks(range(nt), [f"{t:g}" for t in ts])
-        a.set_yticks(range(nr), [f"{r:g}" for r in rs])
-        a.set_xlabel("translation error per axis (mm)")
-        a.set_ylabel("rotation error per axis (deg)")
-    fig.suptitle(f"Convergence domain: {summary['probe']} probe, {summary['gradient']} gradient, "
-                 f"{summary['runs']} runs", fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path

@@ -1,0 +1,249 @@
+"""What the experiments of :mod:`.reproduce` share: the settings (:class:`Setup`), the
+sensors (:class:`SensorPool`), measurements on traces (:func:`settle_iteration`,
+:func:`directness`, :func:`error_at_time`), the JSON summaries of runs, the pose-error
+plot panels and the formatting of the report's rows."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from sonoservo.features.sensor import FeatureConfig, Sensor
+from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D
+from sonoservo.imaging.volume import Volume
+from sonoservo.servo.stops import StopReason
+from sonoservo.studies import report as R
+from sonoservo.tasks.positioning import TaskResult, run_positioning
+from sonoservo.tasks.tracking import TRACE_COLUMNS as TRACK_COLUMNS, TrackingResult
+
+
+_AXN = ("tx", "ty", "tz", "rx", "ry", "rz")
+
+_TC = {c: i for i, c in enumerate(TRACK_COLUMNS)}
+
+
+# ----------------------------------------------------------------------------------------
+# settings, sensors
+# ----------------------------------------------------------------------------------------
+@dataclass
+class Setup:
+    """What every experiment needs besides the volume.
+
+    out : output folder (each experiment writes under ``out/<name>/``).
+    quick : the quick mode (smaller Fig. 7 grid, fewer tracking variants, shorter runs).
+    probes : probe geometry per kind ('2d', 'motorized', 'matrix') replacing the paper's
+        (tests use small probes on the small phantom); Fig. 7 always uses the default
+        geometry (the domain study has no probe option).
+    max_iter : a cap on the iterations of every positioning run (None: the mode's).
+    duration : a cap on the duration (s) of every tracking run (None: the mode's).
+    grid : Fig. 7 ((translations mm), (rotations deg), trials) instead of the mode's.
+    workers : Dask workers for Fig. 7 (None: one per core, 0: in this process).
+    scheduler : address of a Dask scheduler for Fig. 7 (set by :func:`run_reproduce`).
+    volume_id : the volume's name in the Fig. 7 study (its path, or ``phantom:default``).
+    progress : show the Fig. 7 progress bar.
+    """
+
+    out: Path = Path("out/reproduce")
+    quick: bool = False
+    probes: dict = field(default_factory=dict)
+    max_iter: int | None = None
+    duration: float | None = None
+    grid: tuple | None = None
+    workers: int | None = None
+    scheduler: str | None = None
+    volume_id: str = "phantom:default"
+    progress: bool = False
+
+    def __post_init__(self):
+        self.out = Path(self.out)
+        for k in self.probes:
+            if k not in ("2d", "motorized", "matrix"):
+                raise ValueError(f"probes: unknown probe kind {k!r} (expected 2d, motorized, matrix)")
+        if self.max_iter is not None and (int(self.max_iter) != self.max_iter or self.max_iter < 1):
+            raise ValueError(f"max_iter must be an integer ≥ 1, got {self.max_iter}")
+        if self.duration is not None and not (np.isfinite(self.duration) and self.duration > 0):
+            raise ValueError(f"duration must be > 0 s, got {self.duration}")
+        if self.workers is not None and self.workers < 0:
+            raise ValueError(f"workers must be ≥ 0, got {self.workers}")
+
+    def iters(self, full: int, quick: int | None = None) -> int:
+        """Iteration limit of a positioning run: the mode's, capped by ``max_iter``."""
+        n = quick if (self.quick and quick is not None) else full
+        return min(n, self.max_iter) if self.max_iter is not None else n
+
+    def seconds(self, full: float, quick: float | None = None) -> float:
+        """Duration of a tracking run: the mode's, capped by ``duration``."""
+        d = quick if (self.quick and quick is not None) else full
+        return min(d, self.duration) if self.duration is not None else d
+
+    def probe(self, kind: str, **changes):
+        """The probe geometry of ``kind`` (the override or the paper's), with ``changes``."""
+        p = self.probes.get(kind)
+        if p is None:
+            p = {"2d": Probe2D, "motorized": MotorizedProbe, "matrix": MatrixProbe}[kind]()
+        return dataclasses.replace(p, **changes) if changes else p
+
+    def folder(self, name: str) -> Path:
+        d = self.out / name
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+
+    def rel(self, path) -> str:
+        """A path relative to the output folder (for the report's links)."""
+        return Path(path).resolve().relative_to(self.out.resolve()).as_posix()
+
+
+class SensorPool:
+    """Sensors shared between runs: one per (probe geometry, feature config), all sharing
+    the prefiltered volumes (one per σ)."""
+
+    def __init__(self, volume: Volume):
+        self.volume = volume
+        self.volumes: dict = {}
+        self._sensors: dict = {}
+
+    def get(self, probe, features: FeatureConfig, fresh: bool = False) -> Sensor:
+        """The sensor for ``probe`` and ``features``; ``fresh`` builds a new one (still sharing
+        the prefiltered volumes), for runs that change the sensor (the ROI shift of force
+        control)."""
+        key = (type(probe).__name__, repr(probe), repr(features))
+        if fresh or key not in self._sensors:
+            s = Sensor(self.volume, probe, features, volumes=self.volumes)
+            if fresh:
+                return s
+            self._sensors[key] = s
+        return self._sensors[key]
+
+
+# ----------------------------------------------------------------------------------------
+# measurements on traces
+# ----------------------------------------------------------------------------------------
+def settle_iteration(errors, final, mm: float = 1.0, deg: float = 1.0) -> int | None:
+    """First trace row from which every axis stays within (mm, deg) to the end of the run.
+
+    errors : (n, 6) pose errors (mm, deg) per iteration; final : (6,) the error after the
+    last step. Returns the row index (n if only the final pose is within), or None when
+    the final error is not within the thresholds.
+    """
+    e = np.abs(np.atleast_2d(np.asarray(errors, float)))
+    thr = np.array([mm] * 3 + [deg] * 3)
+    if np.any(np.abs(np.asarray(final, float)) > thr):
+        return None
+    bad = np.flatnonzero(np.any(e > thr, axis=1))
+    return 0 if bad.size == 0 else int(bad[-1]) + 1
+
+
+def directness(errors, final) -> tuple[float, float]:
+    """How direct the path to the goal is: straight distance / path length of the translation
+    error and of the rotation error (1 = a straight line), from the (n, 6) trace errors."""
+    e = np.vstack([np.asarray(errors, float), np.asarray(final, float)[None]])
+    out = []
+    for sl in (slice(0, 3), slice(3, 6)):
+        p = e[:, sl]
+        path = float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+        straight = float(np.linalg.norm(p[-1] - p[0]))
+        out.append(straight / path if path > 0 else 1.0)
+    return out[0], out[1]
+
+
+def error_at_time(res: TaskResult, t: float, period: float) -> tuple[np.ndarray, str]:
+    """Pose error (6,) mm/deg of a positioning run at time ``t`` (s) and how it was read:
+    'trace' (the row at t), 'final' (the run stopped converged before t: the probe stays),
+    or 'last' (the run ended otherwise before t: its last pose)."""
+    tr = res.trace
+    k = round(t / period)
+    if k < len(tr):
+        return tr[k, 4:10].copy(), "trace"
+    how = "final" if res.converged else "last"
+    return np.asarray(res.final_pose_error, float).copy(), how
+
+
+# ----------------------------------------------------------------------------------------
+# runs, plots, report rows
+# ----------------------------------------------------------------------------------------
+def _positioning(volume, cfg, sensor) -> TaskResult:
+    """run_positioning; a run cut by its iteration limit inside the open-loop start of the
+    on-line estimator (tiny limits) has no stop reason: call it ITERATION_LIMIT."""
+    r = run_positioning(volume, cfg, sensor=sensor)
+    if r.reason is None:
+        r.reason = StopReason.ITERATION_LIMIT
+    return r
+
+
+def _run_dict(res: TaskResult, period: float) -> dict:
+    e = np.asarray(res.final_pose_error, float)
+    k = settle_iteration(res.trace[:, 4:10], e)
+    return {"converged": bool(res.converged), "reason": res.reason.value, "iterations": int(res.iterations),
+            "servo_time_s": res.iterations * period, "final_pose_error": [float(x) for x in e],
+            "final_translation_mm": float(np.linalg.norm(e[:3])), "final_rotation_deg": float(np.linalg.norm(e[3:])),
+            "final_visual_error": float(res.final_visual_error),
+            "initial_visual_error": float(res.trace[0, 2]) if len(res.trace) else None,
+            "settle_1mm_1deg_iteration": k, "settle_1mm_1deg_s": None if k is None else k * period,
+            "mean_iteration_ms": float(res.mean_iteration_ms)}
+
+
+def _track_dict(r: TrackingResult) -> dict:
+    s = r.summary()
+    keep = ("lost", "reason", "message", "tracked_time_s", "max_pose_error", "rms_pose_error",
+            "max_translation_error_mm", "max_rotation_error_deg", "max_visual_error", "rms_visual_error",
+            "mean_iteration_ms", "steady_max_translation_error_mm", "steady_max_pose_error",
+            "steady_max_visual_error", "proportional_lag_estimate", "saturated_fraction", "lost_time_s",
+            "kalman_rms_velocity_error", "min_correlation")
+    out = {k: s.get(k) for k in keep}
+    tr = r.tracking
+    et = np.linalg.norm(tr[:, _TC["tx_mm"]:_TC["tx_mm"] + 3], axis=1) if len(tr) else np.zeros(1)
+    out["rms_translation_error_mm"] = float(np.sqrt(np.mean(et ** 2)))
+    return out
+
+
+_COLORS = ("C0", "C1", "C2", "C3", "C4", "C5")
+
+
+def _pose_panels(runs: list[tuple[str, np.ndarray, np.ndarray]], title_t="translation error (mm)",
+                 title_r="rotation error θu (deg)", vlines=()):
+    """Two panels (translation, rotation); one line style per run, one colour per axis."""
+    styles = ("-", "--", ":", "-.")
+    pt = {"title": title_t, "ylabel": "mm", "series": [], "vlines": list(vlines)}
+    pr = {"title": title_r, "ylabel": "deg", "series": [], "vlines": list(vlines)}
+    for j, (name, t, e) in enumerate(runs):
+        st = styles[j % len(styles)]
+        for i in range(3):
+            pt["series"].append({"t": t, "y": e[:, i], "style": st, "color": _COLORS[i],
+                                 "label": f"{_AXN[i]} {name}"})
+            pr["series"].append({"t": t, "y": e[:, 3 + i], "style": st, "color": _COLORS[i],
+                                 "label": f"θu{_AXN[3 + i][1]} {name}"})
+    return [pt, pr]
+
+
+def _row(experiment, quantity, paper, ours, status, note="") -> dict:
+    if status not in R.STATUSES:
+        raise ValueError(f"status {status!r} not in {R.STATUSES}")
+    return {"experiment": experiment, "quantity": quantity, "paper": paper, "ours": ours,
+            "status": status, "note": note}
+
+
+def _sig(smoothing) -> str:
+    """σ (m) or a coarse-to-fine schedule as text in mm: '4' or '8→4'."""
+    return "→".join(f"{x * 1e3:g}" for x in np.atleast_1d(smoothing))
+
+
+def _v6(e, nd=2) -> str:
+    e = np.asarray(e, float)
+    return (f"({e[0]:.{nd}f}, {e[1]:.{nd}f}, {e[2]:.{nd}f} mm, "
+            f"{e[3]:.{nd}f}, {e[4]:.{nd}f}, {e[5]:.{nd}f}°)")
+
+
+def _f2(x) -> str:
+    return "–" if x is None or not np.isfinite(x) else f"{x:.2f}"
+
+
+def _mm(x) -> str:
+    s = _f2(x)
+    return s if s == "–" else s + " mm"
+
+
+def _fmt_time(k, period):
+    return "not reached" if k is None else f"{k} it ({k * period:.1f} s)"

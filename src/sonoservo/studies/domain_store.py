@@ -1,0 +1,153 @@
+"""The files of a convergence-domain study (:mod:`.domain`) in its folder DIR:
+``domain.json`` (the settings, checked on a resume: :class:`SettingsMismatch`) and
+``domain.csv`` (one row per run, :data:`CSV_COLUMNS`, appended and flushed one by one, read
+back on a resume: :class:`DomainStore`), and the volume's content fingerprint."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import math
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from sonoservo.imaging.volume import Volume
+
+if TYPE_CHECKING:
+    from sonoservo.studies.domain import DomainSettings
+
+
+_AX = ("tx_mm", "ty_mm", "tz_mm", "rx_deg", "ry_deg", "rz_deg")
+
+CSV_COLUMNS = (["key", "t_mm", "r_deg", "trial", "signs", "calib_signs"]
+               + [f"e0_{a}" for a in _AX]
+               + ["outcome", "reason", "iterations", "time_to_converge_s"]
+               + [f"ef_{a}" for a in _AX]
+               + ["wall_s", "cpu_s"])
+
+
+class SettingsMismatch(ValueError):
+    """DIR already holds a study made with other settings."""
+
+
+def volume_fingerprint(volume: Volume) -> str:
+    """A content hash of a volume (grey levels, shape, spacing): 20 hex digits."""
+    h = hashlib.blake2b(digest_size=10)
+    h.update(np.asarray(volume.data.shape, np.int64).tobytes())
+    h.update(np.round(np.asarray(volume.spacing, float), 12).tobytes())
+    h.update(np.ascontiguousarray(volume.data).data)
+    return h.hexdigest()
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return "" if math.isnan(v) else f"{v:.6g}"
+    return str(v)
+
+
+class DomainStore:
+    """DIR/domain.json (settings), DIR/domain.csv (rows, appended and flushed one by one)."""
+
+    def __init__(self, out):
+        self.dir = Path(out)
+        self.csv = self.dir / "domain.csv"
+        self.json = self.dir / "domain.json"
+
+    def check_settings(self, settings: DomainSettings, volume_info: dict) -> None:
+        """Write domain.json, or check the existing one; SettingsMismatch if it differs."""
+        self.dir.mkdir(parents=True, exist_ok=True)
+        new = {"study": settings.study_dict(), "volume": volume_info}
+        if self.json.is_file():
+            try:
+                old = json.loads(self.json.read_text())
+            except json.JSONDecodeError as exc:
+                raise SettingsMismatch(f"{self.json}: unreadable ({exc}); remove it or use another --out") from None
+            diffs = _diff("study", old.get("study"), new["study"])
+            ov, nv = old.get("volume", {}), volume_info
+            if ov.get("fingerprint") != nv.get("fingerprint"):
+                diffs.append(f"volume: {ov.get('id')} ({ov.get('fingerprint')}) ≠ {nv.get('id')} "
+                             f"({nv.get('fingerprint')})")
+            if diffs:
+                raise SettingsMismatch(
+                    f"{self.dir} holds a study made with other settings; use another --out or remove "
+                    f"{self.json.name} and {self.csv.name}. Differences (stored ≠ now): " + "; ".join(diffs[:8])
+                    + (f" … ({len(diffs)} in all)" if len(diffs) > 8 else ""))
+        elif self.csv.is_file() and self.csv.stat().st_size > 0:
+            raise SettingsMismatch(f"{self.csv} exists without {self.json.name}: cannot tell its settings; "
+                                   f"use another --out or remove it")
+        new.update({"grid": {"translations_mm": list(settings.translations_mm),
+                             "rotations_deg": list(settings.rotations_deg), "trials": settings.trials},
+                    "csv_columns": CSV_COLUMNS})
+        tmp = self.json.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(new, indent=2) + "\n")
+        os.replace(tmp, self.json)
+
+    def read(self) -> list[dict]:
+        """The rows written so far (first row of each key; a truncated last line is dropped)."""
+        if not self.csv.is_file():
+            return []
+        raw = self.csv.read_bytes()
+        if raw and not raw.endswith(b"\n"):  # killed in the middle of a row: cut it off
+            raw = raw[: raw.rfind(b"\n") + 1]
+            self.csv.write_bytes(raw)
+        lines = raw.decode().splitlines()
+        if not lines:
+            return []
+        header = next(csv.reader([lines[0]]))
+        if header != CSV_COLUMNS:
+            raise SettingsMismatch(f"{self.csv}: unexpected header (not written by this version of the "
+                                   f"domain study)")
+        rows, seen = [], set()
+        for rec in csv.reader(lines[1:]):
+            if len(rec) != len(CSV_COLUMNS) or rec[0] in seen:
+                continue
+            seen.add(rec[0])
+            rows.append(_parse_row(dict(zip(CSV_COLUMNS, rec))))
+        return rows
+
+    def open_append(self):
+        """A writer ``write(row)`` that appends and flushes one row; call ``.close()``."""
+        return _Appender(self.csv)
+
+
+class _Appender:
+    def __init__(self, path: Path):
+        new = not path.is_file() or path.stat().st_size == 0
+        self.fh = open(path, "a", newline="")  # noqa: SIM115 (closed by close())
+        self.w = csv.writer(self.fh)
+        if new:
+            self.w.writerow(CSV_COLUMNS)
+            self.fh.flush()
+
+    def write(self, row: dict) -> None:
+        self.w.writerow([_fmt(row[c]) for c in CSV_COLUMNS])
+        self.fh.flush()
+        os.fsync(self.fh.fileno())
+
+    def close(self):
+        self.fh.close()
+
+
+def _parse_row(d: dict) -> dict:
+    out = dict(d)
+    for c in CSV_COLUMNS:
+        if c in ("key", "signs", "calib_signs", "outcome", "reason"):
+            continue
+        v = d[c]
+        out[c] = float(v) if v != "" else float("nan")
+    out["trial"] = int(out["trial"])
+    out["iterations"] = int(out["iterations"])
+    return out
+
+
+def _diff(path, a, b) -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(f"{path}.{k}", a.get(k, "<missing>"), b.get(k, "<missing>"))
+        return out
+    return [] if a == b else [f"{path}: {a!r} ≠ {b!r}"]
