@@ -1,5 +1,9 @@
-"""Bridges to real set-ups: PLUS sequence files and freehand reconstruction (:mod:`.plus`),
-OpenIGTLink images, poses and commands (:mod:`.igtl`), and robot adapters (:mod:`.robots`).
+"""Bridges to real set-ups: PLUS sequence files (:mod:`.plus`, the sequence itself in
+:mod:`.plus_sequence`) and freehand reconstruction (:mod:`.reconstruct`); OpenIGTLink images,
+poses and commands (:mod:`.igtl`: wire format :mod:`.igtl_wire`, connection :mod:`.igtl_link`,
+image source and sim-server endpoint :mod:`.igtl_endpoints`); robot adapters (:mod:`.robots`:
+interface and frame conversions :mod:`.robot_base`, UR / Franka / ROS 2 :mod:`.robot_hardware`);
+and the simulated set-up of ``sonoservo serve-sim`` (:mod:`.serve_sim`, :mod:`.serve_sim_model`).
 
 Optional packages (pyigtl, pynrrd, ur_rtde, franky, rclpy) are imported only when the part
 that needs them is used, so ``import sonoservo.bridges`` works without any of them.

@@ -36,13 +36,16 @@ ground-truth ``ErrorToDesired`` is zero on those frames).
 pyigtl installs signal handlers in its server: create :class:`SimServer` in the main thread of
 its process. :class:`SimServerProcess` runs one in a ``spawn`` child process (never ``fork``
 after numba ran), for tests and scripts.
+
+The configuration, the scene, the probe's motion (integrated by a
+:class:`~sonoservo.sim.carriers.FreeProbe`) and the in-process :class:`LocalSimSource` live in
+:mod:`sonoservo.bridges.serve_sim_model`; this module holds the server and re-exports them.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import math
 import multiprocessing as mp
 import time
 from dataclasses import asdict, dataclass, field
@@ -50,14 +53,9 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from sonoservo import se3
-from sonoservo.bridges.igtl import (
-    DEFAULT_PORT,
-    IMAGE_NAME,
-    IGTLFrame,
-    IGTLSimServerEndpoint,
-    _check_vec,
-)
-from sonoservo.bridges.robots import clamp_twist, twist_base_to_probe
+from sonoservo.bridges.igtl_endpoints import IGTLSimServerEndpoint
+from sonoservo.bridges.igtl_wire import DEFAULT_PORT
+from sonoservo.bridges.serve_sim_model import LocalSimSource, SimScene, SimServerConfig, _Motion
 
 __all__ = [
     "DEFAULT_PORT",
@@ -76,104 +74,6 @@ log = logging.getLogger(__name__)
 ERROR_NAME = "ErrorToDesired"
 
 
-def _vec6(name, v):
-    a = np.asarray(v, dtype=float).reshape(-1)
-    if a.shape != (6,) or not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be 6 finite numbers (tx, ty, tz m, θu rad), got {v!r}")
-    return a
-
-
-@dataclass
-class SimServerConfig:
-    """What :class:`SimServer` simulates (SI units).
-
-    pose : (6,) desired probe pose in the volume frame (t m, θu rad).
-    initial_error : (6,) start offset in the desired probe frame (t m, θu rad):
-        the probe starts at ``pose·exp(initial_error)``.
-    desired_frames : frames showing the desired view before the probe is at the start pose
-        (None: 1 with a non-zero initial error, else 0).
-    rate : frames per second (Hz).
-    intensity_noise : variance (grey²) of Gaussian pixel noise added to each frame.
-    image_size : (W, H) pixels. pixel_size : (s_u, s_v) m.
-    max_linear_speed, max_angular_speed : clamps on received twists (m/s, rad/s).
-    duration : s of streaming from the first client (None: unbounded).
-    max_frames : frames to stream (None: unbounded).
-    linger : s to keep receiving (and applying) commands after the stream ends.
-    integration : ``"realtime"`` or ``"step"``.
-    dtype : ``"uint8"`` (grey levels rounded and clipped to 0..255, as a scanner) or ``"float32"``.
-    seed : noise seed.
-    client_timeout : s to wait for the first client (None: forever).
-    once : end when the client disconnects (else wait for another one).
-    command_log : path of a JSON-lines file recording every received command (None: off).
-    """
-
-    pose: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    initial_error: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    desired_frames: int | None = None
-    rate: float = 25.0
-    intensity_noise: float = 0.0
-    image_size: tuple = (250, 250)
-    pixel_size: tuple = (0.6e-3, 0.6e-3)
-    max_linear_speed: float = 0.05
-    max_angular_speed: float = float(np.deg2rad(30.0))
-    duration: float | None = None
-    max_frames: int | None = None
-    linger: float = 0.0
-    integration: str = "realtime"
-    dtype: str = "uint8"
-    seed: int = 0
-    client_timeout: float | None = None
-    once: bool = False
-    command_log: str | None = None
-
-    def __post_init__(self):
-        self.pose = tuple(_vec6("pose", self.pose))
-        self.initial_error = tuple(_vec6("initial_error", self.initial_error))
-        if not (math.isfinite(self.rate) and 0 < self.rate <= 1000):
-            raise ValueError(f"rate must be in (0, 1000] Hz, got {self.rate!r}")
-        if not (math.isfinite(self.intensity_noise) and self.intensity_noise >= 0):
-            raise ValueError(f"intensity_noise is a variance in grey², must be ≥ 0, got {self.intensity_noise!r}")
-        sz = tuple(self.image_size)
-        if len(sz) != 2 or any(int(n) != n or not 3 <= n <= 4096 for n in sz):
-            raise ValueError(f"image_size must be (W, H) integers in [3, 4096] pixels, got {self.image_size!r}")
-        self.image_size = (int(sz[0]), int(sz[1]))
-        ps = _check_vec("pixel_size", self.pixel_size, 2)
-        if np.any(ps <= 0) or np.any(ps > 0.01):
-            raise ValueError(f"pixel_size must be (s_u, s_v) in (0, 10 mm], got {self.pixel_size!r} m")
-        self.pixel_size = (float(ps[0]), float(ps[1]))
-        for nm in ("max_linear_speed", "max_angular_speed"):
-            x = getattr(self, nm)
-            if not (math.isfinite(x) and x > 0):
-                raise ValueError(f"{nm} must be > 0, got {x!r}")
-        if self.duration is not None and not (math.isfinite(self.duration) and self.duration > 0):
-            raise ValueError(f"duration must be > 0 s or None, got {self.duration!r}")
-        if self.max_frames is not None and (int(self.max_frames) != self.max_frames or self.max_frames < 1):
-            raise ValueError(f"max_frames must be an integer ≥ 1 or None, got {self.max_frames!r}")
-        if not (math.isfinite(self.linger) and self.linger >= 0):
-            raise ValueError(f"linger must be ≥ 0 s, got {self.linger!r}")
-        if self.desired_frames is None:
-            self.desired_frames = 1 if any(x != 0 for x in self.initial_error) else 0
-        if int(self.desired_frames) != self.desired_frames or self.desired_frames < 0:
-            raise ValueError(f"desired_frames must be an integer ≥ 0 or None, got {self.desired_frames!r}")
-        self.desired_frames = int(self.desired_frames)
-        if self.integration not in ("realtime", "step"):
-            raise ValueError(f"integration must be 'realtime' or 'step', got {self.integration!r}")
-        if self.dtype not in ("uint8", "float32"):
-            raise ValueError(f"dtype must be 'uint8' or 'float32', got {self.dtype!r}")
-        if self.client_timeout is not None and not (self.client_timeout > 0):
-            raise ValueError(f"client_timeout must be > 0 s or None, got {self.client_timeout!r}")
-
-    @property
-    def desired_pose(self) -> np.ndarray:
-        """T_volume_probe* (4×4, m)."""
-        return se3.pose_from_vector(np.asarray(self.pose))
-
-    @property
-    def start_pose(self) -> np.ndarray:
-        """T_volume_probe at the start of the servo (4×4, m)."""
-        return self.desired_pose @ se3.pose_from_vector(np.asarray(self.initial_error))
-
-
 @dataclass
 class SimServerStats:
     """What a :meth:`SimServer.serve` run did (poses in mm and degrees)."""
@@ -190,112 +90,6 @@ class SimServerStats:
 
     def as_dict(self) -> dict:
         return asdict(self)
-
-
-class SimScene:
-    """Renders the full frames of a virtual linear 2-D probe in a volume.
-
-    Parameters
-    ----------
-    volume : :class:`~sonoservo.imaging.volume.Volume`.
-    image_size : (W, H) pixels. pixel_size : (s_u, s_v) m.
-    intensity_noise : variance (grey²) of additive Gaussian noise; seed : its seed.
-    dtype : ``"uint8"`` or ``"float32"`` frames.
-    """
-
-    def __init__(self, volume, image_size=(250, 250), pixel_size=(0.6e-3, 0.6e-3),
-                 intensity_noise: float = 0.0, seed: int = 0, dtype: str = "uint8"):
-        from sonoservo.imaging.probes import Probe2D
-        from sonoservo.sim.noise import IntensityNoise
-
-        W, H = (int(x) for x in image_size)
-        self.volume = volume
-        self.probe = Probe2D(width=W, height=H, pixel_size=tuple(pixel_size),
-                             roi_size=(min(100, W), min(150, H)))
-        self.frames = self.probe.frames(full=True)
-        self.pixel_size = tuple(float(s) for s in pixel_size)
-        self.noise = IntensityNoise(intensity_noise, seed=seed) if intensity_noise > 0 else None
-        self.dtype = dtype
-        self._buf = np.empty((1, H, W), np.float32)
-        self.outside = 0.0
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        """(H, W)."""
-        return self._buf.shape[1:]
-
-    def render(self, T) -> np.ndarray:
-        """The frame [v, u] at probe pose ``T`` (4×4, volume frame, m); sets ``outside``."""
-        from sonoservo.imaging.render import render_frames
-
-        r = render_frames(self.volume, np.asarray(T, float), self.frames, out=self._buf)
-        self.outside = float(r.outside)
-        img = r.images[0]
-        if self.noise is not None:
-            img = self.noise.apply(img, inplace=True)
-        if self.dtype == "uint8":
-            return np.clip(np.rint(img), 0, 255).astype(np.uint8)
-        return img.copy()
-
-
-class _Motion:
-    """The simulated probe: pose, held twist or target, speed clamps (see the module doc)."""
-
-    def __init__(self, T, cfg: SimServerConfig):
-        self.T = np.array(T, float)
-        self.cfg = cfg
-        self.v = np.zeros(6)
-        self.v_until: float | None = None   # time the held twist expires (None: never)
-        self.target: np.ndarray | None = None
-        self.t_last: float | None = None
-
-    def advance(self, t: float) -> None:
-        """Integrate the held twist (or move towards the target) up to time ``t`` (s)."""
-        if self.t_last is None:
-            self.t_last = t
-            return
-        h = t - self.t_last
-        self.t_last = t
-        if h <= 0:
-            return
-        c = self.cfg
-        if self.target is not None:
-            xi = se3.log_pose(se3.inv(self.T) @ self.target)
-            xi = clamp_twist(xi, c.max_linear_speed * h, c.max_angular_speed * h)
-            self.T = self.T @ se3.exp_twist(xi)
-            return
-        if self.v_until is not None:
-            h = min(h, max(0.0, self.v_until - (t - h)))
-        if h > 0 and np.any(self.v):
-            self.T = self.T @ se3.exp_twist(h * self.v)
-
-    def command(self, cmd, t: float) -> None:
-        """Apply a decoded :class:`~sonoservo.bridges.igtl.Command` received at time ``t``."""
-        c = self.cfg
-        if c.integration == "realtime":
-            self.advance(t)
-        if cmd.kind == "pose":
-            self.target = np.array(cmd.pose, float)
-            self.v = np.zeros(6)
-            if c.integration == "step":
-                self.T = self.target.copy()
-            return
-        v = np.asarray(cmd.twist, float)
-        if cmd.frame == "base":
-            v = twist_base_to_probe(self.T, v)
-        v = clamp_twist(v, c.max_linear_speed, c.max_angular_speed)
-        self.target = None
-        if c.integration == "step":
-            d = cmd.duration if cmd.duration is not None else 1.0 / c.rate
-            self.T = self.T @ se3.exp_twist(d * v)
-            self.v = np.zeros(6)
-            return
-        self.v = v
-        self.v_until = None if cmd.duration is None else t + float(cmd.duration)
-
-    def stop(self) -> None:
-        self.v = np.zeros(6)
-        self.target = None
 
 
 class SimServer:
@@ -473,50 +267,6 @@ class SimServer:
 
     def __exit__(self, *exc):
         self.close()
-
-
-# ---------------------------------------------------------------------------------------
-# an in-process source (no network): frames rendered at a robot's pose
-# ---------------------------------------------------------------------------------------
-class LocalSimSource:
-    """A frame source for :func:`sonoservo.tasks.live.run_live` without a network: each
-    :meth:`wait_frame` renders the scene at ``robot.pose()`` (a
-    :class:`~sonoservo.bridges.robots.SimRobot`, whose base frame is the volume frame).
-
-    ``max_frames`` : after that many frames :meth:`wait_frame` raises TimeoutError (the stream
-    stopped). ``desired`` : 4×4 desired pose for :meth:`true_error` (None: unknown).
-    """
-
-    def __init__(self, scene: SimScene, robot, max_frames: int | None = None, desired=None):
-        self.scene = scene
-        self.robot = robot
-        self.max_frames = max_frames
-        self.desired = None if desired is None else np.asarray(desired, float)
-        self.n = 0
-        self._errors: dict[int, np.ndarray] = {}
-
-    def wait_frame(self, timeout: float = 1.0, newest: bool = True) -> IGTLFrame:
-        if self.max_frames is not None and self.n >= self.max_frames:
-            raise TimeoutError(f"no new frame (the local stream stopped after {self.max_frames})")
-        T = self.robot.pose()
-        img = self.scene.render(T).astype(np.float32)
-        H, W = img.shape
-        sx, sy = self.scene.pixel_size
-        P = np.eye(4)
-        P[0, 0], P[1, 1], P[0, 3], P[1, 3] = sx, sy, -sx * (W - 1) / 2, -sy * (H - 1) / 2
-        f = IGTLFrame(img, np.array([sx, sy]), float(self.n), self.n, self.n, T, float(self.n),
-                      T @ P, IMAGE_NAME)
-        if self.desired is not None:
-            self._errors = {self.n: se3.inv(self.desired) @ T}
-        self.n += 1
-        return f
-
-    def true_error(self, frame) -> np.ndarray | None:
-        """T_desired⁻¹·T at ``frame`` (4×4, m), or None."""
-        return self._errors.get(frame.index)
-
-    def close(self) -> None:
-        pass
 
 
 # ---------------------------------------------------------------------------------------

@@ -1,0 +1,282 @@
+"""The two ends of an OpenIGTLink imaging set-up: the servo side's :class:`IGTLImageSource`
+(frames and probe poses in, as :class:`IGTLFrame`) and the simulator side's
+:class:`IGTLSimServerEndpoint` (frames out, commands in). Messages, names and units are
+those of :mod:`sonoservo.bridges.igtl`; both run over an
+:class:`~sonoservo.bridges.igtl_link.IGTLLink`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from sonoservo.bridges.igtl_link import IGTLLink
+from sonoservo.bridges.igtl_wire import (
+    _RAS_FROM_LPS,
+    _TIME_TOL,
+    DEFAULT_PORT,
+    IMAGE_NAME,
+    POSE_NAME,
+    WRENCH_NAME,
+    Command,
+    IGTLError,
+    _check_vec,
+    decode_command,
+    encode_wrench,
+)
+
+__all__ = ["IGTLFrame", "IGTLImageSource", "IGTLSimServerEndpoint"]
+
+
+# ---------------------------------------------------------------------------------------
+# the servo side: frames in
+# ---------------------------------------------------------------------------------------
+@dataclass
+class IGTLFrame:
+    """One received B-mode frame (SI units).
+
+    Attributes
+    ----------
+    image : float32 (nv, nu), indexed ``[v, u]``.
+    spacing : (2,) m — (s_u, s_v), from the IMAGE matrix (or the source's override).
+    timestamp : s, the sender's clock.
+    index : int — count of IMAGE messages received by this link before this one (gaps
+        between successive frames = frames the consumer skipped).
+    message_id : the sender's frame counter (header v2 message id), or None.
+    pose : (4, 4) m — T_reference_probe from TRANSFORM ``pose_name``, or None.
+    pose_timestamp : timestamp of that TRANSFORM (equal to ``timestamp`` when paired exactly).
+    image_to_reference : (4, 4) m per pixel — the IMAGE's ijk→world matrix (RAS), pixel
+        (u, v, 0, 1) → reference frame.
+    device_name : str.
+    """
+
+    image: np.ndarray
+    spacing: np.ndarray
+    timestamp: float
+    index: int
+    message_id: int | None
+    pose: np.ndarray | None
+    pose_timestamp: float | None
+    image_to_reference: np.ndarray
+    device_name: str
+
+    @property
+    def pose_matched(self) -> bool:
+        """Whether the pose carries the image's own timestamp."""
+        return self.pose_timestamp is not None and abs(self.pose_timestamp - self.timestamp) <= _TIME_TOL
+
+
+class IGTLImageSource:
+    """Client that receives frames (IMAGE) and probe poses (TRANSFORM) from PLUS, 3D Slicer
+    or :class:`IGTLSimServerEndpoint`.
+
+    Parameters
+    ----------
+    host, port : the OpenIGTLink server.
+    image_name : IMAGE device name to accept (None: any).
+    pose_name : TRANSFORM holding T_reference_probe (``"ProbeToReference"``), None for none.
+    pixel_spacing : (s_u, s_v) m overriding the IMAGE's (PLUS sends 1 mm unless configured).
+    connect_timeout : s.
+    pose_wait : s to wait for the TRANSFORM with an image's timestamp once a pose stream exists.
+    link : an existing :class:`IGTLLink` to share (then ``host``/``port`` are ignored).
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *, image_name: str | None = None,
+                 pose_name: str | None = POSE_NAME, pixel_spacing=None, connect_timeout: float = 5.0,
+                 pose_wait: float = 0.05, link: IGTLLink | None = None):
+        self._owns = link is None
+        self.link = IGTLLink.connect(host, port, timeout=connect_timeout) if link is None else link
+        self.image_name = image_name
+        self.pose_name = pose_name
+        self.pose_wait = float(pose_wait)
+        if pixel_spacing is not None:
+            sp = _check_vec("pixel_spacing", pixel_spacing, 2)
+            if np.any(sp <= 0):
+                raise ValueError(f"pixel_spacing must be > 0 m, got {pixel_spacing!r}")
+            self.pixel_spacing = sp
+        else:
+            self.pixel_spacing = None
+        self._last_index: int | None = None
+
+    @property
+    def connected(self) -> bool:
+        return self.link.connected
+
+    def _frame(self, message, index: int, wait_pose: bool) -> IGTLFrame:
+        img = np.asarray(message.image)
+        if img.ndim == 4:
+            if img.shape[3] != 1:
+                raise IGTLError(f"IMAGE {message.device_name!r} has {img.shape[3]} components; grey levels expected")
+            img = img[..., 0]
+        M_mm = np.asarray(message.ijk_to_world_matrix, dtype=float)
+        if img.ndim == 3 and img.shape[0] == 1:
+            img2 = img[0]
+            cu, cv = M_mm[:3, 0], M_mm[:3, 1]
+        elif img.ndim == 3 and img.shape[2] == 1:
+            # pyigtl's own 2-D convention: (H, W) packed as i = 1, j = W, k = H
+            img2 = img[:, :, 0]
+            cu, cv = M_mm[:3, 1], M_mm[:3, 2]
+            M_mm = M_mm[:, [1, 2, 0, 3]]
+        elif img.ndim == 2:
+            img2 = img
+            cu, cv = M_mm[:3, 0], M_mm[:3, 1]
+        else:
+            raise IGTLError(f"IMAGE {message.device_name!r} is a {img.shape} volume; one 2-D frame expected")
+        if getattr(message, "world_coordinate_system", "ras") == "lps":
+            M_mm = _RAS_FROM_LPS @ M_mm
+        spacing = np.array([np.linalg.norm(cu), np.linalg.norm(cv)]) * 1e-3
+        if self.pixel_spacing is not None:
+            spacing = self.pixel_spacing.copy()
+        image_to_ref = M_mm.copy()
+        image_to_ref[:3, :] *= 1e-3
+        ts = float(message.timestamp)
+        pose = pose_ts = None
+        if self.pose_name is not None:
+            got = self.link.transform_at(self.pose_name, ts)
+            if got is None and wait_pose and self.link.has_transform(self.pose_name):
+                got = self.link.transform_at(self.pose_name, ts, timeout=self.pose_wait)
+            if got is None:
+                got = self.link.transform_before(self.pose_name, ts)
+            if got is not None:
+                pose, pose_ts = got
+        mid = int(message.message_id) if getattr(message, "header_version", 1) >= 2 else None
+        return IGTLFrame(np.ascontiguousarray(img2, dtype=np.float32), spacing, ts, index, mid,
+                         pose, pose_ts, image_to_ref, message.device_name)
+
+    def latest(self) -> IGTLFrame | None:
+        """The newest frame received (possibly one already returned: see ``index``), without
+        waiting; None before the first one."""
+        got = self.link.next_image(None, 0.0, self.image_name)
+        if got is None:
+            return None
+        msg, idx = got
+        self._last_index = idx if self._last_index is None else max(self._last_index, idx)
+        return self._frame(msg, idx, wait_pose=False)
+
+    def wait_frame(self, timeout: float = 1.0, newest: bool = True) -> IGTLFrame:
+        """The newest frame not yet returned by this source (``newest=False``: the next one
+        in order, as long as the link's ring still holds it), waiting up to ``timeout`` s;
+        :class:`TimeoutError` if none arrives."""
+        got = self.link.next_image(self._last_index, timeout, self.image_name, newest)
+        if got is None:
+            raise TimeoutError(f"no new IMAGE{'' if self.image_name is None else ' ' + repr(self.image_name)} "
+                               f"from {self.link.host}:{self.link.port} within {timeout:g} s")
+        msg, idx = got
+        self._last_index = idx
+        return self._frame(msg, idx, wait_pose=True)
+
+    def latest_pose(self) -> np.ndarray | None:
+        """Newest T_reference_probe (4×4, m) received, or None."""
+        if self.pose_name is None:
+            return None
+        got = self.link.latest_transform(self.pose_name)
+        return None if got is None else got[0]
+
+    def send_pose(self, T, name: str = POSE_NAME, timestamp: float | None = None) -> bool:
+        """Send a probe pose (commanded or measured, 4×4 m) as TRANSFORM ``name``."""
+        return self.link.send_transform(name, T, timestamp)
+
+    def close(self) -> None:
+        if self._owns:
+            self.link.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# ---------------------------------------------------------------------------------------
+# the simulator side: frames out, commands in
+# ---------------------------------------------------------------------------------------
+class IGTLSimServerEndpoint:
+    """Server end of a simulated set-up: streams frames (TRANSFORM pose, then IMAGE) and
+    receives commands. Create it in the main thread.
+
+    Parameters
+    ----------
+    port : 0 for a free port (read ``.port``).
+    image_name, pose_name : device names sent (``"Image"``, ``"ProbeToReference"``).
+    """
+
+    def __init__(self, port: int = 0, *, image_name: str = IMAGE_NAME, pose_name: str = POSE_NAME,
+                 local_only: bool = True, iface: str | None = None, **link_kw):
+        self.link = IGTLLink.serve(port, local_only=local_only, iface=iface, **link_kw)
+        self.image_name = image_name
+        self.pose_name = pose_name
+        self._frame_id = 0
+
+    @property
+    def port(self) -> int:
+        return self.link.port
+
+    @property
+    def host(self) -> str:
+        return self.link.host
+
+    @property
+    def connected(self) -> bool:
+        return self.link.connected
+
+    def wait_client(self, timeout: float = 5.0) -> bool:
+        """Wait up to ``timeout`` s for a client; True once one is connected."""
+        return self.link.wait_connected(timeout)
+
+    def send_frame(self, image, spacing, pose=None, timestamp: float | None = None,
+                   frame_id: int | None = None, image_to_probe=None) -> bool:
+        """Send one frame: TRANSFORM ``pose_name`` (T_reference_probe, m) then IMAGE with the
+        same timestamp, its matrix placing the image in the reference frame.
+
+        ``image`` [v, u]; ``spacing`` (s_u, s_v) m; ``image_to_probe`` (4×4, m per pixel)
+        defaults to the centred probe frame (SPEC §1). False (nothing sent) without a client.
+        """
+        ts = time.time() if timestamp is None else float(timestamp)
+        if frame_id is None:
+            frame_id = self._frame_id
+        self._frame_id = int(frame_id) + 1
+        im = np.asarray(image)
+        if im.ndim != 2:
+            raise ValueError(f"image must be 2-D [v, u], got shape {im.shape}")
+        H, W = im.shape
+        sx, sy = _check_vec("spacing", spacing, 2)
+        if image_to_probe is None:
+            P = np.eye(4)
+            P[0, 0], P[1, 1], P[0, 3], P[1, 3] = sx, sy, -sx * (W - 1) / 2, -sy * (H - 1) / 2
+        else:
+            P = np.asarray(image_to_probe, dtype=float)
+        if pose is not None:
+            if not self.link.send_transform(self.pose_name, pose, ts):
+                return False
+            M = np.asarray(pose, dtype=float) @ P
+        else:
+            M = P
+        return self.link.send_image(im, (sx, sy), M, self.image_name, ts, frame_id)
+
+    def send_pose(self, T, timestamp: float | None = None) -> bool:
+        """Send TRANSFORM ``pose_name`` alone (4×4, m)."""
+        return self.link.send_transform(self.pose_name, T, timestamp)
+
+    def send_wrench(self, w, frame: str = "probe", timestamp: float | None = None) -> bool:
+        """Send STRING ``ProbeWrench`` (force N, torque N·m)."""
+        return self.link.send_string(WRENCH_NAME, encode_wrench(w, frame), timestamp)
+
+    def poll_commands(self) -> list[Command]:
+        """Commands received since the last call, oldest first (none are lost to pyigtl)."""
+        return [decode_command(m) for m in self.link.pop_messages()]
+
+    def wait_command(self, timeout: float = 1.0) -> Command | None:
+        """The oldest pending command, waiting up to ``timeout`` s; None if none came."""
+        m = self.link.wait_message(timeout)
+        return None if m is None else decode_command(m)
+
+    def close(self) -> None:
+        self.link.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

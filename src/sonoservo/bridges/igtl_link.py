@@ -1,0 +1,429 @@
+"""One OpenIGTLink connection (a ``pyigtl`` client or server) with an ordered, lossless inbox:
+:class:`IGTLLink`, shared by the image source, the robot adapter and the simulated set-up's
+endpoint (:mod:`sonoservo.bridges.igtl`).
+
+pyigtl pitfalls handled here
+----------------------------
+- pyigtl keeps only the latest message per device name. Each :class:`IGTLLink` replaces
+  pyigtl's inbox with a recorder (it relies on pyigtl storing every message with
+  ``incoming_messages[name] = message``, checked at start-up) so every message is kept in
+  arrival order: images in a short ring (``max_images``), poses in a history for pairing,
+  commands in a lossless queue.
+- ``send_message(wait=True)`` blocks forever without a peer: we never wait, and drop what
+  would be sent while no peer is connected (pyigtl would deliver a stale burst later).
+- The server installs SIGINT/SIGTERM handlers, so it must be created in the main thread
+  (checked, with a clear error) and the previous handlers are restored on close.
+- One client per server (a second one connects at the TCP level and then waits): share one
+  link between :class:`~sonoservo.bridges.igtl_endpoints.IGTLImageSource` and
+  :class:`~sonoservo.bridges.robots.IGTLRobot`.
+- After a client leaves, pyigtl's server spins until its next send fails; an endpoint that
+  keeps streaming frames sees the disconnection at the next frame.
+- Nagle's algorithm delayed the IMAGE that follows a TRANSFORM until the peer's delayed ACK
+  (53 ms per frame on 127.0.0.1): both ends set TCP_NODELAY. pyigtl polls its socket with a
+  10 ms timeout, so a frame or a command still takes about 10–15 ms per hop.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import socket
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from sonoservo.bridges.igtl_wire import (
+    _TIME_TOL,
+    DEFAULT_PORT,
+    IMAGE_NAME,
+    TARGET_NAME,
+    VELOCITY_NAME,
+    IGTLError,
+    _check_vec,
+    _pose_from_mm,
+    _pose_to_mm,
+    _pyigtl,
+)
+
+__all__ = ["IGTLLink"]
+
+log = logging.getLogger(__name__)
+
+
+# ---------------------------------------------------------------------------------------
+# the link: one pyigtl client or server plus a lossless inbox
+# ---------------------------------------------------------------------------------------
+class _Inbox(dict):
+    """Replaces pyigtl's latest-message-per-name dict: every stored message goes to ``sink``."""
+
+    def __init__(self, sink):
+        super().__init__()
+        self._sink = sink
+
+    def __setitem__(self, key, message):  # called by pyigtl's communication thread
+        try:
+            self._sink(message)
+        except Exception:  # never let an error kill pyigtl's thread
+            log.exception("OpenIGTLink: dropped a message that could not be recorded")
+
+
+@dataclass
+class _Image:
+    message: object
+    index: int
+    arrival: float
+
+
+class IGTLLink:
+    """One OpenIGTLink connection (client or server) with an ordered, lossless inbox.
+
+    Create with :meth:`connect` (client) or :meth:`serve` (server). Messages received are
+    recorded in arrival order: IMAGEs in a ring of ``max_images`` (older ones are counted in
+    ``dropped_images``), TRANSFORMs in a per-name history of ``history`` entries, STRINGs
+    (latest per name), and command messages (``ProbeVelocity``, ``TargetToReference``)
+    in a queue of ``max_commands``.
+    """
+
+    def __init__(self, peer, role: str, host: str, port: int, *, max_images: int = 8,
+                 history: int = 256, max_commands: int = 4096):
+        self._peer = peer
+        self.role = role
+        self.host = host
+        self.port = int(port)
+        self._cond = threading.Condition()
+        self._images: deque[_Image] = deque(maxlen=int(max_images))
+        self._n_images = 0
+        self.dropped_images = 0
+        self._history = int(history)
+        self._transforms: dict[str, deque] = {}
+        self._strings: dict[str, tuple[str, float, int]] = {}
+        self._commands: deque = deque(maxlen=int(max_commands))
+        self.dropped_commands = 0
+        self._n_messages = 0
+        self.command_names = {VELOCITY_NAME, TARGET_NAME}
+        self._closed = False
+        self._prev_handlers: dict = {}
+
+    # -- construction ----------------------------------------------------------------
+    @staticmethod
+    def _install_inbox(peer, sink) -> None:
+        if not isinstance(getattr(peer, "incoming_messages", None), dict):
+            raise IGTLError("this pyigtl version has no 'incoming_messages' dict to record messages "
+                            "from; pyigtl 0.3.x is supported")
+        peer.incoming_messages = _Inbox(sink)
+
+    @classmethod
+    def connect(cls, host: str = "127.0.0.1", port: int = DEFAULT_PORT, timeout: float = 5.0,
+                **kw) -> "IGTLLink":
+        """Connect as a client to an OpenIGTLink server (PLUS, Slicer, an endpoint) at
+        ``host:port``, waiting up to ``timeout`` s; :class:`IGTLError` if nobody answers."""
+        pyigtl = _pyigtl()
+        port = _check_port(port)
+        client = pyigtl.OpenIGTLinkClient(host=host, port=port, start_now=False)
+        link = cls(client, "client", host, port, **kw)
+        cls._install_inbox(client, link._record)
+        client.start()
+        if not link.wait_connected(timeout):
+            client.stop()
+            link._closed = True
+            raise IGTLError(f"no OpenIGTLink server answered at {host}:{port} within {timeout:g} s")
+        _nodelay(getattr(client, "socket", None))
+        return link
+
+    @classmethod
+    def serve(cls, port: int = 0, local_only: bool = True, iface: str | None = None, **kw) -> "IGTLLink":
+        """Start an OpenIGTLink server on ``port`` (0: a free port, read ``.port``), on
+        127.0.0.1 when ``local_only`` else on network interface ``iface`` (pyigtl's rule).
+        Must run in the main thread (pyigtl installs signal handlers)."""
+        pyigtl = _pyigtl()
+        if threading.current_thread() is not threading.main_thread():
+            raise IGTLError("create the OpenIGTLink server in the main thread: pyigtl installs "
+                            "SIGINT/SIGTERM handlers, which Python allows only there")
+        port = 0 if port in (0, None) else _check_port(port)
+        before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            server = pyigtl.OpenIGTLinkServer(port=port, local_server=local_only, iface=iface,
+                                              start_now=False)
+        except OSError as exc:
+            raise IGTLError(f"cannot listen on port {port}: {exc}") from None
+        host, real_port = server.server_address[:2]
+        _nodelay(server.socket)  # inherited by the accepted connection (Linux, macOS)
+        link = cls(server, "server", host, real_port, **kw)
+        link._prev_handlers = before
+        cls._install_inbox(server, link._record)
+        server.start()
+        return link
+
+    # -- recording (pyigtl's thread) ---------------------------------------------------
+    def _record(self, message) -> None:
+        now = time.monotonic()
+        mtype = message.message_type
+        name = message.device_name
+        with self._cond:
+            self._n_messages += 1
+            if mtype == "IMAGE":
+                if len(self._images) == self._images.maxlen:
+                    self.dropped_images += 1
+                self._images.append(_Image(message, self._n_images, now))
+                self._n_images += 1
+            elif mtype == "TRANSFORM":
+                h = self._transforms.setdefault(name, deque(maxlen=self._history))
+                h.append((float(message.timestamp), np.asarray(message.matrix, dtype=float), self._n_messages))
+            elif mtype == "STRING":
+                self._strings[name] = (message.string, float(message.timestamp), self._n_messages)
+            if name in self.command_names and mtype in ("STRING", "TRANSFORM"):
+                if len(self._commands) == self._commands.maxlen:
+                    self.dropped_commands += 1
+                self._commands.append(message)
+            self._cond.notify_all()
+
+    # -- state -----------------------------------------------------------------------------
+    @property
+    def connected(self) -> bool:
+        """Whether a peer is connected (pyigtl's view: a client that left is noticed at the
+        next failed send)."""
+        return (not self._closed) and bool(self._peer.is_connected())
+
+    def wait_connected(self, timeout: float = 5.0) -> bool:
+        """Wait up to ``timeout`` s for a peer; True once connected."""
+        end = time.monotonic() + max(0.0, float(timeout))
+        while True:
+            if self.connected:
+                return True
+            if time.monotonic() >= end or self._closed:
+                return False
+            time.sleep(0.005)
+
+    @property
+    def messages_received(self) -> int:
+        return self._n_messages
+
+    @property
+    def images_received(self) -> int:
+        return self._n_images
+
+    # -- sending ------------------------------------------------------------------------------
+    def _send(self, message) -> bool:
+        name = message.device_name
+        if len(name.encode("utf8")) > 20 or not name:
+            raise ValueError(f"OpenIGTLink device names hold 1 to 20 bytes, {name!r} has "
+                             f"{len(name.encode('utf8'))}")
+        if self._closed:
+            raise IGTLError(f"OpenIGTLink {self.role} {self.host}:{self.port} is closed")
+        if not self._peer.is_connected():
+            return False
+        return bool(self._peer.send_message(message, wait=False))
+
+    def send_transform(self, name: str, T, timestamp: float | None = None) -> bool:
+        """Send TRANSFORM ``name`` (4×4, m → mm). False (nothing queued) without a peer."""
+        pyigtl = _pyigtl()
+        msg = pyigtl.TransformMessage(_pose_to_mm(T), timestamp=timestamp, device_name=str(name))
+        return self._send(msg)
+
+    def send_string(self, name: str, text: str, timestamp: float | None = None) -> bool:
+        """Send STRING ``name``. False without a peer."""
+        pyigtl = _pyigtl()
+        return self._send(pyigtl.StringMessage(str(text), timestamp=timestamp, device_name=str(name)))
+
+    def send_image(self, image, spacing, image_to_reference=None, name: str = IMAGE_NAME,
+                   timestamp: float | None = None, message_id: int | None = None) -> bool:
+        """Send IMAGE ``name``: ``image`` [v, u] (uint8/int/float), ``spacing`` (s_u, s_v) m.
+
+        ``image_to_reference`` (4×4, m per pixel) maps pixel (u, v, 0, 1) into the reference
+        frame; default: the centred probe frame (origin at the image centre). False without
+        a peer.
+        """
+        pyigtl = _pyigtl()
+        im = np.asarray(image)
+        if im.ndim != 2 or min(im.shape) < 1:
+            raise ValueError(f"image must be 2-D [v, u], got shape {im.shape}")
+        supported = (np.uint8, np.int8, np.uint16, np.int16, np.uint32, np.int32, np.float32, np.float64)
+        if not any(im.dtype == d for d in supported):
+            im = im.astype(np.float32)
+        im = np.ascontiguousarray(im)
+        if im.dtype.byteorder == ">":
+            im = im.astype(im.dtype.newbyteorder("<"))
+        sx, sy = _check_vec("spacing", spacing, 2)
+        if sx <= 0 or sy <= 0:
+            raise ValueError(f"spacing must be > 0 m, got {(sx, sy)}")
+        H, W = im.shape
+        if image_to_reference is None:
+            M = np.eye(4)
+            M[0, 0], M[1, 1], M[0, 3], M[1, 3] = sx, sy, -sx * (W - 1) / 2, -sy * (H - 1) / 2
+        else:
+            M = np.array(image_to_reference, dtype=float)
+            if M.shape != (4, 4) or not np.all(np.isfinite(M)):
+                raise ValueError(f"image_to_reference must be a finite 4×4, got shape {M.shape}")
+        M = M.copy()
+        # third axis: unit normal scaled by the mean pixel size (a slice thickness for Slicer)
+        n = np.cross(M[:3, 0], M[:3, 1])
+        nn = np.linalg.norm(n)
+        M[:3, 2] = n / nn * 0.5 * (sx + sy) if nn > 0 else [0, 0, 0.5 * (sx + sy)]
+        M_mm = M.copy()
+        M_mm[:3, :] *= 1e3  # pixel → mm
+        msg = pyigtl.ImageMessage(im[None], ijk_to_world_matrix=M_mm, world_coordinate_system="ras",
+                                  timestamp=timestamp, device_name=str(name))
+        if message_id is not None:
+            msg.header_version = 2
+            msg.message_id = int(message_id) & 0xFFFFFFFF
+        return self._send(msg)
+
+    # -- receiving ----------------------------------------------------------------------------
+    def latest_transform(self, name: str):
+        """``(T (4×4, m), timestamp)`` of the newest TRANSFORM ``name``, or None."""
+        with self._cond:
+            h = self._transforms.get(name)
+            if not h:
+                return None
+            ts, M, _ = h[-1]
+        return _pose_from_mm(M), ts
+
+    def wait_transform(self, name: str, timeout: float = 1.0, newer_than: float | None = None):
+        """Wait up to ``timeout`` s for a TRANSFORM ``name`` (newer than timestamp
+        ``newer_than`` if given); ``(T, timestamp)`` or None."""
+        end = time.monotonic() + max(0.0, float(timeout))
+        with self._cond:
+            while True:
+                h = self._transforms.get(name)
+                if h and (newer_than is None or h[-1][0] > newer_than + _TIME_TOL):
+                    ts, M, _ = h[-1]
+                    return _pose_from_mm(M), ts
+                left = end - time.monotonic()
+                if left <= 0 or self._closed:
+                    return None
+                self._cond.wait(min(left, 0.05))
+
+    def transform_at(self, name: str, timestamp: float, tol: float = _TIME_TOL, timeout: float = 0.0):
+        """The TRANSFORM ``name`` whose timestamp equals ``timestamp`` (± ``tol`` s), as
+        ``(T, ts)``, waiting up to ``timeout`` s for it to arrive; or None."""
+        end = time.monotonic() + max(0.0, float(timeout))
+        with self._cond:
+            while True:
+                for ts, M, _ in reversed(self._transforms.get(name, ())):
+                    if abs(ts - timestamp) <= tol:
+                        return _pose_from_mm(M), ts
+                left = end - time.monotonic()
+                if left <= 0 or self._closed:
+                    return None
+                self._cond.wait(min(left, 0.05))
+
+    def transform_before(self, name: str, timestamp: float):
+        """The newest TRANSFORM ``name`` with timestamp ≤ ``timestamp`` (or the oldest one
+        kept if all are newer), as ``(T, ts)``, or None if none was received."""
+        with self._cond:
+            h = self._transforms.get(name)
+            if not h:
+                return None
+            best = None
+            for ts, M, _ in reversed(h):
+                if ts <= timestamp + _TIME_TOL:
+                    best = (ts, M)
+                    break
+            if best is None:
+                best = (h[0][0], h[0][1])
+        return _pose_from_mm(best[1]), best[0]
+
+    def has_transform(self, name: str) -> bool:
+        with self._cond:
+            return bool(self._transforms.get(name))
+
+    def latest_string(self, name: str):
+        """``(text, timestamp)`` of the newest STRING ``name``, or None."""
+        with self._cond:
+            s = self._strings.get(name)
+        return None if s is None else (s[0], s[1])
+
+    def next_image(self, after: int | None = None, timeout: float = 0.0, name: str | None = None,
+                   newest: bool = True):
+        """The newest (or, with ``newest=False``, the oldest still kept) IMAGE, optionally
+        named ``name``, with index > ``after``, waiting up to ``timeout`` s;
+        ``(message, index)`` or None."""
+        end = time.monotonic() + max(0.0, float(timeout))
+        with self._cond:
+            while True:
+                found = None
+                for rec in reversed(self._images):
+                    if after is not None and rec.index <= after:
+                        break
+                    if name is None or rec.message.device_name == name:
+                        found = rec
+                        if newest:
+                            break
+                if found is not None:
+                    return found.message, found.index
+                left = end - time.monotonic()
+                if left <= 0 or self._closed:
+                    return None
+                self._cond.wait(min(left, 0.05))
+
+    def pop_messages(self) -> list:
+        """All command messages received since the last call, in arrival order."""
+        with self._cond:
+            out = list(self._commands)
+            self._commands.clear()
+        return out
+
+    def wait_message(self, timeout: float = 1.0):
+        """Pop the oldest pending command message, waiting up to ``timeout`` s; or None."""
+        end = time.monotonic() + max(0.0, float(timeout))
+        with self._cond:
+            while not self._commands:
+                left = end - time.monotonic()
+                if left <= 0 or self._closed:
+                    return None
+                self._cond.wait(min(left, 0.05))
+            return self._commands.popleft()
+
+    # -- closing ------------------------------------------------------------------------------
+    def close(self) -> None:
+        """Stop the client or server (idempotent); a server restores the signal handlers."""
+        if self._closed:
+            return
+        self._closed = True
+        with self._cond:
+            self._cond.notify_all()
+        try:
+            self._peer.stop()
+        except Exception as exc:  # pyigtl may raise on a socket already gone
+            log.debug("OpenIGTLink %s close: %s", self.role, exc)
+        if self._prev_handlers and threading.current_thread() is threading.main_thread():
+            for s, h in self._prev_handlers.items():
+                cur = signal.getsignal(s)
+                if getattr(cur, "__self__", None) is self._peer:
+                    signal.signal(s, h)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        try:
+            if not self._closed:
+                self.close()
+        except Exception:
+            pass
+
+
+def _nodelay(sock) -> None:
+    """Disable Nagle's algorithm: a TRANSFORM followed by an IMAGE otherwise waits for the
+    peer's delayed ACK (measured: 53 ms instead of 6 ms per frame on 127.0.0.1)."""
+    try:
+        if sock is not None:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    except OSError as exc:
+        log.debug("OpenIGTLink: cannot set TCP_NODELAY (%s)", exc)
+
+
+def _check_port(port) -> int:
+    try:
+        p = int(port)
+    except (TypeError, ValueError):
+        raise ValueError(f"port must be an integer in 1..65535, got {port!r}") from None
+    if p != port or not 1 <= p <= 65535:
+        raise ValueError(f"port must be an integer in 1..65535, got {port!r}")
+    return p
