@@ -78,7 +78,7 @@ class FeatureConfig:
         (m/s) that initialises the on-line estimator.
     online_reference : ``"keyframe"`` (ours: compare with the image at the last gz update)
         or ``"previous"`` (the paper read literally: consecutive images); see
-        :class:`~sonoservo.features.filters.OnlineGradientEstimator`.
+        :class:`~sonoservo.features.online.OnlineGradientEstimator`.
     c2f_patience : iterations without progress before the schedule moves to the next σ.
     unweighted_step : the constant elevation step (m) of the motorized probe's non-weighted
         filters; None → the distance at the ROI's centre row, ρ_c·tan α (the most favourable

@@ -3,7 +3,7 @@
 World model
 -----------
 The volume moves rigidly: ``T_world_volume(t) = motion.pose(t)`` (a
-:class:`~sonoservo.sim.world.Motion`). The free-flying end effector has pose ``T_world_ee``;
+:class:`~sonoservo.sim.motion.Motion`). The free-flying end effector has pose ``T_world_ee``;
 the true image frame is ``T_world_ee · ΔT`` (ΔT the calibration error, identity when
 there is none), so the image rendered at time t is taken at
 
@@ -74,13 +74,17 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from sonoservo import se3
-from sonoservo.servo.laws import ControlConfig, control_velocity, is_singular, saturate, visual_error
-from sonoservo.servo.interaction import normal_equations
-from sonoservo.servo.kalman import TargetVelocityKalman
+from sonoservo.features.sensor import FeatureConfig, Sensor, make_sensor
 from sonoservo.imaging.probes import geometry_mm
-from sonoservo.features.sensor import FeatureConfig, Sensor, desired_outside_message, make_sensor
-from sonoservo.servo.stops import StopReason
+from sonoservo.servo.kalman import TargetVelocityKalman
+from sonoservo.servo.laws import ControlConfig
+from sonoservo.servo.servo import IntensityServo, ServoConfig
+from sonoservo.servo.stops import StopConfig, StopReason
+from sonoservo.sim.calibration import CalibrationError
+from sonoservo.sim.carriers import make_probe_robot
+from sonoservo.sim.contact import Contact, roi_shift
 from sonoservo.tasks.positioning import SetupConfig, pair_of
+from sonoservo.tasks.trace import Trace
 from sonoservo.imaging.volume import Volume
 from sonoservo.sim.motion import Motion, SinusoidalMotion, StaticMotion, twist_in_frame
 from sonoservo.sim.motion_spec import parse_motion
@@ -111,6 +115,9 @@ TRACE_COLUMNS = (["iteration", "time_s", "phase", "visual_error", "correlation"]
                  + ["gz_pixel", "gz_updated", "gz_ratio", "saturated", "outside", "iteration_ms",
                     "force_n", "roi_shift_px"])
 _COL = {c: i for i, c in enumerate(TRACE_COLUMNS)}
+#: named groups of six trace columns
+TRACE_GROUPS = {"target": ["target_" + a for a in _AX], "pose_error": list(_AX), "twist": list(_TW),
+                "vhat": ["vhat_" + a for a in _TW], "vtrue": ["vtrue_" + a for a in _TW]}
 
 
 
@@ -130,8 +137,8 @@ class TrackingConfig(SetupConfig):
 
     features : its pre-filter is the finest σ of
         ``features.smoothing`` (the task starts at the desired image: no coarse-to-fine).
-    motion : a :class:`~sonoservo.sim.world.Motion` or a
-        spec for :func:`~sonoservo.sim.world.parse_motion` (e.g. :data:`FIG9_MOTION`).
+    motion : a :class:`~sonoservo.sim.motion.Motion` or a
+        spec for :func:`~sonoservo.sim.motion_spec.parse_motion` (e.g. :data:`FIG9_MOTION`).
     duration : tracked time (s); iterations at t = 0, dt, …, ≤ duration.
     period : control period dt (s). desired_pose : (6,) (t m, θu rad) of the desired image
         in the volume frame (at t = 0).
@@ -225,6 +232,11 @@ class TrackingConfig(SetupConfig):
         if not (np.isfinite(self.settle_time) and self.settle_time >= 0):
             raise ValueError(f"settle_time must be ≥ 0 s, got {self.settle_time}")
 
+    def stop_config(self) -> StopConfig:
+        """The servo's stop tests for this task: ROI out, singular, non-finite, target lost."""
+        return StopConfig(max_iter=10**9, max_outside=self.max_outside, rcond=self.rcond,
+                          loss_correlation=self.loss_correlation, loss_patience=int(self.loss_patience))
+
     @property
     def n_iterations(self) -> int:
         """Tracking iterations (t = 0 … duration)."""
@@ -302,70 +314,60 @@ def _pick_pixel(gz: np.ndarray, shape: tuple) -> tuple:
     return tuple(int(i + s.start) for i, s in zip(idx, sl, strict=True))
 
 
-def _solve(H: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """x = H⁻¹ b with unit-diagonal scaling (translation and rotation columns differ a lot)."""
-    d = np.sqrt(np.maximum(np.diag(H), 1e-300))
-    try:
-        x = np.linalg.solve(H / np.outer(d, d), b / d) / d
-    except np.linalg.LinAlgError:
-        x = np.linalg.lstsq(H, b, rcond=None)[0]
-    return x
+@dataclass
+class _Run:
+    """The state of one tracking run (set-up, then the loop's bookkeeping)."""
+
+    cfg: TrackingConfig
+    sensor: Sensor
+    servo: IntensityServo
+    motion: Motion
+    calib: CalibrationError
+    T_des: np.ndarray
+    carrier: object
+    contact: object
+    kf: object
+    pose_noise: object
+    n_pre: int
+    pix: tuple
+    pflat: int
+    gz_ref: float
+    gzs_norm2: float
+    roi0: tuple = (0, 0)
+    geometry: dict | None = None
+    t_loop: float = 0.0
+    n_loop: int = 0
+    n_sat: int = 0
 
 
-def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None = None,
-                 progress=None) -> TrackingResult:
-    """Run a tracking task; returns a :class:`TrackingResult`.
-
-    ``sensor`` may be given to reuse the prefiltered volumes and buffers across runs (it
-    must match ``config``; its noise is replaced). ``progress(k, C)`` is called every 25
-    iterations if given.
-    """
-    cfg = config
+def _setup(volume, cfg: TrackingConfig, sensor) -> _Run:
+    """Sensor, noise, servo (with the Kalman predictor), desired image, carrier and contact."""
     fc = cfg.features
-    cc = cfg.control
     if len(fc.smoothing) > 1:  # the task starts at the goal: the finest σ of a schedule
         fc = dataclasses.replace(fc, smoothing=(fc.smoothing[-1],))
     if sensor is None:
         sensor = make_sensor(volume, cfg.probe, fc, probe=cfg.make_probe())
     elif sensor.kind != cfg.probe:
         raise ValueError(f"sensor: a {sensor.kind} probe sensor was given for a {cfg.probe} task")
-    if sensor.sigma != fc.smoothing[0]:
-        sensor.set_sigma(fc.smoothing[0])
-    geometry = geometry_mm(sensor.probe)  # before the force control shifts the ROI
-
     rng = np.random.default_rng(cfg.seed)
     sensor.noise = (partial(IntensityNoise(cfg.intensity_noise, seed=rng.integers(2**63)).apply, inplace=True)
                     if cfg.intensity_noise > 0 else None)
     pose_noise = (PoseNoise(*cfg.pose_noise, seed=rng.integers(2**63))
                   if max(cfg.pose_noise) > 0 else None)
-    motion = cfg.motion
     dt = cfg.period
-    dT = se3.pose_from_vector(np.asarray(cfg.calibration_error, float))  # true image = ee · ΔT
-    dT_inv = se3.inv(dT)
+    kf = (TargetVelocityKalman(dt, q=np.repeat(cfg.kalman_q, 3), r=np.repeat(cfg.kalman_r, 3),
+                               predict_ahead=cfg.kalman_ahead, order=cfg.kalman_order)
+          if cfg.kalman else None)
+    calib = CalibrationError(tuple(cfg.calibration_error))        # true image = ee · ΔT
     T_des = se3.pose_from_vector(np.asarray(cfg.desired_pose, float))    # desired image in F_v
-    T_des_inv = se3.inv(T_des)
-    online = sensor.kind == "2d" and fc.gradient == "online"
-    use_grad = cc.matrix != "desired"
-    n_pre = 2 * fc.n_init if (online and use_grad and fc.n_init > 0) else 0
+    servo = IntensityServo(sensor, ServoConfig(control=cfg.control, period=dt, task="tracking",
+                                               stop=cfg.stop_config()), predictor=kf)
     sensor.reset()
-
-    # -- desired features, L_s*, reference gz, noise floor ---------------------------------
-    ob = sensor.observe(T_des, gradient=False)
-    if ob.outside > 0:
-        raise ValueError(desired_outside_message(ob.outside, sensor))
-    s_star = ob.s.astype(np.float32, copy=True)
-    desired_img = ob.image.copy()
-    fshape = desired_img.shape if sensor.kind != "matrix" else (
-        sensor.n_features // desired_img.size,) + desired_img.shape
-    gstar = sensor.reference_gradient(T_des)
-    sensor.reset()
-    n = sensor.n_features
-    zeros_z = np.zeros(n, np.float32)
-    zz = sensor.z if sensor.z is not None else zeros_z
-    if cc.matrix in ("desired", "mean"):
-        H_star, _ = normal_equations(*gstar, sensor.x, sensor.y, zz, zeros_z)
-        if is_singular(H_star, cfg.rcond):
-            raise ValueError("the desired interaction matrix is singular: the desired ROI has no texture")
+    servo.set_desired(T_des)
+    n_pre = servo.n_open
+    gstar = servo.desired_gradient
+    shape = servo.desired_image.shape
+    fshape = shape if sensor.kind != "matrix" else (sensor.n_features // int(np.prod(shape)),) + shape
     if cfg.gz_pixel is None:
         pix = _pick_pixel(gstar[2], fshape)
     else:
@@ -373,211 +375,171 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
         if len(pix) != len(fshape) or any(not (0 <= i < m) for i, m in zip(pix, fshape, strict=True)):
             raise ValueError(f"gz_pixel {cfg.gz_pixel} is outside the feature grid {fshape}")
     pflat = int(np.ravel_multi_index(pix, fshape))
-    gz_ref = float(gstar[2][pflat]) * 1e-3
-    gzs_norm2 = float(np.dot(gstar[2], gstar[2])) + 1e-30
-    noise_floor = 0.0
-    if sensor.noise is not None:
-        noise_floor = visual_error(sensor.observe(T_des, gradient=False).s, s_star)
-        sensor.reset()
-    sc = (s_star - s_star.mean()).astype(np.float32)
-    sc_norm = float(np.sqrt(np.dot(sc, sc)))
-
-    # -- state -------------------------------------------------------------------------------
-    M0 = motion.pose(0.0)
-    T_ee = M0 @ T_des @ dT_inv               # the image is the desired one at t = 0
-    from sonoservo.sim.carriers import make_probe_robot
-
-    carrier = make_probe_robot(cfg.robot, T_ee)  # free-flying probe or the Viper arm
+    T_ee = cfg.motion.pose(0.0) @ calib.ee_pose(T_des)     # the image is the desired one at t = 0
     contact = None
-    if cfg.force > 0:
-        from sonoservo.sim.contact import Contact, roi_shift
+    if cfg.force > 0:   # the skin moves with the volume: the contact is evaluated in the volume frame
+        contact = Contact(sensor.probe, calib.ee_pose(T_des), cfg.force, cfg.contact_stiffness,
+                          cfg.force_noise, cfg.force_gain, seed=int(rng.integers(2**31)))
+    return _Run(cfg=cfg, sensor=sensor, servo=servo, motion=cfg.motion, calib=calib, T_des=T_des,
+                carrier=make_probe_robot(cfg.robot, T_ee), contact=contact, kf=kf, pose_noise=pose_noise,
+                n_pre=n_pre, pix=pix, pflat=pflat, gz_ref=float(gstar[2][pflat]) * 1e-3,
+                gzs_norm2=float(np.dot(gstar[2], gstar[2])) + 1e-30,
+                roi0=tuple(int(x) for x in sensor.probe.roi_offset), geometry=geometry_mm(sensor.probe))
 
-        # the skin moves with the volume: the contact is evaluated in the volume frame
-        contact = Contact(sensor.probe, T_des @ dT_inv, cfg.force, cfg.contact_stiffness, cfg.force_noise,
-                          cfg.force_gain, seed=int(rng.integers(2**31)))
-        roi_u0, roi_v0 = (int(x) for x in sensor.probe.roi_offset)
-    kf = (TargetVelocityKalman(dt, q=np.repeat(cfg.kalman_q, 3), r=np.repeat(cfg.kalman_r, 3),
-                               predict_ahead=cfg.kalman_ahead, order=cfg.kalman_order)
-          if cfg.kalman else None)
-    n_track = cfg.n_iterations
-    nmax = n_pre + n_track
-    trace = np.zeros((nmax, len(TRACE_COLUMNS)))
-    e = np.empty(n, np.float32)
-    ds = np.empty(n, np.float32)
-    s_prev = np.empty(n, np.float32)
-    has_prev = False
-    gm = np.empty((3, n), np.float32) if cc.matrix == "mean" else None
-    H = np.empty((6, 6))
-    b = np.empty(6)
-    H2 = np.empty((6, 6))
-    b2 = np.empty(6)
+
+def _force_step(run: _Run, cmd, Hc, t):
+    """Eq. 34–35 on y_p (with the feed-forward of the target's y twist), the contact-lost test
+    and the ROI shift that follows the anatomy. Returns (twist, reason, message, shifted)."""
+    cfg, contact, sensor = run.cfg, run.contact, run.sensor
+    v = contact.law(Hc, cmd.twist)
+    if run.kf is not None:  # the predicted target twist is fed forward on y_p too
+        v[1] += cmd.feedforward[1]
+    run.n_free = run.n_free + 1 if contact.last_force < 0.1 * cfg.force else 0
+    reason = message = None
+    if run.n_free >= cfg.loss_patience:
+        reason = StopReason.CONTACT_LOST
+        message = (f"contact lost at t = {t:.2f} s: the measured force stayed below "
+                   f"{0.1 * cfg.force:.2g} N (10 % of the {cfg.force:g} N set point) for "
+                   f"{cfg.loss_patience} iterations; the proportional force law needs "
+                   f"F − F* = v·k/λ_f to follow a skin moving at v: raise --force-gain or "
+                   f"feed the target velocity forward (--kalman)")
+        v = np.zeros(6)
+    # the anatomy stays in the ROI: follow the depth change relative to the skin
+    sensor.set_roi_offset(run.roi0[0], run.roi0[1] + roi_shift(contact.depth_change(), sensor.probe))
+    return v, reason, message
+
+
+def _record(run: _Run, trace: Trace, k, t, phase, Mt, T_vol_ee, T_img, cmd, v, dt_it) -> None:
+    """One trace row: the target, the pose error, the twists, gz at the monitored pixel."""
+    ob = run.servo.observation
+    trace[k, "iteration"] = k
+    trace[k, "time_s"] = t
+    trace[k, "phase"] = phase
+    trace[k, "visual_error"] = cmd.visual_error
+    trace[k, "correlation"] = cmd.correlation
+    trace[k, "target"] = se3.mm_deg_from_pose(Mt)
+    trace[k, "pose_error"] = se3.mm_deg_from_pose(se3.inv(run.T_des) @ T_img)
+    trace[k, "twist"] = se3.mm_deg_from_vector(v)
+    trace[k, "vhat"] = se3.mm_deg_from_vector(cmd.feedforward)
+    xi = run.motion.twist(t) if phase else np.zeros(6)
+    trace[k, "vtrue"] = se3.mm_deg_from_vector(twist_in_frame(xi, T_vol_ee))
+    if ob.gz is not None:
+        trace[k, "gz_pixel"] = float(ob.gz[run.pflat]) * 1e-3
+        trace[k, "gz_ratio"] = float(np.dot(ob.gz, run.servo.desired_gradient[2])) / run.gzs_norm2
+        if run.servo.online:
+            trace[k, "gz_updated"] = float(run.sensor.estimator.updated.reshape(-1)[run.pflat])
+    else:
+        trace[k, "gz_pixel"] = run.gz_ref
+        trace[k, "gz_ratio"] = 1.0
+    trace[k, "saturated"] = float(cmd.saturated)
+    trace[k, "outside"] = cmd.outside
+    trace[k, "iteration_ms"] = dt_it * 1e3
+    if run.contact is not None:
+        trace[k, "force_n"] = run.contact.last_force
+        trace[k, "roi_shift_px"] = run.sensor.probe.roi_offset[1] - run.roi0[1]
+
+
+def _loop(run: _Run, progress):
+    """The tracking loop; returns (trace, rows, reason, message, t_lost, last image pose)."""
+    cfg, servo, motion, calib = run.cfg, run.servo, run.motion, run.calib
+    dt = cfg.period
+    nmax = run.n_pre + cfg.n_iterations
+    trace = Trace(TRACE_COLUMNS, nmax, groups=TRACE_GROUPS)
+    M0 = motion.pose(0.0)
+    T_ee = run.carrier.pose()
     v_prev = np.zeros(6)
-    vhat = np.zeros(6)
     M_prev = None
-    reason = None
-    message = ""
-    n_low = 0
-    n_free = 0
-    f_prev = cfg.force    # the last measured contact force (N); at t = 0 the set point holds
-    shifted = False       # the ROI moved inside the image since the last image
+    f_prev = cfg.force     # the last measured contact force (N); at t = 0 the set point holds
+    run.n_free = 0
+    reason = message = t_lost = None
     k = -1
-    t_loop = 0.0
-    n_loop = 0
-    t_lost = None
-    n_sat = 0
-    col = _COL
-    c_tgt, c_err = col["target_tx_mm"], col["tx_mm"]
-    c_v, c_vh, c_vt = col["vx_mm_s"], col["vhat_vx_mm_s"], col["vtrue_vx_mm_s"]
-    with threadpool_limits(1):
-        for k in range(nmax):
-            phase = 0 if k < n_pre else 1
-            t = (k - n_pre) * dt
-            Mt = motion.pose(t) if phase else M0
-            T_vol_ee = se3.inv(Mt) @ T_ee
-            T_img = T_vol_ee @ dT
-            t0 = time.perf_counter()
-            # odometry: measured probe motion (robot side) or relative to the tissue
-            P = T_vol_ee if cfg.odometry == "tissue" else T_ee
-            Mm = pose_noise.perturb(P) if (pose_noise is not None and cfg.odometry == "pose") else P
-            odo = se3.inv(M_prev) @ Mm if M_prev is not None else None
-            if odo is not None and cfg.odometry == "compensated" and phase:
-                # the motion relative to the tissue: the probe's, less the predicted target twist
-                odo = odo @ se3.exp_twist(-dt * vhat)
-            M_prev = Mm
-            ob = sensor.observe(T_img, odometry=odo, gradient=use_grad)
-            s = ob.s
-            np.subtract(s, s_star, out=e)
-            C = float(np.sqrt(np.dot(e, e) / n))
-            ms = float(s.mean())
-            var_s = float(np.dot(s, s)) - n * ms * ms
-            rho = float(np.dot(s, sc)) / (math.sqrt(max(var_s, 1e-30)) * sc_norm + 1e-30)
-            sat = False
-            v = np.zeros(6)
-            if ob.outside > cfg.max_outside:
-                reason = StopReason.ROI_OUT_OF_VOLUME
-                message = (f"{ob.outside:.0%} of the ROI samples are outside the volume at t = {t:.2f} s "
-                           f"(limit {cfg.max_outside:.0%})")
-            elif not math.isfinite(C):
-                reason = StopReason.DIVERGED
-                message = f"non-finite visual error at t = {t:.2f} s"
-            elif phase == 0:
-                v[2] = fc.init_speed if k < fc.n_init else -fc.init_speed
-            else:
-                if contact is not None:   # the F/T reading of this image's pose
-                    v_rel = v_prev - twist_in_frame(motion.twist(t), T_vol_ee)  # relative to the skin
-                    Hc = contact.measure(T_vol_ee, T_world=T_ee, v_rel=v_rel)
-                if cc.matrix == "current":
-                    gL = (ob.gx, ob.gy, ob.gz)
-                elif cc.matrix == "desired":
-                    gL = gstar
-                else:
-                    np.add(ob.gx, gstar[0], out=gm[0])
-                    np.add(ob.gy, gstar[1], out=gm[1])
-                    np.add(ob.gz, gstar[2], out=gm[2])
-                    gm *= 0.5
-                    gL = (gm[0], gm[1], gm[2])
-                normal_equations(*gL, sensor.x, sensor.y, zz, e, H, b)
-                if cc.matrix != "desired" and is_singular(H, cfg.rcond):
-                    reason = StopReason.SINGULAR
-                    message = f"L̂ᵀL̂ is singular at t = {t:.2f} s (no image gradient in the ROI)"
-                else:
-                    v = control_velocity(H, b, cc.gain, cc.law, cc.mu)
-                    if kf is not None:
-                        if has_prev:
-                            # v_meas = v_applied − (L̂ᵀL̂)⁻¹ L̂ᵀ ds / dt (kalman.measure_target_velocity,
-                            # with L̂ᵀds from the fused normal equations: L̂ is never formed)
-                            np.subtract(s, s_prev, out=ds)
-                            normal_equations(*gL, sensor.x, sensor.y, zz, ds, H2, b2)
-                            vm = v_prev - _solve(H, b2) / dt
-                            if contact is not None:
-                                # y_p is under force control and the ROI follows the depth:
-                                # the image no longer sees the target's y motion, the force
-                                # does: skin velocity = probe velocity − d(penetration)/dt
-                                vm[1] = v_prev[1] - (contact.last_force - f_prev) / (contact.k_hat * dt)
-                                if shifted:   # the ROI moved: ds mixes two windows
-                                    vm[[0, 2, 3, 4, 5]] = np.nan
-                            vhat = kf.update(vm)
-                        v = v + vhat
-                    v, sat = saturate(v, cc.max_linear_speed, cc.max_angular_speed)
-                    if not np.all(np.isfinite(v)):
-                        reason = StopReason.DIVERGED
-                        message = f"non-finite twist at t = {t:.2f} s"
-                        v = np.zeros(6)
-                    elif cfg.loss_correlation > 0:
-                        n_low = n_low + 1 if rho < cfg.loss_correlation else 0
-                        if n_low >= cfg.loss_patience:
-                            reason = StopReason.TARGET_LOST
-                            message = (f"image correlation to the desired one ρ = {rho:.2f} stayed below "
-                                       f"{cfg.loss_correlation} for {cfg.loss_patience} iterations "
-                                       f"(t = {t:.2f} s, visual error {C:.1f} grey levels)")
-                            v = np.zeros(6)
-            if reason is not None:
-                v = np.zeros(6)
-            elif contact is not None and phase:
-                v = contact.law(Hc, v)
-                if kf is not None:  # the predicted target twist is fed forward on y_p too
-                    v[1] += vhat[1]
-                n_free = n_free + 1 if contact.last_force < 0.1 * cfg.force else 0
-                if n_free >= cfg.loss_patience:
-                    reason = StopReason.CONTACT_LOST
-                    message = (f"contact lost at t = {t:.2f} s: the measured force stayed below "
-                               f"{0.1 * cfg.force:.2g} N (10 % of the {cfg.force:g} N set point) for "
-                               f"{cfg.loss_patience} iterations; the proportional force law needs "
-                               f"F − F* = v·k/λ_f to follow a skin moving at v: raise --force-gain or "
-                               f"feed the target velocity forward (--kalman)")
-                    v = np.zeros(6)
-                # the anatomy stays in the ROI: follow the depth change relative to the skin
-                dv_roi = roi_v0 + roi_shift(contact.depth_change(), sensor.probe)
-                shifted = dv_roi != sensor.probe.roi_offset[1]
-                sensor.set_roi_offset(roi_u0, dv_roi)
-                f_prev = contact.last_force
-            np.copyto(s_prev, s)
-            has_prev = True
-            T_ee = carrier.step(v, dt)
-            v_prev = v
-            dt_it = time.perf_counter() - t0
-            if phase:
-                t_loop += dt_it
-                n_loop += 1
-                n_sat += int(sat)
-            # ground truth bookkeeping (not timed)
-            row = trace[k]
-            row[0] = k
-            row[1] = t
-            row[2] = phase
-            row[3] = C
-            row[4] = rho
-            row[c_tgt:c_tgt + 6] = se3.mm_deg_from_pose(Mt)
-            row[c_err:c_err + 6] = se3.mm_deg_from_pose(T_des_inv @ T_img)
-            row[c_v:c_v + 6] = se3.mm_deg_from_vector(v)
-            row[c_vh:c_vh + 6] = se3.mm_deg_from_vector(vhat) if kf is not None else 0.0
-            xi = motion.twist(t) if phase else np.zeros(6)
-            row[c_vt:c_vt + 6] = se3.mm_deg_from_vector(twist_in_frame(xi, T_vol_ee))
-            if use_grad and ob.gz is not None:
-                row[col["gz_pixel"]] = float(ob.gz[pflat]) * 1e-3
-                row[col["gz_ratio"]] = float(np.dot(ob.gz, gstar[2])) / gzs_norm2
-                if online:
-                    row[col["gz_updated"]] = float(sensor.estimator.updated.reshape(-1)[pflat])
-            else:
-                row[col["gz_pixel"]] = gz_ref
-                row[col["gz_ratio"]] = 1.0
-            row[col["saturated"]] = float(sat)
-            row[col["outside"]] = ob.outside
-            row[col["iteration_ms"]] = dt_it * 1e3
-            if contact is not None:
-                row[col["force_n"]] = contact.last_force
-                row[col["roi_shift_px"]] = sensor.probe.roi_offset[1] - roi_v0
-            if reason is not None:
-                if reason in (StopReason.TARGET_LOST, StopReason.ROI_OUT_OF_VOLUME, StopReason.CONTACT_LOST):
-                    t_lost = t
-                break
-            if progress is not None and k % 25 == 0:
-                progress(k, C)
-    nrows = k + 1
-    if reason is None:
+    for k in range(nmax):
+        phase = 0 if k < run.n_pre else 1
+        t = (k - run.n_pre) * dt
+        Mt = motion.pose(t) if phase else M0
+        T_vol_ee = se3.inv(Mt) @ T_ee
+        T_img = calib.true_image_pose(T_vol_ee)
+        t0 = time.perf_counter()
+        # odometry: measured probe motion (robot side) or relative to the tissue
+        P = T_vol_ee if cfg.odometry == "tissue" else T_ee
+        Mm = run.pose_noise.perturb(P) if (run.pose_noise is not None and cfg.odometry == "pose") else P
+        odo = se3.inv(M_prev) @ Mm if M_prev is not None else None
+        if odo is not None and cfg.odometry == "compensated" and phase:
+            # the motion relative to the tissue: the probe's, less the predicted target twist
+            odo = odo @ se3.exp_twist(-dt * servo.feedforward)
+        M_prev = Mm
+        tt = Hc = None
+        if run.contact is not None and phase:   # the F/T reading of this image's pose
+            v_rel = v_prev - twist_in_frame(motion.twist(t), T_vol_ee)  # relative to the skin
+            Hc = run.contact.measure(T_vol_ee, T_world=T_ee, v_rel=v_rel)
+            if run.kf is not None:
+                # y_p is under force control and the ROI follows the depth: the image no longer
+                # sees the target's y motion, the force does: skin velocity = probe velocity −
+                # d(penetration)/dt
+                tt = np.full(6, np.nan)
+                tt[1] = v_prev[1] - (run.contact.last_force - f_prev) / (run.contact.k_hat * dt)
+        cmd = servo.step(T_img, odometry=odo, applied_twist=v_prev, target_twist=tt)
+        v, reason, message = cmd.twist, cmd.reason, cmd.message
+        if reason is None and run.contact is not None and phase:
+            v, reason, message = _force_step(run, cmd, Hc, t)
+            f_prev = run.contact.last_force
+        T_ee = run.carrier.step(v, dt)
+        v_prev = v
+        dt_it = time.perf_counter() - t0
+        if phase:
+            run.t_loop += dt_it
+            run.n_loop += 1
+            run.n_sat += int(cmd.saturated)
+        _record(run, trace, k, t, phase, Mt, T_vol_ee, T_img, cmd, v, dt_it)
+        if reason is not None:
+            if reason in (StopReason.TARGET_LOST, StopReason.ROI_OUT_OF_VOLUME, StopReason.CONTACT_LOST):
+                t_lost = t
+            if reason != StopReason.ITERATION_LIMIT and "t = " not in message:
+                message = f"{message} at t = {t:.2f} s"
+            break
+        if progress is not None and k % 25 == 0:
+            progress(k, cmd.visual_error)
+    if reason in (None, StopReason.ITERATION_LIMIT):
         reason = StopReason.ITERATION_LIMIT
-        message = f"tracked the whole duration ({cfg.duration:g} s, {n_track} iterations)"
-    trace = trace[:nrows].copy()
+        message = f"tracked the whole duration ({cfg.duration:g} s, {cfg.n_iterations} iterations)"
+    return trace, k + 1, reason, message, t_lost, T_img
+
+
+def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None = None,
+                 progress=None) -> TrackingResult:
+    """Run a tracking task (module docstring); returns a :class:`TrackingResult`.
+
+    ``sensor`` may be given to reuse the prefiltered volumes and buffers across runs (it
+    must match ``config``; its noise is replaced). ``progress(k, C)`` is called every 25
+    iterations if given.
+
+    >>> from sonoservo.imaging.phantom import default_phantom
+    >>> from sonoservo.imaging.probes import Probe2D
+    >>> from sonoservo.features.sensor import FeatureConfig
+    >>> cfg = TrackingConfig(motion="sin:ty=1mm,period=4s", duration=2.0, kalman=True,
+    ...     control=ControlConfig(gain=10.0, matrix="desired"),
+    ...     features=FeatureConfig(gradient="filters", smoothing=(2e-3,)),
+    ...     probe_model=Probe2D(width=90, height=90, roi_size=(60, 80)))
+    >>> r = run_tracking(default_phantom("small"), cfg)
+    >>> r.lost, bool(r.extra["steady_max_translation_error_mm"] < 0.1)
+    (False, True)
+    """
+    run = _setup(volume, config, sensor)
+    with threadpool_limits(1):
+        trace, nrows, reason, message, t_lost, T_img = _loop(run, progress)
+    return _result(run, trace.rows(nrows), nrows, reason, message, t_lost, T_img)
+
+
+def _result(run: _Run, trace, nrows, reason, message, t_lost, T_img) -> TrackingResult:
+    """Statistics of the tracking phase, result.json's extra fields."""
+    cfg, sensor, contact, motion = run.cfg, run.sensor, run.contact, run.motion
+    cc, fc, dt, n_pre = cfg.control, sensor.cfg, cfg.period, run.n_pre
+    col = _COL
+    c_err, c_vh, c_vt = col["tx_mm"], col["vhat_vx_mm_s"], col["vtrue_vx_mm_s"]
+    geometry = run.geometry
+    noise_floor = run.servo.floors[0]
+    n_sat, n_loop, t_loop = run.n_sat, run.n_loop, run.t_loop
+    pix, gz_ref, desired_img = run.pix, run.gz_ref, run.servo.desired_image
     tr = trace[trace[:, col["phase"]] == 1]
     if len(tr):
         err = tr[:, c_err:c_err + 6]
@@ -590,6 +552,7 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
         max_err = rms_err = np.zeros(6)
         max_C = rms_C = 0.0
         tracked = 0.0
+    n_track = cfg.n_iterations
     final_img = sensor.observe(T_img, gradient=False).image.copy()   # the last image seen
     sensor.reset()
     lost = reason in (StopReason.TARGET_LOST, StopReason.ROI_OUT_OF_VOLUME, StopReason.DIVERGED,
