@@ -6,13 +6,15 @@ CLI units are mm and degrees; everything is converted to SI here, once.
 from __future__ import annotations
 
 import json
+import re
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from sonoservo.servo.laws import ControlConfig, StopConfig
+from sonoservo.servo.laws import ControlConfig
+from sonoservo.servo.stops import StopConfig
 from sonoservo.se3 import vector_from_mm_deg
 from sonoservo.features.sensor import GRADIENTS, FeatureConfig
 
@@ -32,6 +34,58 @@ def parse_floats(text: str, name: str, n: int | None = None) -> list[float]:
     if not all(np.isfinite(vals)):
         raise ValueError(f"{name}: non-finite value in {text!r}")
     return vals
+
+
+SIZE_FORMS = {2: "WxH", 3: "NXxNYxNZ"}
+_SIZE_EXAMPLES = {2: "250x250", 3: "80x60x41"}
+
+
+def parse_size(text: str, option: str, dims: int = 2, minimum: int = 1, maximum: int | None = None,
+               keywords: tuple[str, ...] = (), legacy_comma: bool = False,
+               example: str | None = None) -> tuple[int, ...]:
+    """The one size syntax of the command line: ``WxH`` (``dims=2``) or ``NXxNYxNZ`` (``dims=3``),
+    whole numbers joined by ``x`` (``×`` accepted), each in [minimum, maximum]. ``keywords`` are only
+    named in the error (the caller handles them); ``legacy_comma`` also accepts ``W,H`` (options
+    that took it before). A bad value raises ValueError naming the option, the value and the form."""
+    form = SIZE_FORMS[dims]
+    t = str(text).strip().lower().replace("×", "x")
+    parts = t.split("," if legacy_comma and "," in t and "x" not in t else "x")
+    rng = f"each ≥ {minimum}" if maximum is None else f"each in [{minimum}, {maximum}]"
+    alts = "".join(f"'{k}', " for k in keywords[:-1]) + (f"'{keywords[-1]}' or " if keywords else "")
+    msg = (f"{option} {text!r}: expected {alts}{form}, {dims} whole numbers joined by 'x', {rng} "
+           f"(e.g. {option} {example or _SIZE_EXAMPLES[dims]})")
+    if len(parts) != dims or not all(re.fullmatch(r"\s*\d+\s*", x) for x in parts):
+        raise ValueError(msg)
+    vals = tuple(int(x) for x in parts)
+    if min(vals) < minimum or (maximum is not None and max(vals) > maximum):
+        raise ValueError(msg)
+    return vals
+
+
+def parse_spacing(text: str, option: str, n: int) -> tuple[float, ...]:
+    """A pixel / voxel size in mm: one value (every axis) or ``n`` comma-separated ones, each > 0;
+    returned in m."""
+    vals = parse_floats(text, option)
+    if len(vals) not in (1, n) or min(vals, default=0) <= 0:
+        raise ValueError(f"{option} {text!r}: expected one size or {n} comma-separated sizes > 0 mm "
+                         f"(e.g. {option} 0.6{',0.6' * (n - 1)})")
+    return tuple(x * 1e-3 for x in (vals * n if len(vals) == 1 else vals))
+
+
+SMOOTHING_HELP = ("Gaussian pre-filter σ in mm, a comma list coarse to fine (e.g. 8,4: the next σ when the "
+                  "visual error stops decreasing); 0 = the paper's raw intensities")
+
+
+def parse_smoothing(text, option: str = "--smoothing") -> tuple[float, ...]:
+    """``--smoothing``: σ in mm, one value or a coarse-to-fine (non-increasing) comma list; in mm."""
+    sig = parse_floats(text, option)
+    if not sig:
+        raise ValueError(f"{option}: expected σ in mm or a coarse-to-fine list such as 8,4, got {text!r}")
+    if any(s < 0 for s in sig):
+        raise ValueError(f"{option}: σ must be ≥ 0 mm, got {text!r}")
+    if any(np.diff(sig) > 0):
+        raise ValueError(f"{option}: a coarse-to-fine list must be non-increasing (e.g. 8,4), got {text!r}")
+    return tuple(sig)
 
 
 def add_volume_options(p):
@@ -64,11 +118,9 @@ def add_feature_options(p, probe_default="2d", with_probe=True):
                         "Default: online / weighted / filters")
     g.add_argument("--frames", type=int, default=5, choices=[3, 5],
                    help="tilted frames of the motorized probe (default: %(default)s)")
-    g.add_argument("--smoothing", default="8,4",
-                   help="Gaussian pre-filter σ in mm; a comma list (e.g. 8,4) is a coarse-to-fine "
-                        "schedule, the next σ when the visual error stops decreasing (positioning; "
-                        "tracking, which starts at the goal, uses the finest); 0 = the paper's raw "
-                        "intensities (default: %(default)s)")
+    g.add_argument("--smoothing", default="8,4", metavar="MM[,MM...]",
+                   help=SMOOTHING_HELP + " (tracking, which starts at the goal, uses the finest) "
+                        "(default: %(default)s)")
     g.add_argument("--prefilter", default="volume", choices=["volume", "image"],
                    help="smooth the volume once (fast) or each rendered image in-plane (default: %(default)s)")
     g.add_argument("--elevation-step", type=float, default=None, metavar="MM",
@@ -128,16 +180,13 @@ def parse_calibration(text: str) -> np.ndarray:
     raise ValueError(f"--calibration-error: expected 'mm,deg' or 6 values, got {text!r}")
 
 
-def feature_config(args, probe: str) -> FeatureConfig:
-    grad = args.gradient or DEFAULT_GRADIENT[probe]
-    if grad not in GRADIENTS[probe]:
-        raise ValueError(f"--gradient {grad} is not available for --probe {probe}; choose one of "
-                         f"{', '.join(GRADIENTS[probe])}")
-    sig = parse_floats(args.smoothing, "--smoothing")
-    if any(s < 0 for s in sig):
-        raise ValueError(f"--smoothing: σ must be ≥ 0 mm, got {args.smoothing!r}")
-    if any(np.diff(sig) > 0):
-        raise ValueError(f"--smoothing: a coarse-to-fine list must be non-increasing, got {args.smoothing!r}")
+def feature_config(args, kind: str) -> FeatureConfig:
+    """FeatureConfig of the options; ``kind`` is the --probe kind ('2d', 'motorized', 'matrix')."""
+    grad = args.gradient or DEFAULT_GRADIENT[kind]
+    if grad not in GRADIENTS[kind]:
+        raise ValueError(f"--gradient {grad} is not available for --probe {kind}; choose one of "
+                         f"{', '.join(GRADIENTS[kind])}")
+    sig = parse_smoothing(args.smoothing)
     es = None if args.elevation_step is None else args.elevation_step * 1e-3
     us = getattr(args, "unweighted_step", None)
     if us is not None and not us > 0:
@@ -176,25 +225,16 @@ def add_probe_options(p):
     g.add_argument("--pixel-size", default=None, metavar="MM[,MM]",
                    help="2d/motorized: pixel size sx[,sy] in mm (default: 0.6)")
     g.add_argument("--roi-size", default=None, metavar="WxH",
-                   help="2d/motorized: centred ROI in pixels (default: 100x150)")
+                   help="2d/motorized: centred ROI in pixels, width x height (default: 100x150)")
     g.add_argument("--alpha", type=float, default=None, metavar="DEG",
                    help="motorized: motor step between the tilted frames, degrees (default: 1.4)")
     g.add_argument("--motor-offset", type=float, default=None, metavar="MM",
                    help="motorized: distance from the motor axis to the first image row, mm (default: 40)")
-    g.add_argument("--block-size", default=None, metavar="WxHxD",
-                   help="matrix: voxel block, width x height x depth (default: 80x60x41)")
+    g.add_argument("--block-size", default=None, metavar="NXxNYxNZ",
+                   help="matrix: voxel block, width (x, lateral) x height (y, depth) x depth (z, "
+                        "elevation) (default: 80x60x41)")
     g.add_argument("--voxel-size", default=None, metavar="MM[,MM,MM]",
                    help="matrix: voxel size in mm (default: 0.6)")
-
-
-def _dims(text: str, name: str, n: int) -> tuple[int, ...]:
-    try:
-        vals = tuple(int(x) for x in str(text).lower().split("x"))
-    except ValueError:
-        raise ValueError(f"{name}: expected {'x'.join(['N'] * n)} in pixels, got {text!r}") from None
-    if len(vals) != n or min(vals) < 1:
-        raise ValueError(f"{name}: expected {n} positive integers joined by 'x', got {text!r}")
-    return vals
 
 
 def probe_from_args(args, kind: str, n_frames: int = 5):
@@ -216,22 +256,16 @@ def probe_from_args(args, kind: str, n_frames: int = 5):
     kw = {}
     if kind == "matrix":
         if args.block_size is not None:
-            kw["width"], kw["height"], kw["depth"] = _dims(args.block_size, "--block-size", 3)
+            kw["width"], kw["height"], kw["depth"] = parse_size(args.block_size, "--block-size", 3)
         if args.voxel_size is not None:
-            vs = parse_floats(args.voxel_size, "--voxel-size")
-            if len(vs) not in (1, 3) or min(vs) <= 0:
-                raise ValueError(f"--voxel-size: one or three sizes > 0 mm, got {args.voxel_size!r}")
-            kw["voxel_size"] = tuple(x * 1e-3 for x in (vs * 3 if len(vs) == 1 else vs))
+            kw["voxel_size"] = parse_spacing(args.voxel_size, "--voxel-size", 3)
         return MatrixProbe(**kw)
     if args.image_size is not None:
-        kw["width"], kw["height"] = _dims(args.image_size, "--image-size", 2)
+        kw["width"], kw["height"] = parse_size(args.image_size, "--image-size")
     if args.pixel_size is not None:
-        ps = parse_floats(args.pixel_size, "--pixel-size")
-        if len(ps) not in (1, 2) or min(ps) <= 0:
-            raise ValueError(f"--pixel-size: one or two sizes > 0 mm, got {args.pixel_size!r}")
-        kw["pixel_size"] = tuple(x * 1e-3 for x in (ps * 2 if len(ps) == 1 else ps))
+        kw["pixel_size"] = parse_spacing(args.pixel_size, "--pixel-size", 2)
     if args.roi_size is not None:
-        kw["roi_size"] = _dims(args.roi_size, "--roi-size", 2)
+        kw["roi_size"] = parse_size(args.roi_size, "--roi-size")
     if kind == "2d":
         return Probe2D(**kw)
     if args.alpha is not None:
@@ -259,11 +293,59 @@ def force_kwargs(args) -> dict:
     return {"force": args.force, "force_gain": args.force_gain, "contact_stiffness": args.stiffness}
 
 
-def add_odometry_option(p):
-    p.add_argument("--odometry", default="encoders", choices=["encoders", "pose"],
-                   help="probe motion fed to the on-line gz estimator: the robot's encoder odometry "
-                        "(precise relative motion) or differences of the noisy measured poses "
-                        "(--pose-noise) (default: %(default)s)")
+# One odometry vocabulary for every command: what the on-line gz estimator is told about the
+# probe motion between two images. Name → meaning (the help of each command lists its own).
+ODOMETRY = {
+    "encoders": "the robot's own odometry: the probe motion it measures itself (joint encoders, "
+                "forward kinematics); precise, blind to the tissue",
+    "pose": "differences of the measured absolute probe poses (a tracker's)",
+    "tissue": "the probe motion relative to the moving volume (what hypothesis H1 assumes; a "
+              "diagnostic, not measurable on a real set-up)",
+    "compensated": "encoders less the Kalman prediction of the target motion (needs --kalman)",
+}
+# Per command: the names it accepts, its default, its older names (accepted, mapped to the new
+# ones) and what its "auto" picks.
+ODOMETRY_COMMANDS = {
+    "positioning": (("encoders", "pose"), "encoders", {}, None),
+    "domain": (("encoders", "pose"), "encoders", {}, None),
+    "tracking": (("auto", "encoders", "pose", "tissue", "compensated"), "auto", {"probe": "encoders"},
+                 "compensated with --kalman, encoders without"),
+    "run": (("auto", "encoders", "pose"), "auto", {"robot": "encoders", "image": "pose"},
+            "pose when the frame carries one, else encoders"),
+}
+_ODOMETRY_IN = {  # the meaning of a name where a command makes it precise
+    ("positioning", "pose"): "differences of the noisy measured poses (--pose-noise)",
+    ("domain", "pose"): "differences of the noisy measured poses (--pose-noise)",
+    ("tracking", "pose"): "differences of the noisy measured poses (--pose-noise)",
+    ("run", "encoders"): "the robot's own pose (the --robot adapter's: encoders / forward kinematics)",
+    ("run", "pose"): "the TRANSFORM paired with each image (--pose-name, from a tracker or the scanner)",
+}
+# The names the task configs take today, where they differ (tasks/tracking.py TrackingConfig and
+# tasks/live.py LiveConfig still say probe / robot / image): remove an entry once its config takes
+# the new name.
+_CONFIG_ODOMETRY = {"tracking": {"encoders": "probe"}, "run": {"encoders": "robot", "pose": "image"}}
+
+
+def add_odometry_option(p, command: str = "positioning"):
+    """--odometry with the one vocabulary (ODOMETRY); older names of the command map to the new."""
+    names, default, aliases, auto = ODOMETRY_COMMANDS[command]
+
+    def odometry_name(text):
+        t = str(text).strip().lower()
+        return aliases.get(t, t)
+
+    what = [f"{n} = {auto}" if n == "auto" else f"{n} = {_ODOMETRY_IN.get((command, n), ODOMETRY[n])}"
+            for n in names]
+    old = "; older names: " + ", ".join(f"{a} (= {n})" for a, n in aliases.items()) if aliases else ""
+    p.add_argument("--odometry", default=default, choices=list(names), type=odometry_name,
+                   metavar="{" + ",".join(names) + "}",
+                   help="probe motion fed to the on-line gz estimator: " + "; ".join(what)
+                        + old + " (default: %(default)s)")
+
+
+def odometry_config(args, command: str) -> str:
+    """The --odometry name as the task config of ``command`` takes it."""
+    return _CONFIG_ODOMETRY.get(command, {}).get(args.odometry, args.odometry)
 
 
 def out_dir(path) -> Path:

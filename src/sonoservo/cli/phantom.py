@@ -6,7 +6,6 @@ CLI units: mm, MHz, dB; converted to SI once, here.
 from __future__ import annotations
 
 import argparse
-import re
 import time
 
 import numpy as np
@@ -22,16 +21,13 @@ so writing the same phantom again is quick.
 
 
 def _parse_size(text: str) -> tuple[str, tuple[int, int, int] | None]:
+    from sonoservo.cli._common import parse_size
+
     t = str(text).strip().lower()
     if t in ("default", "small"):
         return t, None
-    m = re.fullmatch(r"(\d+)[x×](\d+)[x×](\d+)", t)
-    if not m:
-        raise ValueError(f"--size {text!r}: expected 'default', 'small' or NXxNYxNZ (e.g. 250x250x335)")
-    shape = tuple(int(g) for g in m.groups())
-    if any(n < 4 or n > 4096 for n in shape):
-        raise ValueError(f"--size {text!r}: each of NX, NY, NZ must be in [4, 4096]")
-    return "custom", shape
+    return "custom", parse_size(text, "--size", 3, minimum=4, maximum=4096, keywords=("default", "small"),
+                                example="250x250x335")
 
 
 def _parse_mm3(text: str, option: str) -> tuple[float, float, float]:
@@ -123,7 +119,7 @@ def register(subparsers) -> None:
                         "jitter (default: %(default)s)")
     p.add_argument("--anatomy-seed", type=int, default=None,
                    help="seed of the anatomical jitter (default: same as --seed)")
-    p.add_argument("--size", default="default",
+    p.add_argument("--size", default="default", metavar="default|small|NXxNYxNZ",
                    help="'default' (250x250x335 voxels of 0.6x0.6x0.3 mm), 'small' (96x96x64 of 0.6 mm) "
                         "or NXxNYxNZ voxels: lateral x depth x elevation (anatomy scales with the extent; "
                         "default: %(default)s)")

@@ -25,7 +25,7 @@ def register(sub):
     C.add_probe_options(p)
     C.add_control_options(p)
     C.add_disturbance_options(p)
-    C.add_odometry_option(p)
+    C.add_odometry_option(p, "positioning")
     g = p.add_argument_group("task")
     g.add_argument("--initial-error", default="10,-8,10,-10,-10,6", metavar="TX,TY,TZ,RX,RY,RZ",
                    help="initial pose error in the desired probe frame, mm and θu degrees "
@@ -51,7 +51,7 @@ def build_config(args):
         probe=args.probe, features=fc, control=C.control_config(args), stop=C.stop_config(args),
         period=args.period, initial_error=tuple(C.mm_deg_to_si(parse_pose(args.initial_error, "--initial-error"))),
         desired_pose=tuple(C.mm_deg_to_si(parse_pose(args.desired_pose, "--desired-pose"))),
-        n_frames=args.frames, seed=args.seed, robot=args.robot, odometry=args.odometry,
+        n_frames=args.frames, seed=args.seed, robot=args.robot, odometry=C.odometry_config(args, "positioning"),
         probe_model=C.probe_from_args(args, args.probe, args.frames),
         **C.force_kwargs(args), **C.disturbance_kwargs(args))
 

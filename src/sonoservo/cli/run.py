@@ -19,14 +19,14 @@ controller and the robot. Units: mm, degrees, seconds (SI in result.json where n
 Images: IMAGE messages (--image-name, any by default); the image size and pixel size come
 from each message (--pixel-size overrides the size). The probe pose paired with each image
 (TRANSFORM --pose-name, "ProbeToReference", mm) gives the odometry of the on-line gradient
-estimator, else the robot's pose does (--odometry). The desired image is the first one
-received, unless --desired FILE.npy gives one (a full frame [v, u], e.g. from
-`serve-sim --save-desired`).
+estimator (--odometry pose), else the robot's pose does (--odometry encoders). The desired
+image is the first one received, unless --desired FILE.npy gives one (a full frame [v, u],
+e.g. from `serve-sim --save-desired`).
 
 Each frame: ROI (--roi-size, centred, clipped to the image minus the filter margin) →
-in-plane Gaussian pre-filter (--smoothing σ mm) → features and on-line 3-D gradient (the
-first --n-init frames move the probe open-loop along its elevation axis at --init-speed, and
-as many back unless --no-init-return) →
+in-plane Gaussian pre-filter (--smoothing σ mm, the finest of a list) → features and on-line
+3-D gradient (the first --n-init frames move the probe open-loop along its elevation axis at
+--init-speed, and as many back unless --no-init-return) →
 Gauss-Newton control law on the current interaction matrix → safety supervisor (velocity
 and acceleration limits, workspace box, contact force, stale-image watchdog, "no echo"
 ROI fraction, divergence) → robot.
@@ -56,8 +56,8 @@ def register(sub):
     g.add_argument("--image-name", default=None, metavar="NAME", help="IMAGE device name (default: any)")
     g.add_argument("--pose-name", default="ProbeToReference", metavar="NAME",
                    help="TRANSFORM with the probe pose (mm); 'none' to ignore poses (default: %(default)s)")
-    g.add_argument("--pixel-size", default=None, metavar="SU,SV",
-                   help="pixel size in mm overriding the IMAGE's (PLUS sends 1 mm unless configured)")
+    g.add_argument("--pixel-size", default=None, metavar="MM[,MM]",
+                   help="pixel size su[,sv] in mm overriding the IMAGE's (PLUS sends 1 mm unless configured)")
     g.add_argument("--connect-timeout", type=float, default=5.0, metavar="S",
                    help="s to wait for the server (default: %(default)s)")
     g.add_argument("--first-frame-timeout", type=float, default=10.0, metavar="S",
@@ -67,9 +67,7 @@ def register(sub):
                         "(default: 1.5 × --period)")
     g.add_argument("--desired", default=None, metavar="FILE.npy",
                    help="desired full frame [v, u] (default: the first image received)")
-    g.add_argument("--odometry", default="auto", choices=["auto", "image", "robot"],
-                   help="measured poses for the gradient estimator: the images' TRANSFORMs, the robot's "
-                        "pose, or the first available (default: %(default)s)")
+    C.add_odometry_option(g, "run")
     g = p.add_argument_group("robot")
     g.add_argument("--robot", default="igtl", choices=["sim", "igtl", "ur", "franka", "ros2"],
                    help="robot adapter (default: %(default)s)")
@@ -79,11 +77,14 @@ def register(sub):
     g.add_argument("--ros2-pose-topic", default="/sonoservo/probe_pose", metavar="TOPIC",
                    help="ros2: PoseStamped topic of the probe pose (default: %(default)s)")
     g = p.add_argument_group("features and gradient")
-    g.add_argument("--roi-size", default="100,150", metavar="W,H",
-                   help="ROI size in pixels, centred in the image, clipped to fit (default: %(default)s)")
+    g.add_argument("--roi-size", default="100x150", metavar="WxH",
+                   help="ROI size in pixels, width x height, centred in the image, clipped to fit "
+                        "(default: %(default)s)")
     g.add_argument("--roi-offset", default="0,0", metavar="DU,DV", help="ROI shift in pixels (default: %(default)s)")
-    g.add_argument("--smoothing", type=float, default=4.0, metavar="MM",
-                   help="σ of the in-plane Gaussian pre-filter in mm, 0 = raw (default: %(default)s)")
+    g.add_argument("--smoothing", default="4", metavar="MM[,MM...]",
+                   help=C.SMOOTHING_HELP + "; each image is filtered in-plane, and the live loop "
+                        "uses the finest σ of a list (no coarse-to-fine on external images) "
+                        "(default: %(default)s)")
     g.add_argument("--n-ls", type=int, default=3, help="on-line estimator window N_LS (default: %(default)s)")
     g.add_argument("--beta", type=float, default=0.9,
                    help="on-line estimator forgetting factor β in (0, 1] (default: %(default)s)")
@@ -144,7 +145,7 @@ def parse_address(text: str) -> tuple[str, int]:
 
 
 def build_config(args):
-    from sonoservo.servo.laws import StopConfig
+    from sonoservo.servo.stops import StopConfig
     from sonoservo.tasks.live import LiveConfig
     from sonoservo.servo.safety import SafetyConfig
     from sonoservo.features.sensor import FeatureConfig
@@ -155,13 +156,12 @@ def build_config(args):
             raise ValueError(f"{name}: expected two integers, got {text!r}")
         return int(v[0]), int(v[1])
 
-    if args.smoothing < 0:
-        raise ValueError(f"--smoothing: σ must be ≥ 0 mm, got {args.smoothing}")
+    sig = C.parse_smoothing(args.smoothing)
     if args.init_speed == 0:
         raise ValueError("--init-speed must be non-zero (mm/s)")
     if args.d0 is not None and not args.d0 > 0:
         raise ValueError(f"--d0 must be > 0 mm, got {args.d0}")
-    fc = FeatureConfig(smoothing=(args.smoothing * 1e-3,), prefilter="image", gradient="online",
+    fc = FeatureConfig(smoothing=tuple(s * 1e-3 for s in sig), prefilter="image", gradient="online",
                        n_ls=args.n_ls, beta=args.beta, d0=None if args.d0 is None else args.d0 * 1e-3,
                        n_init=args.n_init, init_speed=args.init_speed * 1e-3, init_return=not args.no_init_return,
                        online_reference=args.online_reference)
@@ -169,9 +169,11 @@ def build_config(args):
     stop = StopConfig(max_iter=args.max_iter, visual_tol=args.visual_tol, linear_tol=st[0] * 1e-3,
                       angular_tol=float(np.deg2rad(st[1])))
     live = LiveConfig(features=fc, control=C.control_config(args), stop=stop, period=args.period,
-                      roi_size=ints(args.roi_size, "--roi-size"), roi_offset=ints(args.roi_offset, "--roi-offset"),
+                      roi_size=C.parse_size(args.roi_size, "--roi-size", minimum=3, legacy_comma=True),
+                      roi_offset=ints(args.roi_offset, "--roi-offset"),
                       first_frame_timeout=args.first_frame_timeout, frame_timeout=args.frame_timeout,
-                      max_duration=args.duration, black_level=args.black_level, odometry=args.odometry)
+                      max_duration=args.duration, black_level=args.black_level,
+                      odometry=C.odometry_config(args, "run"))
     sv = C.parse_floats(args.safety_speed, "--safety-speed", 2)
     sa = C.parse_floats(args.safety_accel, "--safety-accel", 2)
     dv = C.parse_floats(args.divergence, "--divergence", 2)
@@ -232,10 +234,7 @@ def run(args) -> int:
     desired = load_desired(args.desired)
     ps = None
     if args.pixel_size:
-        v = C.parse_floats(args.pixel_size, "--pixel-size", 2)
-        if min(v) <= 0:
-            raise ValueError(f"--pixel-size must be > 0 mm, got {args.pixel_size!r}")
-        ps = (v[0] * 1e-3, v[1] * 1e-3)
+        ps = C.parse_spacing(args.pixel_size, "--pixel-size", 2)
     pose_name = None if str(args.pose_name).lower() == "none" else args.pose_name
     out = C.out_dir(args.out)
     t0 = time.time()

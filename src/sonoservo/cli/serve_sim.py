@@ -38,7 +38,8 @@ frame (--integration realtime), or each command moves the probe at once by durat
 frame period) (--integration step). Speeds are clamped to --max-speed.
 
 With a non-zero --initial-error the first frame(s) (--desired-frames, default 1) show the
-desired view at --pose; the probe is then at --pose composed with --initial-error, so that
+desired view at --desired-pose; the probe is then at --desired-pose composed with
+--initial-error, so that
 `sonoservo run`, which takes its first image as the desired one, has something to servo.
 
 The port 0 picks a free port; the line "serve-sim: listening on HOST:PORT" is printed (and
@@ -60,18 +61,21 @@ def register(sub):
     g.add_argument("--once", action="store_true", help="end when the client disconnects")
     C.add_volume_options(p)
     g = p.add_argument_group("probe and images")
-    g.add_argument("--pose", default="0,0,0,0,0,0", metavar="X,Y,Z,RX,RY,RZ",
-                   help="desired probe pose in the volume frame, mm and θu degrees (default: the volume centre)")
+    g.add_argument("--desired-pose", "--pose", dest="pose", default="0,0,0,0,0,0", metavar="X,Y,Z,RX,RY,RZ",
+                   help="desired probe pose in the volume frame, mm and θu degrees, as in positioning "
+                        "and tracking (--pose: its older name) (default: the volume centre)")
     g.add_argument("--initial-error", default="0,0,0,0,0,0", metavar="TX,TY,TZ,RX,RY,RZ",
-                   help="start offset from --pose, in the desired probe frame, mm and θu degrees (default: none)")
+                   help="start offset from --desired-pose, in the desired probe frame, mm and θu degrees "
+                        "(default: none)")
     g.add_argument("--desired-frames", type=int, default=None, metavar="N",
                    help="frames showing the desired view before the probe is at the start pose "
                         "(default: 1 with a non-zero --initial-error, else 0)")
     g.add_argument("--rate", type=float, default=25.0, metavar="HZ", help="frame rate in Hz (default: %(default)s)")
-    g.add_argument("--image-size", default="250,250", metavar="W,H",
-                   help="frame size in pixels, columns × rows (default: %(default)s)")
-    g.add_argument("--pixel-size", default="0.6,0.6", metavar="SU,SV",
-                   help="pixel size in mm, lateral × depth (default: %(default)s)")
+    g.add_argument("--image-size", default="250x250", metavar="WxH",
+                   help="frame size in pixels, width (columns, lateral) x height (rows, depth) "
+                        "(default: %(default)s)")
+    g.add_argument("--pixel-size", default="0.6", metavar="MM[,MM]",
+                   help="pixel size su[,sv] in mm, lateral, depth (default: %(default)s)")
     g.add_argument("--intensity-noise", type=float, default=0.0, metavar="VAR",
                    help="variance of the Gaussian pixel noise, grey levels² (default: 0)")
     g.add_argument("--dtype", default="uint8", choices=["uint8", "float32"],
@@ -99,18 +103,16 @@ def register(sub):
 def build_config(args):
     from sonoservo.bridges.serve_sim import SimServerConfig
 
-    ims = C.parse_floats(args.image_size, "--image-size", 2)
-    if any(int(x) != x for x in ims):
-        raise ValueError(f"--image-size: expected two integers W,H, got {args.image_size!r}")
-    ps = C.parse_floats(args.pixel_size, "--pixel-size", 2)
+    ims = C.parse_size(args.image_size, "--image-size", legacy_comma=True)
+    ps = C.parse_spacing(args.pixel_size, "--pixel-size", 2)
     ms = C.parse_floats(args.max_speed, "--max-speed", 2)
     if args.igtl != 0 and not 1 <= args.igtl <= 65535:
         raise ValueError(f"--igtl: port must be 0 (any free port) or in 1..65535, got {args.igtl}")
     return SimServerConfig(
-        pose=tuple(C.mm_deg_to_si(parse_pose(args.pose, "--pose"))),
+        pose=tuple(C.mm_deg_to_si(parse_pose(args.pose, "--desired-pose"))),
         initial_error=tuple(C.mm_deg_to_si(parse_pose(args.initial_error, "--initial-error"))),
         desired_frames=args.desired_frames, rate=args.rate, intensity_noise=args.intensity_noise,
-        image_size=(int(ims[0]), int(ims[1])), pixel_size=(ps[0] * 1e-3, ps[1] * 1e-3),
+        image_size=ims, pixel_size=ps,
         max_linear_speed=ms[0] * 1e-3, max_angular_speed=float(np.deg2rad(ms[1])),
         duration=args.duration, max_frames=args.max_frames, linger=args.linger,
         integration=args.integration, dtype=args.dtype, seed=args.seed,

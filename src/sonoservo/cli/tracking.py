@@ -38,13 +38,7 @@ def register(sub):
     g.add_argument("--robot", default="free", choices=["free", "viper"],
                    help="probe carrier: a free-flying probe or a simulated Adept Viper s850 arm (default: %(default)s)")
     C.add_force_options(g)
-    g.add_argument("--odometry", default="auto", choices=["auto", "probe", "pose", "tissue", "compensated"],
-                   help="motion fed to the on-line gradient estimator: the robot's encoder odometry "
-                        "of the probe (blind to the tissue, as in the paper), differences of the noisy "
-                        "measured poses (--pose-noise), the motion relative to the "
-                        "tissue (what hypothesis H1 assumes; a diagnostic), or the probe odometry less "
-                        "the Kalman prediction of the target motion (needs --kalman); auto = compensated with --kalman, "
-                        "probe without (default: %(default)s)")
+    C.add_odometry_option(g, "tracking")
     g.add_argument("--settle", type=float, default=1.0, metavar="S",
                    help="the steady_* statistics leave out the first S seconds (default: %(default)s)")
     k = p.add_argument_group("Kalman predictor of the target velocity")
@@ -111,7 +105,7 @@ def build_config(args):
         duration=args.duration, period=args.period,
         desired_pose=tuple(C.mm_deg_to_si(parse_pose(args.desired_pose, "--desired-pose"))),
         kalman=args.kalman, kalman_q=q, kalman_r=r, kalman_order=args.kalman_order,
-        kalman_ahead=args.kalman_ahead, odometry=args.odometry,
+        kalman_ahead=args.kalman_ahead, odometry=C.odometry_config(args, "tracking"),
         loss_correlation=args.loss_correlation, loss_patience=args.loss_patience,
         max_outside=args.max_outside, settle_time=args.settle, n_frames=args.frames, seed=args.seed, robot=args.robot,
         probe_model=C.probe_from_args(args, args.probe, args.frames),

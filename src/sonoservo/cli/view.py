@@ -21,38 +21,26 @@ def register(sub):
                    help="probe pose in the volume frame: mm and θu degrees (default: %(default)s)")
     p.add_argument("--image-size", default="250x250", metavar="WxH",
                    help="probe image size in pixels, width (u, lateral) x height (v, depth) (default: %(default)s)")
-    p.add_argument("--pixel-size", type=float, default=0.6, metavar="MM",
-                   help="pixel size in mm (default: %(default)s)")
+    p.add_argument("--pixel-size", default="0.6", metavar="MM[,MM]",
+                   help="pixel size sx[,sy] in mm (default: %(default)s)")
     p.add_argument("--roi-size", default="100x150", metavar="WxH",
-                   help="centred ROI size in pixels (default: %(default)s)")
+                   help="centred ROI size in pixels, width x height (default: %(default)s)")
     p.add_argument("--out", required=True, metavar="PNG", help="output figure (PNG)")
     p.add_argument("--image", default=None, metavar="FILE.npy",
                    help="also save the rendered probe image as float32 [row v, column u]")
     p.set_defaults(func=run)
 
 
-def _size(text, name):
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise ValueError(f"{name}: expected WxH in pixels, e.g. 250x250, got {text!r}") from None
-    if w < 3 or h < 3:
-        raise ValueError(f"{name}: at least 3x3 pixels, got {text!r}")
-    return w, h
-
-
 def run(args) -> int:
     from sonoservo.imaging.probes import Probe2D
     from sonoservo.imaging.render import render_frames
 
-    w, h = _size(args.image_size, "--image-size")
-    rw, rh = _size(args.roi_size, "--roi-size")
-    if not args.pixel_size > 0:
-        raise ValueError(f"--pixel-size must be > 0 mm, got {args.pixel_size}")
+    w, h = C.parse_size(args.image_size, "--image-size", minimum=3)
+    rw, rh = C.parse_size(args.roi_size, "--roi-size", minimum=3)
+    ps = C.parse_spacing(args.pixel_size, "--pixel-size", 2)
     if not args.out.lower().endswith(".png"):
         raise ValueError(f"--out must be a .png file, got {args.out!r}")
-    ps = args.pixel_size * 1e-3
-    probe = Probe2D(width=w, height=h, pixel_size=(ps, ps), roi_size=(min(rw, w), min(rh, h)))
+    probe = Probe2D(width=w, height=h, pixel_size=ps, roi_size=(min(rw, w), min(rh, h)))
     T = pose_from_mm_deg(parse_pose(args.pose, "--pose"))
     volume = C.load_volume_arg(args)
     r = render_frames(volume, T, probe.frames(full=True))
