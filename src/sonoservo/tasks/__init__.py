@@ -24,7 +24,8 @@ from .live import (  # noqa: F401
     LIVE_TRACE_COLUMNS,
     FrameError,
     LiveConfig,
-    LiveFeatures,
+    make_sensor_for,
+    warm_up,
     LiveResult,
     run_live,
 )
@@ -47,7 +48,8 @@ __all__ = [
     "LIVE_TRACE_COLUMNS",
     "FrameError",
     "LiveConfig",
-    "LiveFeatures",
+    "make_sensor_for",
+    "warm_up",
     "LiveResult",
     "run_live",
 ]

@@ -9,7 +9,7 @@ measured probe pose):
    the margin the filters need fit in the image) is cut out with that margin;
 2. in-plane Gaussian pre-filter of σ = ``features.smoothing[0]`` (SPEC §6.5);
 3. features s = the ROI pixels; visual error C = RMS(s − s*) (grey levels);
-4. ∇I by the on-line estimator (:class:`~sonoservo.features.filters.OnlineGradientEstimator`, keyframe
+4. ∇I by the on-line estimator (:class:`~sonoservo.features.online.OnlineGradientEstimator`, keyframe
    reference by default), with the odometry T_k⁻¹·T_{k+1} of the measured poses: the
    TRANSFORM paired with each frame (``odometry="image"``), the robot's ``pose()``
    (``"robot"``), or the first available (``"auto"``);
@@ -50,23 +50,23 @@ from dataclasses import dataclass, field
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from sonoservo import features as ft
 from sonoservo import se3
-from sonoservo.servo.laws import ControlConfig, control_velocity, is_singular, saturate
-from sonoservo.servo.stops import StopConfig, StopMonitor
+from sonoservo.features.sensor import FeatureConfig, FrameError, Sensor
 from sonoservo.servo.interaction import normal_equations
+from sonoservo.servo.laws import ControlConfig
 from sonoservo.servo.safety import SafetyConfig, SafetySupervisor
-from sonoservo.features.sensor import FeatureConfig
-from sonoservo.servo.stops import StopReason
-from sonoservo.servo.servo import open_loop_init_twist
-from sonoservo.tasks.positioning import TRACE_COLUMNS, TaskResult
+from sonoservo.servo.servo import IntensityServo, ServoConfig
+from sonoservo.servo.stops import StopConfig, StopReason
+from sonoservo.tasks.positioning import TRACE_COLUMNS, TRACE_GROUPS, TaskResult
+from sonoservo.tasks.trace import Trace
 
 __all__ = [
     "ERROR_NAME",
     "LIVE_TRACE_COLUMNS",
     "FrameError",
     "LiveConfig",
-    "LiveFeatures",
+    "make_sensor_for",
+    "warm_up",
     "LiveResult",
     "run_live",
 ]
@@ -85,6 +85,7 @@ LIVE_TRACE_COLUMNS = TRACE_COLUMNS + [
     "true_tx_mm", "true_ty_mm", "true_tz_mm", "true_rx_deg", "true_ry_deg", "true_rz_deg",
 ]
 _NC = len(LIVE_TRACE_COLUMNS)
+LIVE_TRACE_GROUPS = {**TRACE_GROUPS, "pose": LIVE_TRACE_COLUMNS[21:27], "true_error": LIVE_TRACE_COLUMNS[27:33]}
 _SAFE_REASONS = (StopReason.CONVERGED, StopReason.ITERATION_LIMIT)
 
 
@@ -157,106 +158,26 @@ class LiveConfig:
         return 1.5 * self.period if self.frame_timeout is None else self.frame_timeout
 
 
-class FrameError(ValueError):
-    """A received frame does not fit the geometry of the first one."""
+def make_sensor_for(shape, spacing, config: LiveConfig) -> Sensor:
+    """The sensor of external frames of ``shape`` (H, W) and ``spacing`` (s_u, s_v) m: ROI crop,
+    in-plane pre-filter, on-line gz (:meth:`~sonoservo.features.sensor.Sensor.for_images`)."""
+    return Sensor.for_images(shape, spacing, config.features, roi_size=config.roi_size,
+                             roi_offset=config.roi_offset, black_level=config.black_level)
 
 
-class LiveFeatures:
-    """ROI features of external frames: crop (ROI + margin), in-plane pre-filter, s, the
-    on-line gradient. Geometry from the first frame (image (H, W), spacing (s_u, s_v) m).
-
-    Attributes: ``probe`` (:class:`~sonoservo.imaging.probes.Probe2D` of the frame geometry and the
-    clipped ROI), ``x``, ``y`` (N,) probe-frame pixel coordinates (m), ``estimator``.
-    """
-
-    def __init__(self, shape, spacing, config: LiveConfig):
-        from sonoservo.imaging.probes import Probe2D, ProbeError
-
-        H, W = (int(n) for n in shape)
-        sp = np.asarray(spacing, float).reshape(-1)
-        if sp.shape != (2,) or not np.all(np.isfinite(sp)) or np.any(sp <= 0):
-            raise ValueError(f"pixel spacing must be (s_u, s_v) > 0 m, got {spacing!r}")
-        fc = config.features
-        self.sigma = float(fc.smoothing[0])
-        self.spacing = (float(sp[0]), float(sp[1]))
-        self.em = ft.online_margin(fc.online_reference)
-        self.pm = ft.margin_for(self.sigma, self.spacing, 0)
-        m = self.em + self.pm
-        self.margin = m
-        rw = min(config.roi_size[0], W - 2 * m)
-        rh = min(config.roi_size[1], H - 2 * m)
-        if rw < 3 or rh < 3:
-            raise ValueError(f"the {W}×{H} image is too small: the ROI needs a {m}-pixel margin on each "
-                             f"side (on-line estimator {self.em} + pre-filter {self.pm} at σ = "
-                             f"{self.sigma * 1e3:g} mm)")
-        try:
-            probe = Probe2D(width=W, height=H, pixel_size=self.spacing, roi_size=(rw, rh),
-                            roi_offset=config.roi_offset)
-        except ProbeError as exc:
-            raise ValueError(f"roi_offset {config.roi_offset}: {exc}") from None
-        u_lo, v_lo, nu, nv = probe.window(m)
-        if u_lo < 0 or v_lo < 0 or u_lo + nu > W or v_lo + nv > H:
-            raise ValueError(f"roi_offset {config.roi_offset} moves the ROI {rw}×{rh} and its {m}-pixel "
-                             f"margin out of the {W}×{H} image")
-        self.probe = probe
-        self.shape = (H, W)
-        self.win = (slice(v_lo, v_lo + nv), slice(u_lo, u_lo + nu))
-        self.roi_slices = probe.roi.slices
-        x, y = probe.roi_xy()
-        self.x = np.ascontiguousarray(x, np.float32).reshape(-1)
-        self.y = np.ascontiguousarray(y, np.float32).reshape(-1)
-        self.estimator = ft.OnlineGradientEstimator(x, y, self.spacing, n_ls=fc.n_ls, beta=fc.beta, d0=fc.d0,
-                                                    reference=fc.online_reference)
-        self._wbuf = np.empty((nv, nu), np.float32)
-        self._fbuf = np.empty((nv, nu), np.float32)
-        self.black_level = float(config.black_level)
-
-    @property
-    def n_features(self) -> int:
-        return self.x.size
-
-    def warm_up(self) -> None:
-        """Run every kernel of the loop once on dummy data: numba loads (or compiles) a kernel
-        at its first call, which takes from tenths of a second to seconds — not to be paid
-        inside the servo loop."""
-        e0 = self.estimator
-        est = ft.OnlineGradientEstimator(e0.x, e0.y, self.spacing, n_ls=e0.n_ls, beta=e0.beta, eps=e0.eps,
-                                         reference=e0.reference)
-        img = np.random.default_rng(0).uniform(0, 255, self.shape).astype(np.float32)
-        w = self.filtered_window(img).copy()
-        est.update(w, None)
-        M = np.eye(4)
-        M[2, 3] = 2.0 * est.d0 + 1e-4  # one elevation step: a gz sample
-        gx, gy, gz = est.update(w, M)
-        e = np.zeros(self.n_features, np.float32)
-        normal_equations(gx, gy, gz, self.x, self.y, None, e)
-        self.black_fraction(img)
-
-    def check(self, image) -> np.ndarray:
-        img = np.asarray(image)
-        if img.shape != self.shape:
-            raise FrameError(f"image of shape {img.shape}, expected {self.shape} (the geometry of the first "
-                             f"frame): the image size changed")
-        return img
-
-    def filtered_window(self, image) -> np.ndarray:
-        """The pre-filtered ROI + estimator margin (float32, (h + 2em, w + 2em)); internal buffer."""
-        img = self.check(image)
-        self._wbuf[...] = img[self.win]
-        f = ft.gaussian_prefilter_images(self._wbuf, self.spacing, self.sigma, out=self._fbuf)
-        p = self.pm
-        return f[p:f.shape[0] - p, p:f.shape[1] - p] if p else f
-
-    def features(self, image) -> np.ndarray:
-        """s (N,) float32 copy: the pre-filtered ROI pixels."""
-        w = self.filtered_window(image)
-        e = self.em
-        return np.ascontiguousarray(w[e:w.shape[0] - e, e:w.shape[1] - e]).reshape(-1).copy()
-
-    def black_fraction(self, image) -> float:
-        """Fraction of the raw ROI pixels at or below ``black_level`` ("no echo")."""
-        roi = self.check(image)[self.roi_slices]
-        return float(np.count_nonzero(roi <= self.black_level)) / roi.size
+def warm_up(sensor: Sensor) -> None:
+    """Run every kernel of the loop once on dummy images: numba loads (or compiles) a kernel at
+    its first call, which takes from tenths of a second to seconds — not to be paid inside the
+    servo loop. The sensor is reset afterwards."""
+    H, W = sensor.probe.height, sensor.probe.width
+    img = np.random.default_rng(0).uniform(0, 255, (H, W)).astype(np.float32)
+    sensor.reset()
+    sensor.observe(img)
+    M = np.eye(4)
+    M[2, 3] = 2.0 * sensor.estimator.d0 + 1e-4  # one elevation step: a gz sample
+    ob = sensor.observe(img, odometry=M)
+    normal_equations(ob.gx, ob.gy, ob.gz, sensor.x, sensor.y, None, np.zeros(sensor.n_features, np.float32))
+    sensor.reset()
 
 
 @dataclass
@@ -318,254 +239,234 @@ def run_live(source, robot, config: LiveConfig | None = None, supervisor: Safety
     Returns a :class:`LiveResult`; the robot has been sent a zero velocity.
     """
     cfg = config or LiveConfig()
-    sup = supervisor or SafetySupervisor(SafetyConfig(period=cfg.period))
-    fc, cc = cfg.features, cfg.control
-    dt = cfg.period
-    t_start = time.monotonic()
-    reason: StopReason | None = None
-    message = ""
-
-    def stop_robot():
-        try:
-            robot.stop()
-        except Exception as exc:  # a robot gone: the stop is still the right request
-            log.error("live: robot.stop() failed: %s", exc)
-
-    def finish(reason, message, **kw):
-        lvl = logging.INFO if reason in _SAFE_REASONS else logging.WARNING
-        log.log(lvl, "live servo ended (%s): %s", reason.value, message)
-        stop_robot()
-        return _result(reason, message, **kw)
-
-    def _result(reason, message, trace=None, poses=None, feats=None, desired_img=None,
-                initial=None, final=None, T_des=None, n=0, t_loop=0.0, extra=None, err_src="none"):
-        trace = np.zeros((0, _NC)) if trace is None else trace[:n].copy()
-        poses = np.zeros((0, 4, 4)) if poses is None else poses[:n].copy()
-        last = trace[-1] if len(trace) else None
-        fe = last[4:10].copy() if last is not None else np.full(6, np.nan)
-        fC = float(last[2]) if last is not None else float("nan")
-        ex = {"probe": "2d (external images)", "gradient": "online", "matrix": cc.matrix, "law": cc.law,
-              "gain": cc.gain, "period_s": dt, "smoothing_mm": [fc.smoothing[0] * 1e3],
-              "online_reference": fc.online_reference, "n_init": fc.n_init,
-              "init_return": bool(getattr(fc, "init_return", False)),
-              "pose_error_source": err_src, "robot": getattr(robot, "name", type(robot).__name__),
-              "wall_time_s": round(time.monotonic() - t_start, 3)}
-        if feats is not None:
-            r = feats.probe.roi
-            ex.update({"image_size": [feats.shape[1], feats.shape[0]],
-                       "pixel_size_mm": [s * 1e3 for s in feats.spacing],
-                       "roi": {"u": r.u, "v": r.v, "width": r.width, "height": r.height},
-                       "gz_samples": int(feats.estimator.n_samples)})
-        if T_des is not None and np.all(np.isfinite(T_des)):
-            ex["desired_pose"] = [float(x) for x in se3.mm_deg_from_pose(T_des)]
-        if extra:
-            ex.update(extra)
-        return LiveResult(
-            converged=reason == StopReason.CONVERGED, reason=reason, message=message, iterations=int(n),
-            final_pose_error=fe, final_visual_error=fC,
-            mean_iteration_ms=t_loop / max(n, 1) * 1e3, trace=trace, poses=poses,
-            desired_pose=np.full((4, 4), np.nan) if T_des is None else T_des,
-            desired_roi=desired_img, initial_roi=initial, final_roi=final, extra=ex,
-            events=list(sup.events))
-
-    # -- the first frame: geometry and the desired image -------------------------------
+    run = _Live(source, robot, cfg, supervisor or SafetySupervisor(SafetyConfig(period=cfg.period)), progress)
     try:
-        # the oldest frame still held: a peer may show the desired view only in its first frame
-        if "newest" in inspect.signature(source.wait_frame).parameters:
-            frame = source.wait_frame(cfg.first_frame_timeout, newest=False)
-        else:
-            frame = source.wait_frame(cfg.first_frame_timeout)
+        frame = run.first_frame()
     except TimeoutError as exc:
-        return finish(StopReason.STALE_IMAGE, f"no first image: {exc}")
-    key0 = (frame.message_id, frame.timestamp)
-    feats = LiveFeatures(frame.image.shape, frame.spacing, cfg)
-    feats.warm_up()
-    roi_shape = (feats.probe.roi.height, feats.probe.roi.width)
-    T_des = None
-    if desired is None:
-        s_star = feats.features(frame.image)
-        T_des = None if frame.pose is None else np.asarray(frame.pose, float)
-    else:
-        dimg = getattr(desired, "image", desired)
-        dimg = np.asarray(dimg, np.float32)
-        if dimg.ndim != 2 or dimg.shape != feats.shape:
-            raise ValueError(f"desired image of shape {dimg.shape}, expected the frames' {feats.shape} [v, u]")
-        s_star = feats.features(dimg)
-        dp = getattr(desired, "pose", None)
-        T_des = None if dp is None else np.asarray(dp, float)
-    desired_img = s_star.reshape(roi_shape).copy()
-
-    nmax = int(cfg.stop.max_iter)
-    trace = np.full((nmax, _NC), np.nan)
-    poses = np.full((nmax, 4, 4), np.nan)
-    monitor = StopMonitor(cfg.stop, cc.gain)
-    H = np.empty((6, 6))
-    b = np.empty(6)
-    e = np.empty(feats.n_features, np.float32)
-    M_prev = None
-    key_prev = None
-    initial = final = None
-    err_src = "none"
-    k = 0
-    t_loop = 0.0
-    zero = np.zeros(6)
-    n_missed = 0
-    closed = False
-    n_open = fc.n_init * (2 if getattr(fc, "init_return", False) else 1)
-
-    def robot_pose():
-        try:
-            return robot.pose()
-        except Exception as exc:  # no pose available: no workspace check, no robot odometry
-            log.debug("live: robot.pose() unavailable: %s", exc)
-            return None
-
-    def next_frame():
-        try:
-            f = source.wait_frame(cfg.wait)
-        except TimeoutError:
-            return None
-        return f
-
-    kw = {"trace": trace, "poses": poses, "feats": feats, "desired_img": desired_img, "T_des": T_des}
-    sup.frame(key0, timestamp=time.monotonic())  # arms the stale-image watchdog (after the warm-up)
-    if desired is None:
-        # the first frame is the desired image, not a servo iteration (as in positioning, the
-        # estimator starts from the first image at the start pose)
-        key_prev = key0
-        frame = next_frame()
+        return run.finish(StopReason.STALE_IMAGE, f"no first image: {exc}")
+    run.start(frame, desired)
     try:
         with threadpool_limits(1):
-            while True:
-                if frame is not None:
-                    key = (frame.message_id, frame.timestamp)
-                    if key == key_prev:
-                        frame = None  # the same image again: not a new one
-                if frame is None:
-                    n_missed += 1
-                    Tr = robot_pose()
-                    d = sup.check(zero, pose=Tr, wrench=robot.wrench(), now=time.monotonic())
-                    if not d.ok:
-                        reason, message = d.reason, d.message
-                        break
-                    robot.send_twist(d.v, "probe", dt=dt)
-                    if cfg.max_duration is not None and time.monotonic() - t_start > cfg.max_duration:
-                        reason = StopReason.ITERATION_LIMIT
-                        message = f"duration limit {cfg.max_duration:g} s reached"
-                        break
-                    frame = next_frame()
-                    continue
-                key_prev = key
-                t0 = time.perf_counter()
-                Tr = robot_pose()
-                if cfg.odometry == "image":
-                    M = frame.pose
-                elif cfg.odometry == "robot":
-                    M = Tr
-                else:
-                    M = frame.pose if frame.pose is not None else Tr
-                if M is None:
-                    reason = StopReason.ERROR
-                    message = (f"no measured probe pose for odometry ({cfg.odometry}): the frames carry no "
-                               f"TRANSFORM and the robot gives no pose")
-                    break
-                M = np.asarray(M, float)
-                odo = None if M_prev is None else se3.inv(M_prev) @ M
-                M_prev = M
-                # features and gradient
-                win = feats.filtered_window(frame.image)
-                gx, gy, gz = feats.estimator.update(win, odo)
-                em = feats.em
-                roi = win[em:win.shape[0] - em, em:win.shape[1] - em]
-                np.subtract(np.ascontiguousarray(roi).reshape(-1), s_star, out=e)
-                C = float(np.sqrt(np.dot(e, e) / e.size))
-                black = feats.black_fraction(frame.image)
-                if initial is None:
-                    initial = np.array(roi, np.float32)
-                final = roi
-                # control
-                # the open-loop elevation start of positioning (n_init frames out, and as many
-                # back with init_return), repeated until the estimator has its first gz sample
-                # (the robot's latency may delay the motion it needs), at most 4 times
-                closed = closed or (k >= n_open and (feats.estimator.n_samples > 0 or k >= 4 * n_open))
-                if not closed:
-                    v = open_loop_init_twist(k % n_open, fc)
-                else:
-                    normal_equations(gx, gy, gz, feats.x, feats.y, None, e, H, b)
-                    if is_singular(H, cfg.stop.rcond):
-                        reason = StopReason.SINGULAR
-                        message = "L̂ᵀL̂ is singular (no image gradient in the ROI)"
-                        v = zero
-                    else:
-                        v = control_velocity(H, b, cc.gain, cc.law, cc.mu)
-                        v, _ = saturate(v, cc.max_linear_speed, cc.max_angular_speed)
-                sent = zero
-                sat = 0
-                if reason is None:
-                    d = sup.check(v, pose=Tr, wrench=robot.wrench(), now=time.monotonic(),
-                                  frame_id=key, roi_outside=black, visual_error=C if closed else None)
-                    if d.ok:
-                        robot.send_twist(d.v, "probe", dt=dt)
-                        sent = d.v
-                        sat = len(d.saturated)
-                    else:
-                        reason, message = d.reason, d.message
-                dt_it = time.perf_counter() - t0
-                t_loop += dt_it
-                # trace
-                Terr = _true_error(source, frame, cfg.error_name)
-                row = trace[k]
-                row[0] = k
-                row[1] = time.monotonic() - t_start
-                row[2] = C
-                row[3] = feats.sigma * 1e3
-                if Terr is not None:
-                    row[4:10] = se3.mm_deg_from_pose(Terr)
-                    err_src = cfg.error_name
-                elif T_des is not None:
-                    row[4:10] = se3.mm_deg_from_pose(se3.inv(T_des) @ M)
-                    if err_src == "none":
-                        err_src = "measured"
-                row[10:16] = se3.mm_deg_from_vector(sent)
-                row[16] = black
-                row[17] = dt_it * 1e3
-                row[18] = frame.index
-                row[19] = frame.timestamp
-                row[20] = sat
-                _pose_cols(row, M, Terr)
-                poses[k] = M
-                k += 1
-                if reason is not None:
-                    break
-                if progress is not None and k % 25 == 0:
-                    progress(k, C)
-                if closed:
-                    reason = monitor.update(k - 1, C, v)
-                    if reason is not None:
-                        message = monitor.message
-                        break
-                elif k >= nmax:
-                    reason = StopReason.ITERATION_LIMIT
-                    message = f"iteration limit {nmax} reached during the open-loop start"
-                    break
-                if cfg.max_duration is not None and time.monotonic() - t_start > cfg.max_duration:
-                    reason = StopReason.ITERATION_LIMIT
-                    message = f"duration limit {cfg.max_duration:g} s reached (visual error {C:.3f})"
-                    break
-                frame = next_frame()
+            reason, message = run.loop(frame if desired is not None else run.next_frame())
     except Exception as exc:
         from sonoservo.bridges.igtl import IGTLError
         from sonoservo.bridges.robots import RobotError
 
-        stop_robot()
+        run.stop_robot()
         if isinstance(exc, (RobotError, IGTLError, ConnectionError, FrameError)):
-            return finish(StopReason.ERROR, f"{type(exc).__name__}: {exc}", n=k, t_loop=t_loop,
-                          initial=initial, final=None if final is None else np.array(final),
-                          err_src=err_src, extra={"missed_frames": n_missed}, **kw)
+            return run.finish(StopReason.ERROR, f"{type(exc).__name__}: {exc}")
         raise
-    return finish(reason, message, n=k, t_loop=t_loop, initial=initial,
-                  final=None if final is None else np.array(final, np.float32), err_src=err_src,
-                  extra={"missed_frames": n_missed}, **kw)
+    return run.finish(reason, message)
+
+
+class _Live:
+    """The state of one live run: the source, the robot, the supervisor, the sensor and servo."""
+
+    def __init__(self, source, robot, cfg: LiveConfig, sup: SafetySupervisor, progress):
+        self.source, self.robot, self.cfg, self.sup, self.progress = source, robot, cfg, sup, progress
+        self.t_start = time.monotonic()
+        self.sensor = self.servo = None
+        self.trace = self.poses = None
+        self.T_des = self.initial = self.final = None
+        self.err_src = "none"
+        self.k = 0
+        self.t_loop = 0.0
+        self.n_missed = 0
+        self.key_prev = self.M_prev = None
+
+    # -- set-up -------------------------------------------------------------------------
+    def first_frame(self):
+        # the oldest frame still held: a peer may show the desired view only in its first frame
+        if "newest" in inspect.signature(self.source.wait_frame).parameters:
+            return self.source.wait_frame(self.cfg.first_frame_timeout, newest=False)
+        return self.source.wait_frame(self.cfg.first_frame_timeout)
+
+    def start(self, frame, desired) -> None:
+        """Sensor of the frame geometry, warm-up, the desired image, the watchdog armed."""
+        cfg = self.cfg
+        self.sensor = make_sensor_for(frame.image.shape, frame.spacing, cfg)
+        warm_up(self.sensor)
+        stop = dataclasses.replace(cfg.stop, max_outside=1.0)   # "no echo" is the supervisor's test
+        self.servo = IntensityServo(self.sensor, ServoConfig(control=cfg.control, stop=stop, period=cfg.period))
+        key0 = (frame.message_id, frame.timestamp)
+        if desired is None:
+            self.servo.set_desired(frame.image)
+            self.T_des = None if frame.pose is None else np.asarray(frame.pose, float)
+            # the first frame is the desired image, not a servo iteration (as in positioning, the
+            # estimator starts from the first image at the start pose)
+            self.key_prev = key0
+        else:
+            dimg = np.asarray(getattr(desired, "image", desired), np.float32)
+            shape = (self.sensor.probe.height, self.sensor.probe.width)
+            if dimg.ndim != 2 or dimg.shape != shape:
+                raise ValueError(f"desired image of shape {dimg.shape}, expected the frames' {shape} [v, u]")
+            self.servo.set_desired(dimg)
+            dp = getattr(desired, "pose", None)
+            self.T_des = None if dp is None else np.asarray(dp, float)
+        nmax = int(cfg.stop.max_iter)
+        self.trace = Trace(LIVE_TRACE_COLUMNS, nmax, groups=LIVE_TRACE_GROUPS, fill=np.nan)
+        self.poses = np.full((nmax, 4, 4), np.nan)
+        self.sup.frame(key0, timestamp=time.monotonic())  # arms the stale-image watchdog (after the warm-up)
+
+    # -- the loop -------------------------------------------------------------------------
+    def next_frame(self):
+        try:
+            return self.source.wait_frame(self.cfg.wait)
+        except TimeoutError:
+            return None
+
+    def robot_pose(self):
+        try:
+            return self.robot.pose()
+        except Exception as exc:  # no pose available: no workspace check, no robot odometry
+            log.debug("live: robot.pose() unavailable: %s", exc)
+            return None
+
+    def stop_robot(self) -> None:
+        try:
+            self.robot.stop()
+        except Exception as exc:  # a robot gone: the stop is still the right request
+            log.error("live: robot.stop() failed: %s", exc)
+
+    def over_time(self) -> bool:
+        d = self.cfg.max_duration
+        return d is not None and time.monotonic() - self.t_start > d
+
+    def no_frame(self):
+        """No new image this period: the supervisor decelerates (or stops) the robot."""
+        self.n_missed += 1
+        d = self.sup.check(np.zeros(6), pose=self.robot_pose(), wrench=self.robot.wrench(), now=time.monotonic())
+        if not d.ok:
+            return d.reason, d.message
+        self.robot.send_twist(d.v, "probe", dt=self.cfg.period)
+        if self.over_time():
+            return StopReason.ITERATION_LIMIT, f"duration limit {self.cfg.max_duration:g} s reached"
+        return None
+
+    def loop(self, frame):
+        """Frames until a stop: (reason, message)."""
+        while True:
+            if frame is not None and (frame.message_id, frame.timestamp) == self.key_prev:
+                frame = None  # the same image again: not a new one
+            if frame is None:
+                stop = self.no_frame()
+                if stop is not None:
+                    return stop
+                frame = self.next_frame()
+                continue
+            stop = self.iteration(frame)
+            if stop is not None:
+                return stop
+            if self.over_time():
+                return StopReason.ITERATION_LIMIT, f"duration limit {self.cfg.max_duration:g} s reached"
+            frame = self.next_frame()
+
+    def measured_pose(self, frame, Tr):
+        o = self.cfg.odometry
+        M = frame.pose if o == "image" else Tr if o == "robot" else (frame.pose if frame.pose is not None else Tr)
+        return None if M is None else np.asarray(M, float)
+
+    def iteration(self, frame):
+        """One frame: servo step, supervisor, command, trace. Returns (reason, message) or None."""
+        cfg, sup = self.cfg, self.sup
+        key = (frame.message_id, frame.timestamp)
+        self.key_prev = key
+        t0 = time.perf_counter()
+        Tr = self.robot_pose()
+        M = self.measured_pose(frame, Tr)
+        if M is None:
+            return StopReason.ERROR, (f"no measured probe pose for odometry ({cfg.odometry}): the frames carry "
+                                      f"no TRANSFORM and the robot gives no pose")
+        odo = None if self.M_prev is None else se3.inv(self.M_prev) @ M
+        self.M_prev = M
+        cmd = self.servo.step(frame.image, odometry=odo)
+        roi = self.servo.observation.image
+        if self.initial is None:
+            self.initial = np.array(roi, np.float32)
+        self.final = roi
+        sent, sat = np.zeros(6), 0
+        reason, message = cmd.reason, cmd.message
+        if reason is None or reason in (StopReason.CONVERGED, StopReason.STALLED, StopReason.ITERATION_LIMIT):
+            d = sup.check(cmd.twist, pose=Tr, wrench=self.robot.wrench(), now=time.monotonic(), frame_id=key,
+                          roi_outside=cmd.outside, visual_error=None if cmd.open_loop else cmd.visual_error)
+            if d.ok and reason is None:
+                self.robot.send_twist(d.v, "probe", dt=cfg.period)
+                sent, sat = d.v, len(d.saturated)
+            elif not d.ok:
+                reason, message = d.reason, d.message
+        self.t_loop += time.perf_counter() - t0
+        self.record(frame, cmd, M, sent, sat, (time.perf_counter() - t0))
+        if reason is not None:
+            return reason, message
+        if self.progress is not None and self.k % 25 == 0:
+            self.progress(self.k, cmd.visual_error)
+        return None
+
+    def record(self, frame, cmd, M, sent, sat, dt_it) -> None:
+        tr, k = self.trace, self.k
+        Terr = _true_error(self.source, frame, self.cfg.error_name)
+        tr[k, "iteration"] = k
+        tr[k, "time_s"] = time.monotonic() - self.t_start
+        tr[k, "visual_error"] = cmd.visual_error
+        tr[k, "sigma_mm"] = cmd.sigma * 1e3
+        if Terr is not None:
+            tr[k, "pose_error"] = se3.mm_deg_from_pose(Terr)
+            self.err_src = self.cfg.error_name
+        elif self.T_des is not None:
+            tr[k, "pose_error"] = se3.mm_deg_from_pose(se3.inv(self.T_des) @ M)
+            if self.err_src == "none":
+                self.err_src = "measured"
+        tr[k, "twist"] = se3.mm_deg_from_vector(sent)
+        tr[k, "outside"] = cmd.outside
+        tr[k, "iteration_ms"] = dt_it * 1e3
+        tr[k, "frame_index"] = frame.index
+        tr[k, "frame_timestamp_s"] = frame.timestamp
+        tr[k, "saturated"] = sat
+        tr[k, "pose"] = se3.mm_deg_from_pose(M)
+        tr[k, "true_error"] = np.nan if Terr is None else se3.mm_deg_from_pose(Terr)
+        self.poses[k] = M
+        self.k = k + 1
+
+    # -- the result -----------------------------------------------------------------------
+    def finish(self, reason, message) -> LiveResult:
+        lvl = logging.INFO if reason in _SAFE_REASONS else logging.WARNING
+        log.log(lvl, "live servo ended (%s): %s", reason.value, message)
+        self.stop_robot()
+        return self.result(reason, message)
+
+    def result(self, reason, message) -> LiveResult:
+        cfg, fc, cc, n = self.cfg, self.cfg.features, self.cfg.control, self.k
+        trace = np.zeros((0, _NC)) if self.trace is None else self.trace.rows(n)
+        poses = np.zeros((0, 4, 4)) if self.poses is None else self.poses[:n].copy()
+        last = trace[-1] if len(trace) else None
+        ci = LIVE_TRACE_COLUMNS.index
+        fe = last[ci("tx_mm"):ci("tx_mm") + 6].copy() if last is not None else np.full(6, np.nan)
+        fC = float(last[ci("visual_error")]) if last is not None else float("nan")
+        ex = {"probe": "2d (external images)", "gradient": "online", "matrix": cc.matrix, "law": cc.law,
+              "gain": cc.gain, "period_s": cfg.period, "smoothing_mm": [fc.smoothing[-1] * 1e3],
+              "online_reference": fc.online_reference, "n_init": fc.n_init,
+              "init_return": bool(getattr(fc, "init_return", False)),
+              "pose_error_source": self.err_src, "robot": getattr(self.robot, "name", type(self.robot).__name__),
+              "wall_time_s": round(time.monotonic() - self.t_start, 3), "missed_frames": self.n_missed}
+        desired_img = None
+        if self.sensor is not None:
+            p = self.sensor.probe
+            r = p.roi
+            ex.update({"image_size": [p.width, p.height],
+                       "pixel_size_mm": [s * 1e3 for s in p.pixel_size],
+                       "roi": {"u": r.u, "v": r.v, "width": r.width, "height": r.height},
+                       "gz_samples": int(self.sensor.estimator.n_samples)})
+            desired_img = self.servo.desired_image
+        if self.T_des is not None and np.all(np.isfinite(self.T_des)):
+            ex["desired_pose"] = [float(x) for x in se3.mm_deg_from_pose(self.T_des)]
+        return LiveResult(
+            converged=reason == StopReason.CONVERGED, reason=reason, message=message, iterations=int(n),
+            final_pose_error=fe, final_visual_error=fC,
+            mean_iteration_ms=self.t_loop / max(n, 1) * 1e3, trace=trace, poses=poses,
+            desired_pose=np.full((4, 4), np.nan) if self.T_des is None else self.T_des,
+            desired_roi=desired_img, initial_roi=self.initial,
+            final_roi=None if self.final is None else np.array(self.final, np.float32), extra=ex,
+            events=list(self.sup.events))
 
 
 def _pose_cols(row, M, Terr):
