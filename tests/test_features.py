@@ -1,4 +1,4 @@
-"""Tests of the image pre-filter and the 3-D gradient estimators (SPEC §4, §6).
+"""Tests of the image pre-filter and the 3-D gradient estimators (docs/MODEL.md §4, §6).
 
 Synthetic fields with analytic gradients are sampled exactly at the probe-frame
 positions of the frames (``Frames.points()``), so the only errors are the estimators'.

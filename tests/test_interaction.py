@@ -1,4 +1,4 @@
-"""Interaction matrices against finite differences of rendered images (SPEC §4)."""
+"""Interaction matrices against finite differences of rendered images (docs/MODEL.md §4)."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""The forgetting factor of the on-line gz estimator (SPEC §6.2, eq. 25–26).
+"""The forgetting factor of the on-line gz estimator (docs/MODEL.md §6.2, eq. 25–26).
 
 The sliding least squares weights a sample of age a (in samples, the newest a = 0) by β^a:
 R = Σ β^a F_a², Q = Σ β^a F_a Y_a, gz = Q / R. With uniform images and pure elevation steps

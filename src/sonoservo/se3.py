@@ -1,6 +1,6 @@
 """Rigid-body transforms: SE(3) poses as 4×4 homogeneous matrices, twists as (v, ω).
 
-Conventions (SPEC §1):
+Conventions (docs/MODEL.md §1):
 
 - a pose ``T_a_b`` maps points of frame *b* into frame *a*: ``p_a = T_a_b @ p_b``;
 - a twist ``xi = (vx, vy, vz, wx, wy, wz)`` is in m/s and rad/s (or m and rad for a

@@ -1,8 +1,8 @@
 """Benchmark stages of whole servo iterations (registered into :mod:`sonoservo.bench.stages`).
 
-One iteration is what :func:`sonoservo.tasks.positioning.run_positioning` does per control period:
-render the probe's frames at the current pose, features and 3-D gradient, the fused
-normal equations of L̂, the 6×6 solve, saturation and the pose update. The pose moves
+One iteration is :meth:`sonoservo.servo.IntensityServo.step` itself, the iteration every loop
+calls: render the probe's frames at the current pose, features and 3-D gradient, the fused
+normal equations of L̂, the 6×6 solve, saturation, the stop tests; then the pose update. The pose moves
 back and forth by a small twist so that the on-line estimator sees real motion and
 takes samples as in a run.
 """
@@ -13,8 +13,8 @@ import numpy as np
 
 from sonoservo import se3
 from sonoservo.bench.stages import BenchContext, StageRun, register_stage
-from sonoservo.servo.laws import control_velocity, is_singular, saturate
-from sonoservo.servo.interaction import normal_equations
+from sonoservo.servo.servo import IntensityServo, ServoConfig
+from sonoservo.servo.stops import StopConfig
 from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D
 from sonoservo.features.sensor import FeatureConfig, make_sensor
 
@@ -22,7 +22,8 @@ __all__ = ["servo_iteration_setup"]
 
 
 def servo_iteration_setup(kind: str, gradient: str, probe_factory=None):
-    """A stage setup timing one servo iteration for ``kind`` / ``gradient``."""
+    """A stage setup timing one :meth:`IntensityServo.step` (+ the pose update of a free
+    probe) for ``kind`` / ``gradient``, past the on-line estimator's open-loop start."""
 
     def setup(ctx: BenchContext) -> StageRun:
         key = ("volumes", id(ctx.volume))
@@ -35,32 +36,29 @@ def servo_iteration_setup(kind: str, gradient: str, probe_factory=None):
         sensor._volumes.update(volumes)
         sensor.set_sigma(fc.smoothing[0])
         volumes.update(sensor._volumes)
+        # a run that never stops: the stage times the iteration, not a task
+        servo = IntensityServo(sensor, ServoConfig(stop=StopConfig(max_iter=10**9, stall_patience=10**9,
+                                                                   diverge_patience=10**9)))
+        servo.schedule = None   # stay at the first σ
+        servo.set_desired(np.eye(4))
         T0 = se3.pose_from_mm_deg([1.0, -1.0, 0.5, 1.0, -1.0, 1.0])
-        s_star = sensor.observe(np.eye(4), gradient=False).s.copy()
-        e = np.empty_like(s_star)
-        H = np.empty((6, 6))
-        b = np.empty(6)
         # ±0.3 mm elevation and 0.1° back and forth: the estimator takes samples
         steps = [se3.exp_twist(np.array([0.0, 0.0, d, 0.0, 0.0, np.deg2rad(0.1) * np.sign(d)]))
                  for d in (0.3e-3, -0.3e-3)]
-        state = {"T": T0 @ steps[0], "prev": T0, "k": 0}
-        sensor.observe(T0)
+        state = {"T": T0, "prev": None, "k": 0}
 
         def iteration():
             T = state["T"]
             odo = None if state["prev"] is None else se3.inv(state["prev"]) @ T
-            ob = sensor.observe(T, odometry=odo)
-            np.subtract(ob.s, s_star, out=e)
-            normal_equations(ob.gx, ob.gy, ob.gz, sensor.x, sensor.y, sensor.z, e, H, b)
-            if not is_singular(H):
-                v = control_velocity(H, b, 1.0)
-                v, _ = saturate(v, 0.05, np.deg2rad(30))
-                se3.exp_twist(v * 0.04)  # the integration of a free-flying probe
+            cmd = servo.step(T, odometry=odo)
+            T @ se3.exp_twist(cmd.twist * 0.04)  # the integration of a free-flying probe
             state["prev"] = T
             state["k"] += 1
-            state["T"] = T @ steps[state["k"] % 2]
-            return ob
+            state["T"] = T0 @ steps[state["k"] % 2]
+            return cmd
 
+        for _ in range(servo.n_open + 2):   # past the open-loop start: the closed-loop iteration
+            iteration()
         return StageRun(iteration, None, samples=sensor.n_features, reference_name="")
 
     return setup

@@ -29,7 +29,7 @@ Commands, from the servo side to the imaging/robot side (the chosen command chan
     A probe twist as JSON ``{"linear_mm_s": [vx, vy, vz], "angular_rad_s": [wx, wy, wz],
     "frame": "probe" | "base", "seq": n, "duration_s": dt | null}``. A STRING rather than a
     TRANSFORM because a twist is not a pose (a TRANSFORM would be drawn as one by Slicer) and
-    the JSON says its units, its frame ("probe": SPEC §1 body twist in F_p; "base": the same
+    the JSON says its units, its frame ("probe": docs/MODEL.md §1 body twist in F_p; "base": the same
     motion — velocity of the probe origin and angular velocity — expressed in the axes of the
     reference frame), a sequence number (gaps and reordering are visible) and how long it is
     meant to act (``duration_s``: the sender's control period, or null for "until the next

@@ -231,7 +231,7 @@ class IGTLSimServerEndpoint:
         same timestamp, its matrix placing the image in the reference frame.
 
         ``image`` [v, u]; ``spacing`` (s_u, s_v) m; ``image_to_probe`` (4×4, m per pixel)
-        defaults to the centred probe frame (SPEC §1). False (nothing sent) without a client.
+        defaults to the centred probe frame (docs/MODEL.md §1). False (nothing sent) without a client.
         """
         ts = time.time() if timestamp is None else float(timestamp)
         if frame_id is None:

@@ -62,7 +62,7 @@ def matrix_to_plus(M_m, name: str = "") -> np.ndarray:
 
 
 def image_to_probe_centered(width: int, height: int, pixel_spacing) -> np.ndarray:
-    """Pixel → probe map (4×4, m per pixel) of this project's probe frame (SPEC §1, eq. 4):
+    """Pixel → probe map (4×4, m per pixel) of this project's probe frame (docs/MODEL.md §1, eq. 4):
     pixel (u, v) ↦ (s_x (u − u0), s_y (v − v0), 0) with (u0, v0) the image centre."""
     sx, sy = (float(s) for s in np.asarray(pixel_spacing, dtype=float).reshape(2))
     M = np.eye(4)

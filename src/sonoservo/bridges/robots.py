@@ -3,7 +3,7 @@
 Every adapter takes probe twists and returns probe poses, in SI units:
 
 - ``send_twist(v, frame="probe", dt=None)``: ``v = (υ, ω)`` in m/s and rad/s. With
-  ``frame="probe"`` it is the body twist of the probe frame F_p (SPEC §1: the controller's
+  ``frame="probe"`` it is the body twist of the probe frame F_p (docs/MODEL.md §1: the controller's
   output); with ``frame="base"`` it is the same motion expressed in the robot base /
   reference axes, i.e. the velocity of the probe origin and the angular velocity, both in
   base coordinates — the convention of UR ``speedL`` and of Franka Cartesian velocities.

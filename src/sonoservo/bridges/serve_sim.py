@@ -11,7 +11,7 @@ Messages (names and units of :mod:`sonoservo.bridges.igtl`; mm on the wire):
 sent, once per frame, all with the frame's timestamp (in this order):
     ``TRANSFORM "ErrorToDesired"`` — the true pose error T_desired⁻¹·T_probe (simulation only:
     the desired pose is ``pose``); ``TRANSFORM "ProbeToReference"`` — T_volume_probe, the
-    reference frame being the volume frame (SPEC §1); ``IMAGE "Image"`` — the full frame [v, u]
+    reference frame being the volume frame (docs/MODEL.md §1); ``IMAGE "Image"`` — the full frame [v, u]
     (uint8 by default) whose matrix carries the pixel spacing and places it in the volume,
     header v2 with the frame counter as message id.
 received:

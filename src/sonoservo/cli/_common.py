@@ -158,7 +158,7 @@ def add_control_options(p, gain=1.0, max_iter=2000, period=0.04, matrix_choices=
 
 
 def add_disturbance_options(p):
-    g = p.add_argument_group("noise and calibration (SPEC §2)")
+    g = p.add_argument_group("noise and calibration (docs/MODEL.md §2)")
     g.add_argument("--intensity-noise", type=float, default=0.0, metavar="VAR",
                    help="variance of the Gaussian pixel noise, grey levels² (paper: 3; default 0)")
     g.add_argument("--pose-noise", default="0,0", metavar="MM,DEG",
@@ -280,7 +280,7 @@ def probe_from_args(args, kind: str, n_frames: int = 5):
 
 
 def add_force_options(g):
-    """--force/--force-gain/--stiffness on an argument group (hybrid force/vision, SPEC §8)."""
+    """--force/--force-gain/--stiffness on an argument group (hybrid force/vision, docs/MODEL.md §8)."""
     g.add_argument("--force", type=float, default=0.0, metavar="NEWTONS",
                    help="hybrid force/vision control with this contact force along y_p (N; paper: 1 on "
                         "the phantom, 3 ex vivo); 0 = vision on all 6 dof (default)")

@@ -1,4 +1,4 @@
-"""``sonoservo phantom``: write the physics-based B-mode phantom (SPEC §2) to a volume file.
+"""``sonoservo phantom``: write the physics-based B-mode phantom (docs/MODEL.md §2) to a volume file.
 
 CLI units: mm, MHz, dB; converted to SI once, here.
 """

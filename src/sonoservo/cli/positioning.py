@@ -1,4 +1,4 @@
-"""``sonoservo positioning``: servo the probe back to a desired image (SPEC §7)."""
+"""``sonoservo positioning``: servo the probe back to a desired image (docs/MODEL.md §7)."""
 
 from __future__ import annotations
 

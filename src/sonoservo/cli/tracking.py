@@ -1,4 +1,4 @@
-"""``sonoservo tracking``: keep the desired image while the volume moves (SPEC §7, Fig. 9–10)."""
+"""``sonoservo tracking``: keep the desired image while the volume moves (docs/MODEL.md §7, Fig. 9–10)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""On-line estimation of the out-of-plane gradient gz of a 2-D probe (SPEC §6.2,
+"""On-line estimation of the out-of-plane gradient gz of a 2-D probe (docs/MODEL.md §6.2,
 eq. 17–26; paper §IV-B).
 
 A 2-D probe sees one plane, so the elevation component gz of ∇I cannot be filtered
@@ -38,7 +38,7 @@ _MODES = {"mean": (0.5, 0.5), "current": (1.0, 0.0), "previous": (0.0, 1.0)}
 
 
 class OnlineGradientEstimator:
-    """Per-pixel on-line estimate of the out-of-plane gradient gz (SPEC §6.2, eq. 17–26).
+    """Per-pixel on-line estimate of the out-of-plane gradient gz (docs/MODEL.md §6.2, eq. 17–26).
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""The Gaussian pre-filter (ours, beyond the paper, SPEC §6.5).
+"""The Gaussian pre-filter (ours, beyond the paper, docs/MODEL.md §6.5).
 
 A Gaussian low-pass of σ metres, applied either in-plane to rendered frames
 (:func:`gaussian_prefilter_images`: float32 (nv, nu) or (F, nv, nu) grey levels, σ/s

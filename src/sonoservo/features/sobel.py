@@ -1,4 +1,4 @@
-"""Derivative filters: the 3-D image gradient ∇I from Sobel filters (SPEC §6.1, §6.3,
+"""Derivative filters: the 3-D image gradient ∇I from Sobel filters (docs/MODEL.md §6.1, §6.3,
 §6.4; paper §IV).
 
 The interaction matrix of an intensity feature needs ∇I = (gx, gy, gz) at every ROI
@@ -6,12 +6,12 @@ pixel, in grey levels per metre, in the probe frame F_p of the current (central)
 I_0. This module estimates it by filtering:
 
 - :func:`sobel_parallel` — 3×3×3 (or 5×5×5) Sobel filters on the current image and
-  parallel images on each side at elevations ±dz (±2dz) (SPEC §6.1, Fig. 3);
+  parallel images on each side at elevations ±dz (±2dz) (docs/MODEL.md §6.1, Fig. 3);
 - :func:`sobel_tilted` — the same on the tilted images of a motorized probe
   (angles ±α, ±2α about the motor axis), side samples taken at the point that
   projects orthogonally onto each pixel of I_0, gz divided by the per-row elevation
-  distance d(v) = ρ(v)·tan α (*weighted*) or by one constant step (SPEC §6.3, eq. 30–31);
-- :func:`sobel_3d` — 3×3×3 Sobel on the voxel block of a matrix probe (SPEC §6.4);
+  distance d(v) = ρ(v)·tan α (*weighted*) or by one constant step (docs/MODEL.md §6.3, eq. 30–31);
+- :func:`sobel_3d` — 3×3×3 Sobel on the voxel block of a matrix probe (docs/MODEL.md §6.4);
 - :func:`sobel_2d` — the in-plane (gx, gy) of one image, which the on-line estimator
   (:mod:`.online`) completes with a gz estimated from the motion.
 
@@ -352,7 +352,7 @@ def _stack_args(images, inplane, pixel_size):
 
 
 def sobel_parallel(images, pixel_size, dz, inplane=None, out=None):
-    """3-D gradient from parallel images (SPEC §6.1): 3×3×3 or 5×5×5 Sobel filters.
+    """3-D gradient from parallel images (docs/MODEL.md §6.1): 3×3×3 or 5×5×5 Sobel filters.
 
     Parameters
     ----------
@@ -390,7 +390,7 @@ def _tilt_coefs(F, alpha):
 
 def sobel_tilted(images, pixel_size, rho, alpha, weighted=True, step=None, inplane=None,
                  out=None):
-    """3-D gradient from the tilted images of a motorized probe (SPEC §6.3, eq. 30–31).
+    """3-D gradient from the tilted images of a motorized probe (docs/MODEL.md §6.3, eq. 30–31).
 
     Parameters
     ----------
@@ -456,7 +456,7 @@ def sobel_tilted(images, pixel_size, rho, alpha, weighted=True, step=None, inpla
 
 
 def sobel_3d(block, voxel_size, inplane=3, out=None):
-    """3-D Sobel gradient of a matrix-probe voxel block (SPEC §6.4).
+    """3-D Sobel gradient of a matrix-probe voxel block (docs/MODEL.md §6.4).
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""Anatomy of the B-mode phantom: the tissue table and the label geometry (SPEC §2).
+"""Anatomy of the B-mode phantom: the tissue table and the label geometry (docs/MODEL.md §2).
 
 What this module gives: :class:`Tissue` (acoustic properties of one tissue class),
 :func:`default_tissues` (the table; a tissue's index is its label value),
@@ -7,7 +7,7 @@ What this module gives: :class:`Tissue` (acoustic properties of one tissue class
 image formation that turns a label map into a B-mode volume is in
 :mod:`sonoservo.imaging.bmode`; :mod:`sonoservo.imaging.phantom` drives both.
 
-Geometry (volume frame of SPEC §1; x lateral, y depth, z elevation; the transducer
+Geometry (volume frame of docs/MODEL.md §1; x lateral, y depth, z elevation; the transducer
 face is the top edge of row j = 0, so depth d = (j + ½)·s_y):
 
 - skin (bright, ~2 mm), subcutaneous fat (hypoechoic, with thin bright septa),

@@ -1,5 +1,5 @@
 """B-mode image formation of the phantom: scatterers, specular echoes, PSF, attenuation,
-noise, TGC and log compression (SPEC §2).
+noise, TGC and log compression (docs/MODEL.md §2).
 
 :mod:`sonoservo.imaging.phantom` drives these steps over a label map from
 :mod:`sonoservo.imaging.anatomy`. Units: lengths in m, attenuation in dB/cm/MHz,

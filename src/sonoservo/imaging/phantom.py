@@ -1,4 +1,4 @@
-"""Physics-based B-mode phantom: the project's embedded default volume (SPEC §2).
+"""Physics-based B-mode phantom: the project's embedded default volume (docs/MODEL.md §2).
 
 A kidney in an abdominal phantom, as in the paper's simulator (335 parallel B-mode
 images of 250×250 pixels, 0.6×0.6 mm pixels, 0.3 mm between images), generated with

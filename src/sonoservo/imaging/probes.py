@@ -1,4 +1,4 @@
-"""Probe models (SPEC §3): where each pixel or voxel lies in the probe frame F_p.
+"""Probe models (docs/MODEL.md §3): where each pixel or voxel lies in the probe frame F_p.
 
 Probe frame: origin at the image centre (u0, v0) = ((W−1)/2, (H−1)/2), x_p along the
 transducer (column u), y_p along the beam (row v, depth), z_p the elevation normal.

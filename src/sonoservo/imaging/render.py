@@ -19,7 +19,7 @@ the edge voxel.
 
 The same kernel can return the exact gradient of the interpolant, expressed in the
 probe frame (grey levels per metre): that is the reference ∇I for the interaction
-matrix (SPEC §4) and for testing the filter-based estimators.
+matrix (docs/MODEL.md §4) and for testing the filter-based estimators.
 
 The numba kernels (and how they are made fast) are in
 :mod:`sonoservo.imaging.render_kernels`, the LLVM-IR intrinsics they use in

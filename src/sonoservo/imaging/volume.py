@@ -5,7 +5,7 @@ Memory layout: ``Volume.data`` is a C-contiguous float32 array indexed ``[k, j, 
 image (fixed k) is contiguous. Spacing, origin and direction are given in (x, y, z)
 order, SI units (m). On disk (ITK convention) spacing and origin are in mm.
 
-The *volume frame* F_v used by the simulator (SPEC §1): origin at the centre of the
+The *volume frame* F_v used by the simulator (docs/MODEL.md §1): origin at the centre of the
 voxel grid, axes along the index axes (i → x, j → y, k → z), metric. Voxel (i, j, k)
 sits at ``((i − (n_i − 1)/2)·s_i, (j − (n_j − 1)/2)·s_j, (k − (n_k − 1)/2)·s_k)``.
 ``origin``/``direction`` keep the grid's pose in the scanner/world frame of the file

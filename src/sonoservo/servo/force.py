@@ -1,4 +1,4 @@
-"""Contact, force sensing and the hybrid force/vision law (SPEC §8; paper eq. 32–35).
+"""Contact, force sensing and the hybrid force/vision law (docs/MODEL.md §8; paper eq. 32–35).
 
 Wrenches
 --------
@@ -9,7 +9,7 @@ sensor. Pressing the probe into the tissue along +y_p therefore gives ``H_y > 0`
 desired contact wrench of the paper is ``H* = (0, 1 N, 0, 0, 0, 0)`` (3 N ex vivo).
 
 Frames: ``F_s`` the force/torque sensor (between end effector and probe), ``F_p`` the
-probe (SPEC §1), ``F_pc`` the contact frame — origin at the contact point, axes of F_p
+probe (docs/MODEL.md §1), ``F_pc`` the contact frame — origin at the contact point, axes of F_p
 (paper Fig. 11b). The world has z up; gravity is ``g = (0, 0, −9.81) m/s²`` by default.
 
 Force–twist transform (eq. 33): for a pose ``T_a_b = (R, t)``,

@@ -1,4 +1,4 @@
-"""Interaction matrices of intensity features (SPEC §4, paper eq. 10–14 and 27–29).
+"""Interaction matrices of intensity features (docs/MODEL.md §4, paper eq. 10–14 and 27–29).
 
 For a pixel at probe-frame coordinates (x, y, 0) with 3-D image gradient ∇I = (gx, gy, gz)
 (grey levels per metre, in the probe frame), the row of the interaction matrix is

@@ -1,4 +1,4 @@
-"""Kalman predictor of the target's velocity for the tracking task (SPEC §7 note, §8; paper §VI).
+"""Kalman predictor of the target's velocity for the tracking task (docs/MODEL.md §7 note, §8; paper §VI).
 
 Model
 -----

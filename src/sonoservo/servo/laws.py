@@ -1,4 +1,4 @@
-"""Control laws and stop criteria of the intensity-based visual servo (SPEC §5, eq. 1).
+"""Control laws and stop criteria of the intensity-based visual servo (docs/MODEL.md §5, eq. 1).
 
 Gauss–Newton (the paper's law):     v = −λ L̂⁺ (s − s*) = −λ (L̂ᵀL̂)⁻¹ L̂ᵀ (s − s*)
 Levenberg–Marquardt:                v = −λ (H + μ·diag H)⁻¹ L̂ᵀ (s − s*),   H = L̂ᵀL̂
@@ -107,7 +107,7 @@ def saturate(v: np.ndarray, max_linear: float, max_angular: float) -> tuple[np.n
 
 
 def visual_error(s: np.ndarray, s_star: np.ndarray) -> float:
-    """C = sqrt((s − s*)ᵀ(s − s*) / N), the RMS of the feature error in grey levels (SPEC §5)."""
+    """C = sqrt((s − s*)ᵀ(s − s*) / N), the RMS of the feature error in grey levels (docs/MODEL.md §5)."""
     d = np.asarray(s, np.float64).reshape(-1) - np.asarray(s_star, np.float64).reshape(-1)
     return float(np.sqrt(np.dot(d, d) / d.size))
 

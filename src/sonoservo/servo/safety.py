@@ -1,4 +1,4 @@
-"""A safety supervisor between the servo controller and any robot (SPEC §8).
+"""A safety supervisor between the servo controller and any robot (docs/MODEL.md §8).
 
 Every period the controller's probe twist goes through :meth:`SafetySupervisor.check`,
 which returns a :class:`Decision`: the twist to send and why it was changed.

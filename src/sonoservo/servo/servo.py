@@ -112,7 +112,8 @@ class Command:
     twist : (6,) probe-frame twist (v m/s, ω rad/s) to apply for one period (zero on a stop).
     reason : the :class:`~sonoservo.servo.stops.StopReason` when the run must end, else None;
         ``message`` says why. ``stop`` is ``reason is not None``.
-    visual_error : C (grey levels); correlation : ρ(s, s*) ∈ [−1, 1]; condition : cond(L̂ᵀL̂)
+    visual_error : C (grey levels); correlation : ρ(s, s*) ∈ [−1, 1] (tracking, or with a
+        loss test; NaN otherwise); condition : cond(L̂ᵀL̂)
         (NaN during the open-loop start); sigma : the pre-filter σ of this step (m);
         outside : fraction of the ROI outside the volume (or "no echo"); open_loop : this
         step is the estimator's open-loop start; saturated : the twist was scaled down;
@@ -302,6 +303,7 @@ class IntensityServo:
                 raise ValueError("the desired interaction matrix is singular: the desired ROI has no texture")
             self._gm = np.empty((3, n), np.float32) if self.cfg.control.matrix == "mean" else None
         self.monitor = StopMonitor(self._stop_config(), self.cfg.control.gain)
+        self._want_rho = self.cfg.task == "tracking" or self.cfg.stop.loss_correlation > 0
         self._restart()
 
     @property
@@ -383,10 +385,10 @@ class IntensityServo:
         e = self._e
         np.subtract(s, self.s_star, out=e)
         C = float(np.sqrt(np.dot(e, e) / e.size))
-        rho = self._correlation(s)
+        rho = self._correlation(s) if self._want_rho else float("nan")
         j = k - self._k_open
-        open_loop = self.online and (j < self.n_open or (sensor.estimator.n_samples == 0
-                                                         and j < _OPEN_LOOP_REPEATS * self.n_open))
+        open_loop = self.online and j < _OPEN_LOOP_REPEATS * self.n_open and (
+            j < self.n_open or sensor.estimator.n_samples == 0)
         reason, message, cond, sat = None, "", float("nan"), False
         v = None
         if applied_twist is not None and self._has_prev:

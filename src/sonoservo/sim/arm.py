@@ -1,10 +1,10 @@
 """A 6-dof serial arm from Denavit–Hartenberg parameters, and the probe-velocity → joint
-velocity mapping of eq. 36 (SPEC §8).
+velocity mapping of eq. 36 (docs/MODEL.md §8).
 
 Frames and conventions
 ----------------------
 - ``F_b`` robot base (ViSP's "fix" frame ``f``), ``F_e`` end effector (flange),
-  ``F_p`` probe (SPEC §1). ``eMp`` is the pose of the probe in the end-effector frame.
+  ``F_p`` probe (docs/MODEL.md §1). ``eMp`` is the pose of the probe in the end-effector frame.
 - Twists are ``(v, ω)`` in m/s and rad/s. ``jacobian(q)`` is ViSP's ``eJe``: the twist
   of the end effector *expressed in F_e* (v = velocity of the F_e origin), so that
   ``T_b_e(q + q̇ dt) ≈ T_b_e(q) · exp(dt · eJe q̇)``. ``jacobian_base(q)`` is ``fJe``: the

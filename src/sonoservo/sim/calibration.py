@@ -1,4 +1,4 @@
-"""The probe calibration error of the simulated world (SPEC §2 "Disturbances"; paper §VI).
+"""The probe calibration error of the simulated world (docs/MODEL.md §2 "Disturbances"; paper §VI).
 
 What: the error ``ΔT`` between the end-effector-to-image calibration the controller
 assumes and the true one. The controller believes the image frame *is* the end-effector

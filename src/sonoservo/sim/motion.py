@@ -1,4 +1,4 @@
-"""Rigid motions of the tissue volume (SPEC §2 "Disturbances": patient motion).
+"""Rigid motions of the tissue volume (docs/MODEL.md §2 "Disturbances": patient motion).
 
 Units: m and rad for poses, m/s and rad/s for twists, s for times.
 
@@ -9,7 +9,7 @@ T_world_volume(0) @ motion.pose(t)``. Every profile exposes
 - ``pose(t) -> (4, 4)``: ``M(t)``;
 - ``twist(t) -> (6,)``: the body velocity ``xi = (v, ω)`` (m/s, rad/s) of the volume at
   ``t``, expressed in the moving volume frame, i.e. ``dM/dt = M · [xi]^`` so that
-  ``M(t + dt) ≈ M(t) @ exp_twist(dt · xi)`` (the project's integration convention, SPEC §1).
+  ``M(t + dt) ≈ M(t) @ exp_twist(dt · xi)`` (the project's integration convention, docs/MODEL.md §1).
   :func:`twist_in_frame` re-expresses it in a frame attached to the volume (the probe frame
   when the probe follows the tissue): the twist a probe must have to follow the tissue.
 

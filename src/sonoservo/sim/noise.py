@@ -1,4 +1,4 @@
-"""Measurement noise of the simulated world (SPEC §2 "Disturbances"): image and pose noise.
+"""Measurement noise of the simulated world (docs/MODEL.md §2 "Disturbances"): image and pose noise.
 
 :class:`IntensityNoise` adds N(0, σ²) to rendered images, in grey levels. The paper gives
 "a variance of 3 grey levels": it is taken literally as σ² = 3 grey² (σ ≈ 1.73 grey).

@@ -1,4 +1,4 @@
-"""Convergence domain of the positioning task (paper Fig. 7, SPEC §7), on Dask.
+"""Convergence domain of the positioning task (paper Fig. 7, docs/MODEL.md §7), on Dask.
 
 A grid of initial errors — translation magnitude t (mm) × rotation magnitude r (deg),
 applied on *every* axis with random signs: e₀ = (±t, ±t, ±t mm, ±r, ±r, ±r deg) in the
@@ -103,7 +103,7 @@ OUTCOMES = ("converged", "local_minimum", "diverged")
 #: stop reasons that make a run "diverged" whatever its final error
 FAILURE_REASONS = frozenset({StopReason.DIVERGED, StopReason.ROI_OUT_OF_VOLUME, StopReason.SINGULAR})
 
-#: cells (t ≤ mm, r ≤ deg) whose converged fraction the acceptance criteria name (SPEC §7 Fig. 7)
+#: cells (t ≤ mm, r ≤ deg) whose converged fraction the acceptance criteria name (docs/MODEL.md §7 Fig. 7)
 ACCEPTANCE_REGIONS = ((10.0, 14.0), (5.0, 8.0))
 
 #: environment of the local worker processes (one thread each)

@@ -68,7 +68,7 @@ def fig6ef(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pri
              "converges; < 0.1 mm and 0.1° on every axis",
              f"{rd.reason.value} in {rd.iterations} it ({rd.iterations * period:.1f} s); {_v6(e, 3)}",
              "matches" if ok else "MISSES",
-             "with our Gaussian pre-filter (SPEC §6.5), not the paper's raw intensities"),
+             "with our Gaussian pre-filter (docs/MODEL.md §6.5), not the paper's raw intensities"),
     ]
     er = np.asarray(rr.final_pose_error)
     okr = rr.converged and np.all(np.abs(er) < 0.1)

@@ -124,7 +124,7 @@ def _fig9_paper_rows(runs: dict, best) -> list[dict]:
                          f"{a['max_translation_error_mm']:.2f} mm (after 1 s: {_mm(a['steady_max_translation_error_mm'])})",
                          "matches" if a["max_translation_error_mm"] <= 0.25 else "MISSES",
                          f"a proportional law lags this motion by A·ω/√(λ²+ω²) ≈ {lagn:.1f} mm at λ = 1.5 "
-                         "(SPEC §7 note): 0.2 mm is out of reach without prediction"))
+                         "(docs/MODEL.md §7 note): 0.2 mm is out of reach without prediction"))
     b = runs.get(_variant_label(1.5, "desired", False))
     if a is not None and b is not None:
         ra = b["max_translation_error_mm"] / max(a["max_translation_error_mm"], 1e-9)

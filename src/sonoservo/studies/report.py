@@ -4,7 +4,7 @@ Nothing here runs a servo loop: the functions take the dicts the experiments ret
 (figures, table rows, plot paths relative to the output folder) and write files.
 
 A table row is a dict with the keys of :data:`ROW_KEYS`: ``experiment`` (the paper's
-figure or section), ``quantity``, ``paper`` (its reported value, SPEC §7–8), ``ours``,
+figure or section), ``quantity``, ``paper`` (its reported value, docs/MODEL.md §7–8), ``ours``,
 ``status`` (one of :data:`STATUSES`) and ``note``.
 """
 
@@ -177,7 +177,7 @@ def write_report(out, results: dict) -> Path:
              f"`{results['settings'].get('volume_id')}`; experiments: {', '.join(results['order'])}; "
              f"total wall time {_fmt_s(results.get('wall_s'))}.")
     L.append("")
-    L.append("The paper's values are those of SPEC §7–8 (its simulation section and robotic "
+    L.append("The paper's values are those of docs/MODEL.md §7–8 (its simulation section and robotic "
              "experiments); ours are measured on the volume above, in simulation. *status*: "
              "`matches` — our value meets the paper's; `partly` — the qualitative claim holds but "
              "not the figure (or the reverse); `MISSES` — it does not; `info` — no value to compare.")

@@ -4,10 +4,10 @@
 Each received frame (:class:`~sonoservo.bridges.igtl.IGTLFrame`: image [v, u], pixel spacing,
 measured probe pose):
 
-1. the probe geometry comes from the frame (image size, pixel spacing; SPEC §1 frame at the
+1. the probe geometry comes from the frame (image size, pixel spacing; docs/MODEL.md §1 frame at the
    image centre); the ROI (``roi_size``, centred + ``roi_offset``, clipped so that the ROI and
    the margin the filters need fit in the image) is cut out with that margin;
-2. in-plane Gaussian pre-filter of σ = ``features.smoothing[0]`` (SPEC §6.5);
+2. in-plane Gaussian pre-filter of σ = ``features.smoothing[0]`` (docs/MODEL.md §6.5);
 3. features s = the ROI pixels; visual error C = RMS(s − s*) (grey levels);
 4. ∇I by the on-line estimator (:class:`~sonoservo.features.online.OnlineGradientEstimator`, keyframe
    reference by default), with the odometry T_k⁻¹·T_{k+1} of the measured poses: the

@@ -1,4 +1,4 @@
-"""Servo tasks with a free-flying probe (SPEC §7): positioning.
+"""Servo tasks with a free-flying probe (docs/MODEL.md §7): positioning.
 
 Positioning: the desired image s* is recorded at the desired pose; the probe starts at
 ``T_des · exp(initial error)`` (the error expressed in the desired probe frame) and is

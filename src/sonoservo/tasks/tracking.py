@@ -1,4 +1,4 @@
-"""Tracking task: keep the desired image while the volume (the patient) moves (SPEC §7, §8).
+"""Tracking task: keep the desired image while the volume (the patient) moves (docs/MODEL.md §7, §8).
 
 World model
 -----------
@@ -124,7 +124,7 @@ TRACE_GROUPS = {"target": ["target_" + a for a in _AX], "pose_error": list(_AX),
 def proportional_lag(amplitude: float, period: float, gain: float) -> float:
     """Steady lag amplitude A·ω/√(λ² + ω²) of a proportional law on a sinusoid (same unit as A).
 
-    ``period`` in s, ``gain`` λ in 1/s (continuous-time first-order loop, SPEC §7 note).
+    ``period`` in s, ``gain`` λ in 1/s (continuous-time first-order loop, docs/MODEL.md §7 note).
     """
     w = 2.0 * math.pi / float(period)
     return float(amplitude) * w / math.sqrt(float(gain) ** 2 + w * w)
