@@ -6,76 +6,17 @@ phantom generator (:mod:`.phantom`, with the tissues and label geometry in
 flow: volume → probe → image.
 """
 
-from .volume import (  # noqa: F401
-    Volume,
-    VolumeError,
-    load_volume,
-    save_volume,
-    SUPPORTED_SUFFIXES,
-)
-from .probes import (  # noqa: F401
-    ROI,
-    Probe2D,
-    MotorizedProbe,
-    MatrixProbe,
-    Frames,
-    ProbeError,
-    geometry_mm,
-)
-from .render import (  # noqa: F401
-    Rendered,
-    render_frames,
-    bspline_coefficients,
-    frames_to_index,
-    INTERPOLATIONS,
-    EDGE_TOL,
-)
-from .anatomy import (  # noqa: F401
-    Tissue,
-    default_tissues,
-    label_points,
-)
-from .bmode import log_compress  # noqa: F401
-from .phantom import (  # noqa: F401
-    FORMAT_VERSION,
-    PhantomConfig,
-    PhantomResult,
-    cache_dir,
-    cache_path,
-    cached_phantom,
-    default_phantom,
-    generate_phantom,
-)
+from . import volume
+from . import probes
+from . import render
+from . import anatomy
+from . import bmode
+from . import phantom
+from .volume import *  # noqa: F401,F403
+from .probes import *  # noqa: F401,F403
+from .render import *  # noqa: F401,F403
+from .anatomy import *  # noqa: F401,F403
+from .bmode import *  # noqa: F401,F403
+from .phantom import *  # noqa: F401,F403
 
-__all__ = [
-    "Volume",
-    "VolumeError",
-    "load_volume",
-    "save_volume",
-    "SUPPORTED_SUFFIXES",
-    "ROI",
-    "Probe2D",
-    "MotorizedProbe",
-    "MatrixProbe",
-    "Frames",
-    "ProbeError",
-    "geometry_mm",
-    "Rendered",
-    "render_frames",
-    "bspline_coefficients",
-    "frames_to_index",
-    "INTERPOLATIONS",
-    "EDGE_TOL",
-    "FORMAT_VERSION",
-    "PhantomConfig",
-    "PhantomResult",
-    "Tissue",
-    "cache_dir",
-    "cache_path",
-    "cached_phantom",
-    "default_phantom",
-    "default_tissues",
-    "generate_phantom",
-    "label_points",
-    "log_compress",
-]
+__all__ = [*volume.__all__, *probes.__all__, *render.__all__, *anatomy.__all__, *bmode.__all__, *phantom.__all__]

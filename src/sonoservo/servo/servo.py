@@ -117,7 +117,8 @@ class Command:
         (NaN during the open-loop start); sigma : the pre-filter σ of this step (m);
         outside : fraction of the ROI outside the volume (or "no echo"); open_loop : this
         step is the estimator's open-loop start; saturated : the twist was scaled down;
-        feedforward : (6,) predicted target twist added (zeros without a predictor);
+        feedforward : (6,) predicted target twist added to this twist (zeros without a
+            predictor, during the open-loop start and on a stop);
         iteration : step index (0-based); switched : the coarse-to-fine schedule moved to
         the next σ after this step.
     """
@@ -287,11 +288,12 @@ class IntensityServo:
         self.s_star = ob.s.astype(np.float32, copy=True)
         self.desired_image = ob.image.copy()
         n = self.s_star.size
-        sc = self.s_star - self.s_star.mean()
+        sc = self.s_star - self.s_star.mean(dtype=np.float64)
         self._sc = sc.astype(np.float32)
         self._sc_norm = float(np.sqrt(np.dot(self._sc, self._sc)))
         self._e = np.empty(n, np.float32)
         self._ds = np.empty(n, np.float32)
+        self._ds_rho = np.empty(n, np.float32)
         self._s_prev = np.empty(n, np.float32)
         self._zeros = np.zeros(n, np.float32)
         self._g_star = None
@@ -421,17 +423,18 @@ class IntensityServo:
         self._has_prev = True
         self._v_prev = v
         cmd = Command(v, reason, message, C, rho, cond, sigma, ob.outside, bool(open_loop), bool(sat),
-                      self.feedforward.copy() if self.predictor is not None else _ZERO6, k, switched)
+                      self.feedforward.copy() if (self.predictor is not None and not open_loop
+                                                  and reason is None) else _ZERO6, k, switched)
         self.history.append(cmd)
         self.k = k + 1
         return cmd
 
     def _correlation(self, s) -> float:
         """Zero-mean normalised cross-correlation ρ between s and s* (1 at the target)."""
-        n = s.size
-        ms = float(s.mean())
-        var_s = float(np.dot(s, s)) - n * ms * ms
-        return float(np.dot(s, self._sc)) / (math.sqrt(max(var_s, 1e-30)) * self._sc_norm + 1e-30)
+        d = self._ds_rho
+        np.subtract(s, np.float32(s.mean(dtype=np.float64)), out=d)   # centred: no cancellation
+        var_s = float(np.dot(d, d))
+        return float(np.dot(d, self._sc)) / (math.sqrt(max(var_s, 1e-30)) * self._sc_norm + 1e-30)
 
     def _gradient_for_law(self, ob):
         """(gx, gy, gz) of L̂: the current ∇I, ∇I* or their mean."""

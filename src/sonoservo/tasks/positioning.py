@@ -30,6 +30,7 @@ from sonoservo.servo.stops import StopConfig, StopReason
 from sonoservo.sim.calibration import CalibrationError
 from sonoservo.sim.carriers import make_probe_robot
 from sonoservo.sim.contact import Contact, roi_shift
+from sonoservo.tasks.results import TRACE_COLUMNS, TRACE_GROUPS, TaskResult
 from sonoservo.tasks.trace import Trace
 
 __all__ = ["SetupConfig", "PositioningConfig", "TaskResult", "run_positioning", "TRACE_COLUMNS", "FIG6_START",
@@ -39,18 +40,6 @@ __all__ = ["SetupConfig", "PositioningConfig", "TaskResult", "run_positioning", 
 FIG6_START = (10.0, -8.0, 10.0, -10.0, -10.0, 6.0)
 #: the paper's Fig. 8 initial error (mm, deg)
 FIG8_START = (-10.0, 12.0, -14.0, 10.0, 20.0, -14.0)
-
-POSE_ERROR_COLUMNS = ["tx_mm", "ty_mm", "tz_mm", "rx_deg", "ry_deg", "rz_deg"]
-TWIST_COLUMNS = ["vx_mm_s", "vy_mm_s", "vz_mm_s", "wx_deg_s", "wy_deg_s", "wz_deg_s"]
-#: columns of :attr:`TaskResult.trace` and trace.csv: the pose error is T_des⁻¹·T (mm, deg),
-#: the twist the one commanded (mm/s, deg/s, probe frame), outside the fraction of samples
-#: outside the volume
-TRACE_COLUMNS = (["iteration", "time_s", "visual_error", "sigma_mm"] + POSE_ERROR_COLUMNS + TWIST_COLUMNS
-                 + ["outside", "iteration_ms"])
-#: named groups of trace columns
-TRACE_GROUPS = {"pose_error": POSE_ERROR_COLUMNS, "twist": TWIST_COLUMNS}
-
-
 
 def pair_of(value, name: str) -> tuple[float, float]:
     """(translation, rotation) from one number (both) or two, each finite and ≥ 0."""
@@ -169,46 +158,6 @@ class PositioningConfig(SetupConfig):
         """Build with the initial error and desired pose in mm and degrees."""
         return PositioningConfig(initial_error=tuple(se3.vector_from_mm_deg(initial_error)),
                                  desired_pose=tuple(se3.vector_from_mm_deg(desired_pose)), **kw)
-
-
-@dataclass
-class TaskResult:
-    """Outcome of a servo run. Errors in mm and degrees, visual errors in grey levels."""
-
-    converged: bool
-    reason: StopReason
-    message: str
-    iterations: int
-    final_pose_error: np.ndarray
-    final_visual_error: float
-    mean_iteration_ms: float
-    trace: np.ndarray                      # (iterations, len(TRACE_COLUMNS))
-    poses: np.ndarray                      # (iterations + 1, 4, 4) probe poses in F_v
-    desired_pose: np.ndarray               # 4×4
-    desired_roi: np.ndarray                # (h, w) s* as an image
-    initial_roi: np.ndarray
-    final_roi: np.ndarray
-    extra: dict = field(default_factory=dict)
-
-    def summary(self) -> dict:
-        """A JSON-ready dict (result.json)."""
-        e = self.final_pose_error
-        return {
-            "converged": bool(self.converged),
-            "reason": self.reason.value,
-            "message": self.message,
-            "iterations": int(self.iterations),
-            "final_pose_error": [round(float(x), 6) for x in e],
-            "final_pose_error_units": ["mm", "mm", "mm", "deg", "deg", "deg"],
-            "final_translation_error_mm": float(np.linalg.norm(e[:3])),
-            "final_rotation_error_deg": float(np.linalg.norm(e[3:])),
-            "final_visual_error": float(self.final_visual_error),
-            "initial_visual_error": float(self.trace[0, TRACE_COLUMNS.index("visual_error")]) if len(self.trace) else None,
-            "mean_iteration_ms": float(self.mean_iteration_ms),
-            "median_iteration_ms": (float(np.median(self.trace[:, TRACE_COLUMNS.index("iteration_ms")]))
-                                    if len(self.trace) else None),
-            **self.extra,
-        }
 
 
 def _noise_models(cfg, sensor, rng):
@@ -331,7 +280,6 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
     final_err = se3.mm_deg_from_pose(se3.inv(T_des) @ final_T)
     last = sensor.observe(final_T, gradient=False)
     final_C = visual_error(last.s, servo.s_star)
-    floors = servo.floors
     return TaskResult(
         converged=cmd.reason == StopReason.CONVERGED,
         reason=cmd.reason,
@@ -346,7 +294,14 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
         desired_roi=servo.desired_image,
         initial_roi=initial_img,
         final_roi=last.image.copy(),
-        extra={"probe": cfg.probe, "probe_geometry": geometry, "gradient": fc.gradient,
+        extra=_extra(cfg, geometry, servo.floors, contact, T_des, poses[0]),
+    )
+
+def _extra(cfg, geometry, floors, contact, T_des, pose0) -> dict:
+    """result.json's fields of a positioning run beside the outcome: its settings and floors."""
+    fc, dt = cfg.features, cfg.period
+    poses = [pose0]
+    return {"probe": cfg.probe, "probe_geometry": geometry, "gradient": fc.gradient,
                "matrix": cfg.control.matrix, "law": cfg.control.law,
                "gain": cfg.control.gain, "period_s": dt, "smoothing_mm": [s * 1e3 for s in fc.smoothing],
                "prefilter": fc.prefilter, "noise_floor": floors[0], "robot": cfg.robot, "odometry": cfg.odometry,
@@ -356,5 +311,4 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
                "intensity_noise_variance": cfg.intensity_noise,
                "pose_noise": [cfg.pose_noise[0] * 1e3, float(np.rad2deg(cfg.pose_noise[1]))],
                "calibration_error": [float(x) for x in se3.mm_deg_from_vector(cfg.calibration_error)],
-               "initial_pose_error": [float(x) for x in se3.mm_deg_from_pose(se3.inv(T_des) @ poses[0])]},
-    )
+               "initial_pose_error": [float(x) for x in se3.mm_deg_from_pose(se3.inv(T_des) @ poses[0])]}

@@ -84,6 +84,9 @@ from sonoservo.sim.calibration import CalibrationError
 from sonoservo.sim.carriers import make_probe_robot
 from sonoservo.sim.contact import Contact, roi_shift
 from sonoservo.tasks.positioning import SetupConfig, pair_of
+from sonoservo.tasks.results import TRACKING_TRACE_COLUMNS as TRACE_COLUMNS
+from sonoservo.tasks.results import TRACKING_TRACE_GROUPS as TRACE_GROUPS
+from sonoservo.tasks.results import TrackingResult, _AX, _COL, _TW  # noqa: F401
 from sonoservo.tasks.trace import Trace
 from sonoservo.imaging.volume import Volume
 from sonoservo.sim.motion import Motion, SinusoidalMotion, StaticMotion, twist_in_frame
@@ -95,31 +98,6 @@ __all__ = ["TrackingConfig", "TrackingResult", "run_tracking", "TRACE_COLUMNS", 
 
 #: the paper's Fig. 9 disturbance: 7 mm vertical (y) and 15 mm out-of-plane (z), period 5 s
 FIG9_MOTION = "sin:ty=7mm,tz=15mm,period=5s"
-
-_AX = ("tx_mm", "ty_mm", "tz_mm", "rx_deg", "ry_deg", "rz_deg")
-_TW = ("vx_mm_s", "vy_mm_s", "vz_mm_s", "wx_deg_s", "wy_deg_s", "wz_deg_s")
-
-#: columns of :attr:`TrackingResult.trace` (and trace.csv). ``phase`` 0 = estimator
-#: initialisation (t < 0, static volume), 1 = tracking. ``target_*``: the volume's motion
-#: ``motion.pose(t)``; ``tx_mm…``: pose error of the image w.r.t. the target; ``v*``: the
-#: commanded twist (end-effector frame); ``vhat_*``: the Kalman feed-forward (0 without);
-#: ``vtrue_*``: the true twist that follows the tissue, in the end-effector frame;
-#: ``gz_pixel``: gz (grey/mm) used at the monitored ROI pixel; ``gz_updated``: 1 when the
-#: on-line estimator re-estimated it this iteration; ``gz_ratio``: ⟨gz, gz*⟩/⟨gz*, gz*⟩ over the
-#: ROI, how much of the reference gz* (5 parallel images at the desired pose) the gz used
-#: by the controller carries (1 for L_s*). ``force_n``: the measured contact force along y_p
-#: (0 without force control); ``roi_shift_px``: rows the ROI was moved to follow the anatomy.
-TRACE_COLUMNS = (["iteration", "time_s", "phase", "visual_error", "correlation"]
-                 + ["target_" + a for a in _AX] + list(_AX) + list(_TW)
-                 + ["vhat_" + a for a in _TW] + ["vtrue_" + a for a in _TW]
-                 + ["gz_pixel", "gz_updated", "gz_ratio", "saturated", "outside", "iteration_ms",
-                    "force_n", "roi_shift_px"])
-_COL = {c: i for i, c in enumerate(TRACE_COLUMNS)}
-#: named groups of six trace columns
-TRACE_GROUPS = {"target": ["target_" + a for a in _AX], "pose_error": list(_AX), "twist": list(_TW),
-                "vhat": ["vhat_" + a for a in _TW], "vtrue": ["vtrue_" + a for a in _TW]}
-
-
 
 def proportional_lag(amplitude: float, period: float, gain: float) -> float:
     """Steady lag amplitude A·ω/√(λ² + ω²) of a proportional law on a sinusoid (same unit as A).
@@ -241,68 +219,6 @@ class TrackingConfig(SetupConfig):
     def n_iterations(self) -> int:
         """Tracking iterations (t = 0 … duration)."""
         return int(math.floor(self.duration / self.period + 1e-9)) + 1
-
-
-@dataclass
-class TrackingResult:
-    """Outcome of a tracking run. Pose errors in mm and degrees, visual errors in grey levels.
-
-    ``max_pose_error`` and ``rms_pose_error`` (6,) are per axis over the tracking phase
-    (max of the absolute value); ``trace`` (rows, len(TRACE_COLUMNS)) includes the
-    initialisation rows (phase 0).
-    """
-
-    lost: bool
-    reason: StopReason
-    message: str
-    iterations: int
-    tracked_time: float
-    max_pose_error: np.ndarray
-    rms_pose_error: np.ndarray
-    max_visual_error: float
-    rms_visual_error: float
-    mean_iteration_ms: float
-    trace: np.ndarray
-    desired_roi: np.ndarray
-    final_roi: np.ndarray
-    gz_pixel: tuple
-    gz_reference: float
-    extra: dict = field(default_factory=dict)
-
-    @property
-    def tracking(self) -> np.ndarray:
-        """The trace rows of the tracking phase (t ≥ 0)."""
-        return self.trace[self.trace[:, _COL["phase"]] == 1]
-
-    def column(self, name: str, tracking_only: bool = True) -> np.ndarray:
-        """One trace column by name (see :data:`TRACE_COLUMNS`)."""
-        rows = self.tracking if tracking_only else self.trace
-        return rows[:, _COL[name]]
-
-    def summary(self) -> dict:
-        """A JSON-ready dict (result.json)."""
-        r6 = lambda a: [round(float(x), 6) for x in a]
-        tr = self.tracking
-        et = np.linalg.norm(tr[:, [_COL[a] for a in _AX[:3]]], axis=1) if len(tr) else np.zeros(1)
-        er = np.linalg.norm(tr[:, [_COL[a] for a in _AX[3:]]], axis=1) if len(tr) else np.zeros(1)
-        return {
-            "lost": bool(self.lost),
-            "reason": self.reason.value,
-            "message": self.message,
-            "iterations": int(self.iterations),
-            "tracked_time_s": float(self.tracked_time),
-            "max_pose_error": r6(self.max_pose_error),
-            "rms_pose_error": r6(self.rms_pose_error),
-            "pose_error_units": ["mm", "mm", "mm", "deg", "deg", "deg"],
-            "max_translation_error_mm": float(et.max()),
-            "max_rotation_error_deg": float(er.max()),
-            "max_visual_error": float(self.max_visual_error),
-            "rms_visual_error": float(self.rms_visual_error),
-            "mean_iteration_ms": float(self.mean_iteration_ms),
-            "gz_pixel": [int(i) for i in self.gz_pixel],
-            "gz_reference_grey_per_mm": float(self.gz_reference),
-            **self.extra,
-        }
 
 
 def _pick_pixel(gz: np.ndarray, shape: tuple) -> tuple:
