@@ -49,38 +49,9 @@ the connection with its lossless inbox (and the ``pyigtl`` pitfalls it handles)
 
 from __future__ import annotations
 
-from sonoservo.bridges.igtl_endpoints import IGTLFrame, IGTLImageSource, IGTLSimServerEndpoint
-from sonoservo.bridges.igtl_link import IGTLLink
-from sonoservo.bridges.igtl_wire import (
-    DEFAULT_PORT,
-    IMAGE_NAME,
-    POSE_NAME,
-    TARGET_NAME,
-    VELOCITY_NAME,
-    WRENCH_NAME,
-    Command,
-    IGTLError,
-    decode_command,
-    decode_wrench,
-    encode_twist,
-    encode_wrench,
-)
+from sonoservo.bridges import igtl_endpoints, igtl_link, igtl_wire
+from sonoservo.bridges.igtl_endpoints import *  # noqa: F401,F403
+from sonoservo.bridges.igtl_link import *  # noqa: F401,F403
+from sonoservo.bridges.igtl_wire import *  # noqa: F401,F403
 
-__all__ = [
-    "IGTLError",
-    "IGTLLink",
-    "IGTLFrame",
-    "IGTLImageSource",
-    "IGTLSimServerEndpoint",
-    "Command",
-    "encode_twist",
-    "decode_command",
-    "encode_wrench",
-    "decode_wrench",
-    "DEFAULT_PORT",
-    "IMAGE_NAME",
-    "POSE_NAME",
-    "VELOCITY_NAME",
-    "TARGET_NAME",
-    "WRENCH_NAME",
-]
+__all__ = [*igtl_wire.__all__, *igtl_link.__all__, *igtl_endpoints.__all__]

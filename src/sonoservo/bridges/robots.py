@@ -38,6 +38,7 @@ import time
 
 import numpy as np
 
+from sonoservo.bridges import robot_base, robot_hardware
 from sonoservo.bridges.robot_base import (
     RobotError,
     RobotInterface,
@@ -54,23 +55,7 @@ from sonoservo.bridges.robot_base import (
 from sonoservo.bridges.robot_hardware import FrankaRobot, ROS2Robot, URRobot
 from sonoservo.sim.carriers import FreeProbe
 
-__all__ = [
-    "RobotInterface",
-    "RobotError",
-    "SimRobot",
-    "IGTLRobot",
-    "URRobot",
-    "FrankaRobot",
-    "ROS2Robot",
-    "make_robot",
-    "ROBOT_NAMES",
-    "twist_probe_to_base",
-    "twist_base_to_probe",
-    "twist_probe_to_tool",
-    "twist_tool_to_probe",
-    "wrench_to_probe",
-    "clamp_twist",
-]
+__all__ = ["SimRobot", "IGTLRobot", "make_robot", "ROBOT_NAMES", *robot_base.__all__, *robot_hardware.__all__]
 
 log = logging.getLogger(__name__)
 
