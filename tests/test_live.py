@@ -58,9 +58,11 @@ def small_phantom():
     # compile (or load) the numba kernels here, once, and refresh their disk cache: the server
     # processes then load them instead of compiling while a client waits on them
     SimScene(vol, IMAGE, (0.6e-3, 0.6e-3)).render(np.eye(4))
-    from sonoservo.tasks.live import make_sensor_for, warm_up
+    from sonoservo.servo import IntensityServo
+    from sonoservo.tasks.live import make_sensor_for
 
-    warm_up(make_sensor_for((IMAGE[1], IMAGE[0]), (0.6e-3, 0.6e-3), live_config(10)))
+    sensor = make_sensor_for((IMAGE[1], IMAGE[0]), (0.6e-3, 0.6e-3), live_config(10))
+    IntensityServo(sensor).warm_up(np.random.default_rng(0).uniform(0, 255, (IMAGE[1], IMAGE[0])).astype(np.float32))
     return vol
 
 
@@ -334,13 +336,13 @@ def test_local_loop_with_a_given_desired_image_and_a_slow_start(small_phantom, m
     loading) must not trip the stale-image watchdog; no pose error is known."""
     from sonoservo.tasks import live
 
-    warm = live.warm_up
+    warm = live.IntensityServo.warm_up
 
-    def slow_warm_up(sensor):
-        warm(sensor)
+    def slow_warm_up(servo, frame):
+        warm(servo, frame)
         time.sleep(0.5)  # > stale_periods × period
 
-    monkeypatch.setattr(live, "warm_up", slow_warm_up)
+    monkeypatch.setattr(live.IntensityServo, "warm_up", slow_warm_up)
     scene = SimScene(small_phantom, IMAGE, (0.6e-3, 0.6e-3))
     desired = scene.render(np.eye(4))
     robot = SimRobot(pose=se3.pose_from_vector(np.asarray(ERR)), dt=0.04)

@@ -208,10 +208,6 @@ class Sensor:
             probe = Probe2D(width=W, height=H, pixel_size=sp, roi_size=(rw, rh), roi_offset=tuple(roi_offset))
         except ProbeError as exc:
             raise ValueError(f"roi_offset {tuple(roi_offset)}: {exc}") from None
-        u_lo, v_lo, nu, nv = probe.window(m)
-        if u_lo < 0 or v_lo < 0 or u_lo + nu > W or v_lo + nv > H:
-            raise ValueError(f"roi_offset {tuple(roi_offset)} moves the ROI {rw}×{rh} and its {m}-pixel "
-                             f"margin out of the {W}×{H} image")
         return cls(None, probe, fc, black_level=black_level)
 
     @property
@@ -329,6 +325,11 @@ class Sensor:
                 self._estimator._gz[...] = old.gz  # keep what was learnt
         if self.external:   # where the window lies in the external image, and the raw ROI
             u_lo, v_lo, nu, nv = probe.window(m)
+            W, H = probe.width, probe.height
+            if u_lo < 0 or v_lo < 0 or u_lo + nu > W or v_lo + nv > H:
+                r = probe.roi
+                raise ValueError(f"roi_offset {tuple(probe.roi_offset)} moves the ROI {r.width}×{r.height} and its "
+                                 f"{m}-pixel margin out of the {W}×{H} image")
             self._win = (slice(v_lo, v_lo + nv), slice(u_lo, u_lo + nu))
             self._roi_slices = probe.roi.slices
         self.revision += 1
@@ -358,14 +359,15 @@ class Sensor:
         return self._buf, float(np.count_nonzero(roi <= self.black_level)) / roi.size
 
     def _render(self, T, want_grad=False):
+        """The frames' window (n, nv, nu) after noise and pre-filter, the fraction outside the
+        volume (or "no echo"), and the exact gradient (or None)."""
         if self.external:
             imgs, outside = self._image_frames(T)
-            if self._fbuf is not None:
-                imgs = ft.gaussian_prefilter_images(imgs, self.probe.pixel_size, self.sigma, out=self._fbuf)
-            return imgs, _Rendered(outside)
-        r = render_frames(self.volume, T, self.frames, out=self._buf, gradient=want_grad,
-                          grad_out=self._gbuf)
-        imgs = r.images
+            G = None
+        else:
+            r = render_frames(self.volume, T, self.frames, out=self._buf, gradient=want_grad,
+                              grad_out=self._gbuf)
+            imgs, outside, G = r.images, r.outside, r.gradient
         if self.noise is not None:
             if self.cfg.prefilter == "volume" and self.sigma > 0:
                 # the image noise of a real scanner goes through the pre-filter too
@@ -381,7 +383,7 @@ class Sensor:
         if self._fbuf is not None:
             ps = self.probe.voxel_size[:2] if self.kind == "matrix" else self.probe.pixel_size
             imgs = ft.gaussian_prefilter_images(imgs, ps, self.sigma, out=self._fbuf)
-        return imgs, r
+        return imgs, outside, G
 
     def observe(self, T: np.ndarray, odometry: np.ndarray | None = None, gradient: bool = True) -> Observation:
         """Measure at the true image pose ``T`` (4×4, volume frame) — or, for a sensor of
@@ -393,7 +395,7 @@ class Sensor:
         """
         cfg = self.cfg
         exact = cfg.gradient == "exact" and gradient
-        imgs, r = self._render(T, want_grad=exact)
+        imgs, outside, G = self._render(T, want_grad=exact)
         cr = self._crop
         fm = self.fm
         if self.kind == "matrix":
@@ -407,10 +409,9 @@ class Sensor:
             self._s.reshape(roi.shape)[...] = roi
             image = self._s.reshape(roi.shape)
         if not gradient:
-            return Observation(self._s, None, None, None, r.outside, image)
+            return Observation(self._s, None, None, None, outside, image)
         g = self._g
         if exact:
-            G = r.gradient
             Gi = G if self.kind == "matrix" else G[self.c]  # margin 0 with the exact gradient
             for a in range(3):
                 g[a].reshape(Gi.shape[:-1])[...] = Gi[..., a]
@@ -432,7 +433,7 @@ class Sensor:
             win = np.ascontiguousarray(imgs[self.c][cr])
             gx, gy, gz = self._estimator.update(win, odometry)
             g[0], g[1], g[2] = gx.reshape(-1), gy.reshape(-1), gz.reshape(-1)
-        return Observation(self._s, g[0], g[1], g[2], r.outside, image)
+        return Observation(self._s, g[0], g[1], g[2], outside, image)
 
     def reference_gradient(self, T: np.ndarray):
         """∇I at pose T by 3-D filters (for L_s*): 2-D probes use 5 parallel images.
@@ -476,15 +477,6 @@ class Sensor:
 
 class FrameError(ValueError):
     """An external image does not fit the geometry of the sensor (size changed)."""
-
-
-class _Rendered:
-    """What :meth:`Sensor._render` returns for an external image: only ``outside``."""
-
-    __slots__ = ("outside",)
-
-    def __init__(self, outside):
-        self.outside = outside
 
 
 def desired_outside_message(outside: float, sensor: Sensor) -> str:

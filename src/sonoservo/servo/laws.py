@@ -18,7 +18,7 @@ import numpy as np
 
 
 __all__ = ["ControlConfig", "control_velocity", "saturate", "visual_error", "is_singular",
-           "spectrum", "difference_image"]
+           "spectrum", "scaled_solve", "difference_image"]
 
 
 @dataclass
@@ -88,10 +88,20 @@ def control_velocity(H: np.ndarray, b: np.ndarray, gain: float, law: str = "gn",
     Raises ``np.linalg.LinAlgError`` when H is singular.
     """
     A = H if law == "gn" else H + mu * np.diag(np.diag(H))
-    # scale to unit diagonal: the translation and rotation columns differ by ~1/depth²
+    return -gain * scaled_solve(A, b)
+
+
+def scaled_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x = A⁻¹ b for a 6×6 normal matrix, solved on its unit-diagonal scaling (the translation
+    and rotation columns of L̂ differ by ~1/depth²). Raises ``np.linalg.LinAlgError`` when A
+    is singular.
+
+    >>> import numpy as np
+    >>> scaled_solve(np.diag([4.0, 1e-6, 1, 1, 1, 1]), np.array([8.0, 1e-6, 0, 0, 0, 1])).round(6).tolist()
+    [2.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    """
     d = np.sqrt(np.maximum(np.diag(A), 1e-300))
-    x = np.linalg.solve(A / np.outer(d, d), b / d) / d
-    return -gain * x
+    return np.linalg.solve(A / np.outer(d, d), b / d) / d
 
 
 def saturate(v: np.ndarray, max_linear: float, max_angular: float) -> tuple[np.ndarray, bool]:

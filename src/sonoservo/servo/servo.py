@@ -60,9 +60,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sonoservo import se3
 from sonoservo.features.online import init_motion_twist
 from sonoservo.servo.interaction import normal_equations
-from sonoservo.servo.laws import ControlConfig, control_velocity, saturate, spectrum, visual_error
+from sonoservo.servo.laws import ControlConfig, control_velocity, saturate, scaled_solve, spectrum, visual_error
 from sonoservo.servo.schedule import CoarseToFine
 from sonoservo.servo.stops import StopConfig, StopMonitor, StopReason
 
@@ -148,13 +149,16 @@ HISTORY_COLUMNS = ("iteration", "visual_error", "correlation", "condition", "sig
                    "wz_deg_s", "ffx_mm_s", "ffy_mm_s", "ffz_mm_s", "ffwx_deg_s", "ffwy_deg_s", "ffwz_deg_s")
 _HC = {c: i for i, c in enumerate(HISTORY_COLUMNS)}
 _MMDEG = np.array([1e3, 1e3, 1e3, 180 / np.pi, 180 / np.pi, 180 / np.pi])
+#: from the SI values a step stores to the columns' units (σ m → mm, twists → mm/s, deg/s)
+_TO_UNITS = np.concatenate([[1.0, 1.0, 1.0, 1.0, 1e3, 1.0, 1.0, 1.0], _MMDEG, _MMDEG])
 
 
 class ServoHistory:
     """Every step of a servo, as named columns (:data:`HISTORY_COLUMNS`, mm/deg units).
 
-    Rows are stored in one growing array (amortised O(1) per step); ``history["visual_error"]``
-    is a column, ``len(history)`` the number of steps, :meth:`to_csv` writes them.
+    Rows are stored in SI in one growing array (amortised O(1) per step) and converted to the
+    columns' units when read: ``history["visual_error"]`` is a column, ``len(history)`` the
+    number of steps, :meth:`to_csv` writes them.
 
     >>> h = ServoHistory()
     >>> len(h), h.columns[:3]
@@ -177,25 +181,20 @@ class ServoHistory:
         if self._n == len(self._a):
             self._a = np.concatenate([self._a, np.zeros_like(self._a)])
         r = self._a[self._n]
-        r[0] = cmd.iteration
-        r[1] = cmd.visual_error
-        r[2] = cmd.correlation
-        r[3] = cmd.condition
-        r[4] = cmd.sigma * 1e3
-        r[5] = cmd.outside
-        r[6] = cmd.open_loop
-        r[7] = cmd.saturated
-        np.multiply(cmd.twist, _MMDEG, out=r[8:14])
-        np.multiply(cmd.feedforward, _MMDEG, out=r[14:20])
+        r[:8] = (cmd.iteration, cmd.visual_error, cmd.correlation, cmd.condition, cmd.sigma, cmd.outside,
+                 cmd.open_loop, cmd.saturated)
+        r[8:14] = cmd.twist
+        r[14:20] = cmd.feedforward
         self._n += 1
 
     @property
     def array(self) -> np.ndarray:
-        """(steps, len(columns)) view of the rows."""
-        return self._a[: self._n]
+        """(steps, len(columns)) the rows in the columns' units (a copy)."""
+        return self._a[: self._n] * _TO_UNITS
 
     def __getitem__(self, name: str) -> np.ndarray:
-        return self._a[: self._n, _HC[name]]
+        i = _HC[name]
+        return self._a[: self._n, i] * _TO_UNITS[i]
 
     def to_csv(self, path) -> None:
         """Write the rows with a header line (comma separated)."""
@@ -221,10 +220,9 @@ def open_loop_init_twist(k: int, fc) -> np.ndarray:
 
 
 def _solve(H: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """x = H⁻¹ b with unit-diagonal scaling (translation and rotation columns differ a lot)."""
-    d = np.sqrt(np.maximum(np.diag(H), 1e-300))
+    """x = H⁻¹ b (:func:`~sonoservo.servo.laws.scaled_solve`), least squares when H is singular."""
     try:
-        return np.linalg.solve(H / np.outer(d, d), b / d) / d
+        return scaled_solve(H, b)
     except np.linalg.LinAlgError:
         return np.linalg.lstsq(H, b, rcond=None)[0]
 
@@ -252,10 +250,8 @@ class IntensityServo:
         fc = sensor.cfg
         cc = self.cfg.control
         tracking = self.cfg.task == "tracking"
-        sm = fc.smoothing
-        self.schedule = (CoarseToFine(sm, patience=fc.c2f_patience)
-                         if (len(sm) > 1 and not tracking) else None)
-        sigma0 = sm[-1] if tracking else sm[0]
+        self.schedule = self._new_schedule()
+        sigma0 = fc.smoothing[-1] if tracking else fc.smoothing[0]
         if sensor.sigma != sigma0:
             sensor.set_sigma(sigma0)
         self.need_gradient = cc.matrix != "desired"
@@ -274,6 +270,13 @@ class IntensityServo:
         self._b = np.empty(6)
         self._H2 = np.empty((6, 6))
         self._b2 = np.empty(6)
+
+    def _new_schedule(self) -> CoarseToFine | None:
+        """The coarse-to-fine schedule of a positioning task (None: one σ, or tracking)."""
+        fc = self.sensor.cfg
+        if len(fc.smoothing) == 1 or self.cfg.task == "tracking":
+            return None
+        return CoarseToFine(fc.smoothing, patience=fc.c2f_patience)
 
     # -- the desired image ----------------------------------------------------------------
     def set_desired(self, frame) -> None:
@@ -299,8 +302,8 @@ class IntensityServo:
         self._g_star = None
         if self.cfg.control.matrix != "current":
             gs = self.desired_gradient
-            self._H_star = normal_equations(*gs, sensor.x, sensor.y, self._z(), self._zeros)[0]
-            singular, self._cond_star = spectrum(self._H_star, self.cfg.stop.rcond)
+            H_star = normal_equations(*gs, sensor.x, sensor.y, self._z(), self._zeros)[0]
+            singular, self._cond_star = spectrum(H_star, self.cfg.stop.rcond)
             if singular:
                 raise ValueError("the desired interaction matrix is singular: the desired ROI has no texture")
             self._gm = np.empty((3, n), np.float32) if self.cfg.control.matrix == "mean" else None
@@ -350,6 +353,26 @@ class IntensityServo:
         self._has_prev = False
         self._n_low = 0
 
+    def warm_up(self, frame) -> None:
+        """Run every kernel of a step once at ``frame``: numba loads (or compiles) a kernel at its
+        first call, tenths of a second to seconds that must not fall inside a timed loop. The
+        on-line estimator takes its no-motion and its sample paths; it is reset afterwards, and
+        the servo's own state is untouched."""
+        sensor = self.sensor
+        sensor.reset()
+        ob = sensor.observe(frame)
+        if self.online:
+            sensor.observe(frame, odometry=np.eye(4))
+            step = np.eye(4)
+            step[2, 3] = 2.0 * sensor.estimator.d0 + 1e-4   # one elevation step beyond d0: a gz sample
+            sensor.observe(frame, odometry=step)
+            ob = sensor.observe(frame, odometry=se3.inv(step))
+        if ob.gx is not None:
+            zeros = np.zeros(sensor.n_features, np.float32)
+            normal_equations(ob.gx, ob.gy, ob.gz, sensor.x, sensor.y,
+                             sensor.z if sensor.z is not None else zeros, zeros)
+        sensor.reset()
+
     def reset(self) -> None:
         """Forget the run (steps, history, predictor); keep the desired image."""
         self.k = 0
@@ -358,7 +381,7 @@ class IntensityServo:
         if self.predictor is not None:
             self.predictor.reset()
         if self.schedule is not None:
-            self.schedule = CoarseToFine(self.sensor.cfg.smoothing, patience=self.sensor.cfg.c2f_patience)
+            self.schedule = self._new_schedule()
             self.sensor.set_sigma(self.schedule.sigma)
         if self._frame_star is not None:
             self.set_desired(self._frame_star)
@@ -391,20 +414,19 @@ class IntensityServo:
         j = k - self._k_open
         open_loop = self.online and j < _OPEN_LOOP_REPEATS * self.n_open and (
             j < self.n_open or sensor.estimator.n_samples == 0)
-        reason, message, cond, sat = None, "", float("nan"), False
-        v = None
+        v, cond, sat = None, float("nan"), False
         if applied_twist is not None and self._has_prev:
             self._v_prev = np.asarray(applied_twist, float)
         reason = self.monitor.check_safety(ob.outside)
+        message = self.monitor.message if reason is not None else ""
         if reason is None and not math.isfinite(C):
-            reason, self.monitor.message = StopReason.DIVERGED, "non-finite visual error"
+            reason, message = StopReason.DIVERGED, "non-finite visual error"
         if reason is None and open_loop:
             v = open_loop_init_twist(j % self.n_open, sensor.cfg)
         elif reason is None:
-            v, reason, cond, sat = self._law(ob, e, target_twist)
+            v, reason, message, cond, sat = self._law(ob, e, target_twist)
         if reason is None and not open_loop:
-            reason = self._closed_loop_stops(k, C, rho, v)
-        message = self.monitor.message if reason is not None else ""
+            reason, message = self._closed_loop_stops(k, C, rho, v)
         if reason is None and open_loop and k + 1 >= self.cfg.stop.max_iter:
             reason = StopReason.ITERATION_LIMIT
             message = f"iteration limit {self.cfg.stop.max_iter} reached during the open-loop start"
@@ -418,8 +440,9 @@ class IntensityServo:
                 reason, message = None, ""
         if reason is not None or v is None:
             v = np.zeros(6)
-        np.copyto(self._s_prev, s)
-        self._rev_prev = sensor.revision
+        if self.predictor is not None:   # the feed-forward's next measurement compares with s
+            np.copyto(self._s_prev, s)
+            self._rev_prev = sensor.revision
         self._has_prev = True
         self._v_prev = v
         cmd = Command(v, reason, message, C, rho, cond, sigma, ob.outside, bool(open_loop), bool(sat),
@@ -452,7 +475,7 @@ class IntensityServo:
         return gm[0], gm[1], gm[2]
 
     def _law(self, ob, e, target_twist):
-        """(v, reason, condition, saturated) of the control law with the optional feed-forward."""
+        """(v, reason, message, condition, saturated) of the law with the optional feed-forward."""
         cc = self.cfg.control
         sensor = self.sensor
         gL = self._gradient_for_law(ob)
@@ -463,16 +486,12 @@ class IntensityServo:
         else:
             singular, cond = spectrum(H, self.cfg.stop.rcond)
             if singular:
-                self.monitor.message = "L̂ᵀL̂ is singular (no image gradient in the ROI)"
-                return None, StopReason.SINGULAR, cond, False
+                return None, StopReason.SINGULAR, "L̂ᵀL̂ is singular (no image gradient in the ROI)", cond, False
         v = control_velocity(H, b, cc.gain, cc.law, cc.mu)
         if self.predictor is not None:
             v = v + self._predict(gL, H, target_twist)
         v, sat = saturate(v, cc.max_linear_speed, cc.max_angular_speed)
-        if not np.all(np.isfinite(v)):
-            self.monitor.message = "non-finite twist"
-            return None, StopReason.DIVERGED, cond, sat
-        return v, None, cond, sat
+        return v, None, "", cond, sat
 
     def _predict(self, gL, H, target_twist) -> np.ndarray:
         """The predicted target twist: measured as v_meas = v_applied − (L̂ᵀL̂)⁻¹L̂ᵀ(s_k − s_k−1)/dt
@@ -491,22 +510,23 @@ class IntensityServo:
             self.feedforward = np.asarray(self.predictor.update(vm), float)
         return self.feedforward
 
-    def _closed_loop_stops(self, k, C, rho, v) -> StopReason | None:
-        """The task's stop tests after a closed-loop step."""
+    def _closed_loop_stops(self, k, C, rho, v) -> tuple[StopReason | None, str]:
+        """The task's stop tests after a closed-loop step: (reason or None, message)."""
         st = self.cfg.stop
-        if self.cfg.task == "tracking":
+        if self.cfg.task == "tracking":   # (positioning: the monitor's update tests the same)
+            if not np.all(np.isfinite(v)):
+                return StopReason.DIVERGED, "non-finite twist"
             if st.loss_correlation > 0:
                 self._n_low = self._n_low + 1 if rho < st.loss_correlation else 0
                 if self._n_low >= st.loss_patience:
-                    self.monitor.message = (f"image correlation to the desired one ρ = {rho:.2f} stayed below "
-                                            f"{st.loss_correlation} for {st.loss_patience} iterations "
-                                            f"(visual error {C:.1f} grey levels)")
-                    return StopReason.TARGET_LOST
+                    return StopReason.TARGET_LOST, (f"image correlation to the desired one ρ = {rho:.2f} stayed "
+                                                    f"below {st.loss_correlation} for {st.loss_patience} "
+                                                    f"iterations (visual error {C:.1f} grey levels)")
             if k + 1 >= st.max_iter:
-                self.monitor.message = f"iteration limit {st.max_iter} reached"
-                return StopReason.ITERATION_LIMIT
-            return None
-        return self.monitor.update(k, C, v)
+                return StopReason.ITERATION_LIMIT, f"iteration limit {st.max_iter} reached"
+            return None, ""
+        reason = self.monitor.update(k, C, v)
+        return reason, (self.monitor.message if reason is not None else "")
 
     def _schedule(self, C, reason) -> bool:
         """Advance the coarse-to-fine schedule; on a switch re-measure the desired image."""

@@ -52,7 +52,6 @@ from threadpoolctl import threadpool_limits
 
 from sonoservo import se3
 from sonoservo.features.sensor import FeatureConfig, FrameError, Sensor
-from sonoservo.servo.interaction import normal_equations
 from sonoservo.servo.laws import ControlConfig
 from sonoservo.servo.safety import SafetyConfig, SafetySupervisor
 from sonoservo.servo.servo import IntensityServo, ServoConfig
@@ -66,7 +65,6 @@ __all__ = [
     "FrameError",
     "LiveConfig",
     "make_sensor_for",
-    "warm_up",
     "LiveResult",
     "run_live",
 ]
@@ -163,21 +161,6 @@ def make_sensor_for(shape, spacing, config: LiveConfig) -> Sensor:
     in-plane pre-filter, on-line gz (:meth:`~sonoservo.features.sensor.Sensor.for_images`)."""
     return Sensor.for_images(shape, spacing, config.features, roi_size=config.roi_size,
                              roi_offset=config.roi_offset, black_level=config.black_level)
-
-
-def warm_up(sensor: Sensor) -> None:
-    """Run every kernel of the loop once on dummy images: numba loads (or compiles) a kernel at
-    its first call, which takes from tenths of a second to seconds — not to be paid inside the
-    servo loop. The sensor is reset afterwards."""
-    H, W = sensor.probe.height, sensor.probe.width
-    img = np.random.default_rng(0).uniform(0, 255, (H, W)).astype(np.float32)
-    sensor.reset()
-    sensor.observe(img)
-    M = np.eye(4)
-    M[2, 3] = 2.0 * sensor.estimator.d0 + 1e-4  # one elevation step: a gz sample
-    ob = sensor.observe(img, odometry=M)
-    normal_equations(ob.gx, ob.gy, ob.gz, sensor.x, sensor.y, None, np.zeros(sensor.n_features, np.float32))
-    sensor.reset()
 
 
 @dataclass
@@ -285,9 +268,9 @@ class _Live:
         """Sensor of the frame geometry, warm-up, the desired image, the watchdog armed."""
         cfg = self.cfg
         self.sensor = make_sensor_for(frame.image.shape, frame.spacing, cfg)
-        warm_up(self.sensor)
         stop = dataclasses.replace(cfg.stop, max_outside=1.0)   # "no echo" is the supervisor's test
         self.servo = IntensityServo(self.sensor, ServoConfig(control=cfg.control, stop=stop, period=cfg.period))
+        self.servo.warm_up(frame.image)
         key0 = (frame.message_id, frame.timestamp)
         if desired is None:
             self.servo.set_desired(frame.image)
@@ -394,8 +377,9 @@ class _Live:
                 sent, sat = d.v, len(d.saturated)
             elif not d.ok:
                 reason, message = d.reason, d.message
-        self.t_loop += time.perf_counter() - t0
-        self.record(frame, cmd, M, sent, sat, (time.perf_counter() - t0))
+        dt_it = time.perf_counter() - t0
+        self.t_loop += dt_it
+        self.record(frame, cmd, M, sent, sat, dt_it)
         if reason is not None:
             return reason, message
         if self.progress is not None and self.k % 25 == 0:

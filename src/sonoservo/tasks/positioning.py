@@ -23,7 +23,6 @@ from sonoservo import se3
 from sonoservo.features.sensor import FeatureConfig, Sensor, make_sensor
 from sonoservo.imaging.probes import geometry_mm
 from sonoservo.imaging.volume import Volume
-from sonoservo.servo.interaction import normal_equations
 from sonoservo.servo.laws import ControlConfig, visual_error
 from sonoservo.servo.servo import IntensityServo, ServoConfig
 from sonoservo.servo.stops import StopConfig, StopReason
@@ -110,6 +109,16 @@ class SetupConfig:
             raise ValueError("contact_stiffness (N/m) and force_gain (1/s) must be > 0, force_noise (N) ≥ 0")
 
 
+    def noise_models(self, sensor, rng):
+        """Set the pixel noise on ``sensor`` (None without) and return the pose-measurement
+        noise (None without), each seeded from ``rng`` in that order."""
+        from sonoservo.sim.noise import IntensityNoise, PoseNoise
+
+        sensor.noise = (functools.partial(IntensityNoise(self.intensity_noise, seed=rng.integers(2**63)).apply,
+                                          inplace=True)
+                        if self.intensity_noise > 0 else None)
+        return PoseNoise(*self.pose_noise, seed=rng.integers(2**63)) if max(self.pose_noise) > 0 else None
+
     def make_probe(self):
         """The probe model: ``probe_model``, or the paper's probe of kind ``probe``."""
         if self.probe_model is not None:
@@ -160,33 +169,6 @@ class PositioningConfig(SetupConfig):
                                  desired_pose=tuple(se3.vector_from_mm_deg(desired_pose)), **kw)
 
 
-def _noise_models(cfg, sensor, rng):
-    """The pixel noise (set on the sensor) and the pose-measurement noise of a set-up."""
-    from sonoservo.sim.noise import IntensityNoise, PoseNoise
-
-    sensor.noise = (functools.partial(IntensityNoise(cfg.intensity_noise, seed=rng.integers(2**63)).apply,
-                                      inplace=True)
-                    if cfg.intensity_noise > 0 else None)
-    return PoseNoise(*cfg.pose_noise, seed=rng.integers(2**63)) if max(cfg.pose_noise) > 0 else None
-
-
-def _warm_up(sensor, servo, T_des) -> None:
-    """Load every compiled kernel of the loop once, outside the timed loop (the first call of a
-    numba kernel loads it), including the on-line estimator's sample path."""
-    sensor.reset()
-    ob = sensor.observe(T_des)
-    if servo.online:
-        sensor.observe(T_des, odometry=np.eye(4))
-        step = se3.pose_from_vector(np.array([0.0, 0.0, 1e-3, 0.0, 0.0, 0.0]))
-        sensor.observe(T_des @ step, odometry=step)
-        ob = sensor.observe(T_des, odometry=se3.inv(step))
-    e = np.zeros(sensor.n_features, np.float32)
-    z = sensor.z if sensor.z is not None else e
-    if ob.gx is not None:
-        normal_equations(ob.gx, ob.gy, ob.gz, sensor.x, sensor.y, z, e)
-    sensor.reset()
-
-
 def _record(trace, k, cmd, err, dt, dt_it):
     trace[k, "iteration"] = k
     trace[k, "time_s"] = k * dt
@@ -220,7 +202,7 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
     if sensor is None:
         sensor = make_sensor(volume, cfg.probe, fc, probe=cfg.make_probe())
     rng = np.random.default_rng(cfg.seed)
-    pose_noise = _noise_models(cfg, sensor, rng)
+    pose_noise = cfg.noise_models(sensor, rng)
     sensor.reset()
     geometry = geometry_mm(sensor.probe)  # before the force control shifts the ROI
     dt = cfg.period
@@ -244,7 +226,7 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
     initial_img = None
     cmd = None
     t_loop = 0.0
-    _warm_up(sensor, servo, T_des)
+    servo.warm_up(T_des)   # outside the timed loop
     with threadpool_limits(1):
         for k in range(nmax):
             t0 = time.perf_counter()
@@ -297,18 +279,18 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
         extra=_extra(cfg, geometry, servo.floors, contact, T_des, poses[0]),
     )
 
+
 def _extra(cfg, geometry, floors, contact, T_des, pose0) -> dict:
     """result.json's fields of a positioning run beside the outcome: its settings and floors."""
-    fc, dt = cfg.features, cfg.period
-    poses = [pose0]
+    fc = cfg.features
     return {"probe": cfg.probe, "probe_geometry": geometry, "gradient": fc.gradient,
-               "matrix": cfg.control.matrix, "law": cfg.control.law,
-               "gain": cfg.control.gain, "period_s": dt, "smoothing_mm": [s * 1e3 for s in fc.smoothing],
-               "prefilter": fc.prefilter, "noise_floor": floors[0], "robot": cfg.robot, "odometry": cfg.odometry,
-               "noise_velocity_floor": [float(floors[1] * 1e3), float(np.rad2deg(floors[2]))],
-               "force_setpoint_n": cfg.force,
-               "final_force_n": (contact.last_force if contact is not None else None),
-               "intensity_noise_variance": cfg.intensity_noise,
-               "pose_noise": [cfg.pose_noise[0] * 1e3, float(np.rad2deg(cfg.pose_noise[1]))],
-               "calibration_error": [float(x) for x in se3.mm_deg_from_vector(cfg.calibration_error)],
-               "initial_pose_error": [float(x) for x in se3.mm_deg_from_pose(se3.inv(T_des) @ poses[0])]}
+            "matrix": cfg.control.matrix, "law": cfg.control.law,
+            "gain": cfg.control.gain, "period_s": cfg.period, "smoothing_mm": [s * 1e3 for s in fc.smoothing],
+            "prefilter": fc.prefilter, "noise_floor": floors[0], "robot": cfg.robot, "odometry": cfg.odometry,
+            "noise_velocity_floor": [float(floors[1] * 1e3), float(np.rad2deg(floors[2]))],
+            "force_setpoint_n": cfg.force,
+            "final_force_n": (contact.last_force if contact is not None else None),
+            "intensity_noise_variance": cfg.intensity_noise,
+            "pose_noise": [cfg.pose_noise[0] * 1e3, float(np.rad2deg(cfg.pose_noise[1]))],
+            "calibration_error": [float(x) for x in se3.mm_deg_from_vector(cfg.calibration_error)],
+            "initial_pose_error": [float(x) for x in se3.mm_deg_from_pose(se3.inv(T_des) @ pose0)]}

@@ -68,7 +68,6 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
-from functools import partial
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -91,7 +90,6 @@ from sonoservo.tasks.trace import Trace
 from sonoservo.imaging.volume import Volume
 from sonoservo.sim.motion import Motion, SinusoidalMotion, StaticMotion, twist_in_frame
 from sonoservo.sim.motion_spec import parse_motion
-from sonoservo.sim.noise import IntensityNoise, PoseNoise
 
 __all__ = ["TrackingConfig", "TrackingResult", "run_tracking", "TRACE_COLUMNS", "FIG9_MOTION",
            "proportional_lag"]
@@ -251,6 +249,7 @@ class _Run:
     gzs_norm2: float
     roi0: tuple = (0, 0)
     geometry: dict | None = None
+    n_free: int = 0       # consecutive iterations with the force below 10 % of its set point
     t_loop: float = 0.0
     n_loop: int = 0
     n_sat: int = 0
@@ -266,10 +265,7 @@ def _setup(volume, cfg: TrackingConfig, sensor) -> _Run:
     elif sensor.kind != cfg.probe:
         raise ValueError(f"sensor: a {sensor.kind} probe sensor was given for a {cfg.probe} task")
     rng = np.random.default_rng(cfg.seed)
-    sensor.noise = (partial(IntensityNoise(cfg.intensity_noise, seed=rng.integers(2**63)).apply, inplace=True)
-                    if cfg.intensity_noise > 0 else None)
-    pose_noise = (PoseNoise(*cfg.pose_noise, seed=rng.integers(2**63))
-                  if max(cfg.pose_noise) > 0 else None)
+    pose_noise = cfg.noise_models(sensor, rng)
     dt = cfg.period
     kf = (TargetVelocityKalman(dt, q=np.repeat(cfg.kalman_q, 3), r=np.repeat(cfg.kalman_r, 3),
                                predict_ahead=cfg.kalman_ahead, order=cfg.kalman_order)
@@ -278,7 +274,6 @@ def _setup(volume, cfg: TrackingConfig, sensor) -> _Run:
     T_des = se3.pose_from_vector(np.asarray(cfg.desired_pose, float))    # desired image in F_v
     servo = IntensityServo(sensor, ServoConfig(control=cfg.control, period=dt, task="tracking",
                                                stop=cfg.stop_config()), predictor=kf)
-    sensor.reset()
     servo.set_desired(T_des)
     n_pre = servo.n_open
     gstar = servo.desired_gradient
@@ -305,7 +300,7 @@ def _setup(volume, cfg: TrackingConfig, sensor) -> _Run:
 
 def _force_step(run: _Run, cmd, Hc, t):
     """Eq. 34–35 on y_p (with the feed-forward of the target's y twist), the contact-lost test
-    and the ROI shift that follows the anatomy. Returns (twist, reason, message, shifted)."""
+    and the ROI shift that follows the anatomy. Returns (twist, reason or None, message)."""
     cfg, contact, sensor = run.cfg, run.contact, run.sensor
     v = contact.law(Hc, cmd.twist)
     if run.kf is not None:  # the predicted target twist is fed forward on y_p too
@@ -366,7 +361,6 @@ def _loop(run: _Run, progress):
     v_prev = np.zeros(6)
     M_prev = None
     f_prev = cfg.force     # the last measured contact force (N); at t = 0 the set point holds
-    run.n_free = 0
     reason = message = t_lost = None
     k = -1
     for k in range(nmax):
