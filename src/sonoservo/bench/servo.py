@@ -16,49 +16,54 @@ from sonoservo.bench.stages import BenchContext, StageRun, register_stage
 from sonoservo.servo.servo import IntensityServo, ServoConfig
 from sonoservo.servo.stops import StopConfig
 from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D
-from sonoservo.features.sensor import FeatureConfig, make_sensor
+from sonoservo.features.sensor import DEFAULT_SMOOTHING, FeatureConfig, Sensor
 
 __all__ = ["servo_iteration_setup"]
 
 
 def servo_iteration_setup(kind: str, gradient: str, probe_factory=None):
-    """A stage setup timing one :meth:`IntensityServo.step` (+ the pose update of a free
-    probe) for ``kind`` / ``gradient``, past the on-line estimator's open-loop start."""
+    """A stage setup timing one closed-loop :meth:`IntensityServo.step` (+ the pose update of a
+    free probe) for ``kind`` / ``gradient``, after the on-line estimator's open-loop start."""
 
     def setup(ctx: BenchContext) -> StageRun:
         key = ("volumes", id(ctx.volume))
         volumes = ctx.extras.setdefault(key, {})
         probe = probe_factory() if probe_factory else None
-        fc = FeatureConfig(gradient=gradient)
         if probe is None:
             probe = {"2d": Probe2D, "motorized": MotorizedProbe, "matrix": MatrixProbe}[kind]()
-        sensor = make_sensor(ctx.volume, kind, fc, probe=probe)
-        sensor._volumes.update(volumes)
-        sensor.set_sigma(fc.smoothing[0])
-        volumes.update(sensor._volumes)
+        fc = FeatureConfig(gradient=gradient, smoothing=DEFAULT_SMOOTHING[:1])   # one σ: no schedule
+        sensor = Sensor(ctx.volume, probe, fc, volumes=volumes)   # the smoothed volume made once per run
         # a run that never stops: the stage times the iteration, not a task
         servo = IntensityServo(sensor, ServoConfig(stop=StopConfig(max_iter=10**9, stall_patience=10**9,
                                                                    diverge_patience=10**9)))
-        servo.schedule = None   # stay at the first σ
         servo.set_desired(np.eye(4))
-        T0 = se3.pose_from_mm_deg([1.0, -1.0, 0.5, 1.0, -1.0, 1.0])
-        # ±0.3 mm elevation and 0.1° back and forth: the estimator takes samples
+        T = se3.pose_from_mm_deg([1.0, -1.0, 0.5, 1.0, -1.0, 1.0])
+        prev = None
+        # the open-loop start moves the probe as commanded: the on-line estimator learns gz
+        for _ in range(servo.n_open):
+            cmd = servo.step(T, odometry=None if prev is None else se3.inv(prev) @ T)
+            prev, T = T, T @ se3.exp_twist(cmd.twist * 0.04)
+        # then ±0.25 mm elevation and 0.1° back and forth around that pose: the closed-loop
+        # iteration of a run between two gz samples (the motion stays below the sample threshold)
+        T0 = T
         steps = [se3.exp_twist(np.array([0.0, 0.0, d, 0.0, 0.0, np.deg2rad(0.1) * np.sign(d)]))
-                 for d in (0.3e-3, -0.3e-3)]
-        state = {"T": T0, "prev": None, "k": 0}
+                 for d in (0.25e-3, -0.25e-3)]
+        state = {"T": T0 @ steps[0], "prev": prev, "k": 0}
 
         def iteration():
             T = state["T"]
-            odo = None if state["prev"] is None else se3.inv(state["prev"]) @ T
-            cmd = servo.step(T, odometry=odo)
+            prev = state["prev"]
+            cmd = servo.step(T, odometry=None if prev is None else se3.inv(prev) @ T)
             T @ se3.exp_twist(cmd.twist * 0.04)  # the integration of a free-flying probe
             state["prev"] = T
             state["k"] += 1
             state["T"] = T0 @ steps[state["k"] % 2]
             return cmd
 
-        for _ in range(servo.n_open + 2):   # past the open-loop start: the closed-loop iteration
-            iteration()
+        for _ in range(2):
+            if iteration().stop:   # a stopped servo computes no law: that would time nothing real
+                raise RuntimeError(f"bench stage {kind}/{gradient}: the servo stopped: "
+                                   "the stage must time a closed-loop iteration")
         return StageRun(iteration, None, samples=sensor.n_features, reference_name="")
 
     return setup
