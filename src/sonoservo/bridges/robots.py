@@ -39,20 +39,9 @@ import time
 import numpy as np
 
 from sonoservo.bridges import robot_base, robot_hardware
-from sonoservo.bridges.robot_base import (
-    RobotError,
-    RobotInterface,
-    _limits,
-    _pose,
-    _twist,
-    clamp_twist,
-    twist_base_to_probe,
-    twist_probe_to_base,
-    twist_probe_to_tool,
-    twist_tool_to_probe,
-    wrench_to_probe,
-)
-from sonoservo.bridges.robot_hardware import FrankaRobot, ROS2Robot, URRobot
+from sonoservo.bridges.robot_base import *  # noqa: F401,F403 (the interface and frame conversions)
+from sonoservo.bridges.robot_base import _limits, _pose, _twist
+from sonoservo.bridges.robot_hardware import *  # noqa: F401,F403 (UR, Franka, ROS 2)
 from sonoservo.sim.carriers import FreeProbe
 
 __all__ = ["SimRobot", "IGTLRobot", "make_robot", "ROBOT_NAMES", *robot_base.__all__, *robot_hardware.__all__]

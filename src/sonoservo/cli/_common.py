@@ -5,7 +5,6 @@ CLI units are mm and degrees; everything is converted to SI here, once.
 
 from __future__ import annotations
 
-import json
 import re
 import sys
 import time
@@ -17,6 +16,7 @@ from sonoservo.servo.laws import ControlConfig
 from sonoservo.servo.stops import StopConfig
 from sonoservo.se3 import vector_from_mm_deg
 from sonoservo.features.sensor import GRADIENTS, FeatureConfig
+from sonoservo.tasks.results import write_json  # noqa: F401 (C.write_json)
 
 DEFAULT_GRADIENT = {"2d": "online", "motorized": "weighted", "matrix": "filters"}
 
@@ -354,18 +354,15 @@ def out_dir(path) -> Path:
     return d
 
 
-def write_json(path, obj):
-    Path(path).write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if hasattr(o, "value"):
-        return o.value
-    raise TypeError(f"not JSON serialisable: {type(o)}")
+def write_result(out, res, t0=None, **fields) -> dict:
+    """DIR/result.json of a run: its summary, then ``fields`` (the volume, the link, …), then the
+    wall time since ``t0`` (time.time()) when given. Returns what was written."""
+    s = res.summary()
+    s.update(fields)
+    if t0 is not None:
+        s["wall_time_s"] = round(time.time() - t0, 2)
+    write_json(Path(out) / "result.json", s)
+    return s
 
 
 def write_trace(path, columns, rows):

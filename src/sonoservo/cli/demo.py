@@ -39,9 +39,7 @@ def run(args) -> int:
     prog.close()
     video = None if args.no_video else out / "run.mp4"
     write_outputs(res, sensor, out, video=video, period=cfg.period)
-    s = res.summary()
-    s["volume"] = volume.source
-    C.write_json(out / "result.json", s)
+    C.write_result(out, res, volume=volume.source)
     print_summary(res, out)
     if video:
         print(f"  video: {video}")

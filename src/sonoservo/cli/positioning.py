@@ -70,10 +70,7 @@ def run(args) -> int:
     res = run_positioning(volume, cfg, sensor=sensor, progress=prog)
     prog.close()
     write_outputs(res, sensor, out, video=args.video, period=cfg.period)
-    s = res.summary()
-    s["volume"] = volume.source
-    s["wall_time_s"] = round(time.time() - t0, 2)
-    C.write_json(out / "result.json", s)
+    C.write_result(out, res, t0, volume=volume.source)
     print_summary(res, out)
     return 0
 

@@ -260,11 +260,7 @@ def run(args) -> int:
                 print(f"sonoservo run: warning: closing the robot: {exc}")
         source.close()
     C.write_trace(out / "trace.csv", LIVE_TRACE_COLUMNS, res.trace)
-    s = res.summary()
-    s["igtl"] = f"{host}:{port}"
-    s["desired_source"] = args.desired or "first image"
-    s["wall_time_s"] = round(time.time() - t0, 2)
-    C.write_json(out / "result.json", s)
+    s = C.write_result(out, res, t0, igtl=f"{host}:{port}", desired_source=args.desired or "first image")
     if not args.no_plots and len(res.trace):
         write_plots(res, out)
     print(f"{res.reason.value}: {res.message}")

@@ -128,11 +128,7 @@ def run(args) -> int:
     res = run_tracking(volume, cfg, sensor=sensor, progress=prog)
     prog.close()
     write_outputs(res, out)
-    s = res.summary()
-    s["volume"] = volume.source
-    s["motion_spec"] = args.motion
-    s["wall_time_s"] = round(time.time() - t0, 2)
-    C.write_json(out / "result.json", s)
+    C.write_result(out, res, t0, volume=volume.source, motion_spec=args.motion)
     print_summary(res, out)
     return 0
 

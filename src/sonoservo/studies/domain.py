@@ -91,6 +91,7 @@ from sonoservo.studies.domain_store import (  # noqa: F401 (re-exported)
     volume_fingerprint,
 )
 from sonoservo.tasks.positioning import PositioningConfig, TaskResult, run_positioning
+from sonoservo.tasks.results import json_default, write_json
 
 
 __all__ = ["ACCEPTANCE_REGIONS", "CSV_COLUMNS", "FAILURE_REASONS", "OUTCOMES", "WORKER_ENV", "DomainSettings",
@@ -173,22 +174,12 @@ class DomainSettings:
         base.pop("seed")
         d = {"base": base, "seed": self.seed, "calibration_signs": self.calibration_signs,
              "converged_mm": self.converged_mm, "converged_deg": self.converged_deg}
-        return json.loads(json.dumps(d, default=_json_default))
+        return json.loads(json.dumps(d, default=json_default))
 
     def to_dict(self) -> dict:
         """All settings, JSON-ready (domain.json)."""
         return {**self.study_dict(), "translations_mm": list(self.translations_mm),
                 "rotations_deg": list(self.rotations_deg), "trials": self.trials}
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if hasattr(o, "value"):
-        return o.value
-    raise TypeError(f"not JSON serialisable: {type(o)}")
 
 
 @dataclass(frozen=True)
@@ -478,7 +469,7 @@ def run_domain(settings: DomainSettings, volume: Volume, out, volume_id: str | N
     summary["volume"] = {"id": vid, "fingerprint": fp}
     summary["this_call"] = {"runs": len(todo), "resumed_from": n_done, "wall_s": round(elapsed, 3),
                             "workers": n_workers, "scheduler": scheduler}
-    Path(out, "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default) + "\n")
+    write_json(Path(out, "summary.json"), summary)
     if plot:
         plot_domain(summary, Path(out) / "domain.png")
     if echo is not None:

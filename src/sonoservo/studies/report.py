@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from sonoservo.tasks.results import json_default  # the one encoder (re-exported)
+
 __all__ = [
     "ROW_KEYS",
     "STATUSES",
@@ -126,19 +128,6 @@ def text_table(rows: list[dict], width: int = 160) -> str:
 # ----------------------------------------------------------------------------------------
 # files
 # ----------------------------------------------------------------------------------------
-def json_default(o):
-    """JSON encoder for numpy scalars/arrays, enums and paths; NaN becomes None upstream."""
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    if isinstance(o, Path):
-        return str(o)
-    if hasattr(o, "value"):
-        return o.value
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
 def _no_nan(o):
     if isinstance(o, float) and not math.isfinite(o):
         return None

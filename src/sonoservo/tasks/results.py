@@ -12,14 +12,43 @@ grey levels.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from sonoservo.servo.stops import StopReason
 
 __all__ = ["TRACE_COLUMNS", "TRACE_GROUPS", "POSE_ERROR_COLUMNS", "TWIST_COLUMNS", "TaskResult",
-           "TRACKING_TRACE_COLUMNS", "TRACKING_TRACE_GROUPS", "TrackingResult"]
+           "TRACKING_TRACE_COLUMNS", "TRACKING_TRACE_GROUPS", "TrackingResult", "json_default",
+           "write_json"]
+
+
+def json_default(o):
+    """The JSON encoder of every file the project writes: numpy scalars and arrays, enums
+    (their value) and paths.
+
+    >>> import json, numpy as np
+    >>> json.dumps({"e": np.float32(0.5), "a": np.arange(2)}, default=json_default)
+    '{"e": 0.5, "a": [0, 1]}'
+    """
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    if hasattr(o, "value"):
+        return o.value
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def write_json(path, obj) -> Path:
+    """Write ``obj`` as indented JSON (:func:`json_default`) with a final newline."""
+    path = Path(path)
+    path.write_text(json.dumps(obj, indent=2, default=json_default) + "\n")
+    return path
 
 POSE_ERROR_COLUMNS = ["tx_mm", "ty_mm", "tz_mm", "rx_deg", "ry_deg", "rz_deg"]
 TWIST_COLUMNS = ["vx_mm_s", "vy_mm_s", "vz_mm_s", "wx_deg_s", "wy_deg_s", "wz_deg_s"]
