@@ -2,9 +2,12 @@
 ``sonoservo serve-sim`` over OpenIGTLink, twists to a robot, a safety supervisor between.
 
 Each received frame (:class:`~sonoservo.bridges.igtl.IGTLFrame`: image [v, u], pixel spacing,
-measured probe pose):
+measured probe pose) goes through one :meth:`IntensityServo.step
+<sonoservo.servo.servo.IntensityServo.step>` on a sensor of external images
+(:meth:`Sensor.for_images <sonoservo.features.sensor.Sensor.for_images>`), then the safety
+supervisor:
 
-1. the probe geometry comes from the frame (image size, pixel spacing; docs/MODEL.md §1 frame at the
+1. the probe geometry comes from the first frame (image size, pixel spacing; docs/MODEL.md §1 frame at the
    image centre); the ROI (``roi_size``, centred + ``roi_offset``, clipped so that the ROI and
    the margin the filters need fit in the image) is cut out with that margin;
 2. in-plane Gaussian pre-filter of σ = ``features.smoothing[0]`` (docs/MODEL.md §6.5);
@@ -14,7 +17,7 @@ measured probe pose):
    TRANSFORM paired with each frame (``odometry="image"``), the robot's ``pose()``
    (``"robot"``), or the first available (``"auto"``);
 5. the first frames command the open-loop elevation motion that initialises the estimator
-   (:func:`~sonoservo.tasks.positioning.open_loop_init_twist`, as :func:`~sonoservo.tasks.positioning.run_positioning`:
+   (:func:`~sonoservo.servo.servo.open_loop_init_twist`, as :func:`~sonoservo.tasks.positioning.run_positioning`:
    ``n_init`` frames out, and as many back with ``init_return``; repeated, at most 4 times, until
    the estimator has its first gz sample); then Gauss–Newton (or LM) on the current L̂:
    v = −λ (L̂ᵀL̂)⁻¹ L̂ᵀ(s − s*), saturated;
@@ -165,7 +168,7 @@ def make_sensor_for(shape, spacing, config: LiveConfig) -> Sensor:
 
 @dataclass
 class LiveResult(TaskResult):
-    """Outcome of :func:`run_live` (a :class:`~sonoservo.tasks.positioning.TaskResult`): ``trace`` has
+    """Outcome of :func:`run_live` (a :class:`~sonoservo.tasks.results.TaskResult`): ``trace`` has
     :data:`LIVE_TRACE_COLUMNS`; ``poses`` the measured poses (NaN where none);
     ``final_pose_error`` NaN when unknown; ``events`` the supervisor's events."""
 

@@ -298,7 +298,7 @@ def _setup(volume, cfg: TrackingConfig, sensor) -> _Run:
                 roi0=tuple(int(x) for x in sensor.probe.roi_offset), geometry=geometry_mm(sensor.probe))
 
 
-def _force_step(run: _Run, cmd, Hc, t):
+def _force_step(run: _Run, cmd, Hc):
     """Eq. 34–35 on y_p (with the feed-forward of the target's y twist), the contact-lost test
     and the ROI shift that follows the anatomy. Returns (twist, reason or None, message)."""
     cfg, contact, sensor = run.cfg, run.contact, run.sensor
@@ -309,11 +309,11 @@ def _force_step(run: _Run, cmd, Hc, t):
     reason = message = None
     if run.n_free >= cfg.loss_patience:
         reason = StopReason.CONTACT_LOST
-        message = (f"contact lost at t = {t:.2f} s: the measured force stayed below "
+        message = (f"contact lost: the measured force stayed below "
                    f"{0.1 * cfg.force:.2g} N (10 % of the {cfg.force:g} N set point) for "
                    f"{cfg.loss_patience} iterations; the proportional force law needs "
                    f"F − F* = v·k/λ_f to follow a skin moving at v: raise --force-gain or "
-                   f"feed the target velocity forward (--kalman)")
+                   f"feed the target velocity forward (--kalman)")   # the loop adds the time
         v = np.zeros(6)
     # the anatomy stays in the ROI: follow the depth change relative to the skin
     sensor.set_roi_offset(run.roi0[0], run.roi0[1] + roi_shift(contact.depth_change(), sensor.probe))
@@ -391,7 +391,7 @@ def _loop(run: _Run, progress):
         cmd = servo.step(T_img, odometry=odo, applied_twist=v_prev, target_twist=tt)
         v, reason, message = cmd.twist, cmd.reason, cmd.message
         if reason is None and run.contact is not None and phase:
-            v, reason, message = _force_step(run, cmd, Hc, t)
+            v, reason, message = _force_step(run, cmd, Hc)
             f_prev = run.contact.last_force
         T_ee = run.carrier.step(v, dt)
         v_prev = v
@@ -404,8 +404,8 @@ def _loop(run: _Run, progress):
         if reason is not None:
             if reason in (StopReason.TARGET_LOST, StopReason.ROI_OUT_OF_VOLUME, StopReason.CONTACT_LOST):
                 t_lost = t
-            if reason != StopReason.ITERATION_LIMIT and "t = " not in message:
-                message = f"{message} at t = {t:.2f} s"
+            if reason != StopReason.ITERATION_LIMIT:
+                message = f"{message} (t = {t:.2f} s)"
             break
         if progress is not None and k % 25 == 0:
             progress(k, cmd.visual_error)
