@@ -44,7 +44,30 @@ import math
 
 import numpy as np
 
-__all__ = ["measure_target_velocity", "TargetVelocityKalman"]
+from sonoservo.servo.laws import scaled_solve
+
+__all__ = ["measure_target_velocity", "target_velocity_from_normal_equations", "TargetVelocityKalman"]
+
+
+def target_velocity_from_normal_equations(H: np.ndarray, Lt_ds: np.ndarray, dt: float,
+                                          v_probe: np.ndarray) -> np.ndarray:
+    """v_meas = v_probe − H⁻¹ (L̂ᵀ ds) / dt (6,) from the fused normal equations: ``H = L̂ᵀL̂``
+    (6, 6) and ``Lt_ds = L̂ᵀ(s_k − s_{k−1})`` (6,), L̂ never formed; the 6×6 system is solved on
+    its unit-diagonal scaling (:func:`~sonoservo.servo.laws.scaled_solve`), and a singular one
+    by minimum-norm least squares.
+
+    >>> import numpy as np
+    >>> v = target_velocity_from_normal_equations(np.eye(6), np.full(6, 0.04), 0.04, np.zeros(6))
+    >>> v.tolist()
+    [-1.0, -1.0, -1.0, -1.0, -1.0, -1.0]
+    """
+    try:
+        x = scaled_solve(H, Lt_ds)
+        if not np.all(np.isfinite(x)):
+            raise np.linalg.LinAlgError
+    except np.linalg.LinAlgError:
+        x = np.linalg.lstsq(H, Lt_ds, rcond=None)[0]
+    return np.asarray(v_probe, dtype=float) - x / dt
 
 
 def measure_target_velocity(
@@ -100,13 +123,7 @@ def measure_target_velocity(
     b = Ld.T @ ds.astype(np.float64, copy=False)
     if damping > 0:
         N = N + damping * np.eye(6)
-    try:
-        x = np.linalg.solve(N, b)
-        if not np.all(np.isfinite(x)):
-            raise np.linalg.LinAlgError
-    except np.linalg.LinAlgError:
-        x = np.linalg.lstsq(N, b, rcond=None)[0]
-    return v_probe - x / dt
+    return target_velocity_from_normal_equations(N, b, dt, v_probe)
 
 
 def _per_axis(value, name: str) -> np.ndarray:

@@ -63,7 +63,8 @@ import numpy as np
 from sonoservo import se3
 from sonoservo.features.online import init_motion_twist
 from sonoservo.servo.interaction import normal_equations
-from sonoservo.servo.laws import ControlConfig, control_velocity, saturate, scaled_solve, spectrum, visual_error
+from sonoservo.servo.kalman import target_velocity_from_normal_equations
+from sonoservo.servo.laws import ControlConfig, control_velocity, saturate, spectrum, visual_error
 from sonoservo.servo.schedule import CoarseToFine
 from sonoservo.servo.stops import StopConfig, StopMonitor, StopReason
 
@@ -217,14 +218,6 @@ def open_loop_init_twist(k: int, fc) -> np.ndarray:
     if k < fc.n_init:
         return init_motion_twist(k, fc.n_init, fc.init_speed)
     return -init_motion_twist(k - fc.n_init, fc.n_init, fc.init_speed)
-
-
-def _solve(H: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """x = H⁻¹ b (:func:`~sonoservo.servo.laws.scaled_solve`), least squares when H is singular."""
-    try:
-        return scaled_solve(H, b)
-    except np.linalg.LinAlgError:
-        return np.linalg.lstsq(H, b, rcond=None)[0]
 
 
 class IntensityServo:
@@ -501,7 +494,7 @@ class IntensityServo:
             if self._rev_prev == sensor.revision:   # the same feature geometry as the last step
                 np.subtract(self.observation.s, self._s_prev, out=self._ds)
                 normal_equations(*gL, sensor.x, sensor.y, self._z(), self._ds, self._H2, self._b2)
-                vm = self._v_prev - _solve(H, self._b2) / self.cfg.period
+                vm = target_velocity_from_normal_equations(H, self._b2, self.cfg.period, self._v_prev)
             else:                                    # the ROI moved: s_k − s_k−1 mixes two windows
                 vm = np.full(6, np.nan)
             if target_twist is not None:

@@ -80,13 +80,11 @@ ERROR_NAME = "ErrorToDesired"
 #: trace columns: those of positioning (tx..rz = pose error, outside = fraction of "no echo"
 #: ROI pixels, vx..wz = the twist actually sent), then the frame, the measured pose and the
 #: true error published by the peer (NaN when not known)
-LIVE_TRACE_COLUMNS = TRACE_COLUMNS + [
-    "frame_index", "frame_timestamp_s", "saturated",
-    "pose_x_mm", "pose_y_mm", "pose_z_mm", "pose_rx_deg", "pose_ry_deg", "pose_rz_deg",
-    "true_tx_mm", "true_ty_mm", "true_tz_mm", "true_rx_deg", "true_ry_deg", "true_rz_deg",
-]
+_POSE = ["pose_x_mm", "pose_y_mm", "pose_z_mm", "pose_rx_deg", "pose_ry_deg", "pose_rz_deg"]
+_TRUE = ["true_tx_mm", "true_ty_mm", "true_tz_mm", "true_rx_deg", "true_ry_deg", "true_rz_deg"]
+LIVE_TRACE_COLUMNS = TRACE_COLUMNS + ["frame_index", "frame_timestamp_s", "saturated"] + _POSE + _TRUE
 _NC = len(LIVE_TRACE_COLUMNS)
-LIVE_TRACE_GROUPS = {**TRACE_GROUPS, "pose": LIVE_TRACE_COLUMNS[21:27], "true_error": LIVE_TRACE_COLUMNS[27:33]}
+LIVE_TRACE_GROUPS = {**TRACE_GROUPS, "pose": _POSE, "true_error": _TRUE}
 _SAFE_REASONS = (StopReason.CONVERGED, StopReason.ITERATION_LIMIT)
 
 
@@ -454,9 +452,3 @@ class _Live:
             desired_roi=desired_img, initial_roi=self.initial,
             final_roi=None if self.final is None else np.array(self.final, np.float32), extra=ex,
             events=list(self.sup.events))
-
-
-def _pose_cols(row, M, Terr):
-    """Measured pose (mm, deg) into columns 21–26 and the true error into 27–32."""
-    row[21:27] = se3.mm_deg_from_pose(M)
-    row[27:33] = np.nan if Terr is None else se3.mm_deg_from_pose(Terr)
