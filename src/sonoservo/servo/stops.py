@@ -83,6 +83,7 @@ class StopConfig:
             raise ValueError(f"loss_correlation must be in [0, 1) (0 disables), got {self.loss_correlation}")
         if int(self.loss_patience) != self.loss_patience or self.loss_patience < 1:
             raise ValueError(f"loss_patience must be an integer ≥ 1 iterations, got {self.loss_patience}")
+        self.loss_patience = int(self.loss_patience)
         if self.visual_tol < 0:
             raise ValueError(f"visual_tol must be ≥ 0 grey levels, got {self.visual_tol}")
 

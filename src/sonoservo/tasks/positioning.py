@@ -27,7 +27,7 @@ from sonoservo.servo.laws import ControlConfig, visual_error
 from sonoservo.servo.servo import IntensityServo, ServoConfig
 from sonoservo.servo.stops import StopConfig, StopReason
 from sonoservo.sim.calibration import CalibrationError
-from sonoservo.sim.carriers import make_probe_robot
+from sonoservo.sim.carriers import CARRIERS, make_probe_robot
 from sonoservo.sim.contact import Contact, roi_shift
 from sonoservo.tasks.results import TRACE_COLUMNS, TRACE_GROUPS, TaskResult
 from sonoservo.tasks.trace import Trace
@@ -93,7 +93,7 @@ class SetupConfig:
                 self.n_frames = int(self.probe_model.n_frames)
         if self.n_frames not in (3, 5):
             raise ValueError(f"n_frames must be 3 or 5, got {self.n_frames}")
-        if self.robot not in ("free", "viper"):
+        if self.robot not in CARRIERS:
             raise ValueError(f"robot must be 'free' or 'viper', got {self.robot!r}")
         if not self.intensity_noise >= 0:
             raise ValueError(f"intensity_noise is a variance in grey², must be ≥ 0, got {self.intensity_noise}")

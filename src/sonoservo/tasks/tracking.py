@@ -199,19 +199,14 @@ class TrackingConfig(SetupConfig):
         if self.odometry == "compensated" and not self.kalman:
             raise ValueError("odometry 'compensated' subtracts the Kalman estimate of the target twist: "
                              "it needs kalman=True")
-        if not (0.0 <= self.loss_correlation < 1.0):
-            raise ValueError(f"loss_correlation must be in [0, 1) (0 disables), got {self.loss_correlation}")
-        if int(self.loss_patience) != self.loss_patience or self.loss_patience < 1:
-            raise ValueError(f"loss_patience must be an integer ≥ 1 iterations, got {self.loss_patience}")
-        if not (0.0 < self.max_outside <= 1.0):
-            raise ValueError(f"max_outside must be in (0, 1], got {self.max_outside}")
+        self.loss_patience = self.stop_config().loss_patience   # the stop tests' own checks
         if not (np.isfinite(self.settle_time) and self.settle_time >= 0):
             raise ValueError(f"settle_time must be ≥ 0 s, got {self.settle_time}")
 
     def stop_config(self) -> StopConfig:
         """The servo's stop tests for this task: ROI out, singular, non-finite, target lost."""
         return StopConfig(max_iter=10**9, max_outside=self.max_outside, rcond=self.rcond,
-                          loss_correlation=self.loss_correlation, loss_patience=int(self.loss_patience))
+                          loss_correlation=self.loss_correlation, loss_patience=self.loss_patience)
 
     @property
     def n_iterations(self) -> int:
