@@ -15,6 +15,8 @@ import pkgutil
 import re
 import sys
 
+from sonoservo import __version__
+
 # a value (list) that starts with a minus sign: -10,12,-14 / -0.5 / -.5 / -1e-3,2
 _NEGATIVE_VALUES = re.compile(r"-\.?\d[\d.,eE+\- ]*")
 _EXPECTED_ONE = re.compile(r"argument (--[\w-]+)(?:/\S+)?: expected one argument")
@@ -66,8 +68,6 @@ class Parser(argparse.ArgumentParser):
             example = "-1" if act.type in (int, float) else "-10,..."
             message += f" (a value that starts with '-' can be attached with '=': {m.group(1)}={example})"
         super().error(message)
-
-from sonoservo import __version__
 
 
 class CLIError(Exception):
