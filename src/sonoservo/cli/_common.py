@@ -5,7 +5,6 @@ CLI units are mm and degrees; everything is converted to SI here, once.
 
 from __future__ import annotations
 
-import re
 import sys
 import time
 from pathlib import Path
@@ -14,78 +13,13 @@ import numpy as np
 
 from sonoservo.servo.laws import ControlConfig
 from sonoservo.servo.stops import StopConfig
-from sonoservo.se3 import vector_from_mm_deg
 from sonoservo.features.sensor import GRADIENTS, FeatureConfig
 from sonoservo.tasks.results import write_json  # noqa: F401 (C.write_json)
+from sonoservo.cli._parse import (  # noqa: F401  (the value syntax, re-exported)
+    SIZE_FORMS, SMOOTHING_HELP, mm_deg_to_si, parse_calibration, parse_floats, parse_size, parse_smoothing,
+    parse_spacing)
 
 DEFAULT_GRADIENT = {"2d": "online", "motorized": "weighted", "matrix": "filters"}
-
-
-mm_deg_to_si = vector_from_mm_deg
-
-
-def parse_floats(text: str, name: str, n: int | None = None) -> list[float]:
-    try:
-        vals = [float(x) for x in str(text).replace(" ", "").split(",") if x != ""]
-    except ValueError:
-        raise ValueError(f"{name}: expected comma-separated numbers, got {text!r}") from None
-    if n is not None and len(vals) != n:
-        raise ValueError(f"{name}: expected {n} comma-separated numbers, got {text!r}")
-    if not all(np.isfinite(vals)):
-        raise ValueError(f"{name}: non-finite value in {text!r}")
-    return vals
-
-
-SIZE_FORMS = {2: "WxH", 3: "NXxNYxNZ"}
-_SIZE_EXAMPLES = {2: "250x250", 3: "80x60x41"}
-
-
-def parse_size(text: str, option: str, dims: int = 2, minimum: int = 1, maximum: int | None = None,
-               keywords: tuple[str, ...] = (), legacy_comma: bool = False,
-               example: str | None = None) -> tuple[int, ...]:
-    """The one size syntax of the command line: ``WxH`` (``dims=2``) or ``NXxNYxNZ`` (``dims=3``),
-    whole numbers joined by ``x`` (``×`` accepted), each in [minimum, maximum]. ``keywords`` are only
-    named in the error (the caller handles them); ``legacy_comma`` also accepts ``W,H`` (options
-    that took it before). A bad value raises ValueError naming the option, the value and the form."""
-    form = SIZE_FORMS[dims]
-    t = str(text).strip().lower().replace("×", "x")
-    parts = t.split("," if legacy_comma and "," in t and "x" not in t else "x")
-    rng = f"each ≥ {minimum}" if maximum is None else f"each in [{minimum}, {maximum}]"
-    alts = "".join(f"'{k}', " for k in keywords[:-1]) + (f"'{keywords[-1]}' or " if keywords else "")
-    msg = (f"{option} {text!r}: expected {alts}{form}, {dims} whole numbers joined by 'x', {rng} "
-           f"(e.g. {option} {example or _SIZE_EXAMPLES[dims]})")
-    if len(parts) != dims or not all(re.fullmatch(r"\s*\d+\s*", x) for x in parts):
-        raise ValueError(msg)
-    vals = tuple(int(x) for x in parts)
-    if min(vals) < minimum or (maximum is not None and max(vals) > maximum):
-        raise ValueError(msg)
-    return vals
-
-
-def parse_spacing(text: str, option: str, n: int) -> tuple[float, ...]:
-    """A pixel / voxel size in mm: one value (every axis) or ``n`` comma-separated ones, each > 0;
-    returned in m."""
-    vals = parse_floats(text, option)
-    if len(vals) not in (1, n) or min(vals, default=0) <= 0:
-        raise ValueError(f"{option} {text!r}: expected one size or {n} comma-separated sizes > 0 mm "
-                         f"(e.g. {option} 0.6{',0.6' * (n - 1)})")
-    return tuple(x * 1e-3 for x in (vals * n if len(vals) == 1 else vals))
-
-
-SMOOTHING_HELP = ("Gaussian pre-filter σ in mm, a comma list coarse to fine (e.g. 8,4: the next σ when the "
-                  "visual error stops decreasing); 0 = the paper's raw intensities")
-
-
-def parse_smoothing(text, option: str = "--smoothing") -> tuple[float, ...]:
-    """``--smoothing``: σ in mm, one value or a coarse-to-fine (non-increasing) comma list; in mm."""
-    sig = parse_floats(text, option)
-    if not sig:
-        raise ValueError(f"{option}: expected σ in mm or a coarse-to-fine list such as 8,4, got {text!r}")
-    if any(s < 0 for s in sig):
-        raise ValueError(f"{option}: σ must be ≥ 0 mm, got {text!r}")
-    if any(np.diff(sig) > 0):
-        raise ValueError(f"{option}: a coarse-to-fine list must be non-increasing (e.g. 8,4), got {text!r}")
-    return tuple(sig)
 
 
 def add_volume_options(p):
@@ -166,18 +100,6 @@ def add_disturbance_options(p):
     g.add_argument("--calibration-error", default="0", metavar="MM,DEG|6 VALUES",
                    help="end-effector-to-image calibration error: 'mm,deg' on every axis (signs "
                         "alternate +,−,+), or 6 values tx,ty,tz,rx,ry,rz (mm, deg) (paper: 5,5; default 0)")
-
-
-def parse_calibration(text: str) -> np.ndarray:
-    vals = parse_floats(text, "--calibration-error")
-    if len(vals) == 1 and vals[0] == 0:
-        return np.zeros(6)
-    if len(vals) == 2:
-        s = np.array([1, -1, 1, -1, 1, -1], float)
-        return mm_deg_to_si(s * np.array([vals[0]] * 3 + [vals[1]] * 3))
-    if len(vals) == 6:
-        return mm_deg_to_si(vals)
-    raise ValueError(f"--calibration-error: expected 'mm,deg' or 6 values, got {text!r}")
 
 
 def feature_config(args, kind: str) -> FeatureConfig:

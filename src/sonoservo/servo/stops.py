@@ -13,7 +13,8 @@ import numpy as np
 
 from sonoservo.servo.laws import is_singular
 
-__all__ = ["StopReason", "SAFE_STOPS", "StopConfig", "StopMonitor"]
+__all__ = ["StopReason", "SAFE_STOPS", "StopConfig", "StopMonitor", "EXIT_OK", "EXIT_STOPPED", "EXIT_USAGE",
+           "EXIT_FAILURE", "EXIT_INTERRUPTED", "exit_code"]
 
 
 class StopReason(str, Enum):
@@ -34,10 +35,42 @@ class StopReason(str, Enum):
     STALE_IMAGE = "stale_image"              # safety: no new frame for too many periods
     JOINT_LIMIT = "joint_limit"
     USER_STOP = "user_stop"
+    INTERRUPTED = "interrupted"              # SIGINT / SIGTERM: the run kept what it had measured
     ERROR = "error"
 
 
 SAFE_STOPS = frozenset(r for r in StopReason if r not in (StopReason.CONVERGED, StopReason.ITERATION_LIMIT))
+
+# Exit status of every command (docs/OUTCOMES.md): 0 the task did what it was asked (converged; tracked
+# the whole duration), 1 a safe stop of the task (any other stop reason), 2 bad input (options, files),
+# 3 an environment fault (network, disk) that ended the run, 130 interrupted (SIGINT or SIGTERM).
+EXIT_OK = 0
+EXIT_STOPPED = 1
+EXIT_USAGE = 2
+EXIT_FAILURE = 3
+EXIT_INTERRUPTED = 130
+
+# tasks whose normal end is their duration or iteration budget (tracking, the live loop): reaching
+# it is success; for positioning it means "not converged"
+_DURATION_TASKS = frozenset({"tracking", "live"})
+
+
+def exit_code(reason, task: str = "positioning") -> int:
+    """The exit status of a run of ``task`` ('positioning', 'tracking', 'live') that ended with ``reason``.
+
+    >>> exit_code(StopReason.CONVERGED), exit_code("stalled"), exit_code("iteration_limit", "tracking")
+    (0, 1, 0)
+    >>> exit_code(StopReason.INTERRUPTED), exit_code("error")
+    (130, 3)
+    """
+    r = StopReason(reason)
+    if r is StopReason.CONVERGED or (r is StopReason.ITERATION_LIMIT and task in _DURATION_TASKS):
+        return EXIT_OK
+    if r in (StopReason.INTERRUPTED, StopReason.USER_STOP):
+        return EXIT_INTERRUPTED
+    if r is StopReason.ERROR:
+        return EXIT_FAILURE
+    return EXIT_STOPPED
 
 
 @dataclass
