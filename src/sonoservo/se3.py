@@ -81,15 +81,29 @@ def _left_jacobian(w: np.ndarray) -> np.ndarray:
     )
 
 
-def exp_twist(xi: np.ndarray) -> np.ndarray:
-    """Exponential map of a twist displacement ``xi = (v, ω)`` (m, rad) → 4×4 pose."""
-    xi = np.asarray(xi, dtype=float)
-    if xi.shape != (6,):
-        raise ValueError(f"a twist has 6 components (v, w), got shape {xi.shape}")
+def _six(x, what: str) -> np.ndarray:
+    """``x`` as a float 6-vector, or ValueError naming ``what`` (a twist, a pose vector)."""
+    x = np.asarray(x, dtype=float)
+    if x.shape != (6,):
+        raise ValueError(f"{what} has 6 components, got shape {x.shape}")
+    return x
+
+
+def _pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     T = np.eye(4)
-    T[:3, :3] = rot_from_thetau(xi[3:])
-    T[:3, 3] = _left_jacobian(xi[3:]) @ xi[:3]
+    T[:3, :3] = R
+    T[:3, 3] = t
     return T
+
+
+def exp_twist(xi: np.ndarray) -> np.ndarray:
+    """Exponential map of a twist displacement ``xi = (v, ω)`` (m, rad) → 4×4 pose.
+
+    >>> np.allclose(exp_twist([0.01, 0, 0, 0, 0, 0])[:3, 3], [0.01, 0, 0])
+    True
+    """
+    xi = _six(xi, "a twist (v, w)")
+    return _pose(rot_from_thetau(xi[3:]), _left_jacobian(xi[3:]) @ xi[:3])
 
 
 def log_pose(T: np.ndarray) -> np.ndarray:
@@ -102,13 +116,8 @@ def log_pose(T: np.ndarray) -> np.ndarray:
 
 def pose_from_vector(p: np.ndarray) -> np.ndarray:
     """Pose from ``(tx, ty, tz, θux, θuy, θuz)`` in m and rad (translation, then θu)."""
-    p = np.asarray(p, dtype=float)
-    if p.shape != (6,):
-        raise ValueError(f"a pose vector has 6 components (t, θu), got shape {p.shape}")
-    T = np.eye(4)
-    T[:3, :3] = rot_from_thetau(p[3:])
-    T[:3, 3] = p[:3]
-    return T
+    p = _six(p, "a pose vector (t, θu)")
+    return _pose(rot_from_thetau(p[3:]), p[:3])
 
 
 def vector_from_pose(T: np.ndarray) -> np.ndarray:
@@ -142,11 +151,8 @@ def mm_deg_from_pose(T: np.ndarray) -> np.ndarray:
 def inv(T: np.ndarray) -> np.ndarray:
     """Inverse of a homogeneous transform (4×4)."""
     T = np.asarray(T, dtype=float)
-    Ti = np.eye(4)
     R = T[:3, :3]
-    Ti[:3, :3] = R.T
-    Ti[:3, 3] = -R.T @ T[:3, 3]
-    return Ti
+    return _pose(R.T, -R.T @ T[:3, 3])
 
 
 def adjoint(T_a_b: np.ndarray) -> np.ndarray:
