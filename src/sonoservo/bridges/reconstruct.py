@@ -36,19 +36,24 @@ __all__ = ["reconstruct_volume"]
 # ---------------------------------------------------------------------------------------
 # splatting kernels and hole filling
 # ---------------------------------------------------------------------------------------
+@njit(cache=True, inline="always")
+def _voxel_index(A, u, v):
+    """Continuous voxel index (i, j, k) of pixel (u, v): ``A @ (u, v, 0, 1)``."""
+    return (A[0, 0] * u + A[0, 1] * v + A[0, 3], A[1, 0] * u + A[1, 1] * v + A[1, 3],
+            A[2, 0] * u + A[2, 1] * v + A[2, 3])
+
+
 @njit(cache=True)
 def _splat_nearest(img, A, u_lo, v_lo, u_hi, v_hi, acc, wsum):
     """Add pixel values of ``img`` [v, u] to the nearest voxel; ``A`` (3, 4) maps
     (u, v, 0, 1) to continuous voxel index (i, j, k)."""
     nz, ny, nx = acc.shape
     for v in range(v_lo, v_hi):
-        bx = A[0, 1] * v + A[0, 3]
-        by = A[1, 1] * v + A[1, 3]
-        bz = A[2, 1] * v + A[2, 3]
         for u in range(u_lo, u_hi):
-            i = int(np.floor(A[0, 0] * u + bx + 0.5))
-            j = int(np.floor(A[1, 0] * u + by + 0.5))
-            k = int(np.floor(A[2, 0] * u + bz + 0.5))
+            x, y, z = _voxel_index(A, u, v)
+            i = int(np.floor(x + 0.5))
+            j = int(np.floor(y + 0.5))
+            k = int(np.floor(z + 0.5))
             if 0 <= i < nx and 0 <= j < ny and 0 <= k < nz:
                 acc[k, j, i] += img[v, u]
                 wsum[k, j, i] += 1.0
@@ -59,13 +64,8 @@ def _splat_linear(img, A, u_lo, v_lo, u_hi, v_hi, acc, wsum):
     """Trilinear splatting: each pixel spreads over its 8 neighbouring voxels."""
     nz, ny, nx = acc.shape
     for v in range(v_lo, v_hi):
-        bx = A[0, 1] * v + A[0, 3]
-        by = A[1, 1] * v + A[1, 3]
-        bz = A[2, 1] * v + A[2, 3]
         for u in range(u_lo, u_hi):
-            x = A[0, 0] * u + bx
-            y = A[1, 0] * u + by
-            z = A[2, 0] * u + bz
+            x, y, z = _voxel_index(A, u, v)
             i0 = int(np.floor(x))
             j0 = int(np.floor(y))
             k0 = int(np.floor(z))

@@ -65,6 +65,13 @@ class _FlangeRobot(RobotInterface):
     def _flange_wrench(self) -> np.ndarray:
         """The measured wrench (6,) in base axes at the flange origin (N, N·m)."""
 
+    def _setup(self, flange_to_probe, name: str, max_linear, max_angular) -> None:
+        """The probe on the flange (T_flange_probe, identity when None), the speed limits
+        (m/s, rad/s) and the open state, as both arms set them up."""
+        self.T_flange_probe = np.eye(4) if flange_to_probe is None else _pose(flange_to_probe, name).copy()
+        self.max_linear, self.max_angular = _limits(max_linear, max_angular)
+        self._closed = False
+
     def pose(self) -> np.ndarray:
         return self.flange_pose() @ self.T_flange_probe
 
@@ -118,15 +125,13 @@ class URRobot(_FlangeRobot):
             except RuntimeError as exc:
                 raise RobotError(f"UR robot at {host}: cannot connect ({exc})") from None
         self.control, self.receive = control, receive
-        self.T_flange_probe = np.eye(4) if tcp_to_probe is None else _pose(tcp_to_probe, "tcp_to_probe").copy()
         if not np.isfinite(acceleration) or acceleration <= 0:
             raise ValueError(f"acceleration must be > 0 m/s², got {acceleration!r}")
         self.acceleration = float(acceleration)
-        self.max_linear, self.max_angular = _limits(max_linear, max_angular)
+        self._setup(tcp_to_probe, "tcp_to_probe", max_linear, max_angular)
         self._watchdog = False
         if watchdog_hz is not None and hasattr(control, "setWatchdog"):
             self._watchdog = bool(control.setWatchdog(float(watchdog_hz)))
-        self._closed = False
 
     def flange_pose(self) -> np.ndarray:
         """T_base_tcp (4×4, m) from ``getActualTCPPose`` (x, y, z, rx, ry, rz)."""
@@ -198,12 +203,10 @@ class FrankaRobot(_FlangeRobot):
         self.robot.relative_dynamics_factor = float(dynamics_factor)
         if recover and hasattr(self.robot, "recover_from_errors"):
             self.robot.recover_from_errors()
-        self.T_flange_probe = np.eye(4) if ee_to_probe is None else _pose(ee_to_probe, "ee_to_probe").copy()
         if not np.isfinite(hold) or hold <= 0:
             raise ValueError(f"hold must be > 0 s, got {hold!r}")
         self.hold = float(hold)
-        self.max_linear, self.max_angular = _limits(max_linear, max_angular)
-        self._closed = False
+        self._setup(ee_to_probe, "ee_to_probe", max_linear, max_angular)
 
     def flange_pose(self) -> np.ndarray:
         """T_base_ee (4×4, m)."""

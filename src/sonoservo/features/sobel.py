@@ -192,8 +192,16 @@ def _inplane5(Z, D, inv_sx, inv_sy, gx, gy, gz, zs, zd, ds):
             oz[k] = cz * (ds[k] + 4.0 * (ds[k + 1] + ds[k + 3]) + 6.0 * ds[k + 2] + ds[k + 4])
 
 
+@nb.njit(cache=True, inline="always")
+def _scratch(nv, nu):
+    """Work arrays of the stack and block kernels: the elevation-smoothed plane Z and the
+    elevation derivative D (nv, nu), and the three rows (3, nu) of the in-plane pass."""
+    return np.empty((nv, nu), np.float32), np.empty((nv, nu), np.float32), np.empty((3, nu), np.float32)
+
+
 @nb.njit(cache=True, fastmath=True)
-def _inplane(Z, D, taps, inv_sx, inv_sy, gx, gy, gz, zs, zd, ds):
+def _inplane(Z, D, taps, inv_sx, inv_sy, gx, gy, gz, rows):
+    zs, zd, ds = rows[0], rows[1], rows[2]
     if taps == 3:
         _inplane3(Z, D, inv_sx, inv_sy, gx, gy, gz, zs, zd, ds)
     else:
@@ -213,8 +221,7 @@ def _stack_kernel(images, tilted, rho, sec_m1, zcoef, per_row, pair_w, cz, taps,
     """
     F, nv, nu = images.shape
     c = F // 2
-    Z = np.empty((nv, nu), np.float32)
-    D = np.empty((nv, nu), np.float32)
+    Z, D, rows = _scratch(nv, nu)
     cd = np.empty(F, np.float32)
     zf = np.empty(F, np.float64)
     idx = np.empty(F, np.int64)
@@ -255,10 +262,7 @@ def _stack_kernel(images, tilted, rho, sec_m1, zcoef, per_row, pair_w, cz, taps,
                     sv = w0 * r0[u] + w1 * r1[u]
                     zrow[u] += c1 * sv
                     drow[u] += c2 * sv
-    zs = np.empty(nu, np.float32)
-    zd = np.empty(nu, np.float32)
-    ds = np.empty(nu, np.float32)
-    _inplane(Z, D, taps, inv_sx, inv_sy, gx, gy, gz, zs, zd, ds)
+    _inplane(Z, D, taps, inv_sx, inv_sy, gx, gy, gz, rows)
 
 
 @nb.njit(cache=True, fastmath=True)
@@ -270,11 +274,7 @@ def _block_kernel(block, taps, s, d, inv_sx, inv_sy, inv_sz, gx, gy, gz):
     """
     nw, nv, nu = block.shape
     m = taps // 2
-    Z = np.empty((nv, nu), np.float32)
-    D = np.empty((nv, nu), np.float32)
-    zs = np.empty(nu, np.float32)
-    zd = np.empty(nu, np.float32)
-    ds = np.empty(nu, np.float32)
+    Z, D, rows = _scratch(nv, nu)
     for w in range(nw - 2 * m):
         Z[:] = 0.0
         D[:] = 0.0
@@ -289,7 +289,7 @@ def _block_kernel(block, taps, s, d, inv_sx, inv_sy, inv_sz, gx, gy, gz):
                     bb = brow[u]
                     zrow[u] += sj * bb
                     drow[u] += dj * bb
-        _inplane(Z, D, taps, inv_sx, inv_sy, gx[w], gy[w], gz[w], zs, zd, ds)
+        _inplane(Z, D, taps, inv_sx, inv_sy, gx[w], gy[w], gz[w], rows)
 
 
 @nb.njit(cache=True, fastmath=True)

@@ -85,6 +85,16 @@ FORMAT_VERSION = 1
 # ----------------------------------------------------------------------------------------
 # configuration
 # ----------------------------------------------------------------------------------------
+# numeric fields of PhantomConfig and their ranges (lo, hi, unit); the PSF sizes are FWHM
+_RANGES = {
+    "psf_axial": (1e-6, 0.05, " m"), "psf_lateral": (1e-6, 0.05, " m"), "psf_elevation": (1e-6, 0.05, " m"),
+    "center_frequency": (1e5, 1e8, " Hz"), "dynamic_range_db": (1.0, 200.0, " dB"),
+    "gain_db": (-200.0, 200.0, " dB"), "specular_gain": (0.0, 1e4, ""), "specular_exponent": (0.0, 100.0, ""),
+    "noise_db": (-300.0, 100.0, " dB"), "heterogeneity_db": (0.0, 20.0, " dB"),
+    "samples_per_sigma": (0.5, 8.0, ""),
+}
+
+
 @dataclass(frozen=True)
 class PhantomConfig:
     """Everything that determines a phantom (the cache key hashes all of it).
@@ -189,28 +199,12 @@ class PhantomConfig:
             raise ValueError(f"PhantomConfig.shape={self.shape}: expected 3 integers (nx, ny, nz) in [4, 4096]")
         if len(self.spacing) != 3 or any(not (1e-6 <= s <= 0.1) or not math.isfinite(s) for s in self.spacing):
             raise ValueError(f"PhantomConfig.spacing={self.spacing} m: expected 3 values in [1e-6, 0.1] m")
-        for name in ("psf_axial", "psf_lateral", "psf_elevation"):
+        for name, (lo, hi, unit) in _RANGES.items():
             v = getattr(self, name)
-            if not (1e-6 <= v <= 0.05):
-                raise ValueError(f"PhantomConfig.{name}={v} m: expected a FWHM in [1e-6, 0.05] m")
-        if not (1e5 <= self.center_frequency <= 1e8):
-            raise ValueError(f"PhantomConfig.center_frequency={self.center_frequency} Hz: expected [1e5, 1e8] Hz")
+            if not (lo <= v <= hi):
+                raise ValueError(f"PhantomConfig.{name}={v}{unit}: expected [{lo:g}, {hi:g}]{unit}")
         if self.anatomy not in ("kidney", "uniform"):
             raise ValueError(f"PhantomConfig.anatomy={self.anatomy!r}: expected 'kidney' or 'uniform'")
-        if not (1.0 <= self.dynamic_range_db <= 200.0):
-            raise ValueError(f"PhantomConfig.dynamic_range_db={self.dynamic_range_db}: expected [1, 200] dB")
-        if not (-200.0 <= self.gain_db <= 200.0):
-            raise ValueError(f"PhantomConfig.gain_db={self.gain_db}: expected [-200, 200] dB")
-        if not (0.0 <= self.specular_gain <= 1e4):
-            raise ValueError(f"PhantomConfig.specular_gain={self.specular_gain}: expected [0, 1e4]")
-        if not (0.0 <= self.specular_exponent <= 100.0):
-            raise ValueError(f"PhantomConfig.specular_exponent={self.specular_exponent}: expected [0, 100]")
-        if not (-300.0 <= self.noise_db <= 100.0):
-            raise ValueError(f"PhantomConfig.noise_db={self.noise_db}: expected [-300, 100] dB")
-        if not (0.0 <= self.heterogeneity_db <= 20.0):
-            raise ValueError(f"PhantomConfig.heterogeneity_db={self.heterogeneity_db}: expected [0, 20] dB")
-        if not (0.5 <= self.samples_per_sigma <= 8.0):
-            raise ValueError(f"PhantomConfig.samples_per_sigma={self.samples_per_sigma}: expected [0.5, 8]")
         if self.tgc_db_cm_mhz is not None and not (0.0 <= self.tgc_db_cm_mhz <= 10.0):
             raise ValueError(f"PhantomConfig.tgc_db_cm_mhz={self.tgc_db_cm_mhz}: expected None or [0, 10] dB/cm/MHz")
         if not self.tissues:

@@ -259,9 +259,7 @@ def render_kernel(vol, T, spacing, origin, du, dv, nu, nv, W, D, q, nthreads, ou
     G, ok = index_frames(T, spacing, nx, ny, nz, origin, du, dv)
     if not ok:
         return -1
-    oi = G[0]
-    ui = G[1]
-    vi = G[2]
+    oi, ui, vi = G
     F = oi.shape[0]
     f32 = np.float32
     u64 = np.uint64
@@ -363,9 +361,7 @@ def render_grad_kernel(vol, T, spacing, origin, du, dv, nu, nv, W, D, q, qd, out
     G, ok = index_frames(T, spacing, nx, ny, nz, origin, du, dv)
     if not ok:
         return -1
-    oi = G[0]
-    ui = G[1]
-    vi = G[2]
+    oi, ui, vi = G
     M = np.empty((3, 3))
     for a in range(3):
         for b in range(3):
