@@ -94,6 +94,20 @@ def _check_pos(name, value):
         raise ProbeError(f"{name} must be > 0, got {value!r}")
 
 
+def _grid_sizes(obj, dims: tuple[str, ...], size_field: str) -> None:
+    """Check a probe's grid: each of ``dims`` an integer ≥ 3, and ``size_field`` (pixel or voxel
+    size, m) one value > 0 per dimension; the sizes are stored back as a tuple of floats."""
+    for name in dims:
+        _check_pos_int(name, getattr(obj, name), 3)
+    sizes = tuple(float(s) for s in getattr(obj, size_field))
+    if len(sizes) != len(dims):
+        axes = ", ".join(f"s{a}" for a in "xyz"[:len(dims)])
+        raise ProbeError(f"{size_field} needs ({axes}), got {sizes}")
+    for s in sizes:
+        _check_pos(size_field, s)
+    setattr(obj, size_field, sizes)
+
+
 class _CentredGrid:
     """The grid centre (u0, v0) in pixel indices: the probe frame's origin."""
 
@@ -134,13 +148,7 @@ class Probe2D(_CentredGrid):
     kind = "2d"
 
     def __post_init__(self):
-        _check_pos_int("width", self.width, 3)
-        _check_pos_int("height", self.height, 3)
-        self.pixel_size = tuple(float(s) for s in self.pixel_size)
-        if len(self.pixel_size) != 2:
-            raise ProbeError(f"pixel_size needs (sx, sy), got {self.pixel_size}")
-        for s in self.pixel_size:
-            _check_pos("pixel_size", s)
+        _grid_sizes(self, ("width", "height"), "pixel_size")
         rw, rh = (int(x) for x in self.roi_size)
         if not (1 <= rw <= self.width and 1 <= rh <= self.height):
             raise ProbeError(
@@ -288,14 +296,7 @@ class MatrixProbe(_CentredGrid):
     kind = "matrix"
 
     def __post_init__(self):
-        _check_pos_int("width", self.width, 3)
-        _check_pos_int("height", self.height, 3)
-        _check_pos_int("depth", self.depth, 3)
-        self.voxel_size = tuple(float(s) for s in self.voxel_size)
-        if len(self.voxel_size) != 3:
-            raise ProbeError(f"voxel_size needs (sx, sy, sz), got {self.voxel_size}")
-        for s in self.voxel_size:
-            _check_pos("voxel_size", s)
+        _grid_sizes(self, ("width", "height", "depth"), "voxel_size")
 
     @property
     def w0(self) -> float:

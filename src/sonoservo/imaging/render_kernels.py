@@ -235,6 +235,15 @@ def index_frames(T, spacing, nx, ny, nz, origin, du, dv):
     return G, ok
 
 
+@nb.njit(cache=True, inline="always")
+def _kernel_inputs(vol, out3, T, spacing, origin, du, dv):
+    """What both render kernels start from: the volume and the output flat (views), the
+    voxel-index frames oi, ui, vi (F, 3) of :func:`index_frames` and its ok flag."""
+    nz, ny, nx = vol.shape
+    G, ok = index_frames(T, spacing, nx, ny, nz, origin, du, dv)
+    return vol.reshape(vol.size), out3.reshape(out3.size), G[0], G[1], G[2], ok
+
+
 _ROW_BLOCK = 8  # rows per work item; work items are dealt round-robin to the chunks
 
 
@@ -254,12 +263,9 @@ def render_kernel(vol, T, spacing, origin, du, dv, nu, nv, W, D, q, nthreads, ou
     :func:`cubic_rows`); border and outside columns go through :func:`_border_span`.
     """
     nz, ny, nx = vol.shape
-    flat = vol.reshape(vol.size)
-    out = out3.reshape(out3.size)
-    G, ok = index_frames(T, spacing, nx, ny, nz, origin, du, dv)
+    flat, out, oi, ui, vi, ok = _kernel_inputs(vol, out3, T, spacing, origin, du, dv)
     if not ok:
         return -1
-    oi, ui, vi = G
     F = oi.shape[0]
     f32 = np.float32
     u64 = np.uint64
@@ -355,13 +361,10 @@ def render_grad_kernel(vol, T, spacing, origin, du, dv, nu, nv, W, D, q, qd, out
     Arguments as :func:`render_kernel`; qd: the derivative polynomials as 16 float32.
     """
     nz, ny, nx = vol.shape
-    flat = vol.reshape(vol.size)
-    out = out3.reshape(out3.size)
-    grad = grad4.reshape(grad4.size)
-    G, ok = index_frames(T, spacing, nx, ny, nz, origin, du, dv)
+    flat, out, oi, ui, vi, ok = _kernel_inputs(vol, out3, T, spacing, origin, du, dv)
     if not ok:
         return -1
-    oi, ui, vi = G
+    grad = grad4.reshape(grad4.size)
     M = np.empty((3, 3))
     for a in range(3):
         for b in range(3):
