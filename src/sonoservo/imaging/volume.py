@@ -14,12 +14,17 @@ sits at ``((i − (n_i − 1)/2)·s_i, (j − (n_j − 1)/2)·s_j, (k − (n_k �
 
 from __future__ import annotations
 
+import math
+import os
+import struct
+import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Volume", "VolumeError", "load_volume", "save_volume", "SUPPORTED_SUFFIXES"]
+__all__ = ["Volume", "VolumeError", "check_volume_file", "load_volume", "save_volume", "SUPPORTED_SUFFIXES"]
 
 SUPPORTED_SUFFIXES = (".nrrd", ".nhdr", ".mha", ".mhd", ".nii", ".nii.gz")
 
@@ -138,9 +143,13 @@ def _suffix(path: Path) -> str:
 def load_volume(path: str | Path) -> Volume:
     """Load a 3-D volume from NRRD, MetaImage (.mha/.mhd) or NIfTI.
 
-    Spacing and origin are converted from mm (on disk) to m. Multi-component images,
-    2-D images, non-positive spacing and non-finite voxels raise :class:`VolumeError`
-    naming the file.
+    Spacing and origin are converted from mm (on disk) to m. The header is checked before
+    the voxels are read (:func:`check_volume_file`): a file
+    shorter than its header says raises :class:`VolumeError` "truncated … expected N bytes,
+    got M"; a PLUS tracked image sequence (``.igs.mha``: 2-D frames with a transform each)
+    is refused with how to make a volume of it. Multi-component images, 2-D images,
+    non-positive spacing and non-finite voxels, origin or direction raise VolumeError naming
+    the file.
     """
     import SimpleITK as sitk
 
@@ -153,11 +162,12 @@ def load_volume(path: str | Path) -> Volume:
         raise VolumeError(
             f"{path}: unsupported file type {_suffix(path)!r}; expected one of {', '.join(SUPPORTED_SUFFIXES)}"
         )
+    check_volume_file(path)
     try:
-        img = sitk.ReadImage(str(path))
-    except RuntimeError as exc:
-        first = str(exc).strip().splitlines()[-1] if str(exc).strip() else "unknown error"
-        raise VolumeError(f"{path}: unreadable ({first})") from None
+        with _stderr_captured() as said:
+            img = sitk.ReadImage(str(path))
+    except (RuntimeError, MemoryError, OverflowError) as exc:
+        raise VolumeError(f"{path}: unreadable, corrupt or truncated ({_reason(exc, said)})") from None
     if img.GetNumberOfComponentsPerPixel() != 1:
         raise VolumeError(
             f"{path}: {img.GetNumberOfComponentsPerPixel()} components per pixel; a scalar volume is expected"
@@ -168,13 +178,42 @@ def load_volume(path: str | Path) -> Volume:
     spacing_mm = np.array(img.GetSpacing(), dtype=float)
     if np.any(~np.isfinite(spacing_mm)) or np.any(spacing_mm <= 0):
         raise VolumeError(f"{path}: spacing must be > 0, file says {spacing_mm.tolist()} mm")
-    return Volume(
-        data=arr,
-        spacing=spacing_mm * 1e-3,
-        origin=np.array(img.GetOrigin(), dtype=float) * 1e-3,
-        direction=np.array(img.GetDirection(), dtype=float).reshape(3, 3),
-        source=str(path),
-    )
+    origin = np.array(img.GetOrigin(), dtype=float)
+    direction = np.array(img.GetDirection(), dtype=float).reshape(3, 3)
+    if not (np.all(np.isfinite(origin)) and np.all(np.isfinite(direction))):
+        raise VolumeError(f"{path}: non-finite origin {origin.tolist()} mm or direction {direction.tolist()}")
+    return Volume(data=arr, spacing=spacing_mm * 1e-3, origin=origin * 1e-3, direction=direction,
+                  source=str(path))
+
+
+@contextmanager
+def _stderr_captured():
+    """Collect what the C++ readers print on file descriptor 2 (MetaIO's reasons) into a list
+    of lines instead of the user's terminal."""
+    said: list[str] = []
+    try:
+        saved = os.dup(2)
+    except OSError:  # pragma: no cover (no fd 2)
+        yield said
+        return
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield said
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            said.extend(x.strip() for x in tmp.read(1 << 16).decode("utf-8", "replace").splitlines() if x.strip())
+
+
+def _reason(exc: BaseException, said: list[str]) -> str:
+    """One line: the reader's own lines (MetaIO prints them) or the exception's last line."""
+    lines = [x.strip() for x in str(exc).strip().splitlines() if x.strip()]
+    first = lines[-1] if lines else type(exc).__name__
+    if said and ("No such file" in first or not lines):
+        return " ".join(said[:3])
+    return first
 
 
 def save_volume(volume: Volume, path: str | Path, dtype=None) -> Path:
@@ -210,3 +249,217 @@ def save_volume(volume: Volume, path: str | Path, dtype=None) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     sitk.WriteImage(img, str(path), True)
     return path
+
+
+# ---------------------------------------------------------------------------------------
+# header checks before SimpleITK reads the voxels
+# ---------------------------------------------------------------------------------------
+#: a header asking for more voxels than this is taken as corrupt (8 GiB of float32)
+MAX_VOXELS = 2**31
+
+_META_BYTES = {"MET_UCHAR": 1, "MET_CHAR": 1, "MET_USHORT": 2, "MET_SHORT": 2, "MET_UINT": 4, "MET_INT": 4,
+               "MET_LONG_LONG": 8, "MET_ULONG_LONG": 8, "MET_FLOAT": 4, "MET_DOUBLE": 8}
+_NRRD_BYTES = {**dict.fromkeys(("uchar", "unsigned char", "uint8", "uint8_t", "signed char", "int8", "int8_t",
+                                "char"), 1),
+               **dict.fromkeys(("short", "short int", "signed short", "signed short int", "int16", "int16_t",
+                                "ushort", "unsigned short", "unsigned short int", "uint16", "uint16_t"), 2),
+               **dict.fromkeys(("int", "signed int", "int32", "int32_t", "uint", "unsigned int", "uint32",
+                                "uint32_t", "float"), 4),
+               **dict.fromkeys(("longlong", "long long", "long long int", "signed long long",
+                                "signed long long int", "int64", "int64_t", "ulonglong", "unsigned long long",
+                                "unsigned long long int", "uint64", "uint64_t", "double"), 8)}
+_NIFTI_HEADER = 348
+_PLUS_HINT = ("reconstruct a 3-D volume from it first (in Python: sonoservo.bridges.reconstruct_volume("
+              "sonoservo.bridges.read_sequence(PATH), ...), or PLUS VolumeReconstructor / 3D Slicer's "
+              "volume reconstruction) and pass the reconstructed volume")
+
+
+def check_volume_file(path: str | Path) -> None:
+    """Check a volume file's header against its size before its voxels are read.
+
+    MetaImage (.mha/.mhd) and NRRD (.nrrd/.nhdr) text headers and the NIfTI-1 binary header
+    (.nii, .nii.gz) are read; raises :class:`VolumeError` naming the file when the header is
+    cut off or malformed, asks for more than :data:`MAX_VOXELS` voxels, its data file is
+    missing, the data are shorter than the header says ("truncated: expected N bytes of
+    voxel data, got M"), or the file is a PLUS tracked image sequence (2-D frames with a
+    transform each), not a volume. Sizes are in bytes.
+    """
+    path = Path(path)
+    suffix = _suffix(path)
+    try:
+        if suffix in (".mha", ".mhd"):
+            _check_meta(path)
+        elif suffix in (".nrrd", ".nhdr"):
+            _check_nrrd(path)
+        elif suffix in (".nii", ".nii.gz"):
+            _check_nifti(path, gz=suffix == ".nii.gz")
+    except OSError as exc:
+        raise VolumeError(f"{path}: cannot read ({exc.strerror or exc})") from None
+
+
+def _text_header(path: Path, last_key, sep: str) -> tuple[dict, int | None, set]:
+    """The ``key SEP value`` lines of a text header, its length in bytes (None: no end found)
+    and the PLUS frame numbers (``Seq_FrameNNNN_…`` keys). ``last_key(key, line)`` says
+    whether the line ends the header."""
+    fields, frames, n = {}, set(), 0
+    with open(path, "rb") as fh:
+        while True:
+            raw = fh.readline(1 << 16)
+            if not raw:
+                return fields, None, frames
+            n += len(raw)
+            line = raw.decode("latin-1").rstrip("\r\n")
+            key, _, value = line.partition(sep)
+            key = key.strip()
+            if key.startswith("Seq_Frame"):
+                frames.add(key[9:].split("_", 1)[0])
+            elif _:
+                fields[key.lower()] = value.strip().lstrip("=").strip()
+            if last_key(key, line):
+                return fields, n, frames
+
+
+def _whole_numbers(path: Path, field: str, text: str, n: int | None = None) -> list[int]:
+    parts = text.replace(",", " ").split()
+    if not parts or not all(p.isdigit() for p in parts) or (n is not None and len(parts) != n):
+        want = f"{n} whole numbers" if n is not None else "whole numbers"
+        raise VolumeError(f"{path}: corrupt header: {field} = {text!r}, expected {want} > 0")
+    vals = [int(p) for p in parts]
+    if min(vals) < 1:
+        raise VolumeError(f"{path}: corrupt header: {field} = {text!r}, expected {n or ''} whole numbers > 0")
+    return vals
+
+
+def _expected_bytes(path: Path, field: str, dims: list[int], nbytes: int) -> int:
+    nvox = math.prod(dims)
+    if nvox > MAX_VOXELS:
+        raise VolumeError(f"{path}: {field} = {' '.join(map(str, dims))} asks for {nvox:.3g} voxels, more than "
+                          f"{MAX_VOXELS:.3g}: the header is corrupt (or the volume far too large to load)")
+    return nvox * nbytes
+
+
+def _short(path: Path, what: str, expected: int, got: int) -> VolumeError:
+    return VolumeError(f"{path}: truncated or corrupt: expected {expected} bytes of {what}, got {got}")
+
+
+def _plus_sequence(path: Path, frames: set, dims: list[int]) -> VolumeError:
+    n = len(frames) or (dims[-1] if dims else 0)
+    size = "×".join(map(str, dims[:2])) if len(dims) >= 2 else "?"
+    return VolumeError(f"{path}: a PLUS tracked image sequence ({n} 2-D frames of {size} pixels, each with "
+                       f"its own transform), not a 3-D volume; {_PLUS_HINT}")
+
+
+def _data_file(path: Path, name: str) -> Path:
+    data = path.parent / name
+    if not data.is_file():
+        raise VolumeError(f"{path}: its data file {str(data)!r} (ElementDataFile / data file) is not found")
+    return data
+
+
+def _check_meta(path: Path) -> None:
+    fields, hlen, frames = _text_header(path, lambda k, line: k == "ElementDataFile", "=")
+    if hlen is None:
+        raise VolumeError(f"{path}: not a MetaImage file, or its header is cut off (no ElementDataFile line)")
+    ndims = fields.get("ndims", "3")
+    if not ndims.strip().isdigit() or not 1 <= int(ndims) <= 8:
+        raise VolumeError(f"{path}: corrupt header: NDims = {ndims!r}, expected a whole number in [1, 8]")
+    if "dimsize" not in fields:
+        raise VolumeError(f"{path}: corrupt header: no DimSize line")
+    dims = _whole_numbers(path, "DimSize", fields["dimsize"], int(ndims))
+    if frames or "ultrasoundimageorientation" in fields:
+        raise _plus_sequence(path, frames, dims)
+    etype = fields.get("elementtype", "")
+    channels = fields.get("elementnumberofchannels", "1")
+    where = fields.get("elementdatafile", "")
+    if etype not in _META_BYTES or not channels.isdigit() or where.upper() == "LIST" or "%" in where:
+        return  # SimpleITK decides (and says why)
+    expected = _expected_bytes(path, "DimSize", dims, _META_BYTES[etype] * max(int(channels), 1))
+    if where.upper() == "LOCAL":
+        data, got = path, path.stat().st_size - hlen
+    else:
+        data = _data_file(path, where)
+        skip = fields.get("headersize", "0")
+        got = data.stat().st_size - (int(skip) if skip.isdigit() else 0)
+    compressed = fields.get("compresseddata", "false").lower() == "true"
+    csize = fields.get("compresseddatasize", "")
+    what = "voxel data" + ("" if data == path else f" in {data.name}")
+    if compressed and csize.isdigit() and got < int(csize):
+        raise _short(path, "compressed " + what, int(csize), got)
+    if not compressed and got < expected:
+        raise _short(path, what, expected, got)
+
+
+def _check_nrrd(path: Path) -> None:
+    with open(path, "rb") as fh:
+        magic = fh.read(8)
+    if not magic.startswith(b"NRRD"):
+        raise VolumeError(f"{path}: not a NRRD file (it does not start with 'NRRD000x')")
+    fields, hlen, frames = _text_header(path, lambda k, line: line.strip() == "", ":")
+    for name in ("sizes", "type", "dimension"):
+        if name not in fields:
+            raise VolumeError(f"{path}: corrupt header: no '{name}:' line")
+    dim = fields["dimension"]
+    dims = _whole_numbers(path, "sizes", fields["sizes"], int(dim) if dim.isdigit() else -1)
+    if frames:
+        raise _plus_sequence(path, frames, dims)
+    enc = fields.get("encoding", "raw").lower()
+    where = fields.get("data file", fields.get("datafile", ""))
+    nbytes = _NRRD_BYTES.get(fields["type"].lower())
+    if nbytes is None or enc != "raw" or where.upper().startswith("LIST") or " " in where:
+        return
+    expected = _expected_bytes(path, "sizes", dims, nbytes)
+    if where:
+        data = _data_file(path, where)
+        got = data.stat().st_size
+    elif hlen is None:
+        raise VolumeError(f"{path}: corrupt header: no blank line before the data and no data file")
+    else:
+        data, got = path, path.stat().st_size - hlen
+    skip = fields.get("byte skip", "0")
+    got -= int(skip) if skip.isdigit() else 0
+    if got < expected:
+        raise _short(path, "voxel data" + ("" if data == path else f" in {data.name}"), expected, got)
+
+
+def _gzip_length(path: Path, head: int) -> tuple[bytes, int]:
+    """The first ``head`` decompressed bytes of a gzip file and its decompressed length."""
+    import gzip
+    import zlib
+
+    first, n = b"", 0
+    try:
+        with gzip.open(path, "rb") as fh:
+            while chunk := fh.read(1 << 20):
+                if len(first) < head:
+                    first += chunk[: head - len(first)]
+                n += len(chunk)
+    except EOFError:
+        raise VolumeError(f"{path}: truncated: the gzip stream ends early (after {n} decompressed bytes)") from None
+    except (gzip.BadGzipFile, zlib.error) as exc:
+        raise VolumeError(f"{path}: corrupt: not a valid gzip stream ({exc})") from None
+    return first, n
+
+
+def _check_nifti(path: Path, gz: bool) -> None:
+    if gz:
+        hdr, size = _gzip_length(path, _NIFTI_HEADER)
+    else:
+        with open(path, "rb") as fh:
+            hdr = fh.read(_NIFTI_HEADER)
+        size = path.stat().st_size
+    if len(hdr) < _NIFTI_HEADER:
+        raise _short(path, "NIfTI header", _NIFTI_HEADER, len(hdr))
+    order = next((o for o in "<>" if struct.unpack(o + "i", hdr[:4])[0] == _NIFTI_HEADER), None)
+    if order is None:
+        return  # NIfTI-2 or not NIfTI: SimpleITK decides
+    dim = struct.unpack(order + "8h", hdr[40:56])
+    bitpix = struct.unpack(order + "h", hdr[72:74])[0]
+    offset = struct.unpack(order + "f", hdr[108:112])[0]
+    if not 1 <= dim[0] <= 7 or min(dim[1:dim[0] + 1]) < 1:
+        raise VolumeError(f"{path}: corrupt header: dim = {list(dim)}, expected dim[0] in [1, 7] and sizes ≥ 1")
+    if bitpix not in (8, 16, 24, 32, 64, 128, 256) or not (math.isfinite(offset) and 0 <= offset < 2**31):
+        raise VolumeError(f"{path}: corrupt header: bitpix = {bitpix}, vox_offset = {offset}")
+    expected = _expected_bytes(path, "dim", list(dim[1:dim[0] + 1]), 1) * bitpix // 8
+    got = size - int(offset)
+    if got < expected:
+        raise _short(path, "voxel data", expected, got)

@@ -1,0 +1,243 @@
+"""Input errors of issue 13 (item 7: inputs; item 6: the domain study's start): each case
+is refused with a message that names the file / option / line / field and the limits,
+before any expensive work, and leaves nothing behind that blocks the next run."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from sonoservo import cli
+from sonoservo.imaging.volume import Volume, VolumeError, load_volume, save_volume
+from sonoservo.se3 import parse_pose
+from sonoservo.sim.motion import TrajectoryMotion
+from sonoservo.sim import motion_spec as MS
+
+
+@pytest.fixture
+def small():
+    rng = np.random.default_rng(0)
+    return Volume((rng.random((6, 7, 8)) * 200).astype(np.float32), (1e-3, 1e-3, 2e-3), source="small")
+
+
+# ---------------------------------------------------------------------------------------
+# volumes
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("suffix,compress", [(".mha", False), (".mha", True), (".nrrd", False),
+                                             (".nii", False), (".nii.gz", True)])
+def test_truncated_volume_names_file_and_sizes(tmp_path, small, suffix, compress):
+    import SimpleITK as sitk
+
+    p = tmp_path / f"v{suffix}"
+    img = sitk.GetImageFromArray(small.data)
+    sitk.WriteImage(img, str(p), compress)
+    b = p.read_bytes()
+    p.write_bytes(b[: len(b) - 100])
+    with pytest.raises(VolumeError) as ei:
+        load_volume(p)
+    msg = str(ei.value)
+    assert str(p) in msg and "truncated" in msg.replace(str(p), "")
+    assert "No such file" not in msg
+    if not compress:
+        assert f"expected {6 * 7 * 8 * 4} bytes" in msg
+
+
+def test_truncated_mha_says_expected_and_got(tmp_path, small):
+    import SimpleITK as sitk
+
+    p = tmp_path / "v.mha"
+    sitk.WriteImage(sitk.GetImageFromArray(small.data), str(p), False)
+    b = p.read_bytes()
+    p.write_bytes(b[:-100])
+    with pytest.raises(VolumeError, match=rf"truncated.*expected {6 * 7 * 8 * 4} bytes of voxel data, got "
+                                          rf"{6 * 7 * 8 * 4 - 100}"):
+        load_volume(p)
+
+
+def test_mhd_with_missing_or_short_data_file(tmp_path, small):
+    p = save_volume(small, tmp_path / "v.mhd")
+    data = next(tmp_path.glob("v.*raw"))
+    data.write_bytes(data.read_bytes()[:10])
+    with pytest.raises(VolumeError, match=r"v\.mhd.*truncated"):
+        load_volume(p)
+    data.unlink()
+    with pytest.raises(VolumeError, match=rf"v\.mhd.*data file .*{data.name}.*not found"):
+        load_volume(p)
+
+
+def test_plus_sequence_is_refused_as_a_volume(tmp_path):
+    from sonoservo.bridges.plus import Sequence, write_sequence
+
+    frames = np.random.default_rng(0).integers(0, 255, size=(4, 5, 7)).astype(np.uint8)
+    T = np.repeat(np.eye(4)[None], 4, axis=0)
+    seq = Sequence(frames, {"ProbeToTracker": T}, {}, timestamps=0.1 * np.arange(4), pixel_spacing=(2e-4, 2e-4))
+    for name in ("sweep.igs.mha", "sweep.mha", "sweep.seq.nrrd"):
+        p = write_sequence(tmp_path / name, seq)
+        with pytest.raises(VolumeError) as ei:
+            load_volume(p)
+        msg = str(ei.value)
+        assert str(p) in msg and "PLUS" in msg and "4" in msg and "reconstruct" in msg
+
+
+def test_cli_truncated_volume_exit_2(tmp_path, small, capsys):
+    p = save_volume(small, tmp_path / "v.mha")
+    p.write_bytes(p.read_bytes()[:-50])
+    rc = cli.main(["view", "--volume", str(p), "--out", str(tmp_path / "x.png")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "truncated" in err.replace(str(p), "") and str(p) in err and "Traceback" not in err
+
+
+# ---------------------------------------------------------------------------------------
+# poses
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("text", ["0,0,0,360,0,0", "0,0,0,0,0,-181", "0,0,0,120,120,0"])
+def test_rotation_over_180_is_refused(text):
+    with pytest.raises(ValueError, match=r"--initial-error.*180"):
+        parse_pose(text, "--initial-error")
+
+
+def test_rotation_of_180_is_accepted():
+    np.testing.assert_array_equal(parse_pose("1,2,3,0,0,180", "--x"), [1, 2, 3, 0, 0, 180])
+
+
+def test_cli_rotation_over_180_exit_2(capsys):
+    rc = cli.main(["positioning", "--initial-error", "0,0,0,360,0,0", "--out", "/nonexistent/never"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--initial-error" in err and "180" in err and "Traceback" not in err
+
+
+# ---------------------------------------------------------------------------------------
+# motions
+# ---------------------------------------------------------------------------------------
+def test_motion_faster_than_nyquist_is_refused():
+    with pytest.raises(ValueError, match=r"sin:ty=5mm,period=0\.05s.*ty.*0\.05 s.*0\.08 s.*--period 0\.04"):
+        MS.parse_motion("sin:ty=5mm,period=0.05s", period=0.04, duration=12.0)
+    with pytest.raises(ValueError, match=r"breath.*period"):
+        MS.parse_motion("breath:ty=5mm,period=0.07s", period=0.04, duration=12.0)
+    # at or below half the control rate: fine
+    MS.parse_motion("sin:ty=5mm,period=0.08s", period=0.04, duration=12.0)
+    MS.parse_motion("sin:ty=5mm,period=5s+sin:tz=1mm,period=1s", period=0.04, duration=12.0)
+    with pytest.raises(ValueError, match=r"tz"):
+        MS.parse_motion("sin:ty=5mm,period=5s+sin:tz=1mm,period=0.01s", period=0.04, duration=12.0)
+
+
+def test_motion_starting_after_the_tracked_time_is_refused():
+    with pytest.raises(ValueError, match=r"start=20s.*after.*12 s"):
+        MS.parse_motion("sin:ty=5mm,period=5s,start=20s", period=0.04, duration=12.0)
+
+
+def test_trajectory_outside_the_tracked_time_is_refused(tmp_path):
+    p = tmp_path / "late.csv"
+    p.write_text("t,tx,ty,tz,rx,ry,rz\n100,0,0,0,0,0,0\n101,5,0,0,0,0,0\n")
+    with pytest.raises(ValueError, match=rf"{p.name}.*\[100, 101\] s.*\[0, 12\] s"):
+        MS.parse_motion(str(p), period=0.04, duration=12.0)
+    m = TrajectoryMotion.from_csv(p)
+    with pytest.raises(ValueError, match=r"outside"):
+        MS.check_motion(m, 0.04, 12.0, "--motion")
+    early = tmp_path / "early.csv"
+    early.write_text("t,tx,ty,tz,rx,ry,rz\n-10,0,0,0,0,0,0\n-5,5,0,0,0,0,0\n")
+    with pytest.raises(ValueError, match=r"early\.csv"):
+        MS.parse_motion(str(early), period=0.04, duration=12.0)
+    ok = tmp_path / "ok.csv"
+    ok.write_text("t,tx,ty,tz,rx,ry,rz\n-1,0,0,0,0,0,0\n5,5,0,0,0,0,0\n")
+    MS.parse_motion(str(ok), period=0.04, duration=12.0)
+
+
+def test_trajectory_csv_with_utf8_bom_is_accepted(tmp_path):
+    p = tmp_path / "excel.csv"
+    p.write_bytes("\ufefft,tx,ty,tz,rx,ry,rz\r\n0,0,0,0,0,0,0\r\n1,2,0,0,0,0,0\r\n".encode("utf-8"))
+    m = TrajectoryMotion.from_csv(p)
+    np.testing.assert_allclose(m.pose(1.0)[:3, 3], [2e-3, 0, 0])
+
+
+def test_trajectory_csv_not_utf8_names_file(tmp_path):
+    p = tmp_path / "bin.csv"
+    p.write_bytes(b"t,tx,ty,tz,rx,ry,rz\n0,\xff\xfe,0,0,0,0,0\n")
+    with pytest.raises(ValueError, match=r"bin\.csv.*UTF-8"):
+        TrajectoryMotion.from_csv(p)
+
+
+# ---------------------------------------------------------------------------------------
+# the domain study: its store and its start
+# ---------------------------------------------------------------------------------------
+def _domain_row(**kw):
+    from sonoservo.studies.domain_store import CSV_COLUMNS
+
+    row = {c: "0" for c in CSV_COLUMNS}
+    row.update(key="t1-r2-0", t_mm="1", r_deg="2", trial="0", signs="++++++", calib_signs="++++++",
+               outcome="converged", reason="converged", iterations="10", time_to_converge_s="0.4")
+    row.update(kw)
+    return ",".join(row[c] for c in CSV_COLUMNS)
+
+
+@pytest.mark.parametrize("field,value", [("iterations", "ten"), ("t_mm", "1mm"), ("outcome", "maybe"),
+                                         ("trial", "1.5")])
+def test_domain_csv_bad_value_names_file_line_and_field(tmp_path, field, value):
+    from sonoservo.studies.domain_store import CSV_COLUMNS, DomainStore
+
+    st = DomainStore(tmp_path)
+    st.csv.write_text(",".join(CSV_COLUMNS) + "\n" + _domain_row() + "\n"
+                      + _domain_row(key="t1-r2-1", trial="1", **{field: value}) + "\n")
+    with pytest.raises(ValueError) as ei:
+        st.read()
+    msg = str(ei.value)
+    assert str(st.csv) in msg and "line 3" in msg and field in msg and repr(value) in msg
+    assert "delete" in msg  # how to recover
+
+
+def test_domain_csv_not_utf8_names_file_and_line(tmp_path):
+    from sonoservo.studies.domain_store import CSV_COLUMNS, DomainStore
+
+    st = DomainStore(tmp_path)
+    st.csv.write_bytes((",".join(CSV_COLUMNS) + "\n" + _domain_row() + "\n").encode() + b"\xff\xfe,1\n")
+    with pytest.raises(ValueError, match=r"domain\.csv.*line 3"):
+        st.read()
+
+
+def _tiny_settings(**kw):
+    from sonoservo.features.sensor import FeatureConfig
+    from sonoservo.servo.stops import StopConfig
+    from sonoservo.studies.domain import DomainSettings
+    from sonoservo.tasks.positioning import PositioningConfig
+
+    base = PositioningConfig(features=FeatureConfig(gradient="filters", smoothing=(0.0,)),
+                             stop=StopConfig(max_iter=5), **kw)
+    return DomainSettings(base=base, translations_mm=(1.0,), rotations_deg=(2.0,), trials=1)
+
+
+def test_domain_unreachable_scheduler_is_quick_and_leaves_nothing(tmp_path, small):
+    from sonoservo.studies.domain import SchedulerError, run_domain
+
+    out = tmp_path / "study"
+    t0 = time.monotonic()
+    with pytest.raises(SchedulerError, match=r"tcp://127\.0\.0\.1:1.*1 s"):
+        run_domain(_tiny_settings(), small, out, scheduler="tcp://127.0.0.1:1", scheduler_timeout=1.0,
+                   progress=False, plot=False, echo=None)
+    assert time.monotonic() - t0 < 10
+    assert not (out / "domain.json").exists() and not (out / "domain.csv").exists()
+
+
+def test_domain_roi_check_at_start_leaves_nothing(tmp_path, small):
+    from sonoservo.studies.domain import run_domain
+
+    out = tmp_path / "study"
+    with pytest.raises(ValueError, match=r"desired ROI"):
+        run_domain(_tiny_settings(), small, out, workers=0, progress=False, plot=False, echo=None)
+    assert not (out / "domain.json").exists() and not (out / "domain.csv").exists()
+
+
+def test_cli_domain_unreachable_scheduler(tmp_path, small, capsys):
+    vol = save_volume(small, tmp_path / "v.nrrd")
+    out = tmp_path / "study"
+    t0 = time.monotonic()
+    rc = cli.main(["domain", "--volume", str(vol), "--scheduler", "tcp://127.0.0.1:1", "--scheduler-timeout", "1",
+                   "--out", str(out), "--quiet"])
+    cap = capsys.readouterr()
+    assert time.monotonic() - t0 < 15
+    assert rc == 2 and "--scheduler" in cap.err and "tcp://127.0.0.1:1" in cap.err
+    assert "Traceback" not in cap.err + cap.out and len(cap.err.strip().splitlines()) == 1
+    assert not out.exists() or not any(out.iterdir())
+    rc = cli.main(["domain", "--volume", str(vol), "--scheduler-timeout", "0", "--out", str(out)])
+    assert rc == 2 and "--scheduler-timeout" in capsys.readouterr().err
