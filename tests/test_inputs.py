@@ -92,7 +92,7 @@ def test_cli_truncated_volume_exit_2(tmp_path, small, capsys):
 # ---------------------------------------------------------------------------------------
 # poses
 # ---------------------------------------------------------------------------------------
-@pytest.mark.parametrize("text", ["0,0,0,360,0,0", "0,0,0,0,0,-181", "0,0,0,120,120,0"])
+@pytest.mark.parametrize("text", ["0,0,0,360,0,0", "0,0,0,0,0,-181", "0,0,0,130,130,0"])
 def test_rotation_over_180_is_refused(text):
     with pytest.raises(ValueError, match=r"--initial-error.*180"):
         parse_pose(text, "--initial-error")

@@ -173,17 +173,35 @@ def adjoint(T_a_b: np.ndarray) -> np.ndarray:
 twist_transform = adjoint
 
 
+#: the largest rotation angle ‖θu‖ (degrees) a pose option takes
+MAX_ROTATION_DEG = 180.0
+
+
 def parse_pose(text: str, name: str = "pose") -> np.ndarray:
-    """Parse ``"x,y,z,rx,ry,rz"`` (mm, degrees) into 6 floats; clear error on bad input."""
+    """Parse ``"x,y,z,rx,ry,rz"`` (translation in mm, θu rotation in degrees) into 6 floats.
+
+    Raises ValueError naming ``name`` (the option) for anything but 6 finite numbers, and for
+    a rotation angle ``θ = ‖(rx, ry, rz)‖`` over 180° (a θu vector of 360° is the identity:
+    it is refused rather than wrapped).
+
+    >>> parse_pose("1,0,0,0,0,90", "--initial-error").tolist()
+    [1.0, 0.0, 0.0, 0.0, 0.0, 90.0]
+    """
+    form = "6 comma-separated numbers 'tx,ty,tz,rx,ry,rz' (mm, deg)"
     parts = [p for p in str(text).replace(" ", "").split(",") if p != ""]
     if len(parts) != 6:
-        raise ValueError(
-            f"{name}: expected 6 comma-separated numbers 'tx,ty,tz,rx,ry,rz' (mm, deg), got {text!r}"
-        )
+        raise ValueError(f"{name}: expected {form}, got {text!r}")
     try:
         vals = np.array([float(p) for p in parts])
     except ValueError as exc:
-        raise ValueError(f"{name}: not a number in {text!r} ({exc})") from None
+        raise ValueError(f"{name}: not a number in {text!r} ({exc}); expected {form}") from None
     if not np.all(np.isfinite(vals)):
-        raise ValueError(f"{name}: non-finite value in {text!r}")
+        raise ValueError(f"{name}: non-finite value in {text!r}; expected {form}")
+    theta = float(np.linalg.norm(vals[3:]))
+    if theta > MAX_ROTATION_DEG:
+        raise ValueError(
+            f"{name}: rotation {text!r} has angle ‖(rx, ry, rz)‖ = {theta:.6g}°; the allowed range is "
+            f"|θ| ≤ {MAX_ROTATION_DEG:g}° (a θu vector: axis × angle; a rotation of θ > 180° is the rotation "
+            f"of 360° − θ about the opposite axis)"
+        )
     return vals
