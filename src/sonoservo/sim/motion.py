@@ -87,6 +87,25 @@ def _vec6(value, name: str, *, positive: bool = False, allow_scalar: bool = True
     return a
 
 
+def _text_lines(path: Path) -> list[str]:
+    """The lines of a UTF-8 text file (a leading byte-order mark dropped); ValueError naming
+    the file (and the line) when it cannot be read or is not UTF-8 text."""
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read trajectory CSV ({exc.strerror or exc})") from None
+    if raw.startswith(b"\xef\xbb\xbf"):
+        raw = raw[3:]
+    lines = raw.splitlines(keepends=True)
+    for lineno, line in enumerate(lines, start=1):
+        try:
+            line.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"{path}, line {lineno}: not UTF-8 text (byte {exc.start + 1} of the line is "
+                             f"{line[exc.start:exc.start + 1]!r}); save the trajectory as CSV in UTF-8") from None
+    return [line.decode("utf-8") for line in lines]
+
+
 def _check_time(t) -> float:
     t = float(t)
     if not math.isfinite(t):
@@ -413,19 +432,15 @@ class TrajectoryMotion(Motion):
           (the PLUS / 3D Slicer convention); the last row must be 0 0 0 1 and the rotation
           orthonormal to 1e-3.
 
-        Errors name the file, the line number and the column.
+        The file is UTF-8 text; a byte-order mark (Excel's "CSV UTF-8") is skipped. Errors
+        name the file, the line number and the column.
         """
         path = Path(path)
-        try:
-            fh = open(path, newline="")
-        except OSError as exc:
-            raise ValueError(f"{path}: cannot read trajectory CSV ({exc.strerror})") from None
-        with fh:
-            rows = [
-                (lineno, row)
-                for lineno, row in enumerate(csv.reader(fh), start=1)
-                if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#")
-            ]
+        rows = [
+            (lineno, row)
+            for lineno, row in enumerate(csv.reader(_text_lines(path)), start=1)
+            if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#")
+        ]
         if not rows:
             raise ValueError(f"{path}: empty trajectory CSV (expected a header {','.join(_POSE_COLUMNS)})")
         hline, header = rows[0]

@@ -17,7 +17,7 @@ import numpy as np
 from sonoservo.sim.motion import (AXES, BreathingMotion, ComposedMotion, Motion, SinusoidalMotion, StaticMotion,
                                   TrajectoryMotion)
 
-__all__ = ["parse_motion"]
+__all__ = ["check_motion", "parse_motion"]
 
 _UNIT = re.compile(r"^([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s*([a-zA-Zµ]*)$")
 _LENGTH = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6, "µm": 1e-6}
@@ -118,7 +118,8 @@ def _parse_profile(spec: str, kind: str, body: str) -> Motion:
                            phase=opts.get("phase", 0.0), start=start)
 
 
-def parse_motion(spec: str) -> Motion:
+def parse_motion(spec: str, period: float | None = None, duration: float | None = None,
+                 option: str = "--motion") -> Motion:
     """Parse a CLI motion spec into a :class:`Motion`.
 
     Forms: ``"none"`` (static); ``"sin:ty=7mm,tz=15mm,period=5s"`` (amplitudes with units
@@ -127,8 +128,16 @@ def parse_motion(spec: str) -> Motion:
     (optional ``n=2``, ``inhale=0.4`` the inhale fraction, ``phase``, ``start``); a path to a
     trajectory CSV (or ``"csv:PATH"``; see :meth:`TrajectoryMotion.from_csv`); several
     profiles joined by ``+`` compose (``M = M_1 @ M_2``). Raises ``ValueError`` with the
-    offending part on bad input.
+    offending part on bad input. With the control ``period`` (s) and the tracked
+    ``duration`` (s) the motion is also checked against them (:func:`check_motion`).
     """
+    motion = _parse(spec)
+    if period is not None:
+        check_motion(motion, period, duration, option, spec)
+    return motion
+
+
+def _parse(spec: str) -> Motion:
     if not isinstance(spec, str):
         raise ValueError(f"motion: expected a string, got {type(spec).__name__}")
     text = spec.strip()
@@ -149,3 +158,58 @@ def parse_motion(spec: str) -> Motion:
             raise ValueError(f"motion {spec!r}: cannot read {part!r}; {_MOTION_HELP}")
         motions.append(_parse_profile(spec, kind, body))
     return motions[0] if len(motions) == 1 else ComposedMotion(*motions)
+
+
+def _too_fast(label: str, what: str, p: float, period: float) -> str | None:
+    if p >= 2.0 * period:
+        return None
+    return (f"{label}: its {what} has a period of {p:g} s ({1.0 / p:.3g} Hz), shorter than two control periods "
+            f"({2.0 * period:g} s at --period {period:g} s: above half the control rate, "
+            f"{0.5 / period:.3g} Hz): sampled every {period:g} s it shows no motion or a slower false one; "
+            f"use a period ≥ {2.0 * period:g} s or --period ≤ {p / 2.0:g} s")
+
+
+def _motion_problem(m: Motion, label: str, period: float, duration: float | None) -> str | None:
+    if isinstance(m, ComposedMotion):
+        return next((x for x in (_motion_problem(c, label, period, duration) for c in m.motions) if x), None)
+    if isinstance(m, SinusoidalMotion):
+        for j in np.flatnonzero(m.amplitude != 0):
+            msg = _too_fast(label, f"{AXES[j]} sinusoid", float(m.period[j]), period)
+            if msg:
+                return msg
+    if isinstance(m, BreathingMotion):
+        msg = _too_fast(label, "breathing cycle", m.period, period)
+        if msg:
+            return msg
+    if isinstance(m, (SinusoidalMotion, BreathingMotion)) and duration and m.start >= duration:
+        return (f"{label}: start={m.start:g}s is at or after the end of the tracked time ({duration:g} s, "
+                f"--duration): the run would see no motion; use start < {duration:g} s")
+    if isinstance(m, TrajectoryMotion) and m.times.size >= 2 and duration is not None:
+        t0, t1 = float(m.times[0]), float(m.times[-1])
+        if m.outside != "loop" and (t0 >= duration or t1 <= 0) and duration > 0:
+            return (f"{label}: the trajectory {m.source} covers [{t0:g}, {t1:g}] s, outside the tracked time "
+                    f"[0, {duration:g}] s (--duration): the run would hold one pose, no motion; its times "
+                    f"t are in s from the start of the run")
+        if m.outside == "error" and (t0 > 0 or t1 < duration):
+            return (f"{label}: the trajectory {m.source} covers [{t0:g}, {t1:g}] s, not the whole tracked "
+                    f"time [0, {duration:g}] s (--duration)")
+    return None
+
+
+def check_motion(motion: Motion, period: float, duration: float | None = None, option: str = "--motion",
+                 spec: str | None = None) -> None:
+    """Refuse a motion the run cannot see: a sinusoid or breathing cycle whose period is
+    shorter than two control periods (frequency above half the control rate,
+    1/(2·``period``)), a profile that starts at or after the tracked ``duration``, or a
+    trajectory whose recorded times [t₀, t₁] lie wholly outside [0, ``duration``] (it would
+    hold one pose). ``period`` and ``duration`` in s; ValueError naming ``option``, the
+    profile or file and the limits.
+
+    >>> check_motion(parse_motion("sin:ty=5mm,period=5s"), period=0.04, duration=12.0)
+    """
+    if not (np.isfinite(period) and period > 0):
+        raise ValueError(f"--period: must be > 0 s, got {period}")
+    label = f"{option} {spec!r}" if spec is not None else f"{option} {motion!r}"
+    msg = _motion_problem(motion, label, float(period), None if duration is None else float(duration))
+    if msg:
+        raise ValueError(msg)
