@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 
@@ -50,12 +51,68 @@ class ControlConfig:
             raise ValueError("max_linear_speed and max_angular_speed must be > 0")
 
 
-def spectrum(H: np.ndarray, rcond: float = 1e-12) -> tuple[bool, float]:
-    """(singular, condition number) of the 6×6 ``H = L̂ᵀL̂`` from one eigen-decomposition.
+@nb.njit(cache=True)
+def _spectrum_kernel(H, rcond):
+    for i in range(6):
+        for j in range(6):
+            if not np.isfinite(H[i, j]):
+                return True, np.inf
+    w = np.linalg.eigvalsh(H)
+    if w[5] <= 0 or w[0] <= rcond * w[5]:
+        return True, np.inf
+    return False, w[5] / w[0]
 
-    Singular when an eigenvalue is not finite, the largest is ≤ 0, or the smallest is
-    ≤ ``rcond`` × the largest: the test is relative to the matrix's own scale, so that
-    H and c·H (another grey-level range, another unit) get the same answer
+
+@nb.njit(cache=True)
+def _solve_kernel(A, b, mu):
+    """x = (A + μ diag A)⁻¹ b on the unit-diagonal scaling of A + μ diag A (μ = 0: A itself)."""
+    d = np.empty(6)
+    for i in range(6):
+        d[i] = np.sqrt(max(A[i, i] + mu * A[i, i], 1e-300))
+    As = np.empty((6, 6))
+    bs = np.empty(6)
+    for i in range(6):
+        bs[i] = b[i] / d[i]
+        for j in range(6):
+            a = A[i, j] + mu * A[i, i] if i == j else A[i, j]
+            As[i, j] = a / (d[i] * d[j])
+    return np.linalg.solve(As, bs) / d
+
+
+@nb.njit(cache=True)
+def _saturate_kernel(v, max_linear, max_angular):
+    nl = np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    na = np.sqrt(v[3] * v[3] + v[4] * v[4] + v[5] * v[5])
+    k = 1.0
+    if nl > max_linear:
+        k = min(k, max_linear / nl)
+    if na > max_angular:
+        k = min(k, max_angular / na)
+    if k < 1.0:
+        return v * k, True
+    return v, False
+
+
+def _m6(H) -> np.ndarray:
+    H = np.asarray(H, dtype=np.float64)
+    if H.shape != (6, 6):
+        raise ValueError(f"expected a 6×6 normal matrix, got shape {H.shape}")
+    return np.ascontiguousarray(H)
+
+
+def _v6(b) -> np.ndarray:
+    b = np.asarray(b, dtype=np.float64)
+    if b.shape != (6,):
+        raise ValueError(f"expected a 6-vector, got shape {b.shape}")
+    return np.ascontiguousarray(b)
+
+
+def spectrum(H: np.ndarray, rcond: float = 1e-12) -> tuple[bool, float]:
+    """(singular, condition number) of the 6×6 ``H = L̂ᵀL̂`` from its eigenvalues.
+
+    Singular when an entry or an eigenvalue is not finite, the largest eigenvalue is ≤ 0,
+    or the smallest is ≤ ``rcond`` × the largest: the test is relative to the matrix's own
+    scale, so that H and c·H (another grey-level range, another unit) get the same answer
     (docs/MODEL.md §5). The condition number is λ_max/λ_min (inf when singular).
 
     >>> import numpy as np
@@ -64,10 +121,8 @@ def spectrum(H: np.ndarray, rcond: float = 1e-12) -> tuple[bool, float]:
     >>> spectrum(1e-30 * np.eye(6))[0]      # tiny but well conditioned: not singular
     False
     """
-    w = np.linalg.eigvalsh(H)
-    if (not np.all(np.isfinite(w))) or w[-1] <= 0 or w[0] <= rcond * w[-1]:
-        return True, float("inf")
-    return False, float(w[-1] / w[0])
+    singular, cond = _spectrum_kernel(_m6(H), float(rcond))
+    return bool(singular), float(cond)
 
 
 def is_singular(H: np.ndarray, rcond: float = 1e-12) -> bool:
@@ -86,9 +141,12 @@ def control_velocity(H: np.ndarray, b: np.ndarray, gain: float, law: str = "gn",
 
     Units: with L in grey/(m or rad) and e in grey, the result is in m/s and rad/s.
     Raises ``np.linalg.LinAlgError`` when H is singular.
+
+    >>> import numpy as np
+    >>> control_velocity(np.diag([2.0, 2, 2, 1, 1, 1]), np.array([2.0, 0, 0, 0, 0, -1]), 0.5).tolist()
+    [-0.5, -0.0, -0.0, -0.0, -0.0, 0.5]
     """
-    A = H if law == "gn" else H + mu * np.diag(np.diag(H))
-    return -gain * scaled_solve(A, b)
+    return -gain * _solve_kernel(_m6(H), _v6(b), float(mu) if law == "lm" else 0.0)
 
 
 def scaled_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -100,20 +158,20 @@ def scaled_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     >>> scaled_solve(np.diag([4.0, 1e-6, 1, 1, 1, 1]), np.array([8.0, 1e-6, 0, 0, 0, 1])).round(6).tolist()
     [2.0, 1.0, 0.0, 0.0, 0.0, 1.0]
     """
-    d = np.sqrt(np.maximum(np.diag(A), 1e-300))
-    return np.linalg.solve(A / np.outer(d, d), b / d) / d
+    return _solve_kernel(_m6(A), _v6(b), 0.0)
 
 
 def saturate(v: np.ndarray, max_linear: float, max_angular: float) -> tuple[np.ndarray, bool]:
-    """Scale the twist so that ‖v‖ ≤ max_linear and ‖ω‖ ≤ max_angular (one common factor)."""
-    nl = float(np.linalg.norm(v[:3]))
-    na = float(np.linalg.norm(v[3:]))
-    k = 1.0
-    if nl > max_linear:
-        k = min(k, max_linear / nl)
-    if na > max_angular:
-        k = min(k, max_angular / na)
-    return (v * k, True) if k < 1.0 else (v, False)
+    """Scale the twist so that ‖v‖ ≤ max_linear and ‖ω‖ ≤ max_angular (one common factor);
+    returns (twist, whether it was scaled). Limits in m/s and rad/s (inf: none).
+
+    >>> import numpy as np
+    >>> v, sat = saturate(np.array([0.3, 0.4, 0, 0, 0, 0.1]), 0.05, 1.0)
+    >>> np.round(v, 3).tolist(), sat
+    ([0.03, 0.04, 0.0, 0.0, 0.0, 0.01], True)
+    """
+    out, sat = _saturate_kernel(_v6(v), float(max_linear), float(max_angular))
+    return out, bool(sat)
 
 
 def visual_error(s: np.ndarray, s_star: np.ndarray) -> float:
