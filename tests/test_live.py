@@ -191,7 +191,9 @@ def test_cli_run_reports_an_unreachable_server(tmp_path, capsys):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     rc = main(["run", "--igtl", f"127.0.0.1:{port}", "--connect-timeout", "0.5", "--out", str(tmp_path)])
-    assert rc == 2 and f"127.0.0.1:{port}" in capsys.readouterr().err
+    assert rc == 3 and f"127.0.0.1:{port}" in capsys.readouterr().err
+    res = json.loads((tmp_path / "result.json").read_text())
+    assert res["reason"] == "error" and "no OpenIGTLink server answered" in res["message"]
     assert main(["run", "--igtl", "localhost", "--out", str(tmp_path)]) == 2
     assert "HOST:PORT" in capsys.readouterr().err
 
@@ -254,7 +256,7 @@ def test_motion_step_mode_and_config_errors():
         with pytest.raises(ValueError, match=word):
             SimServerConfig(**kw)
     cfg = SimServerConfig(initial_error=ERR)
-    assert cfg.desired_frames == 1
+    assert cfg.desired_frames == 0  # the desired view goes as IMAGE DesiredImage, once per session
     np.testing.assert_allclose(se3.mm_deg_from_pose(cfg.start_pose), ERR_MM_DEG, atol=1e-9)
 
 
@@ -274,7 +276,7 @@ def test_local_loop_converges_and_stops_robot(small_phantom):
     scene = SimScene(small_phantom, IMAGE, (0.6e-3, 0.6e-3))
     robot = SimRobot(pose=np.eye(4), dt=0.04)
     src = _JumpSource(scene, robot, desired=np.eye(4))
-    res = run_live(src, robot, live_config(400))
+    res = run_live(src, robot, live_config(400), desired="first")
     assert res.reason is StopReason.CONVERGED, res.message
     assert res.converged and res.summary()["converged"]
     assert np.linalg.norm(res.final_pose_error[:3]) < 0.05 and np.linalg.norm(res.final_pose_error[3:]) < 0.1
@@ -293,25 +295,25 @@ def test_local_loop_safety_stops(small_phantom):
     cfg.features.init_speed = 0.05
     cfg.features.n_init = 500  # open loop along +z until it leaves the 38 mm-thick volume
     sup = SafetySupervisor(SafetyConfig(period=0.04, max_linear_speed=0.06, max_linear_accel=10.0))
-    res = run_live(src, robot, cfg, supervisor=sup)
+    res = run_live(src, robot, cfg, supervisor=sup, desired="first")
     assert res.reason is StopReason.ROI_OUT_OF_VOLUME, res.message
     assert res.trace[-1, 16] > 0.5 and robot.pose()[2, 3] > 0.019
     # the workspace box
     robot = SimRobot(pose=np.eye(4), dt=0.04)
     sup = SafetySupervisor(SafetyConfig(period=0.04, workspace_min=(-0.01, -0.01, -0.001),
                                         workspace_max=(0.01, 0.01, 0.001)))
-    res = run_live(LocalSimSource(scene, robot), robot, live_config(100), supervisor=sup)
+    res = run_live(LocalSimSource(scene, robot), robot, live_config(100), supervisor=sup, desired="first")
     assert res.reason is StopReason.WORKSPACE and "workspace" in res.message
     assert robot.pose()[2, 3] <= 0.001 + 1e-9
     # no image at all
-    res = run_live(LocalSimSource(scene, robot, max_frames=0), robot, live_config(10))
+    res = run_live(LocalSimSource(scene, robot, max_frames=0), robot, live_config(10), desired="first")
     assert res.reason is StopReason.STALE_IMAGE and res.iterations == 0
     assert res.summary()["final_pose_error"] is None
     # a blank image has no gradient
     blank = SimScene(small_phantom, IMAGE, (0.6e-3, 0.6e-3))
     blank.render = lambda T: np.full(IMAGE[::-1], 100, np.uint8)
     robot = SimRobot(pose=np.eye(4), dt=0.04)
-    res = run_live(LocalSimSource(blank, robot), robot, live_config(100))
+    res = run_live(LocalSimSource(blank, robot), robot, live_config(100), desired="first")
     assert res.reason is StopReason.SINGULAR
 
 
@@ -325,7 +327,7 @@ def test_live_config_and_geometry_errors(small_phantom):
     scene = SimScene(small_phantom, (30, 30), (0.6e-3, 0.6e-3))
     robot = SimRobot()
     with pytest.raises(ValueError, match="too small"):
-        run_live(LocalSimSource(scene, robot), robot, live_config(10))
+        run_live(LocalSimSource(scene, robot), robot, live_config(10), desired="first")
     scene = SimScene(small_phantom, IMAGE, (0.6e-3, 0.6e-3))
     with pytest.raises(ValueError, match="desired image"):
         run_live(LocalSimSource(scene, robot), robot, live_config(10), desired=np.zeros((10, 10)))

@@ -17,6 +17,8 @@ from sonoservo.bridges.igtl_wire import (
     _RAS_FROM_LPS,
     _TIME_TOL,
     DEFAULT_PORT,
+    DESIRED_NAME,
+    DESIRED_POSE_NAME,
     IMAGE_NAME,
     POSE_NAME,
     WRENCH_NAME,
@@ -27,7 +29,27 @@ from sonoservo.bridges.igtl_wire import (
     encode_wrench,
 )
 
-__all__ = ["IGTLFrame", "IGTLImageSource", "IGTLSimServerEndpoint"]
+__all__ = ["IGTLFrame", "IGTLImageSource", "IGTLSimServerEndpoint", "LinkPeer"]
+
+
+class LinkPeer:
+    """The address and state of an object's OpenIGTLink ``link``
+    (:class:`~sonoservo.bridges.igtl_link.IGTLLink`)."""
+
+    link: IGTLLink
+
+    @property
+    def port(self) -> int:
+        """TCP port (the server's own, or the one connected to)."""
+        return self.link.port
+
+    @property
+    def host(self) -> str:
+        return self.link.host
+
+    @property
+    def connected(self) -> bool:
+        return self.link.connected
 
 
 # ---------------------------------------------------------------------------------------
@@ -68,7 +90,7 @@ class IGTLFrame:
         return self.pose_timestamp is not None and abs(self.pose_timestamp - self.timestamp) <= _TIME_TOL
 
 
-class IGTLImageSource:
+class IGTLImageSource(LinkPeer):
     """Client that receives frames (IMAGE) and probe poses (TRANSFORM) from PLUS, 3D Slicer
     or :class:`IGTLSimServerEndpoint`.
 
@@ -78,16 +100,23 @@ class IGTLImageSource:
     image_name : IMAGE device name to accept (None: any).
     pose_name : TRANSFORM holding T_reference_probe (``"ProbeToReference"``), None for none.
     pixel_spacing : (s_u, s_v) m overriding the IMAGE's (PLUS sends 1 mm unless configured).
-    connect_timeout : s.
+    connect_timeout : s (> 0).
     pose_wait : s to wait for the TRANSFORM with an image's timestamp once a pose stream exists.
     link : an existing :class:`IGTLLink` to share (then ``host``/``port`` are ignored).
+    stall_timeout : s a message may stop half-way before the connection is given up.
+
+    With ``image_name`` None the IMAGE ``DesiredImage`` (a session's desired view, read by
+    :meth:`desired_frame`) is not taken as a frame. When the connection ends (the server left,
+    reset it, or sent bytes that are not OpenIGTLink), :meth:`wait_frame` raises
+    :class:`IGTLError` saying what happened.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *, image_name: str | None = None,
                  pose_name: str | None = POSE_NAME, pixel_spacing=None, connect_timeout: float = 5.0,
-                 pose_wait: float = 0.05, link: IGTLLink | None = None):
+                 pose_wait: float = 0.05, link: IGTLLink | None = None, stall_timeout: float = 5.0):
         self._owns = link is None
-        self.link = IGTLLink.connect(host, port, timeout=connect_timeout) if link is None else link
+        self.link = (IGTLLink.connect(host, port, timeout=connect_timeout, stall_timeout=stall_timeout)
+                     if link is None else link)
         self.image_name = image_name
         self.pose_name = pose_name
         self.pose_wait = float(pose_wait)
@@ -99,12 +128,9 @@ class IGTLImageSource:
         else:
             self.pixel_spacing = None
         self._last_index: int | None = None
+        self._exclude = () if image_name is not None else (DESIRED_NAME,)
 
-    @property
-    def connected(self) -> bool:
-        return self.link.connected
-
-    def _frame(self, message, index: int, wait_pose: bool) -> IGTLFrame:
+    def _frame(self, message, index: int, wait_pose: bool, pose_name: str | None = None) -> IGTLFrame:
         img = np.asarray(message.image)
         if img.ndim == 4:
             if img.shape[3] != 1:
@@ -133,12 +159,13 @@ class IGTLImageSource:
         image_to_ref[:3, :] *= 1e-3
         ts = float(message.timestamp)
         pose = pose_ts = None
-        if self.pose_name is not None:
-            got = self.link.transform_at(self.pose_name, ts)
-            if got is None and wait_pose and self.link.has_transform(self.pose_name):
-                got = self.link.transform_at(self.pose_name, ts, timeout=self.pose_wait)
-            if got is None:
-                got = self.link.transform_before(self.pose_name, ts)
+        pose_name = pose_name or self.pose_name
+        if pose_name is not None:
+            got = self.link.transform_at(pose_name, ts)
+            if got is None and wait_pose and self.link.has_transform(pose_name):
+                got = self.link.transform_at(pose_name, ts, timeout=self.pose_wait)
+            if got is None and pose_name == self.pose_name:
+                got = self.link.transform_before(pose_name, ts)
             if got is not None:
                 pose, pose_ts = got
         mid = int(message.message_id) if getattr(message, "header_version", 1) >= 2 else None
@@ -148,7 +175,7 @@ class IGTLImageSource:
     def latest(self) -> IGTLFrame | None:
         """The newest frame received (possibly one already returned: see ``index``), without
         waiting; None before the first one."""
-        got = self.link.next_image(None, 0.0, self.image_name)
+        got = self.link.next_image(None, 0.0, self.image_name, exclude=self._exclude)
         if got is None:
             return None
         msg, idx = got
@@ -158,14 +185,34 @@ class IGTLImageSource:
     def wait_frame(self, timeout: float = 1.0, newest: bool = True) -> IGTLFrame:
         """The newest frame not yet returned by this source (``newest=False``: the next one
         in order, as long as the link's ring still holds it), waiting up to ``timeout`` s;
-        :class:`TimeoutError` if none arrives."""
-        got = self.link.next_image(self._last_index, timeout, self.image_name, newest)
+        :class:`TimeoutError` if none arrives (saying what did), :class:`IGTLError` if the
+        connection has ended (saying how)."""
+        got = self.link.next_image(self._last_index, timeout, self.image_name, newest, self._exclude)
         if got is None:
+            self._check_link()
             raise TimeoutError(f"no new IMAGE{'' if self.image_name is None else ' ' + repr(self.image_name)} "
-                               f"from {self.link.host}:{self.link.port} within {timeout:g} s")
+                               f"from {self.link.host}:{self.link.port} within {timeout:g} s "
+                               f"({self.link.pending()})")
         msg, idx = got
         self._last_index = idx
         return self._frame(msg, idx, wait_pose=True)
+
+    def _check_link(self) -> None:
+        if self.link.fault is not None and self.link.role == "client":
+            raise IGTLError(f"the connection to {self.link.host}:{self.link.port} ended: {self.link.fault}")
+
+    def desired_frame(self, timeout: float = 10.0, name: str = DESIRED_NAME) -> IGTLFrame:
+        """The desired view the server sent on this connection (IMAGE ``name``, with its pose
+        TRANSFORM ``DesiredToReference`` when sent), waiting up to ``timeout`` s; TimeoutError
+        if it sent none (a scanner or PLUS server sends none: choose the desired image another
+        way), :class:`IGTLError` if the connection ended."""
+        got = self.link.next_image(None, timeout, name, newest=False)
+        if got is None:
+            self._check_link()
+            raise TimeoutError(f"the server at {self.link.host}:{self.link.port} sent no IMAGE {name!r} "
+                               f"(the desired view of this session) within {timeout:g} s ({self.link.pending()})")
+        msg, idx = got
+        return self._frame(msg, idx, wait_pose=True, pose_name=DESIRED_POSE_NAME)
 
     def latest_pose(self) -> np.ndarray | None:
         """Newest T_reference_probe (4×4, m) received, or None."""
@@ -192,7 +239,7 @@ class IGTLImageSource:
 # ---------------------------------------------------------------------------------------
 # the simulator side: frames out, commands in
 # ---------------------------------------------------------------------------------------
-class IGTLSimServerEndpoint:
+class IGTLSimServerEndpoint(LinkPeer):
     """Server end of a simulated set-up: streams frames (TRANSFORM pose, then IMAGE) and
     receives commands. Create it in the main thread.
 
@@ -210,28 +257,23 @@ class IGTLSimServerEndpoint:
         self._frame_id = 0
 
     @property
-    def port(self) -> int:
-        return self.link.port
-
-    @property
-    def host(self) -> str:
-        return self.link.host
-
-    @property
-    def connected(self) -> bool:
-        return self.link.connected
+    def session(self) -> int:
+        """Count of the clients accepted so far (the current one's number)."""
+        return self.link.session
 
     def wait_client(self, timeout: float = 5.0) -> bool:
         """Wait up to ``timeout`` s for a client; True once one is connected."""
         return self.link.wait_connected(timeout)
 
     def send_frame(self, image, spacing, pose=None, timestamp: float | None = None,
-                   frame_id: int | None = None, image_to_probe=None) -> bool:
+                   frame_id: int | None = None, image_to_probe=None, desired: bool = False) -> bool:
         """Send one frame: TRANSFORM ``pose_name`` (T_reference_probe, m) then IMAGE with the
         same timestamp, its matrix placing the image in the reference frame.
 
         ``image`` [v, u]; ``spacing`` (s_u, s_v) m; ``image_to_probe`` (4×4, m per pixel)
         defaults to the centred probe frame (docs/MODEL.md §1). False (nothing sent) without a client.
+        ``desired``: send it as the session's desired view instead (IMAGE ``DesiredImage``,
+        TRANSFORM ``DesiredToReference``).
         """
         ts = time.time() if timestamp is None else float(timestamp)
         if frame_id is None:
@@ -248,12 +290,12 @@ class IGTLSimServerEndpoint:
         else:
             P = np.asarray(image_to_probe, dtype=float)
         if pose is not None:
-            if not self.link.send_transform(self.pose_name, pose, ts):
+            if not self.link.send_transform(DESIRED_POSE_NAME if desired else self.pose_name, pose, ts):
                 return False
             M = np.asarray(pose, dtype=float) @ P
         else:
             M = P
-        return self.link.send_image(im, (sx, sy), M, self.image_name, ts, frame_id)
+        return self.link.send_image(im, (sx, sy), M, DESIRED_NAME if desired else self.image_name, ts, frame_id)
 
     def send_pose(self, T, timestamp: float | None = None) -> bool:
         """Send TRANSFORM ``pose_name`` alone (4×4, m)."""

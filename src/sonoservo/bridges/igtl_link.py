@@ -5,26 +5,32 @@ endpoint (:mod:`sonoservo.bridges.igtl`).
 pyigtl pitfalls handled here
 ----------------------------
 - pyigtl keeps only the latest message per device name. Each :class:`IGTLLink` replaces
-  pyigtl's inbox with a recorder (it relies on pyigtl storing every message with
-  ``incoming_messages[name] = message``, checked at start-up) so every message is kept in
-  arrival order: images in a short ring (``max_images``), poses in a history for pairing,
-  commands in a lossless queue.
+  pyigtl's inbox with a recorder so every message is kept in arrival order: images in a
+  short ring (``max_images``), poses in a history for pairing, commands in a lossless queue.
+- pyigtl's communication threads print tracebacks on ordinary disconnects, read any bytes as
+  a header (garbage, an oversized body), lose a header that arrives in pieces, and its client
+  reconnects by itself. Both ends here read with :func:`~sonoservo.bridges.igtl_wire.read_message`
+  in their own thread loop: a fault (the peer closed, reset, stalled or sent bytes that are
+  not OpenIGTLink) ends that connection with one log line and is kept, with the peer's
+  address, in :attr:`IGTLLink.fault`; a client never reconnects (a connection is a session).
+- A server serves one client at a time (a second one waits in the listen queue). Each
+  accepted connection is a new :attr:`IGTLLink.session`: what the previous one left (received
+  messages, frames not yet sent) is dropped, so nothing crosses from one client to the next.
 - ``send_message(wait=True)`` blocks forever without a peer: we never wait, and drop what
-  would be sent while no peer is connected (pyigtl would deliver a stale burst later).
-- The server installs SIGINT/SIGTERM handlers, so it must be created in the main thread
-  (checked, with a clear error) and the previous handlers are restored on close.
-- One client per server (a second one connects at the TCP level and then waits): share one
-  link between :class:`~sonoservo.bridges.igtl_endpoints.IGTLImageSource` and
-  :class:`~sonoservo.bridges.robots.IGTLRobot`.
-- After a client leaves, pyigtl's server spins until its next send fails; an endpoint that
-  keeps streaming frames sees the disconnection at the next frame.
+  would be sent while no peer is connected.
+- pyigtl's server installs SIGINT/SIGTERM handlers, so it must be created in the main thread
+  (checked, with a clear error); they are replaced at once by the ones in place before (the
+  commands handle their signals themselves).
+- The host is resolved before connecting (an unknown host is reported at once) and
+  ``--iface`` names are looked up here (pyigtl's lookup fails for every name).
 - Nagle's algorithm delayed the IMAGE that follows a TRANSFORM until the peer's delayed ACK
-  (53 ms per frame on 127.0.0.1): both ends set TCP_NODELAY. pyigtl polls its socket with a
-  10 ms timeout, so a frame or a command still takes about 10–15 ms per hop.
+  (53 ms per frame on 127.0.0.1): both ends set TCP_NODELAY. The threads poll their socket
+  with a 10 ms timeout, so a frame or a command still takes about 10–15 ms per hop.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import signal
 import socket
@@ -45,6 +51,9 @@ from sonoservo.bridges.igtl_wire import (
     _check_vec,
     _pose_from_mm,
     _pose_to_mm,
+    _iface_address,
+    _nodelay,
+    _peer_classes,
     _pyigtl,
 )
 
@@ -85,10 +94,15 @@ class IGTLLink:
     ``dropped_images``), TRANSFORMs in a per-name history of ``history`` entries, STRINGs
     (latest per name), and command messages (``ProbeVelocity``, ``TargetToReference``)
     in a queue of ``max_commands``.
+
+    Each connection is a session (:attr:`session` counts them, :attr:`peer_address` is the
+    peer's); when one ends on a fault, :attr:`fault` says what happened (``fault_kind``:
+    ``closed``, ``reset``, ``garbage``, ``stalled``, ``error``). ``stall_timeout`` s: a message
+    that stops half-way for that long ends the connection.
     """
 
     def __init__(self, peer, role: str, host: str, port: int, *, max_images: int = 8,
-                 history: int = 256, max_commands: int = 4096):
+                 history: int = 256, max_commands: int = 4096, stall_timeout: float = 5.0):
         self._peer = peer
         self.role = role
         self.host = host
@@ -105,7 +119,12 @@ class IGTLLink:
         self._n_messages = 0
         self.command_names = {VELOCITY_NAME, TARGET_NAME}
         self._closed = False
-        self._prev_handlers: dict = {}
+        self.stall_timeout = float(stall_timeout)
+        self.session = 0
+        self.peer_address: tuple | None = None
+        self.fault: str | None = None
+        self.fault_kind: str | None = None
+        self._partial: tuple | None = None  # (what, got, expected, monotonic time) of a message arriving
 
     # -- construction ----------------------------------------------------------------
     @staticmethod
@@ -119,43 +138,117 @@ class IGTLLink:
     def connect(cls, host: str = "127.0.0.1", port: int = DEFAULT_PORT, timeout: float = 5.0,
                 **kw) -> "IGTLLink":
         """Connect as a client to an OpenIGTLink server (PLUS, Slicer, an endpoint) at
-        ``host:port``, waiting up to ``timeout`` s; :class:`IGTLError` if nobody answers."""
-        pyigtl = _pyigtl()
+        ``host:port``, waiting up to ``timeout`` s (> 0); :class:`IGTLError` at once if the host
+        cannot be resolved, or if nobody answers in time."""
+        _pyigtl()
         port = _check_port(port)
-        client = pyigtl.OpenIGTLinkClient(host=host, port=port, start_now=False)
-        link = cls(client, "client", host, port, **kw)
+        if not (isinstance(timeout, (int, float)) and timeout > 0 and timeout < float("inf")):
+            raise ValueError(f"the connect timeout must be > 0 s, got {timeout!r}")
+        try:
+            addrs = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+        except (socket.gaierror, UnicodeError) as exc:
+            raise IGTLError(f"cannot resolve host {host!r} ({getattr(exc, 'strerror', None) or exc})") from None
+        Client, _ = _peer_classes()
+        link = cls(None, "client", host, port, **kw)
+        client = link._peer = Client(addrs, host, port, link)
         cls._install_inbox(client, link._record)
         client.start()
-        if not link.wait_connected(timeout):
+        try:
+            up = link.wait_connected(timeout)
+        except BaseException:  # an interrupt while waiting: leave no thread behind
             client.stop()
             link._closed = True
-            raise IGTLError(f"no OpenIGTLink server answered at {host}:{port} within {timeout:g} s")
-        _nodelay(getattr(client, "socket", None))
+            raise
+        if not up:
+            client.stop()
+            link._closed = True
+            why = f" (last attempt: {client.last_error})" if client.last_error else ""
+            raise IGTLError(f"no OpenIGTLink server answered at {host}:{port} within {timeout:g} s{why}")
         return link
 
     @classmethod
     def serve(cls, port: int = 0, local_only: bool = True, iface: str | None = None, **kw) -> "IGTLLink":
         """Start an OpenIGTLink server on ``port`` (0: a free port, read ``.port``), on
-        127.0.0.1 when ``local_only`` else on network interface ``iface`` (pyigtl's rule).
-        Must run in the main thread (pyigtl installs signal handlers)."""
-        pyigtl = _pyigtl()
+        127.0.0.1 when ``local_only`` else on network interface ``iface`` (its IPv4 address;
+        default ``eth0``, pyigtl's). Must run in the main thread (pyigtl installs signal
+        handlers; the ones before are put back at once). :class:`IGTLError` when the port is
+        taken or the interface unknown."""
+        _pyigtl()
         if threading.current_thread() is not threading.main_thread():
             raise IGTLError("create the OpenIGTLink server in the main thread: pyigtl installs "
                             "SIGINT/SIGTERM handlers, which Python allows only there")
         port = 0 if port in (0, None) else _check_port(port)
+        host = "127.0.0.1" if local_only else _iface_address(iface or "eth0")
+        _, Server = _peer_classes()
         before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+        link = cls(None, "server", host, port, **kw)
         try:
-            server = pyigtl.OpenIGTLinkServer(port=port, local_server=local_only, iface=iface,
-                                              start_now=False)
+            server = Server(port, host, link)
         except OSError as exc:
-            raise IGTLError(f"cannot listen on port {port}: {exc}") from None
-        host, real_port = server.server_address[:2]
+            why = "the port is in use (another serve-sim, PLUS or Slicer?)" if exc.errno == errno.EADDRINUSE \
+                else (exc.strerror or str(exc))
+            raise IGTLError(f"cannot listen on {host}:{port}: {why}") from None
+        finally:
+            for sig, h in before.items():
+                signal.signal(sig, h)
+        link._peer = server
+        link.host, link.port = server.server_address[:2]
         _nodelay(server.socket)  # inherited by the accepted connection (Linux, macOS)
-        link = cls(server, "server", host, real_port, **kw)
-        link._prev_handlers = before
         cls._install_inbox(server, link._record)
         server.start()
         return link
+
+    # -- sessions (the peer's thread) ------------------------------------------------------
+    def _begin_session(self, address) -> int:
+        """A connection starts: a new session; what the previous one left is dropped."""
+        with self._cond:
+            self.session += 1
+            self.peer_address = tuple(address)
+            self.fault = self.fault_kind = None
+            self._partial = None
+            self._images.clear()
+            self._transforms.clear()
+            self._strings.clear()
+            self._commands.clear()
+            self._cond.notify_all()
+            n = self.session
+        log.info("OpenIGTLink %s %s:%s: %s %s:%s connected (session %d)", self.role, self.host, self.port,
+                 "client" if self.role == "server" else "server", *self.peer_address, n)
+        return n
+
+    def _end_session(self, kind: str, text: str) -> None:
+        """A connection ended: one log line (info for an ordinary end), kept in :attr:`fault`."""
+        peer = "?" if self.peer_address is None else f"{self.peer_address[0]}:{self.peer_address[1]}"
+        who = "client" if self.role == "server" else "server"
+        msg = f"OpenIGTLink {who} {peer}: {text}"
+        with self._cond:
+            self.fault, self.fault_kind = msg, kind
+            self._partial = None
+            self._cond.notify_all()
+        if self._closed or kind == "closed":
+            log.info("%s", msg)
+        else:
+            log.warning("%s", msg)
+
+    def _progress(self, what, got, n) -> None:
+        self._partial = None if what is None else (what, got, n, time.monotonic())
+
+    def pending(self) -> str:
+        """What is known of the stream right now, for a diagnosis: a message arriving, the
+        messages received (by type and name), or the fault that ended the connection."""
+        with self._cond:
+            names = {f"TRANSFORM {n!r}" for n in self._transforms} | {f"STRING {n!r}" for n in self._strings}
+            names |= {f"IMAGE {r.message.device_name!r}" for r in self._images}
+            n, part, fault = self._n_messages, self._partial, self.fault
+        if fault is not None:
+            return fault
+        if part is not None:
+            what, got, size, t = part
+            return (f"{what} is arriving slowly: {got} of {size} bytes, the last "
+                    f"{time.monotonic() - t:.1f} s ago")
+        if not n:
+            return "nothing was received"
+        return f"{n} messages were received ({', '.join(sorted(names)) or 'none kept'})"
 
     # -- recording (pyigtl's thread) ---------------------------------------------------
     def _record(self, message) -> None:
@@ -188,10 +281,11 @@ class IGTLLink:
         return (not self._closed) and bool(self._peer.is_connected())
 
     def wait_connected(self, timeout: float = 5.0) -> bool:
-        """Wait up to ``timeout`` s for a peer; True once connected."""
+        """Wait up to ``timeout`` s for a peer; True once connected (a client: once it was,
+        even if that connection ended since: see :attr:`fault`)."""
         end = time.monotonic() + max(0.0, float(timeout))
         while True:
-            if self.connected:
+            if self.connected or (self.role == "client" and self.session > 0):
                 return True
             if time.monotonic() >= end or self._closed:
                 return False
@@ -215,6 +309,7 @@ class IGTLLink:
             raise IGTLError(f"OpenIGTLink {self.role} {self.host}:{self.port} is closed")
         if not self._peer.is_connected():
             return False
+        message._sonoservo_session = self.session  # a server drops it if another client came since
         return bool(self._peer.send_message(message, wait=False))
 
     def send_transform(self, name: str, T, timestamp: float | None = None) -> bool:
@@ -337,10 +432,10 @@ class IGTLLink:
         return None if s is None else (s[0], s[1])
 
     def next_image(self, after: int | None = None, timeout: float = 0.0, name: str | None = None,
-                   newest: bool = True):
+                   newest: bool = True, exclude=()):
         """The newest (or, with ``newest=False``, the oldest still kept) IMAGE, optionally
-        named ``name``, with index > ``after``, waiting up to ``timeout`` s;
-        ``(message, index)`` or None."""
+        named ``name`` (else any name not in ``exclude``), with index > ``after``, waiting up to
+        ``timeout`` s (less if the connection ends); ``(message, index)`` or None."""
         end = time.monotonic() + max(0.0, float(timeout))
         with self._cond:
             while True:
@@ -348,14 +443,15 @@ class IGTLLink:
                 for rec in reversed(self._images):
                     if after is not None and rec.index <= after:
                         break
-                    if name is None or rec.message.device_name == name:
+                    dn = rec.message.device_name
+                    if dn == name or (name is None and dn not in exclude):
                         found = rec
                         if newest:
                             break
                 if found is not None:
                     return found.message, found.index
                 left = end - time.monotonic()
-                if left <= 0 or self._closed:
+                if left <= 0 or self._closed or (self.fault is not None and self.role == "client"):
                     return None
                 self._cond.wait(min(left, 0.05))
 
@@ -379,21 +475,17 @@ class IGTLLink:
 
     # -- closing ------------------------------------------------------------------------------
     def close(self) -> None:
-        """Stop the client or server (idempotent); a server restores the signal handlers."""
+        """Stop the client or server (idempotent)."""
         if self._closed:
             return
         self._closed = True
         with self._cond:
             self._cond.notify_all()
         try:
-            self._peer.stop()
+            if self._peer is not None:
+                self._peer.stop()
         except Exception as exc:  # pyigtl may raise on a socket already gone
             log.debug("OpenIGTLink %s close: %s", self.role, exc)
-        if self._prev_handlers and threading.current_thread() is threading.main_thread():
-            for s, h in self._prev_handlers.items():
-                cur = signal.getsignal(s)
-                if getattr(cur, "__self__", None) is self._peer:
-                    signal.signal(s, h)
 
     def __enter__(self):
         return self
@@ -407,16 +499,6 @@ class IGTLLink:
                 self.close()
         except Exception:
             pass
-
-
-def _nodelay(sock) -> None:
-    """Disable Nagle's algorithm: a TRANSFORM followed by an IMAGE otherwise waits for the
-    peer's delayed ACK (measured: 53 ms instead of 6 ms per frame on 127.0.0.1)."""
-    try:
-        if sock is not None:
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    except OSError as exc:
-        log.debug("OpenIGTLink: cannot set TCP_NODELAY (%s)", exc)
 
 
 def _check_port(port) -> int:

@@ -28,10 +28,14 @@ Motion model (``integration``):
   frame period (deterministic, independent of the timing).
 
 Speeds are clamped to ``max_linear_speed`` / ``max_angular_speed`` keeping the twist's direction.
-With a non-zero ``initial_error`` the first ``desired_frames`` frames (default 1) streamed to a
-client show the desired view (at ``pose``); the probe is then at ``pose·exp(initial_error)`` —
-so a client that takes its first image as the desired one has something to servo (the
-ground-truth ``ErrorToDesired`` is zero on those frames).
+Each client connection is a session of its own: the probe starts again at
+``pose·exp(initial_error)`` and the session's first message is its desired view, IMAGE
+``"DesiredImage"`` (the frame at ``pose``) with TRANSFORM ``"DesiredToReference"`` (``pose``, mm),
+so that a client (``sonoservo run``) always servos to the true target, whatever clients came
+before (a port probe, an earlier run). With ``desired_frames`` N > 0 the first N frames of
+the stream also show the desired view before the probe is at the start pose (the
+ground-truth ``ErrorToDesired`` is zero on those), for clients that take their first image as
+the target.
 
 pyigtl installs signal handlers in its server: create :class:`SimServer` in the main thread of
 its process. :class:`SimServerProcess` runs one in a ``spawn`` child process (never ``fork``
@@ -53,7 +57,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from sonoservo import se3
-from sonoservo.bridges.igtl_endpoints import IGTLSimServerEndpoint
+from sonoservo.bridges.igtl_endpoints import IGTLSimServerEndpoint, LinkPeer
 from sonoservo.bridges.igtl_wire import DEFAULT_PORT
 from sonoservo.bridges.serve_sim_model import LocalSimSource, SimScene, SimServerConfig, _Motion
 
@@ -82,8 +86,8 @@ class SimServerStats:
     frames_sent: int = 0
     commands: int = 0
     invalid_commands: int = 0
-    clients: int = 0
-    jumped: bool = False  # the desired frames were shown and the probe moved to the start pose
+    clients: int = 0      # client sessions served (each got its own desired view and start)
+    jumped: bool = False  # this session's desired frames were shown and the probe moved to the start pose
     stream_s: float = 0.0
     final_pose: list = field(default_factory=list)
     final_error: list = field(default_factory=list)
@@ -92,7 +96,7 @@ class SimServerStats:
         return asdict(self)
 
 
-class SimServer:
+class SimServer(LinkPeer):
     """OpenIGTLink server of a simulated probe (see the module docstring). Main thread only.
 
     Parameters
@@ -114,14 +118,13 @@ class SimServer:
         self.scene.render(self.T_desired)  # loads the render kernel before any client waits on it
         self.endpoint = IGTLSimServerEndpoint(port, local_only=local_only, iface=iface)
         self._log = None
+        self.session = 0          # the client session being streamed (IGTLLink.session)
+        self._session_frames = 0  # frames sent in it
 
     @property
-    def port(self) -> int:
-        return self.endpoint.port
-
-    @property
-    def host(self) -> str:
-        return self.endpoint.host
+    def link(self):
+        """The server's :class:`~sonoservo.bridges.igtl_link.IGTLLink`."""
+        return self.endpoint.link
 
     @property
     def pose(self) -> np.ndarray:
@@ -178,7 +181,8 @@ class SimServer:
         if not ep.send_frame(img, self.scene.pixel_size, T, timestamp=ts, frame_id=self.stats.frames_sent):
             return False
         self.stats.frames_sent += 1
-        if self.stats.frames_sent == self.config.desired_frames:
+        self._session_frames += 1
+        if self._session_frames == self.config.desired_frames:
             # the desired view has been shown: the probe is now at the start pose
             self.motion.T = self.T_start.copy()
             self.stats.jumped = True
@@ -188,13 +192,42 @@ class SimServer:
         while not self.endpoint.wait_client(0.1):
             if (stop is not None and stop()) or (deadline is not None and time.monotonic() > deadline):
                 return False
-        self.stats.clients += 1
         return True
+
+    def begin_session(self) -> None:
+        """A new client: the probe back at its initial state (the desired pose for
+        ``desired_frames`` frames, else the start pose), its held command dropped, and the
+        desired view sent first (IMAGE ``DesiredImage``, TRANSFORM ``DesiredToReference``,
+        the session's first timestamp), so that every client knows its target."""
+        cfg = self.config
+        self.session = self.endpoint.session
+        self.stats.clients += 1
+        self.stats.jumped = False
+        self._session_frames = 0
+        self.motion = _Motion(self.T_desired if cfg.desired_frames > 0 else self.T_start, cfg)
+        self.motion.t_last = time.monotonic()
+        img = self.scene.render(self.T_desired)
+        ok = self.endpoint.send_frame(img, self.scene.pixel_size, self.T_desired, timestamp=time.time(),
+                                      frame_id=self.stats.frames_sent, desired=True)
+        log.info("serve-sim: client session %d: %s", self.session,
+                 "desired view sent" if ok else "the client left before its desired view was sent")
+
+    def _bound(self, stop, t0) -> str | None:
+        cfg = self.config
+        if stop is not None and stop():
+            return "stopped"
+        if cfg.max_frames is not None and self.stats.frames_sent >= cfg.max_frames:
+            return "max_frames"
+        if cfg.duration is not None and time.monotonic() - t0 >= cfg.duration:
+            return "duration"
+        return None
 
     def serve(self, stop=None, on_start=None) -> SimServerStats:
         """Stream frames and apply commands until the configured bound (``max_frames``,
-        ``duration``, the client leaving with ``once``) or ``stop()`` returns True; then
-        linger ``linger`` s for late commands. Returns the :class:`SimServerStats`.
+        ``duration``, from the first client; the client leaving with ``once``) or ``stop()``
+        returns True; then linger ``linger`` s for late commands. Each client connection is a
+        session (:meth:`begin_session`). Returns the :class:`SimServerStats` (its final pose
+        and error: the last session's).
 
         ``stop`` : optional callable polled between frames. ``on_start(server)`` is called once
         the first client is connected.
@@ -211,22 +244,17 @@ class SimServer:
                 return self._finish()
             if on_start is not None:
                 on_start(self)
-            t0 = time.monotonic()
-            self.motion.t_last = t0
-            t_next = t0
+            t0 = t_next = time.monotonic()
             while True:
-                if stop is not None and stop():
-                    st.reason = "stopped"
+                st.reason = self._bound(stop, t0)
+                if st.reason:
                     break
-                if cfg.max_frames is not None and st.frames_sent >= cfg.max_frames:
-                    st.reason = "max_frames"
-                    break
-                if cfg.duration is not None and time.monotonic() - t0 >= cfg.duration:
-                    st.reason = "duration"
-                    break
+                if self.endpoint.session != self.session:
+                    self.begin_session()
+                    t_next = time.monotonic()
                 self._pump(t_next, stop)
                 if not self.send_frame():
-                    # the client left (pyigtl notices at a send)
+                    # the client left
                     self.motion.stop()
                     if cfg.once:
                         st.reason = "client_left"
@@ -235,7 +263,6 @@ class SimServer:
                     if not self._wait_client(stop, None):
                         st.reason = "stopped"
                         break
-                    t_next = time.monotonic()
                     continue
                 t_next += period
                 now = time.monotonic()

@@ -37,8 +37,10 @@ class SimServerConfig:
     pose : (6,) desired probe pose in the volume frame (t m, θu rad).
     initial_error : (6,) start offset in the desired probe frame (t m, θu rad):
         the probe starts at ``pose·exp(initial_error)``.
-    desired_frames : frames showing the desired view before the probe is at the start pose
-        (None: 1 with a non-zero initial error, else 0).
+    desired_frames : frames of the stream, in each client session, that show the desired view
+        before the probe is at the start pose (None or 0: none; the desired view is always
+        sent first as IMAGE ``DesiredImage``; N > 0 serves clients that take their first
+        image as the target, such as ``sonoservo run --desired first``).
     rate : frames per second (Hz).
     intensity_noise : variance (grey²) of Gaussian pixel noise added to each frame.
     image_size : (W, H) pixels. pixel_size : (s_u, s_v) m.
@@ -99,7 +101,7 @@ class SimServerConfig:
         if not (math.isfinite(self.linger) and self.linger >= 0):
             raise ValueError(f"linger must be ≥ 0 s, got {self.linger!r}")
         if self.desired_frames is None:
-            self.desired_frames = 1 if any(x != 0 for x in self.initial_error) else 0
+            self.desired_frames = 0
         if int(self.desired_frames) != self.desired_frames or self.desired_frames < 0:
             raise ValueError(f"desired_frames must be an integer ≥ 0 or None, got {self.desired_frames!r}")
         self.desired_frames = int(self.desired_frames)
@@ -277,17 +279,25 @@ class LocalSimSource:
         if self.max_frames is not None and self.n >= self.max_frames:
             raise TimeoutError(f"no new frame (the local stream stopped after {self.max_frames})")
         T = self.robot.pose()
+        f = self._frame_at(T, self.n)
+        if self.desired is not None:
+            self._errors = {self.n: se3.inv(self.desired) @ T}
+        self.n += 1
+        return f
+
+    def desired_frame(self, timeout: float = 1.0) -> IGTLFrame:
+        """The frame at the ``desired`` pose (TimeoutError when none was given)."""
+        if self.desired is None:
+            raise TimeoutError("this local source has no desired pose")
+        return self._frame_at(self.desired, -1)
+
+    def _frame_at(self, T, n: int) -> IGTLFrame:
         img = self.scene.render(T).astype(np.float32)
         H, W = img.shape
         sx, sy = self.scene.pixel_size
         P = np.eye(4)
         P[0, 0], P[1, 1], P[0, 3], P[1, 3] = sx, sy, -sx * (W - 1) / 2, -sy * (H - 1) / 2
-        f = IGTLFrame(img, np.array([sx, sy]), float(self.n), self.n, self.n, T, float(self.n),
-                      T @ P, IMAGE_NAME)
-        if self.desired is not None:
-            self._errors = {self.n: se3.inv(self.desired) @ T}
-        self.n += 1
-        return f
+        return IGTLFrame(img, np.array([sx, sy]), float(n), n, n, T, float(n), T @ P, IMAGE_NAME)
 
     def true_error(self, frame) -> np.ndarray | None:
         """T_desired⁻¹·T at ``frame`` (4×4, m), or None."""

@@ -4,6 +4,8 @@ supervisor to a robot."""
 from __future__ import annotations
 
 import argparse
+import signal
+import sys
 import time
 from pathlib import Path
 
@@ -19,9 +21,14 @@ controller and the robot. Units: mm, degrees, seconds (SI in result.json where n
 Images: IMAGE messages (--image-name, any by default); the image size and pixel size come
 from each message (--pixel-size overrides the size). The probe pose paired with each image
 (TRANSFORM --pose-name, "ProbeToReference", mm) gives the odometry of the on-line gradient
-estimator (--odometry pose), else the robot's pose does (--odometry encoders). The desired
-image is the first one received, unless --desired FILE.npy gives one (a full frame [v, u],
-e.g. from `serve-sim --save-desired`).
+estimator (--odometry pose), else the robot's pose does (--odometry encoders).
+
+The desired image (--desired) is never taken silently: by default (server) it is the desired
+view the server sends on this very connection, IMAGE "DesiredImage" (with its pose, TRANSFORM
+"DesiredToReference"), as `serve-sim` sends one to each client; a server that sends none (PLUS,
+a scanner) is refused with a message, and the target must then be chosen: --desired FILE.npy
+(a full frame [v, u], e.g. from `serve-sim --save-desired`) or --desired first (the first
+image received on this connection is the target).
 
 Each frame: ROI (--roi-size, centred, clipped to the image minus the filter margin) →
 in-plane Gaussian pre-filter (--smoothing σ mm, the finest of a list) → features and on-line
@@ -42,9 +49,21 @@ logged, written to DIR/result.json with the trace DIR/trace.csv (positioning's c
 pose error = the true error if the server publishes TRANSFORM "ErrorToDesired", else the
 measured pose relative to the desired frame's — then the frame index and timestamp, the
 measured pose and the published true error), and the robot is commanded to zero velocity.
-Exit status: 0 when converged or at the iteration/duration limit, 1 on any other stop, 2
-on bad options or when the server cannot be reached.
+A frame whose timestamp is not newer than the last one processed (out of order, old) is
+skipped and counted; a server that closes or resets the connection, stalls in the middle of
+a message or sends bytes that are not OpenIGTLink ends the run with reason "error" and what
+was received from where; an unknown host is reported at once ("cannot resolve host").
+Ctrl-C (SIGINT) or SIGTERM: the robot is sent the zero twist, and result.json (reason
+"interrupted") and trace.csv keep what was measured.
+Exit status: 0 converged or at the iteration/duration limit; 1 any other (safety) stop; 2 bad
+options (or no desired image chosen for a server that sends none); 3 a network fault (no
+server, unknown host, the connection lost or garbled); 130 interrupted (SIGINT, SIGTERM).
 """
+
+
+def _seconds(g, name, default, text):
+    g.add_argument(name, type=float, default=default, metavar="S",
+                   help=text + ("" if default is None else " (default: %(default)s)"))
 
 
 def register(sub):
@@ -58,15 +77,13 @@ def register(sub):
                    help="TRANSFORM with the probe pose (mm); 'none' to ignore poses (default: %(default)s)")
     g.add_argument("--pixel-size", default=None, metavar="MM[,MM]",
                    help="pixel size su[,sv] in mm overriding the IMAGE's (PLUS sends 1 mm unless configured)")
-    g.add_argument("--connect-timeout", type=float, default=5.0, metavar="S",
-                   help="s to wait for the server (default: %(default)s)")
-    g.add_argument("--first-frame-timeout", type=float, default=10.0, metavar="S",
-                   help="s to wait for the first image (default: %(default)s)")
-    g.add_argument("--frame-timeout", type=float, default=None, metavar="S",
-                   help="s to wait for each next image before a no-image safety check "
-                        "(default: 1.5 × --period)")
-    g.add_argument("--desired", default=None, metavar="FILE.npy",
-                   help="desired full frame [v, u] (default: the first image received)")
+    _seconds(g, "--connect-timeout", 5.0, "s to wait for the server")
+    _seconds(g, "--first-frame-timeout", 10.0, "s to wait for the desired view and the first image")
+    _seconds(g, "--frame-timeout", None, "s to wait for each next image before a no-image safety check "
+                                         "(default: 1.5 × --period)")
+    g.add_argument("--desired", default="server", metavar="server|first|FILE.npy",
+                   help="the target: the server's desired view of this connection (IMAGE DesiredImage), "
+                        "the first image received, or a full frame [v, u] (default: %(default)s)")
     C.add_odometry_option(g, "run")
     g = p.add_argument_group("robot")
     g.add_argument("--robot", default="igtl", choices=["sim", "igtl", "ur", "franka", "ros2"],
@@ -104,7 +121,7 @@ def register(sub):
                    help="converged: visual error (RMS grey levels) below this ... (default: %(default)s)")
     g.add_argument("--speed-tol", default="0.02,0.02", metavar="MM,DEG",
                    help="... and |v|/λ, |ω|/λ below these (mm, deg) for 5 frames (default: %(default)s)")
-    g.add_argument("--duration", type=float, default=None, metavar="S", help="servo at most S seconds")
+    _seconds(g, "--duration", None, "servo at most S seconds")
     g = p.add_argument_group("safety supervisor")
     g.add_argument("--safety-speed", default="50,30", metavar="MM_S,DEG_S",
                    help="velocity limits, linear mm/s and angular deg/s (default: %(default)s)")
@@ -144,6 +161,18 @@ def parse_address(text: str) -> tuple[str, int]:
     return host, p
 
 
+def check_timing(args) -> None:
+    """Refuse zero, negative or non-finite durations and counts (named, with the value)."""
+    for name in ("connect_timeout", "first_frame_timeout", "frame_timeout", "duration", "period"):
+        v = getattr(args, name, None)
+        if v is not None and not (0 < v < float("inf")):
+            raise ValueError(f"--{name.replace('_', '-')} must be a duration > 0 s, got {v:g}")
+    if args.stale_periods < 1:
+        raise ValueError(f"--stale-periods must be an integer ≥ 1, got {args.stale_periods}")
+    if args.n_init < 0:
+        raise ValueError(f"--n-init must be ≥ 0 frames, got {args.n_init}")
+
+
 def build_config(args):
     from sonoservo.servo.stops import StopConfig
     from sonoservo.tasks.live import LiveConfig
@@ -156,6 +185,7 @@ def build_config(args):
             raise ValueError(f"{name}: expected two integers, got {text!r}")
         return int(v[0]), int(v[1])
 
+    check_timing(args)
     sig = C.parse_smoothing(args.smoothing)
     if args.init_speed == 0:
         raise ValueError("--init-speed must be non-zero (mm/s)")
@@ -211,40 +241,73 @@ def make_robot_arg(args, source, period):
 
 
 def load_desired(path):
-    if path is None:
+    """--desired: None for "server", "first", or the frame of FILE.npy (float32 [v, u])."""
+    if path in (None, "server"):
         return None
+    if path == "first":
+        return "first"
     p = Path(path)
     if p.suffix.lower() != ".npy":
         raise ValueError(f"--desired: expected a .npy file with a 2-D frame [v, u], got {path!r}")
-    img = np.load(p)
+    try:
+        img = np.load(p)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"--desired: cannot read {path}: {exc}") from None
     if img.ndim != 2:
         raise ValueError(f"--desired: {path} holds an array of shape {img.shape}; a 2-D frame [v, u] expected")
     return img.astype(np.float32)
 
 
-def run(args) -> int:
+class _Signals:
+    """While armed, SIGINT and SIGTERM raise KeyboardInterrupt (its text: the signal's name)
+    in the main thread; once disarmed (the outputs being written) they are only noted."""
+
+    def __init__(self):
+        self.armed, self.got, self._old = True, None, {}
+
+    def _handler(self, signum, _frame):
+        self.got = signal.Signals(signum).name
+        if self.armed:
+            self.armed = False
+            raise KeyboardInterrupt(self.got)
+
+    def __enter__(self):
+        for s in (signal.SIGINT, signal.SIGTERM):
+            self._old[s] = signal.signal(s, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+def _session(args, live, safety, host, port, desired):
+    """Connect, choose the target, servo: (LiveResult, how the target was chosen)."""
     from sonoservo.bridges.igtl import IGTLError, IGTLImageSource
     from sonoservo.bridges.robots import RobotError
-    from sonoservo.tasks.live import LIVE_TRACE_COLUMNS, run_live
     from sonoservo.servo.safety import SafetySupervisor
     from sonoservo.servo.stops import StopReason
+    from sonoservo.tasks.live import live_outcome, run_live
 
-    live, safety = build_config(args)
-    host, port = parse_address(args.igtl)
-    desired = load_desired(args.desired)
-    ps = None
-    if args.pixel_size:
-        ps = C.parse_spacing(args.pixel_size, "--pixel-size", 2)
+    ps = C.parse_spacing(args.pixel_size, "--pixel-size", 2) if args.pixel_size else None
     pose_name = None if str(args.pose_name).lower() == "none" else args.pose_name
-    out = C.out_dir(args.out)
-    t0 = time.time()
+    how = args.desired if isinstance(desired, np.ndarray) else "first image" if desired == "first" else None
     try:
         source = IGTLImageSource(host, port, image_name=args.image_name, pose_name=pose_name,
                                  pixel_spacing=ps, connect_timeout=args.connect_timeout)
     except IGTLError as exc:
-        raise ValueError(str(exc)) from None
+        return live_outcome(StopReason.ERROR, str(exc), live), how
     robot = None
     try:
+        if desired is None:
+            try:
+                desired = source.desired_frame(live.first_frame_timeout)
+            except TimeoutError as exc:
+                raise ValueError(f"{exc}: choose the target with --desired FILE.npy, or --desired first "
+                                 f"(the first image received)") from None
+            except IGTLError as exc:
+                return live_outcome(StopReason.ERROR, str(exc), live), how
+            how = f"server: IMAGE {desired.device_name!r} of this connection, timestamp {desired.timestamp:.6f}"
         try:
             robot = make_robot_arg(args, source, live.period)
         except RobotError as exc:
@@ -252,26 +315,49 @@ def run(args) -> int:
         prog = C.Progress(live.stop.max_iter, "run", enabled=None if not args.quiet else False)
         res = run_live(source, robot, live, SafetySupervisor(safety), desired=desired, progress=prog)
         prog.close()
+        return res, how
     finally:
         if robot is not None:
             try:
                 robot.close()
             except Exception as exc:  # already reported by the loop
-                print(f"sonoservo run: warning: closing the robot: {exc}")
+                print(f"sonoservo run: warning: closing the robot: {exc}", file=sys.stderr)
         source.close()
-    C.write_trace(out / "trace.csv", LIVE_TRACE_COLUMNS, res.trace)
-    s = C.write_result(out, res, t0, igtl=f"{host}:{port}", desired_source=args.desired or "first image")
-    if not args.no_plots and len(res.trace):
-        write_plots(res, out)
-    print(f"{res.reason.value}: {res.message}")
+
+
+def run(args) -> int:
+    from sonoservo.servo.stops import StopReason, exit_code
+    from sonoservo.tasks.live import LIVE_TRACE_COLUMNS, live_outcome
+
+    live, safety = build_config(args)
+    host, port = parse_address(args.igtl)
+    desired = load_desired(args.desired)
+    out = C.out_dir(args.out)
+    t0 = time.time()
+    how = None
+    with _Signals() as sig:
+        try:
+            res, how = _session(args, live, safety, host, port, desired)
+        except KeyboardInterrupt as exc:  # before the loop (connecting, waiting for the target)
+            res = live_outcome(StopReason.INTERRUPTED, f"interrupted ({exc or 'SIGINT'}) before the servo "
+                               f"loop started (server {host}:{port})", live)
+        sig.armed = False
+        C.write_trace(out / "trace.csv", LIVE_TRACE_COLUMNS, res.trace)
+        s = C.write_result(out, res, t0, igtl=f"{host}:{port}", desired_source=how)
+        if not args.no_plots and len(res.trace):
+            write_plots(res, out)
+    rc = exit_code(res.reason, "live")
+    print(f"{'' if rc == 0 else 'sonoservo run: '}{res.reason.value}: {res.message}",
+          file=sys.stdout if rc == 0 else sys.stderr)
     e = res.final_pose_error
     pe = ("n/a" if not np.all(np.isfinite(e)) else
           f"({e[0]:.3f}, {e[1]:.3f}, {e[2]:.3f} mm, {e[3]:.3f}, {e[4]:.3f}, {e[5]:.3f} deg, "
           f"{res.extra.get('pose_error_source')})")
-    print(f"  {res.iterations} frames, visual error {s.get('initial_visual_error') or float('nan'):.3f} → "
+    C0 = s.get("initial_visual_error")
+    print(f"  {res.iterations} frames, visual error {float('nan') if C0 is None else C0:.3f} → "
           f"{res.final_visual_error:.3f} grey levels, pose error {pe}, {res.mean_iteration_ms:.2f} ms/frame")
-    print(f"  wrote {out}/result.json, trace.csv" + ("" if args.no_plots else ", plots"))
-    return 0 if res.reason in (StopReason.CONVERGED, StopReason.ITERATION_LIMIT) else 1
+    print(f"  wrote {out}/result.json, trace.csv" + ("" if args.no_plots or not len(res.trace) else ", plots"))
+    return rc
 
 
 def write_plots(res, out: Path):

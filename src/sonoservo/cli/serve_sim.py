@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import time
 
@@ -37,14 +38,22 @@ Motion: each twist is held from its arrival until the next command, or for its d
 frame (--integration realtime), or each command moves the probe at once by duration_s (or one
 frame period) (--integration step). Speeds are clamped to --max-speed.
 
-With a non-zero --initial-error the first frame(s) (--desired-frames, default 1) show the
-desired view at --desired-pose; the probe is then at --desired-pose composed with
---initial-error, so that
-`sonoservo run`, which takes its first image as the desired one, has something to servo.
+Sessions: each client connection is a session of its own. The probe starts again at
+--desired-pose composed with --initial-error, and the session's first message is its desired
+view, IMAGE "DesiredImage" (the frame at --desired-pose) with TRANSFORM "DesiredToReference"
+(--desired-pose, mm), which `sonoservo run` takes as its target: whatever came before (a port
+probe, a client that sent garbage, an earlier run), a run servos to the true target. With
+--desired-frames N the first N frames of the stream also show the desired view (for clients
+that take their first image as the target: `run --desired first`, a viewer). A client that
+sends bytes that are not OpenIGTLink, resets or stalls is dropped with one line saying so,
+and the next one is served.
 
 The port 0 picks a free port; the line "serve-sim: listening on HOST:PORT" is printed (and
 flushed) once the server listens. The run ends after --duration / --max-frames, when the
-client leaves with --once, or on Ctrl-C.
+client leaves with --once, or on Ctrl-C / SIGTERM (the summary is printed, exit status 130).
+Exit status: 0 at a bound or when the client left (--once); 1 no client within
+--client-timeout; 2 bad options; 3 the port cannot be listened on (in use) or --iface has no
+address; 130 interrupted.
 """
 
 
@@ -68,8 +77,9 @@ def register(sub):
                    help="start offset from --desired-pose, in the desired probe frame, mm and θu degrees "
                         "(default: none)")
     g.add_argument("--desired-frames", type=int, default=None, metavar="N",
-                   help="frames showing the desired view before the probe is at the start pose "
-                        "(default: 1 with a non-zero --initial-error, else 0)")
+                   help="frames of each session's stream showing the desired view before the probe is "
+                        "at the start pose (default: 0; the desired view is always sent first as "
+                        "IMAGE DesiredImage)")
     g.add_argument("--rate", type=float, default=25.0, metavar="HZ", help="frame rate in Hz (default: %(default)s)")
     g.add_argument("--image-size", default="250x250", metavar="WxH",
                    help="frame size in pixels, width (columns, lateral) x height (rows, depth) "
@@ -106,6 +116,14 @@ def build_config(args):
     ims = C.parse_size(args.image_size, "--image-size", legacy_comma=True)
     ps = C.parse_spacing(args.pixel_size, "--pixel-size", 2)
     ms = C.parse_floats(args.max_speed, "--max-speed", 2)
+    for name, v in (("--client-timeout", args.client_timeout), ("--duration", args.duration),
+                    ("--rate", args.rate)):
+        if v is not None and not 0 < v < float("inf"):
+            raise ValueError(f"{name} must be > 0, got {v:g}")
+    if not 0 <= args.linger < float("inf"):
+        raise ValueError(f"--linger must be ≥ 0 s, got {args.linger:g}")
+    if args.iface is not None and not args.iface.strip():
+        raise ValueError("--iface: an interface name is expected (e.g. eth0, lo)")
     if args.igtl != 0 and not 1 <= args.igtl <= 65535:
         raise ValueError(f"--igtl: port must be 0 (any free port) or in 1..65535, got {args.igtl}")
     return SimServerConfig(
@@ -119,37 +137,84 @@ def build_config(args):
         client_timeout=args.client_timeout, once=args.once, command_log=args.log_commands)
 
 
+class _Stop:
+    """SIGINT / SIGTERM: raise KeyboardInterrupt until the server streams (loading the volume),
+    then only set the flag the serve loop polls."""
+
+    def __init__(self):
+        self.got = None
+        self.polled = False
+        self._old = {s: signal.signal(s, self._handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handler(self, signum, _frame):
+        self.got = signal.Signals(signum).name
+        if not self.polled:
+            raise KeyboardInterrupt(self.got)
+
+    def __call__(self) -> bool:
+        self.polled = True
+        return self.got is not None
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
 def run(args) -> int:
     import logging
 
+    from sonoservo.bridges.igtl import IGTLError
     from sonoservo.bridges.serve_sim import SimServer
+    from sonoservo.servo.stops import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_STOPPED
 
     cfg = build_config(args)
     if not args.quiet:
         logging.basicConfig(level=logging.INFO, format="serve-sim: %(message)s")
-    volume = C.load_volume_arg(args)
-    server = SimServer(volume, cfg, port=args.igtl, local_only=args.iface is None, iface=args.iface)
+    stop = _Stop()
     try:
-        if args.save_desired:
-            np.save(args.save_desired, server.desired_image().astype(np.float32))
-        W, H = cfg.image_size
-        print(f"serve-sim: listening on {server.host}:{server.port}", flush=True)
-        if not args.quiet:
-            print(f"serve-sim: {W}×{H} frames of {cfg.pixel_size[0] * 1e3:g}×{cfg.pixel_size[1] * 1e3:g} mm "
-                  f"at {cfg.rate:g} Hz from {volume.source or 'the volume'}; waiting for a client", flush=True)
-
-        def started(_):
-            if not args.quiet:
-                print("serve-sim: client connected, streaming", flush=True)
-
-        t0 = time.time()
-        stats = server.serve(on_start=started)
+        volume = C.load_volume_arg(args)
+        try:
+            server = SimServer(volume, cfg, port=args.igtl, local_only=args.iface is None, iface=args.iface)
+        except IGTLError as exc:
+            print(f"sonoservo serve-sim: error: {exc}", file=sys.stderr)
+            return EXIT_FAILURE
+        try:
+            stats, t0 = _serve(args, cfg, server, volume, stop)
+        finally:
+            server.close()
+    except KeyboardInterrupt as exc:  # before streaming: nothing to summarise
+        print(f"sonoservo serve-sim: interrupted ({exc or 'SIGINT'})", file=sys.stderr)
+        return EXIT_INTERRUPTED
     finally:
-        server.close()
+        stop.restore()
+    if stop.got is not None:
+        stats.reason = "interrupted"
     e = stats.final_error
-    print(f"serve-sim: {stats.reason}: {stats.frames_sent} frames, {stats.commands} commands "
-          f"({stats.invalid_commands} invalid) in {time.time() - t0:.1f} s; final error to the desired pose "
+    print(f"serve-sim: {stats.reason}: {stats.frames_sent} frames to {stats.clients} client session(s), "
+          f"{stats.commands} commands ({stats.invalid_commands} invalid) in {time.time() - t0:.1f} s; final "
+          "error to the desired pose "
           + (f"({e[0]:.3f}, {e[1]:.3f}, {e[2]:.3f} mm, {e[3]:.3f}, {e[4]:.3f}, {e[5]:.3f} deg)" if e else "n/a"),
           flush=True)
     sys.stdout.flush()
-    return 0 if stats.reason != "no_client" else 1
+    if stats.reason == "interrupted":
+        return EXIT_INTERRUPTED
+    return EXIT_STOPPED if stats.reason == "no_client" else EXIT_OK
+
+
+def _serve(args, cfg, server, volume, stop):
+    """Print the listening line, save the desired frame if asked, serve: (stats, start time)."""
+    if args.save_desired:
+        np.save(args.save_desired, server.desired_image().astype(np.float32))
+    W, H = cfg.image_size
+    print(f"serve-sim: listening on {server.host}:{server.port}", flush=True)
+    if not args.quiet:
+        print(f"serve-sim: {W}×{H} frames of {cfg.pixel_size[0] * 1e3:g}×{cfg.pixel_size[1] * 1e3:g} mm "
+              f"at {cfg.rate:g} Hz from {volume.source or 'the volume'}; waiting for a client", flush=True)
+
+    def started(_):
+        if not args.quiet:
+            print("serve-sim: client connected, streaming", flush=True)
+
+    t0 = time.time()
+    stop()  # from here a signal only sets the flag
+    return server.serve(stop=stop, on_start=started), t0

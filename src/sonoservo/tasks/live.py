@@ -34,8 +34,16 @@ last image is older than ``stale_periods`` periods. Every run ends with a
 command to the robot: converged (C ≤ visual_tol and ‖v‖/λ small for ``hold`` frames), stalled,
 diverged, iteration limit or ``max_duration``, singular L̂ᵀL̂, or any safety stop.
 
-The desired image is the first frame received unless ``desired`` is given (a full frame of the
-same size). There is no ground-truth pose here: the trace records the measured pose, and the
+The desired image is the session's desired view sent by the server (``desired=None``:
+:meth:`IGTLImageSource.desired_frame <sonoservo.bridges.igtl.IGTLImageSource.desired_frame>`,
+IMAGE ``DesiredImage`` received on this very connection, as ``serve-sim`` sends one to each
+client), the first frame received (``desired="first"``: an explicit choice, for servers that
+send no desired view), or a given full frame of the frames' size. A frame whose timestamp is not
+newer than the last one processed (sent out of order, or an old one again) is not a new image:
+it is skipped and counted (``old_frames``), and only new images feed the stale-image watchdog.
+SIGINT / SIGTERM (a :class:`KeyboardInterrupt` in the main thread) ends the run with
+``INTERRUPTED`` and the frames measured so far; a connection that ends (the server left, reset
+it, sent bytes that are not OpenIGTLink) ends it with ``ERROR`` and the link's diagnosis. There is no ground-truth pose here: the trace records the measured pose, and the
 pose error columns hold the true error when the peer publishes it (TRANSFORM
 ``ErrorToDesired``, as ``serve-sim`` does), else the measured pose relative to the pose of the
 desired frame when that is known, else NaN (``pose_error_source`` in the result says which).
@@ -70,6 +78,7 @@ __all__ = [
     "make_sensor_for",
     "LiveResult",
     "run_live",
+    "live_outcome",
 ]
 
 log = logging.getLogger(__name__)
@@ -216,31 +225,47 @@ def run_live(source, robot, config: LiveConfig | None = None, supervisor: Safety
     config : :class:`LiveConfig`.
     supervisor : a :class:`~sonoservo.servo.safety.SafetySupervisor` (default: one with
         ``SafetyConfig(period=config.period)``); a latched stop is not reset here.
-    desired : None (the first frame is the desired image), a 2-D array (a full frame of the
-        source's size) or an IGTLFrame.
+    desired : None (the source's desired view: ``source.desired_frame(first_frame_timeout)``,
+        TimeoutError if it sends none), ``"first"`` (the first frame received), a 2-D array (a
+        full frame of the source's size) or an IGTLFrame.
     progress : optional ``progress(k, C)`` called every 25 frames.
 
-    Returns a :class:`LiveResult`; the robot has been sent a zero velocity.
+    Returns a :class:`LiveResult`; the robot has been sent a zero velocity. A
+    KeyboardInterrupt (SIGINT, or SIGTERM turned into one by the caller) returns the
+    ``INTERRUPTED`` result of what was measured.
     """
+    from sonoservo.bridges.igtl import IGTLError
+    from sonoservo.bridges.robots import RobotError
+
     cfg = config or LiveConfig()
     run = _Live(source, robot, cfg, supervisor or SafetySupervisor(SafetyConfig(period=cfg.period)), progress)
     try:
-        frame = run.first_frame()
-    except TimeoutError as exc:
-        return run.finish(StopReason.STALE_IMAGE, f"no first image: {exc}")
-    run.start(frame, desired)
-    try:
+        if desired is None:
+            desired = source.desired_frame(cfg.first_frame_timeout)
+        try:
+            frame = run.first_frame()
+        except TimeoutError as exc:
+            return run.finish(StopReason.STALE_IMAGE, f"no first image: {exc}")
+        first = isinstance(desired, str) and desired == "first"
+        run.start(frame, None if first else desired)
         with threadpool_limits(1):
-            reason, message = run.loop(frame if desired is not None else run.next_frame())
-    except Exception as exc:
-        from sonoservo.bridges.igtl import IGTLError
-        from sonoservo.bridges.robots import RobotError
-
-        run.stop_robot()
-        if isinstance(exc, (RobotError, IGTLError, ConnectionError, FrameError)):
-            return run.finish(StopReason.ERROR, f"{type(exc).__name__}: {exc}")
-        raise
+            # the newest frame once warmed up: the first one may be old by now (with a given target
+            # it only gave the geometry), and catching up on old frames would bunch the commands
+            nxt = run.next_frame()
+            reason, message = run.loop(nxt if first or nxt is not None else frame)
+    except KeyboardInterrupt as exc:  # finish() stops the robot
+        return run.finish(StopReason.INTERRUPTED, f"interrupted ({exc or 'SIGINT'}) after {run.k} frames")
+    except (RobotError, IGTLError, ConnectionError, FrameError) as exc:
+        return run.finish(StopReason.ERROR, f"{type(exc).__name__}: {exc}")
     return run.finish(reason, message)
+
+
+def live_outcome(reason: StopReason, message: str, config: LiveConfig | None = None) -> LiveResult:
+    """The :class:`LiveResult` of a live run that ended before it had a source or a robot
+    (the server could not be reached, an interrupt while connecting): no frame, no trace."""
+    run = _Live(None, None, config or LiveConfig(), SafetySupervisor(SafetyConfig()), None)
+    log.log(logging.WARNING, "live servo ended (%s): %s", reason.value, message)
+    return run.result(reason, message)
 
 
 class _Live:
@@ -256,7 +281,8 @@ class _Live:
         self.k = 0
         self.t_loop = 0.0
         self.n_missed = 0
-        self.key_prev = self.M_prev = None
+        self.n_old = 0
+        self.key_prev = self.M_prev = self.t_prev = None
 
     # -- set-up -------------------------------------------------------------------------
     def first_frame(self):
@@ -278,7 +304,7 @@ class _Live:
             self.T_des = None if frame.pose is None else np.asarray(frame.pose, float)
             # the first frame is the desired image, not a servo iteration (as in positioning, the
             # estimator starts from the first image at the start pose)
-            self.key_prev = key0
+            self.key_prev, self.t_prev = key0, frame.timestamp
         else:
             dimg = np.asarray(getattr(desired, "image", desired), np.float32)
             shape = (self.sensor.probe.height, self.sensor.probe.width)
@@ -307,6 +333,8 @@ class _Live:
             return None
 
     def stop_robot(self) -> None:
+        if self.robot is None:
+            return
         try:
             self.robot.stop()
         except Exception as exc:  # a robot gone: the stop is still the right request
@@ -332,6 +360,11 @@ class _Live:
         while True:
             if frame is not None and (frame.message_id, frame.timestamp) == self.key_prev:
                 frame = None  # the same image again: not a new one
+            elif frame is not None and self.t_prev is not None and frame.timestamp <= self.t_prev:
+                self.n_old += 1  # out of order or an old one again: not a new image
+                log.debug("live: frame %s skipped: timestamp %.6f not newer than %.6f", frame.index,
+                          frame.timestamp, self.t_prev)
+                frame = None
             if frame is None:
                 stop = self.no_frame()
                 if stop is not None:
@@ -354,7 +387,7 @@ class _Live:
         """One frame: servo step, supervisor, command, trace. Returns (reason, message) or None."""
         cfg, sup = self.cfg, self.sup
         key = (frame.message_id, frame.timestamp)
-        self.key_prev = key
+        self.key_prev, self.t_prev = key, frame.timestamp
         t0 = time.perf_counter()
         Tr = self.robot_pose()
         M = self.measured_pose(frame, Tr)
@@ -414,6 +447,9 @@ class _Live:
 
     # -- the result -----------------------------------------------------------------------
     def finish(self, reason, message) -> LiveResult:
+        if self.n_old:
+            message += (f" ({self.n_old} frames whose timestamp was not newer than the last one "
+                        f"processed were skipped)")
         lvl = logging.INFO if reason in _SAFE_REASONS else logging.WARNING
         log.log(lvl, "live servo ended (%s): %s", reason.value, message)
         self.stop_robot()
@@ -431,8 +467,9 @@ class _Live:
               "gain": cc.gain, "period_s": cfg.period, "smoothing_mm": [fc.smoothing[-1] * 1e3],
               "online_reference": fc.online_reference, "n_init": fc.n_init,
               "init_return": bool(getattr(fc, "init_return", False)),
-              "pose_error_source": self.err_src, "robot": getattr(self.robot, "name", type(self.robot).__name__),
-              "wall_time_s": round(time.monotonic() - self.t_start, 3), "missed_frames": self.n_missed}
+              "pose_error_source": self.err_src, "robot": "none" if self.robot is None else getattr(self.robot, "name", type(self.robot).__name__),
+              "wall_time_s": round(time.monotonic() - self.t_start, 3), "missed_frames": self.n_missed,
+              "old_frames": self.n_old}
         desired_img = None
         if self.sensor is not None:
             p = self.sensor.probe
