@@ -10,10 +10,14 @@ one set of ``--odometry`` names.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import os
 import pkgutil
 import re
+import signal
 import sys
+import threading
 
 from sonoservo import __version__
 
@@ -90,20 +94,79 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where SIGINT raises KeyboardInterrupt: the run ends the same way."""
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM raises :class:`Terminated` (a KeyboardInterrupt) in the main thread for the block."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def terminated(signum, frame):
+        raise Terminated
+
+    old = signal.signal(signal.SIGTERM, terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _environment_message(exc: BaseException) -> str:
+    """One line for an environment fault: the file and the system's reason, or the memory advice."""
+    if isinstance(exc, MemoryError):
+        return ("out of memory: reduce the sizes (--image-size, --roi-size, --block-size, the volume) or "
+                "free memory")
+    where = exc.filename if getattr(exc, "filename", None) is not None else None
+    why = exc.strerror or str(exc) or type(exc).__name__
+    if isinstance(exc, PermissionError):
+        return f"permission denied: {where}" if where else f"permission denied ({why})"
+    return f"{why}: {where}" if where else f"{type(exc).__name__}: {why}"
+
+
+def _one_line(text) -> str:
+    return " ".join(str(text).split())
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status (docs/OUTCOMES.md): 0 done, 1 a safe stop,
+    2 bad input, 3 an environment fault or an internal error, 130 interrupted (SIGINT/SIGTERM).
+    No traceback reaches the user unless SONOSERVO_DEBUG=1 (then unexpected errors re-raise)."""
+    from sonoservo.servo.stops import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE
+
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
+    debug = os.environ.get("SONOSERVO_DEBUG", "").strip() not in ("", "0")
+    name = f"sonoservo {args.command}"
     try:
-        rc = args.func(args)
-    except (CLIError, ValueError, FileNotFoundError) as exc:
-        print(f"sonoservo {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"sonoservo {args.command}: interrupted", file=sys.stderr)
-        return 130
+        with _sigterm_as_interrupt():
+            rc = args.func(args)
+    except (CLIError, ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError) as exc:
+        if debug:
+            raise
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt as exc:
+        how = "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"
+        print(f"{name}: interrupted ({how})", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (OSError, MemoryError) as exc:
+        if debug:
+            raise
+        print(f"{name}: error: {_one_line(_environment_message(exc))}", file=sys.stderr)
+        return EXIT_FAILURE
+    except Exception as exc:
+        if debug:
+            raise
+        print(f"{name}: error: {_one_line(f'{type(exc).__name__}: {exc}')} (an internal error; "
+              f"SONOSERVO_DEBUG=1 shows the traceback)", file=sys.stderr)
+        return EXIT_FAILURE
     return int(rc or 0)
 
 

@@ -1,11 +1,21 @@
-"""Options shared by the servo subcommands (positioning, tracking, domain, reproduce).
+"""Options shared by the servo subcommands (positioning, tracking, domain, reproduce), and the
+output rules of every command (docs/OUTCOMES.md): output paths checked before any work
+(:func:`out_dir`, :func:`check_output_file`), one run per output folder (:func:`run_dir`), result
+files written whole (:func:`write_result`, :func:`write_trace`).
 
 CLI units are mm and degrees; everything is converted to SI here, once.
 """
 
 from __future__ import annotations
 
+import contextlib
+import math
+import os
+import shutil
+import signal
 import sys
+import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -14,7 +24,7 @@ import numpy as np
 from sonoservo.servo.laws import ControlConfig
 from sonoservo.servo.stops import StopConfig
 from sonoservo.features.sensor import GRADIENTS, FeatureConfig
-from sonoservo.tasks.results import write_json  # noqa: F401 (C.write_json)
+from sonoservo.tasks.results import atomic_open, write_json  # noqa: F401 (C.write_json)
 from sonoservo.cli._parse import (  # noqa: F401  (the value syntax, re-exported)
     SIZE_FORMS, SMOOTHING_HELP, mm_deg_to_si, parse_calibration, parse_floats, parse_size, parse_smoothing,
     parse_spacing)
@@ -41,6 +51,7 @@ def load_volume_arg(args):
 
 
 def add_feature_options(p, probe_default="2d", with_probe=True):
+    """--probe, --gradient and the options of each gradient method (see :func:`inapplicable_options`)."""
     g = p.add_argument_group("features and gradient")
     if with_probe:
         g.add_argument("--probe", default=probe_default, choices=["2d", "motorized", "matrix"],
@@ -102,17 +113,62 @@ def add_disturbance_options(p):
                         "alternate +,−,+), or 6 values tx,ty,tz,rx,ry,rz (mm, deg) (paper: 5,5; default 0)")
 
 
+def check_numbers(args, rules) -> None:
+    """Each (option, test, expected) of ``rules`` whose value is set must pass ``test``; else a
+    ValueError naming the option, the value and the expected range."""
+    for option, ok, expected in rules:
+        v = getattr(args, option.lstrip("-").replace("-", "_"), None)
+        if v is not None and not ok(v):
+            raise ValueError(f"{option} {v}: expected {expected}")
+
+
+def _finite_pos(v) -> bool:
+    return math.isfinite(v) and v > 0
+
+
+# an option of a gradient method given with another one: (option, dest, default, applies(kind, gradient))
+_ONLINE_ONLY = lambda k, g: k == "2d" and g == "online"  # noqa: E731
+_METHOD_OPTIONS = (
+    ("--frames", "frames", 5, lambda k, g: k == "motorized", "--probe motorized"),
+    ("--elevation-step", "elevation_step", None, lambda k, g: k == "2d" and g == "filters",
+     "--probe 2d --gradient filters"),
+    ("--unweighted-step", "unweighted_step", None, lambda k, g: k == "motorized" and g == "unweighted",
+     "--probe motorized --gradient unweighted"),
+    ("--n-ls", "n_ls", 3, _ONLINE_ONLY, "--gradient online (2d)"),
+    ("--beta", "beta", 0.9, _ONLINE_ONLY, "--gradient online (2d)"),
+    ("--online-reference", "online_reference", "keyframe", _ONLINE_ONLY, "--gradient online (2d)"),
+    ("--no-init-return", "no_init_return", False, _ONLINE_ONLY, "--gradient online (2d)"),
+    ("--n-init", "n_init", 5, _ONLINE_ONLY, "--gradient online (2d)"),
+)
+
+
+def inapplicable_options(args, kind: str, gradient: str) -> list[str]:
+    """The gradient-method options given (other than their default) that the --probe ``kind`` with
+    ``gradient`` does not use, each as 'OPTION (only with …)'."""
+    return [f"{opt} (only with {where})" for opt, dest, default, applies, where in _METHOD_OPTIONS
+            if getattr(args, dest, default) != default and not applies(kind, gradient)]
+
+
 def feature_config(args, kind: str) -> FeatureConfig:
-    """FeatureConfig of the options; ``kind`` is the --probe kind ('2d', 'motorized', 'matrix')."""
+    """FeatureConfig of the options; ``kind`` is the --probe kind ('2d', 'motorized', 'matrix').
+    Refuses values out of range and options that the chosen probe and gradient do not use."""
     grad = args.gradient or DEFAULT_GRADIENT[kind]
     if grad not in GRADIENTS[kind]:
         raise ValueError(f"--gradient {grad} is not available for --probe {kind}; choose one of "
                          f"{', '.join(GRADIENTS[kind])}")
+    check_numbers(args, [
+        ("--n-init", lambda v: v >= 0, "an integer ≥ 0 iterations"),
+        ("--n-ls", lambda v: v >= 1, "an integer ≥ 1 (the estimator's window, images)"),
+        ("--beta", lambda v: 0 < v <= 1, "a forgetting factor in (0, 1]"),
+        ("--elevation-step", _finite_pos, "a step > 0 mm"),
+        ("--unweighted-step", _finite_pos, "a constant elevation step > 0 mm")])
+    bad = inapplicable_options(args, kind, grad)
+    if bad:
+        raise ValueError(f"{'; '.join(bad)}: not used by --probe {kind} with --gradient {grad}; remove "
+                         f"{'it' if len(bad) == 1 else 'them'}")
     sig = parse_smoothing(args.smoothing)
     es = None if args.elevation_step is None else args.elevation_step * 1e-3
     us = getattr(args, "unweighted_step", None)
-    if us is not None and not us > 0:
-        raise ValueError(f"--unweighted-step: the constant elevation step must be > 0 mm, got {us}")
     return FeatureConfig(smoothing=tuple(s * 1e-3 for s in sig), prefilter=args.prefilter, gradient=grad,
                          elevation_step=es, unweighted_step=None if us is None else us * 1e-3, n_ls=args.n_ls, beta=args.beta, n_init=args.n_init,
                          init_return=not getattr(args, "no_init_return", False),
@@ -120,7 +176,19 @@ def feature_config(args, kind: str) -> FeatureConfig:
 
 
 def control_config(args) -> ControlConfig:
+    """ControlConfig of --gain, --law, --mu, --matrix, --max-speed (mm/s, deg/s → SI); checks
+    --period, --max-iter and --seed too."""
+    check_numbers(args, [
+        ("--gain", _finite_pos, "a gain λ > 0 (1/s)"),
+        ("--mu", lambda v: math.isfinite(v) and v >= 0, "a damping μ ≥ 0"),
+        ("--period", _finite_pos, "a control period > 0 s"),
+        ("--max-iter", lambda v: v >= 1, "an iteration limit ≥ 1"),
+        ("--seed", lambda v: v >= 0, "a seed ≥ 0")])
+    if args.law != "lm" and getattr(args, "mu", 0.01) != 0.01:
+        raise ValueError(f"--mu {args.mu}: the damping of --law lm only; --law is {args.law}")
     ms = parse_floats(args.max_speed, "--max-speed", 2)
+    if min(ms) <= 0:
+        raise ValueError(f"--max-speed {args.max_speed}: expected two speeds > 0 (mm/s, deg/s)")
     return ControlConfig(gain=args.gain, law=args.law, mu=args.mu, matrix=args.matrix,
                          max_linear_speed=ms[0] * 1e-3, max_angular_speed=np.deg2rad(ms[1]))
 
@@ -136,6 +204,13 @@ def disturbance_kwargs(args) -> dict:
     return {"intensity_noise": args.intensity_noise,
             "pose_noise": (pn[0] * 1e-3, float(np.deg2rad(pn[1]))),
             "calibration_error": tuple(parse_calibration(args.calibration_error))}
+
+
+#: largest image / ROI side (pixels) and matrix block (voxels per side, voxels in all) of the probe
+#: options: an image of 4096 × 4096 samples (and its gradients) is already about 1 GB of work memory
+MAX_IMAGE_SIDE = 4096
+MAX_BLOCK_SIDE = 512
+MAX_BLOCK_VOXELS = 2 ** 24
 
 
 def add_probe_options(p):
@@ -178,16 +253,20 @@ def probe_from_args(args, kind: str, n_frames: int = 5):
     kw = {}
     if kind == "matrix":
         if args.block_size is not None:
-            kw["width"], kw["height"], kw["depth"] = parse_size(args.block_size, "--block-size", 3)
+            kw["width"], kw["height"], kw["depth"] = parse_size(args.block_size, "--block-size", 3,
+                                                                maximum=MAX_BLOCK_SIDE)
+            if math.prod(kw[k] for k in ("width", "height", "depth")) > MAX_BLOCK_VOXELS:
+                raise ValueError(f"--block-size {args.block_size}: at most {MAX_BLOCK_VOXELS} voxels in all "
+                                 f"(e.g. 256x256x256)")
         if args.voxel_size is not None:
             kw["voxel_size"] = parse_spacing(args.voxel_size, "--voxel-size", 3)
         return MatrixProbe(**kw)
     if args.image_size is not None:
-        kw["width"], kw["height"] = parse_size(args.image_size, "--image-size")
+        kw["width"], kw["height"] = parse_size(args.image_size, "--image-size", maximum=MAX_IMAGE_SIDE)
     if args.pixel_size is not None:
         kw["pixel_size"] = parse_spacing(args.pixel_size, "--pixel-size", 2)
     if args.roi_size is not None:
-        kw["roi_size"] = parse_size(args.roi_size, "--roi-size")
+        kw["roi_size"] = parse_size(args.roi_size, "--roi-size", maximum=MAX_IMAGE_SIDE)
     if kind == "2d":
         return Probe2D(**kw)
     if args.alpha is not None:
@@ -212,6 +291,11 @@ def add_force_options(g):
 
 
 def force_kwargs(args) -> dict:
+    """The SetupConfig force fields of --force, --force-gain, --stiffness (checked)."""
+    check_numbers(args, [
+        ("--force", lambda v: math.isfinite(v) and v >= 0, "a contact force ≥ 0 N (0 = no force control)"),
+        ("--force-gain", _finite_pos, "a force gain λ_f > 0 (1/s)"),
+        ("--stiffness", _finite_pos, "a contact stiffness > 0 N/m")])
     return {"force": args.force, "force_gain": args.force_gain, "contact_stiffness": args.stiffness}
 
 
@@ -270,15 +354,135 @@ def odometry_config(args, command: str) -> str:
     return _CONFIG_ODOMETRY.get(command, {}).get(args.odometry, args.odometry)
 
 
-def out_dir(path) -> Path:
-    d = Path(path)
-    d.mkdir(parents=True, exist_ok=True)
+class OutputPathError(ValueError):
+    """An output path that cannot be used (exit status 2, before any work)."""
+
+
+def check_output_path(path, option: str = "--out", kind: str = "dir") -> Path:
+    """``path`` as a Path, after the checks that need no writing: not empty, not an existing file
+    (``kind='dir'``) or folder (``kind='file'``), not under a file, its nearest existing folder
+    writable. Raises :class:`OutputPathError` naming ``option`` and the path."""
+    if path is None or not str(path).strip():
+        raise OutputPathError(f"{option}: expected a {'folder' if kind == 'dir' else 'file'} name, got {path!r}")
+    p = Path(path).expanduser()
+    if kind == "dir" and p.exists() and not p.is_dir():
+        raise OutputPathError(f"{option} {path}: is an existing file, expected a folder")
+    if kind == "file" and p.is_dir():
+        raise OutputPathError(f"{option} {path}: is a folder, expected a file name")
+    for a in p.absolute().parents:   # the nearest existing ancestor must be a writable folder
+        if a.exists() or a.is_symlink():
+            if not a.is_dir():
+                raise OutputPathError(f"{option} {path}: lies under the file {a}, which is not a folder")
+            if not os.access(a, os.W_OK | os.X_OK):
+                raise OutputPathError(f"{option} {path}: cannot be created, the folder {a} is not writable")
+            break
+    return p
+
+
+def _make_folder(d: Path, option: str, path) -> None:
+    """Create ``d`` (and its parents) and prove it writable with a temporary file."""
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=d):
+            pass
+    except OSError as exc:
+        raise OutputPathError(f"{option} {path}: cannot be created or written ({exc.strerror or exc})") from None
+
+
+def out_dir(path, option: str = "--out") -> Path:
+    """The output folder ``path``, checked (:func:`check_output_path`), created and proven writable
+    before any work; its content is left as it is (a study's folder is resumed). Raises
+    :class:`OutputPathError` (exit status 2) naming ``option``."""
+    d = check_output_path(path, option, "dir")
+    _make_folder(d, option, path)
     return d
+
+
+def check_output_file(path, option: str, suffixes: tuple[str, ...] | None = None, overwrite: bool = True) -> Path:
+    """An output file ``path`` checked before any work: not a folder, not under a file, a known
+    suffix (``suffixes``, lower case, e.g. ``(".gif", ".mp4")``), its folder created and writable,
+    and, unless ``overwrite``, not an existing file. Raises :class:`OutputPathError` naming ``option``."""
+    p = check_output_path(path, option, "file")
+    if suffixes is not None and not any(p.name.lower().endswith(x) for x in suffixes):
+        raise OutputPathError(f"{option} {path}: unsupported file type; use {', '.join(suffixes)}")
+    if not overwrite and p.exists():
+        raise OutputPathError(f"{option} {path}: the file exists (an earlier run's?); pass --overwrite to "
+                              f"replace it, or choose another name")
+    _make_folder(p.parent, option, path)
+    return p
+
+
+def add_output_options(g, default: str):
+    """--out DIR (one run's folder, :func:`run_dir`) and --overwrite on an argument group."""
+    g.add_argument("--out", default=default, metavar="DIR",
+                   help="output folder of this run (default: %(default)s); a folder that holds the files "
+                        "of an earlier run is refused unless --overwrite")
+    g.add_argument("--overwrite", action="store_true",
+                   help="replace the earlier run in --out: its files (result.json, trace.csv, the plots, its "
+                        "video) are removed at the start; other files are left alone")
+
+
+#: what a run writes in its folder (besides the files result.json lists under "outputs")
+RUN_FILES = ("result.json", "trace.csv", "visual_error.png", "pose_error.png", "difference_initial.png",
+             "difference_final.png", "target_motion.png", "gz_pixel.png", "target_velocity.png", "force.png",
+             "run.mp4", "run.gif")
+
+
+def _earlier_run(d: Path, names) -> list[Path]:
+    """The entries of ``d`` that an earlier run wrote: ``names``, the "outputs" its result.json
+    lists (inside ``d``), and left-over temporary files of an atomic write."""
+    ours = set(names)
+    with contextlib.suppress(OSError, ValueError, AttributeError, TypeError):
+        import json
+
+        listed = json.loads((d / "result.json").read_text()).get("outputs") or []
+        ours |= {Path(n).name for n in listed if Path(n).parent in (Path("."), Path(""))}
+    temps = {f".{n}." for n in ours}
+    return sorted(f for f in d.iterdir()
+                  if f.name in ours or (f.name.endswith(".tmp") and any(f.name.startswith(t) for t in temps)))
+
+
+def run_dir(path, overwrite: bool = False, names=RUN_FILES, option: str = "--out") -> Path:
+    """The output folder of one run (docs/OUTCOMES.md): checked and created like :func:`out_dir`;
+    when it holds the files of an earlier run (``names``, what result.json lists) the run is
+    refused (:class:`OutputPathError`) unless ``overwrite``, which removes those files (and
+    sub-folders named in ``names``) at the start. Files that are not ours are never touched."""
+    d = out_dir(path, option)
+    earlier = _earlier_run(d, names)
+    if earlier and not overwrite:
+        shown = ", ".join(f.name for f in earlier[:6]) + (", …" if len(earlier) > 6 else "")
+        raise OutputPathError(f"{option} {path}: holds the files of an earlier run ({shown}); pass --overwrite "
+                              f"to replace them, or choose another {option}")
+    for f in earlier:
+        try:
+            shutil.rmtree(f) if f.is_dir() and not f.is_symlink() else f.unlink()
+        except OSError as exc:
+            raise OutputPathError(f"{option} {path}: cannot remove the earlier run's {f.name} "
+                                  f"({exc.strerror or exc})") from None
+    return d
+
+
+@contextlib.contextmanager
+def signals_deferred():
+    """SIGINT / SIGTERM received inside the block wait until it is done (the result files are
+    written whole), then interrupt (KeyboardInterrupt). Outside the main thread: no change."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got = []
+    old = {s: signal.signal(s, lambda signum, frame: got.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    if got:
+        raise KeyboardInterrupt
 
 
 def write_result(out, res, t0=None, **fields) -> dict:
     """DIR/result.json of a run: its summary, then ``fields`` (the volume, the link, …), then the
-    wall time since ``t0`` (time.time()) when given. Returns what was written."""
+    wall time since ``t0`` (time.time()) when given, written atomically. Returns what was written."""
     s = res.summary()
     s.update(fields)
     if t0 is not None:
@@ -287,9 +491,27 @@ def write_result(out, res, t0=None, **fields) -> dict:
     return s
 
 
+def write_interrupted(out, command: str, t0=None, columns=None, **fields) -> dict:
+    """result.json (reason ``interrupted``, 0 iterations) and a trace.csv of ``columns`` with no
+    rows, for a run interrupted before its first iteration (while loading or setting up)."""
+    s = {"reason": "interrupted", "iterations": 0, "command": command,
+         "message": "interrupted (SIGINT/SIGTERM) before the first iteration", **fields}
+    if t0 is not None:
+        s["wall_time_s"] = round(time.time() - t0, 2)
+    with signals_deferred():
+        if columns is not None:
+            write_trace(Path(out) / "trace.csv", columns, [])
+        write_json(Path(out) / "result.json", s)
+    return s
+
+
 def write_trace(path, columns, rows):
+    """trace.csv: a header line of ``columns``, then one line per row (``%.6g``), written atomically
+    (a temporary file in the same folder, then ``os.replace``)."""
     header = ",".join(columns)
-    np.savetxt(path, np.asarray(rows), delimiter=",", header=header, comments="", fmt="%.6g")
+    a = np.asarray(rows, dtype=float).reshape(-1, len(columns))
+    with atomic_open(path) as f:
+        np.savetxt(f, a, delimiter=",", header=header, comments="", fmt="%.6g")
 
 
 class Progress:

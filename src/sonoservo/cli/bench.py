@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 
 def register(sub):
     p = sub.add_parser(
@@ -31,14 +28,14 @@ def run(args) -> int:
 
     if args.repeat is not None and args.repeat < 1:
         raise ValueError(f"--repeat must be ≥ 1, got {args.repeat}")
-    out = Path(args.json) if args.json else None
-    if out is not None and out.exists() and out.is_dir():
-        raise ValueError(f"--json {out}: is a directory, expected a file name")
+    from sonoservo.cli._common import check_output_file
+    from sonoservo.tasks.results import write_json
+
+    out = check_output_file(args.json, "--json") if args.json else None   # before the timings
     print("sonoservo bench: timing stages …", flush=True)
     report = run_bench(repeat=args.repeat, quick=args.quick)
     print(format_report(report))
     if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(report, indent=2, ensure_ascii=False) + "\n")
+        write_json(out, report)
         print(f"wrote {out}")
     return 0

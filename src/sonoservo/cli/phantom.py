@@ -20,14 +20,22 @@ so writing the same phantom again is quick.
 """
 
 
+#: the largest phantom --size, in voxels (512³: about 5 GB of work memory)
+MAX_VOXELS = 512 ** 3
+
+
 def _parse_size(text: str) -> tuple[str, tuple[int, int, int] | None]:
     from sonoservo.cli._common import parse_size
 
     t = str(text).strip().lower()
     if t in ("default", "small"):
         return t, None
-    return "custom", parse_size(text, "--size", 3, minimum=4, maximum=4096, keywords=("default", "small"),
-                                example="250x250x335")
+    shape = parse_size(text, "--size", 3, minimum=4, maximum=4096, keywords=("default", "small"),
+                       example="250x250x335")
+    if int(np.prod(shape)) > MAX_VOXELS:
+        raise ValueError(f"--size {text}: at most {MAX_VOXELS} voxels in all (e.g. 512x512x512; the default "
+                         f"is 250x250x335), the simulation needs about 40 bytes per voxel")
+    return "custom", shape
 
 
 def _parse_mm3(text: str, option: str) -> tuple[float, float, float]:
@@ -81,11 +89,16 @@ def run(args) -> int:
     from sonoservo.imaging.phantom import cache_path, cached_phantom
     from sonoservo.imaging.volume import Volume, save_volume
 
+    from sonoservo.cli._common import check_output_file
+
     if not _suffix_ok(args.out):
         raise ValueError(f"--out {args.out!r}: unsupported file type; use .nrrd, .nhdr, .mha, .mhd, .nii or .nii.gz")
     if args.labels is not None and not _suffix_ok(args.labels):
         raise ValueError(f"--labels {args.labels!r}: unsupported file type; use .nrrd, .mha, .nii(.gz)")
     cfg = build_config(args)
+    check_output_file(args.out, "--out")          # before the minute of generation
+    if args.labels is not None:
+        check_output_file(args.labels, "--labels")
     use_cache = not args.no_cache
     hit = use_cache and cache_path(cfg).is_file()
     t0 = time.perf_counter()

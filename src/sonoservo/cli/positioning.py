@@ -36,9 +36,10 @@ def register(sub):
                    help="probe carrier: a free-flying probe, or a simulated Adept Viper s850 arm "
                         "(q̇ = J⁻¹ eW_p v, damped, joint limits) (default: %(default)s)")
     C.add_force_options(g)
-    g.add_argument("--out", default="out/positioning", metavar="DIR", help="output folder (default: %(default)s)")
+    C.add_output_options(g, "out/positioning")
     g.add_argument("--video", default=None, metavar="FILE",
-                   help="write an animation (.mp4 or .gif): probe image with its ROI beside the difference image")
+                   help="write an animation (.mp4 or .gif): probe image with its ROI beside the difference "
+                        "image (checked before the run; an existing file needs --overwrite)")
     g.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=run)
 
@@ -56,23 +57,44 @@ def build_config(args):
         **C.force_kwargs(args), **C.disturbance_kwargs(args))
 
 
+VIDEO_SUFFIXES = (".mp4", ".gif", ".m4v", ".mov")
+
+
+def check_video(path, overwrite: bool = False):
+    """--video checked before any work: a writable .mp4/.gif/.m4v/.mov path (mp4 needs imageio-ffmpeg);
+    None stays None."""
+    if path is None:
+        return None
+    p = C.check_output_file(path, "--video", VIDEO_SUFFIXES, overwrite=overwrite)
+    if p.suffix.lower() != ".gif":
+        import importlib.util
+
+        if importlib.util.find_spec("imageio_ffmpeg") is None:
+            raise ValueError(f"--video {path}: writing {p.suffix} needs the imageio-ffmpeg package; "
+                             f"install it or write a .gif")
+    return p
+
+
 def run(args) -> int:
-    from sonoservo.tasks.positioning import run_positioning
+    from sonoservo.servo.stops import exit_code
+    from sonoservo.tasks.positioning import TRACE_COLUMNS, run_positioning
 
     cfg = build_config(args)
-    if args.video and Path(args.video).suffix.lower() not in (".mp4", ".gif", ".m4v", ".mov"):
-        raise ValueError(f"--video: unsupported format {Path(args.video).suffix!r}; use .mp4 or .gif")
-    out = C.out_dir(args.out)
+    video = check_video(args.video, args.overwrite)
+    out = C.run_dir(args.out, args.overwrite)
     t0 = time.time()
-    volume = C.load_volume_arg(args)
-    sensor = _sensor(volume, cfg)
-    prog = C.Progress(cfg.stop.max_iter, "positioning", enabled=None if not args.quiet else False)
-    res = run_positioning(volume, cfg, sensor=sensor, progress=prog)
-    prog.close()
-    write_outputs(res, sensor, out, video=args.video, period=cfg.period)
-    C.write_result(out, res, t0, volume=volume.source)
+    try:
+        volume = C.load_volume_arg(args)
+        sensor = _sensor(volume, cfg)
+        prog = C.Progress(cfg.stop.max_iter, "positioning", enabled=None if not args.quiet else False)
+        res = run_positioning(volume, cfg, sensor=sensor, progress=prog)
+        prog.close()
+    except KeyboardInterrupt:
+        C.write_interrupted(out, "positioning", t0, TRACE_COLUMNS)
+        raise
+    write_outputs(res, sensor, out, video=video, period=cfg.period, t0=t0, volume=volume.source)
     print_summary(res, out)
-    return 0
+    return exit_code(res.reason, "positioning")
 
 
 def _sensor(volume, cfg):
@@ -91,13 +113,19 @@ def print_summary(res, out):
           f"difference_initial.png, difference_final.png")
 
 
-def write_outputs(res, sensor, out: Path, video=None, period=0.04):
-    """result files of a positioning run: trace.csv, the plots, the difference images, video."""
+def write_outputs(res, sensor, out: Path, video=None, period=0.04, t0=None, **fields):
+    """The result files of a positioning run: trace.csv and result.json first (written whole, a
+    signal waits for them), then the plots, the difference images and the video (``video``, a
+    path). ``fields`` go into result.json (:func:`~sonoservo.cli._common.write_result`)."""
     from sonoservo.tasks import plots
     from sonoservo.tasks.positioning import TRACE_COLUMNS
 
     out = Path(out)
-    C.write_trace(out / "trace.csv", TRACE_COLUMNS, res.trace)
+    with C.signals_deferred():
+        C.write_trace(out / "trace.csv", TRACE_COLUMNS, res.trace)
+        C.write_result(out, res, t0, outputs=_outputs(out, video), **fields)
+    if not len(res.trace):
+        return
     t = res.trace[:, 1]
     sig = res.trace[:, 3]
     online = res.extra.get("probe") == "2d" and res.extra.get("gradient") == "online"
@@ -113,6 +141,16 @@ def write_outputs(res, sensor, out: Path, video=None, period=0.04):
                           "final difference image")
     if video:
         write_run_video(res, sensor, video, period)
+
+
+def _outputs(out: Path, video) -> list[str]:
+    """The files of this run (result.json's "outputs"): names inside ``out``, else full paths."""
+    names = ["result.json", "trace.csv", "visual_error.png", "pose_error.png", "difference_initial.png",
+             "difference_final.png"]
+    if video is not None:
+        v = Path(video)
+        names.append(v.name if v.absolute().parent == out.absolute() else str(v))
+    return names
 
 
 def _roi_rgb(full, roi):

@@ -25,7 +25,7 @@ def register(sub):
     p.add_argument("--quick", action="store_true",
                    help="small Fig. 7 grid (1,5,10 mm × 2,8,14°, 2 trials), fewer tracking variants, "
                         "shorter runs: a few minutes on 2 cores")
-    p.add_argument("--out", default="out/reproduce", metavar="DIR", help="output folder (default: %(default)s)")
+    C.add_output_options(p, "out/reproduce")
     p.add_argument("--only", default=None, metavar="NAMES",
                    help=f"comma list of experiments to run ({', '.join(EXPERIMENTS)}; groups: "
                         f"{', '.join(ALIASES)}); default: all")
@@ -44,9 +44,13 @@ def run(args) -> int:
     from sonoservo.studies.report import text_table
     from sonoservo.studies.reproduce import Setup, run_reproduce, select_experiments
 
+    from sonoservo.studies.reproduce import EXPERIMENTS
+
     names = select_experiments(args.only)  # bad names fail before any work
     if args.workers is not None and args.workers < 0:
         raise ValueError(f"--workers must be ≥ 0, got {args.workers}")
+    # one run per folder: report.md, results.json and the experiments' sub-folders are ours
+    out = C.run_dir(args.out, args.overwrite, names=("report.md", "results.json", *EXPERIMENTS))
     if args.volume:
         from sonoservo.imaging.volume import load_volume
 
@@ -57,7 +61,6 @@ def run(args) -> int:
 
         volume = default_phantom(size="default", seed=0)
         vid = "phantom:default"
-    out = C.out_dir(args.out)
     setup = Setup(out=out, quick=args.quick, workers=args.workers, scheduler=args.scheduler, volume_id=vid,
                   progress=(not args.quiet) and sys.stderr.isatty())
     res = run_reproduce(volume, setup, only=names)

@@ -61,11 +61,15 @@ def register(sub):
                         "(default: %(default)s)")
     s.add_argument("--loss-patience", type=int, default=10, metavar="N",
                    help="iterations below --loss-correlation before stopping (default: %(default)s)")
+    s.add_argument("--lost-error", default="20,20", metavar="MM,DEG",
+                   help="a run that lasts its duration tracked only if its pose error (norms of the "
+                        "translation and of the rotation) stayed within these; else it is lost "
+                        "(target_lost, exit status 1) (default: %(default)s)")
     s.add_argument("--max-outside", type=float, default=0.25, metavar="FRACTION",
                    help="stop when more than this fraction of the ROI samples is outside the volume "
                         "(default: %(default)s)")
     o = p.add_argument_group("output")
-    o.add_argument("--out", default="out/tracking", metavar="DIR", help="output folder (default: %(default)s)")
+    C.add_output_options(o, "out/tracking")
     o.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=run)
 
@@ -100,13 +104,16 @@ def build_config(args):
     r = _mm_deg_pair(args.kalman_r, "--kalman-r", 2)
     if min(r) <= 0:
         raise ValueError(f"--kalman-r: variances must be > 0, got {args.kalman_r!r}")
+    lost = _mm_deg_pair(args.lost_error, "--lost-error", 1)
+    if min(lost) <= 0:
+        raise ValueError(f"--lost-error: expected two limits > 0 (mm, deg), got {args.lost_error!r}")
     cfg = TrackingConfig(
         probe=args.probe, features=fc, control=C.control_config(args), motion=motion,
         duration=args.duration, period=args.period,
         desired_pose=tuple(C.mm_deg_to_si(parse_pose(args.desired_pose, "--desired-pose"))),
         kalman=args.kalman, kalman_q=q, kalman_r=r, kalman_order=args.kalman_order,
         kalman_ahead=args.kalman_ahead, odometry=C.odometry_config(args, "tracking"),
-        loss_correlation=args.loss_correlation, loss_patience=args.loss_patience,
+        loss_correlation=args.loss_correlation, loss_patience=args.loss_patience, lost_error=lost,
         max_outside=args.max_outside, settle_time=args.settle, n_frames=args.frames, seed=args.seed, robot=args.robot,
         probe_model=C.probe_from_args(args, args.probe, args.frames),
         **C.force_kwargs(args), **C.disturbance_kwargs(args))
@@ -117,25 +124,29 @@ def build_config(args):
 
 def run(args) -> int:
     from sonoservo.features.sensor import make_sensor
-    from sonoservo.tasks.tracking import run_tracking
+    from sonoservo.servo.stops import exit_code
+    from sonoservo.tasks.tracking import TRACE_COLUMNS, run_tracking
 
     cfg = build_config(args)
-    out = C.out_dir(args.out)
+    out = C.run_dir(args.out, args.overwrite)
     t0 = time.time()
-    volume = C.load_volume_arg(args)
-    sensor = make_sensor(volume, cfg.probe, cfg.features, probe=cfg.make_probe())
-    prog = C.Progress(cfg.n_iterations, "tracking", enabled=None if not args.quiet else False)
-    res = run_tracking(volume, cfg, sensor=sensor, progress=prog)
-    prog.close()
-    write_outputs(res, out)
-    C.write_result(out, res, t0, volume=volume.source, motion_spec=args.motion)
+    try:
+        volume = C.load_volume_arg(args)
+        sensor = make_sensor(volume, cfg.probe, cfg.features, probe=cfg.make_probe())
+        prog = C.Progress(cfg.n_iterations, "tracking", enabled=None if not args.quiet else False)
+        res = run_tracking(volume, cfg, sensor=sensor, progress=prog)
+        prog.close()
+    except KeyboardInterrupt:
+        C.write_interrupted(out, "tracking", t0, TRACE_COLUMNS, motion_spec=args.motion)
+        raise
+    write_outputs(res, out, t0=t0, volume=volume.source, motion_spec=args.motion)
     print_summary(res, out)
-    return 0
+    return exit_code(res.reason, "tracking")
 
 
 def print_summary(res, out):
     e, r = res.max_pose_error, res.rms_pose_error
-    status = "LOST" if res.lost else "tracked"
+    status = "LOST" if res.lost else ("tracked" if res.reason.value == "iteration_limit" else "stopped")
     print(f"{status} ({res.reason.value}): {res.message}")
     lag = res.extra.get("proportional_lag_estimate")
     if res.lost and not res.extra.get("kalman") and lag:
@@ -151,13 +162,24 @@ def print_summary(res, out):
           + (", force.png" if res.extra.get("force_n", 0) > 0 else ""))
 
 
-def write_outputs(res, out: Path):
-    """Result files of a tracking run: trace.csv and the plots of the paper's Fig. 9 and 10."""
+_PLOTS = ["target_motion.png", "visual_error.png", "pose_error.png", "gz_pixel.png", "target_velocity.png",
+          "difference_final.png"]
+
+
+def write_outputs(res, out: Path, t0=None, **fields):
+    """Result files of a tracking run: trace.csv and result.json first (written whole, a signal
+    waits for them; ``fields`` go into result.json), then the plots of the paper's Fig. 9 and 10."""
     from sonoservo.tasks import plots
     from sonoservo.tasks.tracking import TRACE_COLUMNS
 
     out = Path(out)
-    C.write_trace(out / "trace.csv", TRACE_COLUMNS, res.trace)
+    force = res.extra.get("force_n", 0) > 0
+    with C.signals_deferred():
+        C.write_trace(out / "trace.csv", TRACE_COLUMNS, res.trace)
+        C.write_result(out, res, t0, outputs=["result.json", "trace.csv", *_PLOTS] + (["force.png"] if force else []),
+                       **fields)
+    if not len(res.trace):
+        return
     tr = res.trace
     t = tr[:, TRACE_COLUMNS.index("time_s")]
     col = {c: i for i, c in enumerate(TRACE_COLUMNS)}

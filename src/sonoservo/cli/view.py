@@ -35,11 +35,12 @@ def run(args) -> int:
     from sonoservo.imaging.probes import Probe2D
     from sonoservo.imaging.render import render_frames
 
-    w, h = C.parse_size(args.image_size, "--image-size", minimum=3)
-    rw, rh = C.parse_size(args.roi_size, "--roi-size", minimum=3)
+    w, h = C.parse_size(args.image_size, "--image-size", minimum=3, maximum=C.MAX_IMAGE_SIDE)
+    rw, rh = C.parse_size(args.roi_size, "--roi-size", minimum=3, maximum=C.MAX_IMAGE_SIDE)
     ps = C.parse_spacing(args.pixel_size, "--pixel-size", 2)
-    if not args.out.lower().endswith(".png"):
-        raise ValueError(f"--out must be a .png file, got {args.out!r}")
+    C.check_output_file(args.out, "--out", (".png",))
+    if args.image:
+        C.check_output_file(args.image, "--image", (".npy",))
     probe = Probe2D(width=w, height=h, pixel_size=ps, roi_size=(min(rw, w), min(rh, h)))
     T = pose_from_mm_deg(parse_pose(args.pose, "--pose"))
     volume = C.load_volume_arg(args)

@@ -222,54 +222,23 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
     trace = Trace(TRACE_COLUMNS, nmax, groups=TRACE_GROUPS)
     poses = np.zeros((nmax + 1, 4, 4))
     poses[0] = calib.true_image_pose(T)
-    M_prev = T_prev = None
-    initial_img = None
-    cmd = None
-    t_loop = 0.0
+    loop = _Loop(cfg, servo, robot, calib, contact, pose_noise, T_des, T_ee_des, roi_v0, trace, poses)
     servo.warm_up(T_des)   # outside the timed loop
     with threadpool_limits(1):
-        for k in range(nmax):
-            t0 = time.perf_counter()
-            M = pose_noise.perturb(T) if pose_noise is not None else T   # measured pose
-            if T_prev is None:
-                odo = None
-            elif cfg.odometry == "pose":
-                odo = se3.inv(M_prev) @ M        # differences of the noisy absolute poses
-            else:
-                odo = se3.inv(T_prev) @ T        # the robot's own (encoder) odometry
-            M_prev = M
-            cmd = servo.step(calib.true_image_pose(T), odometry=odo)
-            if initial_img is None:
-                initial_img = servo.observation.image.copy()
-            v = cmd.twist
-            if contact is not None and not cmd.stop:
-                v = contact.fuse(T, v)
-                # the same anatomy stays in the ROI: shift it by the probe's y displacement
-                dy = (se3.inv(T_ee_des) @ M)[1, 3]
-                sensor.set_roi_offset(sensor.probe.roi_offset[0], roi_v0 + roi_shift(dy, sensor.probe))
-            T_prev = T
-            T = robot.step(v, dt)
-            dt_it = time.perf_counter() - t0
-            t_loop += dt_it
-            poses[k + 1] = calib.true_image_pose(T)
-            _record(trace, k, cmd, se3.mm_deg_from_pose(se3.inv(T_des) @ poses[k]), dt, dt_it)
-            if cmd.stop:
-                break
-            if progress is not None and k % 25 == 0:
-                progress(k, cmd.visual_error)
-    n = cmd.iteration + 1
-    final_T = poses[n - 1]  # the image pose of the last observation
+        n, reason, message = loop.run(T, progress)
+    final_T = poses[max(n - 1, 0)]  # the image pose of the last observation
     final_err = se3.mm_deg_from_pose(se3.inv(T_des) @ final_T)
     last = sensor.observe(final_T, gradient=False)
     final_C = visual_error(last.s, servo.s_star)
+    initial_img = loop.initial_img if loop.initial_img is not None else last.image.copy()
     return TaskResult(
-        converged=cmd.reason == StopReason.CONVERGED,
-        reason=cmd.reason,
-        message=cmd.message,
+        converged=reason == StopReason.CONVERGED,
+        reason=reason,
+        message=message,
         iterations=n,
         final_pose_error=final_err,
         final_visual_error=final_C,
-        mean_iteration_ms=t_loop / max(n, 1) * 1e3,
+        mean_iteration_ms=loop.t_loop / max(n, 1) * 1e3,
         trace=trace.rows(n),
         poses=poses[: n + 1].copy(),
         desired_pose=T_des,
@@ -278,6 +247,80 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
         final_roi=last.image.copy(),
         extra=_extra(cfg, geometry, servo.floors, contact, T_des, poses[0]),
     )
+
+
+def ended_by(exc: BaseException, n: int) -> tuple[StopReason, str]:
+    """(reason, message) of a loop ended by ``exc`` after ``n`` iterations: INTERRUPTED for
+    SIGINT / SIGTERM (KeyboardInterrupt), ERROR (its type and text) for any other exception."""
+    if isinstance(exc, KeyboardInterrupt):
+        return StopReason.INTERRUPTED, f"interrupted (SIGINT/SIGTERM) after {n} iterations"
+    return StopReason.ERROR, f"{type(exc).__name__}: {exc} (after {n} iterations)"
+
+
+@dataclass
+class _Loop:
+    """The positioning loop (T ← robot.step(v)); ``run`` ends it into (iterations, reason,
+    message) whatever stops it: a stop test, SIGINT/SIGTERM or an exception."""
+
+    cfg: PositioningConfig
+    servo: IntensityServo
+    robot: object
+    calib: CalibrationError
+    contact: object
+    pose_noise: object
+    T_des: np.ndarray
+    T_ee_des: np.ndarray
+    roi_v0: int
+    trace: Trace
+    poses: np.ndarray
+    initial_img: np.ndarray | None = None
+    t_loop: float = 0.0
+
+    def run(self, T, progress) -> tuple[int, StopReason, str]:
+        n = 0
+        try:
+            M_prev = T_prev = None
+            for k in range(self.cfg.stop.max_iter):
+                cmd, T_prev, M_prev, T = self.step(k, T, T_prev, M_prev)
+                n = k + 1
+                if cmd.stop:
+                    return n, cmd.reason, cmd.message
+                if progress is not None and k % 25 == 0:
+                    progress(k, cmd.visual_error)
+        except Exception as exc:          # a crash keeps what was measured (reason ERROR)
+            if n == 0:
+                raise                     # nothing measured: the error itself (e.g. a probe that does not fit)
+            return (n, *ended_by(exc, n))
+        except KeyboardInterrupt as exc:  # SIGINT / SIGTERM: the run ends into a result
+            return (n, *ended_by(exc, n))
+        return n, StopReason.ITERATION_LIMIT, f"iteration limit {self.cfg.stop.max_iter} reached"
+
+    def step(self, k, T, T_prev, M_prev):
+        """Iteration k at end-effector pose T: observe, command, move, record."""
+        cfg, calib, sensor = self.cfg, self.calib, self.servo.sensor
+        t0 = time.perf_counter()
+        M = self.pose_noise.perturb(T) if self.pose_noise is not None else T   # measured pose
+        if T_prev is None:
+            odo = None
+        elif cfg.odometry == "pose":
+            odo = se3.inv(M_prev) @ M        # differences of the noisy absolute poses
+        else:
+            odo = se3.inv(T_prev) @ T        # the robot's own (encoder) odometry
+        cmd = self.servo.step(calib.true_image_pose(T), odometry=odo)
+        if self.initial_img is None:
+            self.initial_img = self.servo.observation.image.copy()
+        v = cmd.twist
+        if self.contact is not None and not cmd.stop:
+            v = self.contact.fuse(T, v)
+            # the same anatomy stays in the ROI: shift it by the probe's y displacement
+            dy = (se3.inv(self.T_ee_des) @ M)[1, 3]
+            sensor.set_roi_offset(sensor.probe.roi_offset[0], self.roi_v0 + roi_shift(dy, sensor.probe))
+        T_next = self.robot.step(v, cfg.period)
+        dt_it = time.perf_counter() - t0
+        self.t_loop += dt_it
+        self.poses[k + 1] = calib.true_image_pose(T_next)
+        _record(self.trace, k, cmd, se3.mm_deg_from_pose(se3.inv(self.T_des) @ self.poses[k]), cfg.period, dt_it)
+        return cmd, T, M, T_next
 
 
 def _extra(cfg, geometry, floors, contact, T_des, pose0) -> dict:

@@ -12,7 +12,10 @@ grey levels.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,7 +25,7 @@ from sonoservo.servo.stops import StopReason
 
 __all__ = ["TRACE_COLUMNS", "TRACE_GROUPS", "POSE_ERROR_COLUMNS", "TWIST_COLUMNS", "TaskResult",
            "TRACKING_TRACE_COLUMNS", "TRACKING_TRACE_GROUPS", "TrackingResult", "json_default",
-           "write_json"]
+           "write_json", "atomic_open"]
 
 
 def json_default(o):
@@ -44,10 +47,45 @@ def json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def write_json(path, obj) -> Path:
-    """Write ``obj`` as indented JSON (:func:`json_default`) with a final newline."""
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
+
+@contextlib.contextmanager
+def atomic_open(path, mode: str = "w"):
+    """Open a temporary file beside ``path`` (same folder, ``.NAME.*.tmp``) for writing; on a clean
+    exit it replaces ``path`` at once (``os.replace``), on an error it is removed and ``path`` keeps
+    its earlier content: a reader never sees a half-written file.
+
+    >>> import tempfile, pathlib
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> with atomic_open(d / "a.txt") as f:
+    ...     _ = f.write("done")
+    >>> (d / "a.txt").read_text(), sorted(p.name for p in d.iterdir())
+    ('done', ['a.txt'])
+    """
     path = Path(path)
-    path.write_text(json.dumps(obj, indent=2, default=json_default) + "\n")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        os.chmod(tmp, 0o666 & ~_UMASK)   # mkstemp makes it 0600: the permissions of a plain open()
+        with os.fdopen(fd, mode) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path, obj) -> Path:
+    """Write ``obj`` as indented JSON (:func:`json_default`) with a final newline, atomically
+    (:func:`atomic_open`: a temporary file in the same folder, then ``os.replace``)."""
+    path = Path(path)
+    text = json.dumps(obj, indent=2, default=json_default) + "\n"
+    with atomic_open(path) as f:
+        f.write(text)
     return path
 
 POSE_ERROR_COLUMNS = ["tx_mm", "ty_mm", "tz_mm", "rx_deg", "ry_deg", "rz_deg"]

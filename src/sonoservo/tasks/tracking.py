@@ -56,7 +56,11 @@ The run stops safely (zero twist, ``lost = True``) when
   and variances agree). 0 disables it;
 - ``DIVERGED``: a non-finite visual error or twist; ``SINGULAR``: L̂ᵀL̂ singular.
 
-A run that lasts its whole duration ends with ``ITERATION_LIMIT`` and ``lost = False``.
+A run that lasts its whole duration ends with ``ITERATION_LIMIT`` and ``lost = False`` only if it
+tracked: its pose error stayed within ``lost_error`` (translation, rotation norms) and its last
+ρ ≥ ``loss_correlation``; else the verdict is ``TARGET_LOST`` (the correlation test can recover, or
+never fire, while the probe looks at other tissue). SIGINT / SIGTERM end the loop with
+``INTERRUPTED``, an exception after the first iteration with ``ERROR``: the trace so far is kept.
 
 Speed: every per-iteration buffer (errors, feature copies, the trace) is allocated
 before the loop; BLAS runs single-threaded inside it.
@@ -82,7 +86,7 @@ from sonoservo.servo.stops import StopConfig, StopReason
 from sonoservo.sim.calibration import CalibrationError
 from sonoservo.sim.carriers import make_probe_robot
 from sonoservo.sim.contact import Contact, roi_shift
-from sonoservo.tasks.positioning import SetupConfig, pair_of
+from sonoservo.tasks.positioning import SetupConfig, ended_by, pair_of
 from sonoservo.tasks.results import TRACKING_TRACE_COLUMNS as TRACE_COLUMNS
 from sonoservo.tasks.results import TRACKING_TRACE_GROUPS as TRACE_GROUPS
 from sonoservo.tasks.results import TrackingResult, _AX, _COL, _TW  # noqa: F401
@@ -134,6 +138,10 @@ class TrackingConfig(SetupConfig):
         ``T_odo · exp(−dt·v̂_target)``: an estimate of the motion relative to the tissue that
         a real set-up can compute; needs ``kalman``).
     loss_correlation, loss_patience : the TARGET_LOST test (module docstring).
+    lost_error : (translation m, rotation rad) the verdict of a run that lasts its duration: it
+        tracked only if the norms of its translation and θu rotation errors stayed within these
+        over the tracking phase (and its last ρ ≥ ``loss_correlation``), else TARGET_LOST
+        (default 20 mm, 20°: the image then shows other tissue).
     max_outside : fraction of samples outside the volume that stops the run.
     settle_time : the ``steady_*`` statistics leave out t < settle_time (s): the start-up
         transient (a motion already at speed at t = 0 moves the target by v·dt before the
@@ -164,6 +172,7 @@ class TrackingConfig(SetupConfig):
     odometry: str = "auto"
     loss_correlation: float = 0.5
     loss_patience: int = 10
+    lost_error: tuple = (0.02, float(np.deg2rad(20.0)))
     max_outside: float = 0.25
     settle_time: float = 1.0
     rcond: float = 1e-12
@@ -200,6 +209,9 @@ class TrackingConfig(SetupConfig):
             raise ValueError("odometry 'compensated' subtracts the Kalman estimate of the target twist: "
                              "it needs kalman=True")
         self.loss_patience = self.stop_config().loss_patience   # the stop tests' own checks
+        self.lost_error = pair_of(self.lost_error, "lost_error")
+        if min(self.lost_error) <= 0:
+            raise ValueError(f"lost_error: (translation m, rotation rad) limits must be > 0, got {self.lost_error}")
         if not (np.isfinite(self.settle_time) and self.settle_time >= 0):
             raise ValueError(f"settle_time must be ≥ 0 s, got {self.settle_time}")
 
@@ -248,6 +260,7 @@ class _Run:
     t_loop: float = 0.0
     n_loop: int = 0
     n_sat: int = 0
+    rows: int = 0         # trace rows recorded so far
 
 
 def _setup(volume, cfg: TrackingConfig, sensor) -> _Run:
@@ -356,58 +369,65 @@ def _loop(run: _Run, progress):
     v_prev = np.zeros(6)
     M_prev = None
     f_prev = cfg.force     # the last measured contact force (N); at t = 0 the set point holds
-    reason = message = t_lost = None
-    k = -1
-    for k in range(nmax):
-        phase = 0 if k < run.n_pre else 1
-        t = (k - run.n_pre) * dt
-        Mt = motion.pose(t) if phase else M0
-        T_vol_ee = se3.inv(Mt) @ T_ee
-        T_img = calib.true_image_pose(T_vol_ee)
-        t0 = time.perf_counter()
-        # odometry: measured probe motion (robot side) or relative to the tissue
-        P = T_vol_ee if cfg.odometry == "tissue" else T_ee
-        Mm = run.pose_noise.perturb(P) if (run.pose_noise is not None and cfg.odometry == "pose") else P
-        odo = se3.inv(M_prev) @ Mm if M_prev is not None else None
-        if odo is not None and cfg.odometry == "compensated" and phase:
-            # the motion relative to the tissue: the probe's, less the predicted target twist
-            odo = odo @ se3.exp_twist(-dt * servo.feedforward)
-        M_prev = Mm
-        tt = Hc = None
-        if run.contact is not None and phase:   # the F/T reading of this image's pose
-            v_rel = v_prev - twist_in_frame(motion.twist(t), T_vol_ee)  # relative to the skin
-            Hc = run.contact.measure(T_vol_ee, T_world=T_ee, v_rel=v_rel)
-            if run.kf is not None:
-                # y_p is under force control and the ROI follows the depth: the image no longer
-                # sees the target's y motion, the force does: skin velocity = probe velocity −
-                # d(penetration)/dt
-                tt = np.full(6, np.nan)
-                tt[1] = v_prev[1] - (run.contact.last_force - f_prev) / (run.contact.k_hat * dt)
-        cmd = servo.step(T_img, odometry=odo, applied_twist=v_prev, target_twist=tt)
-        v, reason, message = cmd.twist, cmd.reason, cmd.message
-        if reason is None and run.contact is not None and phase:
-            v, reason, message = _force_step(run, cmd, Hc)
-            f_prev = run.contact.last_force
-        T_ee = run.carrier.step(v, dt)
-        v_prev = v
-        dt_it = time.perf_counter() - t0
-        if phase:
-            run.t_loop += dt_it
-            run.n_loop += 1
-            run.n_sat += int(cmd.saturated)
-        _record(run, trace, k, t, phase, Mt, T_vol_ee, T_img, cmd, v, dt_it)
-        if reason is not None:
-            if reason in (StopReason.TARGET_LOST, StopReason.ROI_OUT_OF_VOLUME, StopReason.CONTACT_LOST):
-                t_lost = t
-            if reason != StopReason.ITERATION_LIMIT:
-                message = f"{message} (t = {t:.2f} s)"
-            break
-        if progress is not None and k % 25 == 0:
-            progress(k, cmd.visual_error)
+    reason = message = t_lost = T_img = None
+    try:
+        for k in range(nmax):
+            phase = 0 if k < run.n_pre else 1
+            t = (k - run.n_pre) * dt
+            Mt = motion.pose(t) if phase else M0
+            T_vol_ee = se3.inv(Mt) @ T_ee
+            T_img = calib.true_image_pose(T_vol_ee)
+            t0 = time.perf_counter()
+            # odometry: measured probe motion (robot side) or relative to the tissue
+            P = T_vol_ee if cfg.odometry == "tissue" else T_ee
+            Mm = run.pose_noise.perturb(P) if (run.pose_noise is not None and cfg.odometry == "pose") else P
+            odo = se3.inv(M_prev) @ Mm if M_prev is not None else None
+            if odo is not None and cfg.odometry == "compensated" and phase:
+                # the motion relative to the tissue: the probe's, less the predicted target twist
+                odo = odo @ se3.exp_twist(-dt * servo.feedforward)
+            M_prev = Mm
+            tt = Hc = None
+            if run.contact is not None and phase:   # the F/T reading of this image's pose
+                v_rel = v_prev - twist_in_frame(motion.twist(t), T_vol_ee)  # relative to the skin
+                Hc = run.contact.measure(T_vol_ee, T_world=T_ee, v_rel=v_rel)
+                if run.kf is not None:
+                    # y_p is under force control and the ROI follows the depth: the image no longer
+                    # sees the target's y motion, the force does: skin velocity = probe velocity −
+                    # d(penetration)/dt
+                    tt = np.full(6, np.nan)
+                    tt[1] = v_prev[1] - (run.contact.last_force - f_prev) / (run.contact.k_hat * dt)
+            cmd = servo.step(T_img, odometry=odo, applied_twist=v_prev, target_twist=tt)
+            v, reason, message = cmd.twist, cmd.reason, cmd.message
+            if reason is None and run.contact is not None and phase:
+                v, reason, message = _force_step(run, cmd, Hc)
+                f_prev = run.contact.last_force
+            T_ee = run.carrier.step(v, dt)
+            v_prev = v
+            dt_it = time.perf_counter() - t0
+            if phase:
+                run.t_loop += dt_it
+                run.n_loop += 1
+                run.n_sat += int(cmd.saturated)
+            _record(run, trace, k, t, phase, Mt, T_vol_ee, T_img, cmd, v, dt_it)
+            run.rows = k + 1
+            if reason is not None:
+                if reason in (StopReason.TARGET_LOST, StopReason.ROI_OUT_OF_VOLUME, StopReason.CONTACT_LOST):
+                    t_lost = t
+                if reason != StopReason.ITERATION_LIMIT:
+                    message = f"{message} (t = {t:.2f} s)"
+                break
+            if progress is not None and k % 25 == 0:
+                progress(k, cmd.visual_error)
+    except Exception as exc:          # a crash keeps what was measured (reason ERROR)
+        if run.rows == 0:
+            raise                     # nothing measured: the error itself
+        reason, message = ended_by(exc, run.rows)
+    except KeyboardInterrupt as exc:  # SIGINT / SIGTERM: the run ends into a result
+        reason, message = ended_by(exc, run.rows)
     if reason in (None, StopReason.ITERATION_LIMIT):
         reason = StopReason.ITERATION_LIMIT
         message = f"tracked the whole duration ({cfg.duration:g} s, {cfg.n_iterations} iterations)"
-    return trace, k + 1, reason, message, t_lost, T_img
+    return trace, run.rows, reason, message, t_lost, T_img
 
 
 def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None = None,
@@ -432,7 +452,38 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
     run = _setup(volume, config, sensor)
     with threadpool_limits(1):
         trace, nrows, reason, message, t_lost, T_img = _loop(run, progress)
-    return _result(run, trace.rows(nrows), nrows, reason, message, t_lost, T_img)
+    rows = trace.rows(nrows)
+    if reason is StopReason.ITERATION_LIMIT:
+        reason, message, t_lost = _verdict(run.cfg, rows, reason, message, t_lost)
+    return _result(run, rows, nrows, reason, message, t_lost, T_img)
+
+
+def _verdict(cfg: TrackingConfig, rows, reason, message, t_lost):
+    """A run that lasted its duration tracked only if its pose error stayed within ``lost_error``
+    over the tracking phase and, with the loss test on, the last correlation ρ is ≥
+    ``loss_correlation``; otherwise TARGET_LOST at the first time the error was too large (or the
+    end). Returns (reason, message, t_lost)."""
+    tr = rows[rows[:, _COL["phase"]] == 1]
+    if not len(tr):
+        return reason, message, t_lost
+    i0 = _COL["tx_mm"]
+    et = np.linalg.norm(tr[:, i0:i0 + 3], axis=1)                 # mm
+    er = np.linalg.norm(tr[:, i0 + 3:i0 + 6], axis=1)             # deg
+    lim_t, lim_r = cfg.lost_error[0] * 1e3, float(np.rad2deg(cfg.lost_error[1]))
+    over = np.flatnonzero((et > lim_t) | (er > lim_r))
+    rho = float(tr[-1, _COL["correlation"]])
+    times = tr[:, _COL["time_s"]]
+    if len(over):
+        i = int(over[0])
+        return (StopReason.TARGET_LOST,
+                f"the target was lost: the pose error reached {et[i]:.1f} mm, {er[i]:.1f}° at t = {times[i]:.2f} s "
+                f"(limit {lim_t:g} mm, {lim_r:g}°, --lost-error) and ended at {et[-1]:.1f} mm, {er[-1]:.1f}°",
+                float(times[i]))
+    if cfg.loss_correlation > 0 and rho < cfg.loss_correlation:
+        return (StopReason.TARGET_LOST,
+                f"the target was lost: the duration ran out with the correlation ρ = {rho:.2f} below "
+                f"{cfg.loss_correlation:g} (--loss-correlation)", float(times[-1]))
+    return reason, message, t_lost
 
 
 def _result(run: _Run, trace, nrows, reason, message, t_lost, T_img) -> TrackingResult:
@@ -458,7 +509,8 @@ def _result(run: _Run, trace, nrows, reason, message, t_lost, T_img) -> Tracking
         max_C = rms_C = 0.0
         tracked = 0.0
     n_track = cfg.n_iterations
-    final_img = sensor.observe(T_img, gradient=False).image.copy()   # the last image seen
+    final_img = (sensor.observe(T_img, gradient=False).image.copy() if T_img is not None   # the last image seen
+                 else desired_img.copy())
     sensor.reset()
     lost = reason in (StopReason.TARGET_LOST, StopReason.ROI_OUT_OF_VOLUME, StopReason.DIVERGED,
                       StopReason.SINGULAR, StopReason.CONTACT_LOST)
@@ -472,6 +524,7 @@ def _result(run: _Run, trace, nrows, reason, message, t_lost, T_img) -> Tracking
         "init_iterations": n_pre, "lost_time_s": t_lost,
         "min_correlation": float(tr[:, col["correlation"]].min()) if len(tr) else None,
         "loss_correlation": cfg.loss_correlation, "loss_patience": cfg.loss_patience,
+        "lost_error": [cfg.lost_error[0] * 1e3, float(np.rad2deg(cfg.lost_error[1]))],
         "noise_floor": noise_floor, "intensity_noise_variance": cfg.intensity_noise,
         "pose_noise": [cfg.pose_noise[0] * 1e3, float(np.rad2deg(cfg.pose_noise[1]))],
         "calibration_error": [float(x) for x in se3.mm_deg_from_vector(cfg.calibration_error)],
