@@ -179,7 +179,7 @@ def test_domain_csv_bad_value_names_file_line_and_field(tmp_path, field, value):
 
     st = DomainStore(tmp_path)
     st.csv.write_text(",".join(CSV_COLUMNS) + "\n" + _domain_row() + "\n"
-                      + _domain_row(key="t1-r2-1", trial="1", **{field: value}) + "\n")
+                      + _domain_row(**{"key": "t1-r2-1", "trial": "1", field: value}) + "\n")
     with pytest.raises(ValueError) as ei:
         st.read()
     msg = str(ei.value)
@@ -241,3 +241,17 @@ def test_cli_domain_unreachable_scheduler(tmp_path, small, capsys):
     assert not out.exists() or not any(out.iterdir())
     rc = cli.main(["domain", "--volume", str(vol), "--scheduler-timeout", "0", "--out", str(out)])
     assert rc == 2 and "--scheduler-timeout" in capsys.readouterr().err
+
+
+def test_trajectory_rotation_over_180_is_refused_not_wrapped(tmp_path):
+    p = tmp_path / "spin.csv"
+    p.write_text("t,tx,ty,tz,rx,ry,rz\n0,0,0,0,0,0,0\n1,0,0,0,270,0,0\n")
+    with pytest.raises(ValueError, match=r"spin\.csv, line 3, columns rx,ry,rz.*270.*180"):
+        TrajectoryMotion.from_csv(p)
+
+
+def test_trajectory_csv_with_nul_byte_names_file_and_line(tmp_path):
+    p = tmp_path / "nul.csv"
+    p.write_bytes(b"t,tx,ty,tz,rx,ry,rz\n0,0,0,0\x00,0,0,0\n")
+    with pytest.raises(ValueError, match=r"nul\.csv, line 2"):
+        TrajectoryMotion.from_csv(p)

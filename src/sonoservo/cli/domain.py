@@ -7,6 +7,8 @@ from pathlib import Path
 from sonoservo.se3 import parse_pose
 from sonoservo.cli import _common as C
 
+DEFAULT_SCHEDULER_TIMEOUT = 10.0  # s, the studies' own (sonoservo.studies.common) without importing Dask here
+
 
 def register(sub):
     p = sub.add_parser(
@@ -44,6 +46,8 @@ def register(sub):
     g.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="address of an existing Dask scheduler (e.g. tcp://127.0.0.1:8786); default: a "
                         "local cluster")
+    g.add_argument("--scheduler-timeout", type=float, default=DEFAULT_SCHEDULER_TIMEOUT, metavar="S",
+                   help="how long to wait for --scheduler to answer, s (default: %(default)s)")
     g.add_argument("--workers", type=int, default=None,
                    help="local worker processes (default: one per core; 0 = run in this process, no Dask)")
     g.add_argument("--out", default="out/domain", metavar="DIR", help="output folder (default: %(default)s)")
@@ -89,13 +93,25 @@ def volume_id(args) -> str:
 
 
 def run(args) -> int:
+    """Check the options, the scheduler (a bounded wait) and the desired ROI before any work;
+    run or resume the study. A call that fails before its first run leaves no study behind."""
+    from sonoservo.studies.common import check_scheduler_timeout, connect_scheduler
     from sonoservo.studies.domain import run_domain
 
     settings = build_settings(args)
+    timeout = check_scheduler_timeout(args.scheduler_timeout)
+    if args.scheduler is not None:
+        connect_scheduler(args.scheduler, timeout).close()  # before the volume is made or read
     volume = C.load_volume_arg(args)
+    existed = Path(args.out).exists()
     out = C.out_dir(args.out)
-    s = run_domain(settings, volume, out, volume_id=volume_id(args), scheduler=args.scheduler,
-                   workers=args.workers, progress=not args.quiet)
+    try:
+        s = run_domain(settings, volume, out, volume_id=volume_id(args), scheduler=args.scheduler,
+                       workers=args.workers, progress=not args.quiet, scheduler_timeout=timeout)
+    except BaseException:
+        if not existed and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
+        raise
     tc = s["this_call"]
     wall = tc["wall_s"]
     print(f"  {tc['runs']} runs in {wall:.1f} s ({tc['resumed_from']} already done)"

@@ -371,9 +371,10 @@ def _check_meta(path: Path) -> None:
     etype = fields.get("elementtype", "")
     channels = fields.get("elementnumberofchannels", "1")
     where = fields.get("elementdatafile", "")
+    nch = max(int(channels), 1) if channels.isdigit() else 1
+    expected = _expected_bytes(path, "DimSize", dims, _META_BYTES.get(etype, 1) * nch)
     if etype not in _META_BYTES or not channels.isdigit() or where.upper() == "LIST" or "%" in where:
         return  # SimpleITK decides (and says why)
-    expected = _expected_bytes(path, "DimSize", dims, _META_BYTES[etype] * max(int(channels), 1))
     if where.upper() == "LOCAL":
         data, got = path, path.stat().st_size - hlen
     else:
@@ -405,9 +406,9 @@ def _check_nrrd(path: Path) -> None:
     enc = fields.get("encoding", "raw").lower()
     where = fields.get("data file", fields.get("datafile", ""))
     nbytes = _NRRD_BYTES.get(fields["type"].lower())
+    expected = _expected_bytes(path, "sizes", dims, nbytes or 1)
     if nbytes is None or enc != "raw" or where.upper().startswith("LIST") or " " in where:
         return
-    expected = _expected_bytes(path, "sizes", dims, nbytes)
     if where:
         data = _data_file(path, where)
         got = data.stat().st_size

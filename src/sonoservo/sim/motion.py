@@ -427,7 +427,8 @@ class TrajectoryMotion(Motion):
         Formats (a header line names the columns, in any order; blank lines and lines
         starting with ``#`` are skipped):
 
-        - ``t,tx,ty,tz,rx,ry,rz``: time in s, translation in mm, θu rotation in degrees;
+        - ``t,tx,ty,tz,rx,ry,rz``: time in s, translation in mm, θu rotation in degrees
+          (angle ‖(rx, ry, rz)‖ ≤ 180°: larger ones are refused, not wrapped);
         - ``t,m00,m01,…,m33``: time in s and the 4×4 matrix row by row, translation in mm
           (the PLUS / 3D Slicer convention); the last row must be 0 0 0 1 and the rotation
           orthonormal to 1e-3.
@@ -436,11 +437,14 @@ class TrajectoryMotion(Motion):
         name the file, the line number and the column.
         """
         path = Path(path)
-        rows = [
-            (lineno, row)
-            for lineno, row in enumerate(csv.reader(_text_lines(path)), start=1)
-            if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#")
-        ]
+        rows = []
+        reader = csv.reader(_text_lines(path))
+        try:
+            for row in reader:
+                if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#"):
+                    rows.append((reader.line_num, row))
+        except csv.Error as exc:
+            raise ValueError(f"{path}, line {reader.line_num}: not CSV ({exc})") from None
         if not rows:
             raise ValueError(f"{path}: empty trajectory CSV (expected a header {','.join(_POSE_COLUMNS)})")
         hline, header = rows[0]
@@ -485,6 +489,12 @@ class TrajectoryMotion(Motion):
             times.append((lineno, vals["t"]))
             if kind == "pose":
                 p = np.array([vals[a] for a in AXES])
+                theta = float(np.linalg.norm(p[3:]))
+                if theta > 180.0:
+                    raise ValueError(
+                        f"{path}, line {lineno}, columns rx,ry,rz: rotation angle ‖(rx, ry, rz)‖ = {theta:.6g}°; "
+                        f"the allowed range is |θ| ≤ 180° (a θu vector: axis × angle)"
+                    )
                 poses.append(pose_from_mm_deg(p))
             else:
                 M = np.array([[vals[f"m{r}{c}"] for c in range(4)] for r in range(4)])

@@ -1,4 +1,5 @@
-"""What the experiments of :mod:`.reproduce` share: the settings (:class:`Setup`), the
+"""What the experiments of :mod:`.reproduce` and the domain study share: the Dask cluster
+(:func:`local_cluster`, :func:`connect_scheduler`), the settings (:class:`Setup`), the
 sensors (:class:`SensorPool`), measurements on traces (:func:`settle_iteration`,
 :func:`directness`, :func:`error_at_time`), the JSON summaries of runs, the pose-error
 plot panels and the formatting of the report's rows."""
@@ -6,6 +7,8 @@ plot panels and the formatting of the report's rows."""
 from __future__ import annotations
 
 import dataclasses
+import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,6 +24,80 @@ from sonoservo.tasks.tracking import TRACE_COLUMNS as TRACK_COLUMNS, TrackingRes
 
 
 _AXN = ("tx", "ty", "tz", "rx", "ry", "rz")
+
+#: how long (s) to wait for an existing Dask scheduler (``--scheduler``) to answer
+DEFAULT_SCHEDULER_TIMEOUT = 10.0
+
+#: environment of the local worker processes (one thread each)
+WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
+              "MKL_NUM_THREADS": "1"}
+
+
+# ----------------------------------------------------------------------------------------
+# the Dask cluster
+# ----------------------------------------------------------------------------------------
+class SchedulerError(ValueError):
+    """No Dask scheduler answered at the given address in time (or the address is malformed)."""
+
+
+def default_workers() -> int:
+    """One worker per core available to this process."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover
+        return max(1, os.cpu_count() or 1)
+
+
+def local_cluster(workers: int):
+    """A LocalCluster of ``workers`` single-threaded spawned processes on 127.0.0.1."""
+    import logging
+
+    import dask
+    from distributed import LocalCluster
+
+    # spawn: numba's OpenMP layer aborts in workers forked after a parallel kernel ran;
+    # no statistical profiler: it wakes every 10 ms to take the GIL from the servo loop
+    with dask.config.set({"distributed.worker.multiprocessing-method": "spawn",
+                          "distributed.worker.profile.enabled": False}):
+        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                            dashboard_address=None, silence_logs=logging.CRITICAL, env=dict(WORKER_ENV))
+
+
+def check_scheduler_timeout(timeout, option: str = "--scheduler-timeout") -> float:
+    """``timeout`` (s) as a float > 0 and finite, else ValueError naming ``option``."""
+    try:
+        t = float(timeout)
+    except (TypeError, ValueError):
+        t = float("nan")
+    if not (math.isfinite(t) and t > 0):
+        raise ValueError(f"{option}: must be a time > 0 s, got {timeout!r}")
+    return t
+
+
+def connect_scheduler(address: str, timeout: float = DEFAULT_SCHEDULER_TIMEOUT, option: str = "--scheduler"):
+    """A ``distributed.Client`` on the existing scheduler at ``address``, waiting at most
+    ``timeout`` s; :class:`SchedulerError` naming the option and the address otherwise."""
+    import logging
+
+    from distributed import Client
+
+    timeout = check_scheduler_timeout(timeout)
+    quiet = [logging.getLogger(n) for n in ("distributed.client", "distributed.comm", "distributed.core")]
+    levels = [lg.level for lg in quiet]
+    for lg in quiet:
+        lg.setLevel(logging.CRITICAL)
+    try:
+        return Client(address, timeout=timeout)
+    except (OSError, TimeoutError) as exc:
+        raise SchedulerError(f"{option} {address}: no Dask scheduler answered within {timeout:g} s ({exc}); check "
+                             f"the address and that the scheduler runs, raise --scheduler-timeout, or leave "
+                             f"out {option} to start a local cluster") from None
+    except (ValueError, TypeError) as exc:
+        raise SchedulerError(f"{option} {address!r}: not a scheduler address ({exc}); expected e.g. "
+                             f"tcp://HOST:8786") from None
+    finally:
+        for lg, lv in zip(quiet, levels):
+            lg.setLevel(lv)
 
 _TC = {c: i for i, c in enumerate(TRACK_COLUMNS)}
 
@@ -42,6 +119,7 @@ class Setup:
     grid : Fig. 7 ((translations mm), (rotations deg), trials) instead of the mode's.
     workers : Dask workers for Fig. 7 (None: one per core, 0: in this process).
     scheduler : address of a Dask scheduler for Fig. 7 (set by :func:`run_reproduce`).
+    scheduler_timeout : how long (s) to wait for ``scheduler`` to answer.
     volume_id : the volume's name in the Fig. 7 study (its path, or ``phantom:default``).
     progress : show the Fig. 7 progress bar.
     """
@@ -54,6 +132,7 @@ class Setup:
     grid: tuple | None = None
     workers: int | None = None
     scheduler: str | None = None
+    scheduler_timeout: float = DEFAULT_SCHEDULER_TIMEOUT
     volume_id: str = "phantom:default"
     progress: bool = False
 
@@ -68,6 +147,7 @@ class Setup:
             raise ValueError(f"duration must be > 0 s, got {self.duration}")
         if self.workers is not None and self.workers < 0:
             raise ValueError(f"workers must be ≥ 0, got {self.workers}")
+        self.scheduler_timeout = check_scheduler_timeout(self.scheduler_timeout, "scheduler_timeout")
 
     def iters(self, full: int, quick: int | None = None) -> int:
         """Iteration limit of a positioning run: the mode's, capped by ``max_iter``."""

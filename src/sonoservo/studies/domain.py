@@ -69,7 +69,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import threading
 import time
 import uuid
@@ -79,14 +78,24 @@ from pathlib import Path
 import numpy as np
 
 from sonoservo.imaging.volume import Volume
-from sonoservo.se3 import vector_from_mm_deg
+from sonoservo.se3 import pose_from_vector, vector_from_mm_deg
 from sonoservo.servo.stops import StopReason
 from sonoservo.sim.calibration import CalibrationError
+from sonoservo.studies.common import (  # noqa: F401 (re-exported)
+    DEFAULT_SCHEDULER_TIMEOUT,
+    WORKER_ENV,
+    SchedulerError,
+    connect_scheduler,
+    default_workers,
+    local_cluster,
+)
 from sonoservo.studies.domain_plot import format_table, plot_domain  # noqa: F401 (re-exported)
 from sonoservo.studies.domain_store import (  # noqa: F401 (re-exported)
     _AX,
     CSV_COLUMNS,
+    OUTCOMES,
     DomainStore,
+    RowError,
     SettingsMismatch,
     volume_fingerprint,
 )
@@ -95,22 +104,15 @@ from sonoservo.tasks.results import json_default, write_json
 
 
 __all__ = ["ACCEPTANCE_REGIONS", "CSV_COLUMNS", "FAILURE_REASONS", "OUTCOMES", "WORKER_ENV", "DomainSettings",
-           "DomainStore", "RunSpec", "SettingsMismatch", "classify", "default_workers", "format_table",
+           "DomainStore", "RowError", "RunSpec", "SchedulerError", "SettingsMismatch", "check_desired_roi", "classify", "default_workers", "format_table",
            "local_cluster", "make_spec", "plan", "plot_domain", "pose_distance", "run_config", "run_domain",
            "run_key", "run_one", "summarize", "time_to_converge", "volume_fingerprint"]
-
-OUTCOMES = ("converged", "local_minimum", "diverged")
 
 #: stop reasons that make a run "diverged" whatever its final error
 FAILURE_REASONS = frozenset({StopReason.DIVERGED, StopReason.ROI_OUT_OF_VOLUME, StopReason.SINGULAR})
 
 #: cells (t ≤ mm, r ≤ deg) whose converged fraction the acceptance criteria name (docs/MODEL.md §7 Fig. 7)
 ACCEPTANCE_REGIONS = ((10.0, 14.0), (5.0, 8.0))
-
-#: environment of the local worker processes (one thread each)
-WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
-              "MKL_NUM_THREADS": "1"}
-
 
 # ----------------------------------------------------------------------------------------
 # settings and planning
@@ -349,29 +351,6 @@ def _sign_str(signs) -> str:
 # ----------------------------------------------------------------------------------------
 # execution
 # ----------------------------------------------------------------------------------------
-def default_workers() -> int:
-    """One worker per core available to this process."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover
-        return max(1, os.cpu_count() or 1)
-
-
-def local_cluster(workers: int):
-    """A LocalCluster of ``workers`` single-threaded spawned processes on 127.0.0.1."""
-    import logging
-
-    import dask
-    from distributed import LocalCluster
-
-    # spawn: numba's OpenMP layer aborts in workers forked after a parallel kernel ran;
-    # no statistical profiler: it wakes every 10 ms to take the GIL from the servo loop
-    with dask.config.set({"distributed.worker.multiprocessing-method": "spawn",
-                          "distributed.worker.profile.enabled": False}):
-        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                            dashboard_address=None, silence_logs=logging.CRITICAL, env=dict(WORKER_ENV))
-
-
 def _run_inprocess(todo, settings, volume, volume_id, on_row):
     for spec in todo:
         on_row(run_one(spec, settings, volume, volume_id))
@@ -397,41 +376,94 @@ def _run_dask(todo, settings, volume, volume_id, client, on_row):
         client.cancel([vfut, sfut])
 
 
+def check_desired_roi(settings: DomainSettings, volume: Volume, volume_id: str) -> None:
+    """Refuse a study whose desired ROI is partly outside the volume, before any file or
+    cluster: ValueError with the positioning task's message. Builds the sensor of the first
+    run in this thread (kept for the runs made in this process, :func:`run_one`)."""
+    spec = make_spec(settings.seed, settings.translations_mm[0], settings.rotations_deg[0], 0)
+    cfg = run_config(settings, spec)
+    sensor = _sensor_for(volume, volume_id, cfg)
+    ob = sensor.observe(pose_from_vector(np.asarray(cfg.desired_pose, float)), gradient=False)
+    msg = sensor.desired_error(ob.outside)
+    if msg:
+        raise ValueError(msg)
+
+
+def _start(scheduler, workers, timeout):
+    """(client, cluster, n_workers) for a run on Dask: ``scheduler``'s (bounded wait) or a local cluster."""
+    from distributed import Client
+
+    if scheduler is not None:
+        client = connect_scheduler(scheduler, timeout)
+        return client, None, len(client.nthreads())
+    n = workers or default_workers()
+    cluster = local_cluster(n)
+    return Client(cluster), cluster, n
+
+
+def _forget_if_empty(store: DomainStore, had_json: bool, had_csv: bool) -> None:
+    """Remove the files this call created when it wrote no run (a failed start must not leave
+    a study that a rerun with other settings would be refused by)."""
+    if not had_json:
+        store.json.unlink(missing_ok=True)
+    if not had_csv and store.csv.is_file() and len(store.csv.read_bytes().splitlines()) <= 1:
+        store.csv.unlink()
+
+
 def run_domain(settings: DomainSettings, volume: Volume, out, volume_id: str | None = None,
                scheduler: str | None = None, workers: int | None = None, progress: bool = True,
-               plot: bool = True, echo=print) -> dict:
+               plot: bool = True, echo=print, scheduler_timeout: float = DEFAULT_SCHEDULER_TIMEOUT) -> dict:
     """Run (or resume) a study in ``out``; returns the summary (also DIR/summary.json).
 
     volume_id : a name for the volume in domain.json (its path, or ``phantom:default``);
     the content fingerprint is what a resume checks. scheduler : address of an existing
-    Dask scheduler; else ``workers`` local processes (None → one per core; 0 → run in this
-    process, no Dask). progress : a tqdm bar on stderr. echo : where the table is printed
-    (None: nowhere).
+    Dask scheduler (connected within ``scheduler_timeout`` s, else :class:`SchedulerError`);
+    else ``workers`` local processes (None → one per core; 0 → run in this process, no
+    Dask). progress : a tqdm bar on stderr. echo : where the table is printed (None:
+    nowhere). The scheduler and the desired ROI (:func:`check_desired_roi`) are checked
+    before any file is written; a call that fails before its first run is recorded leaves
+    no study files behind.
     """
-    from tqdm import tqdm
-
     fp = volume_fingerprint(volume)
     vid = volume_id or volume.source
+    client = cluster = None
+    if scheduler is not None:
+        client, cluster, n_workers = _start(scheduler, workers, scheduler_timeout)
+    try:
+        check_desired_roi(settings, volume, fp)
+        return _run_study(settings, volume, Path(out), fp, vid, client, scheduler, workers, progress, plot, echo)
+    finally:
+        if client is not None:
+            client.close()
+
+
+def _run_study(settings, volume, out: Path, fp, vid, client, scheduler, workers, progress, plot, echo) -> dict:
+    from tqdm import tqdm
+
     store = DomainStore(out)
+    had_json, had_csv = store.json.is_file(), store.csv.is_file()
     store.check_settings(settings, {"id": vid, "fingerprint": fp, "shape_zyx": list(volume.data.shape),
                                     "spacing_m": [float(s) for s in volume.spacing]})
     specs = plan(settings)
-    rows = store.read()
+    try:
+        rows = store.read()
+    except ValueError:
+        _forget_if_empty(store, had_json, True)
+        raise
     done = {r["key"] for r in rows}
     todo = [s for s in specs if s.key not in done]
     n_done = len(specs) - len(todo)
-    counts = {o: 0 for o in OUTCOMES}
     wanted = {s.key for s in specs}
-    for r in rows:
-        if r["key"] in wanted:
-            counts[r["outcome"]] = counts.get(r["outcome"], 0) + 1
+    counts = {o: sum(1 for r in rows if r["key"] in wanted and r["outcome"] == o) for o in OUTCOMES}
     t0 = time.perf_counter()
     bar = tqdm(total=len(specs), initial=n_done, desc="domain", unit="run", disable=not progress, smoothing=0.1)
     app = store.open_append() if todo else None
+    written = []
 
     def on_row(row):
         app.write(row)
         rows.append(row)
+        written.append(row["key"])
         counts[row["outcome"]] = counts.get(row["outcome"], 0) + 1
         bar.set_postfix(conv=counts["converged"], local=counts["local_minimum"], div=counts["diverged"],
                         refresh=False)
@@ -439,27 +471,24 @@ def run_domain(settings: DomainSettings, volume: Volume, out, volume_id: str | N
 
     n_workers = None
     try:
-        if todo:
-            if scheduler is None and workers == 0:
-                n_workers = 0
-                _run_inprocess(todo, settings, volume, fp, on_row)
-            else:
-                from distributed import Client
-
-                cluster = None
-                if scheduler is None:
-                    n_workers = workers or default_workers()
-                    cluster = local_cluster(n_workers)
-                    client = Client(cluster)
-                else:
-                    client = Client(scheduler)
-                try:
-                    n_workers = len(client.nthreads()) if scheduler else n_workers
-                    _run_dask(todo, settings, volume, fp, client, on_row)
-                finally:
-                    client.close()
-                    if cluster is not None:
-                        cluster.close()
+        if todo and client is None and workers == 0:
+            n_workers = 0
+            _run_inprocess(todo, settings, volume, fp, on_row)
+        elif todo:
+            own, cluster, n_workers = (client, None, len(client.nthreads())) if client else _start(None, workers, 0)
+            try:
+                _run_dask(todo, settings, volume, fp, own, on_row)
+            finally:
+                if client is None:
+                    own.close()
+                    cluster.close()
+    except BaseException:
+        if app is not None:
+            app.close()
+            app = None
+        if not written:
+            _forget_if_empty(store, had_json, had_csv)
+        raise
     finally:
         bar.close()
         if app is not None:

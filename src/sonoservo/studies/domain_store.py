@@ -30,8 +30,16 @@ CSV_COLUMNS = (["key", "t_mm", "r_deg", "trial", "signs", "calib_signs"]
                + ["wall_s", "cpu_s"])
 
 
+#: the classes of a run (the classification is in :mod:`.domain`)
+OUTCOMES = ("converged", "local_minimum", "diverged")
+
+
 class SettingsMismatch(ValueError):
     """DIR already holds a study made with other settings."""
+
+
+class RowError(ValueError):
+    """A row of domain.csv holds a value this study cannot have written; names file, line, field."""
 
 
 def volume_fingerprint(volume: Volume) -> str:
@@ -94,19 +102,20 @@ class DomainStore:
         if raw and not raw.endswith(b"\n"):  # killed in the middle of a row: cut it off
             raw = raw[: raw.rfind(b"\n") + 1]
             self.csv.write_bytes(raw)
-        lines = raw.decode().splitlines()
+        lines = _decode_lines(self.csv, raw)
         if not lines:
             return []
-        header = next(csv.reader([lines[0]]))
+        header = _csv_fields(self.csv, 1, lines[0])
         if header != CSV_COLUMNS:
             raise SettingsMismatch(f"{self.csv}: unexpected header (not written by this version of the "
                                    f"domain study)")
         rows, seen = [], set()
-        for rec in csv.reader(lines[1:]):
+        for lineno, line in enumerate(lines[1:], start=2):
+            rec = _csv_fields(self.csv, lineno, line)
             if len(rec) != len(CSV_COLUMNS) or rec[0] in seen:
                 continue
             seen.add(rec[0])
-            rows.append(_parse_row(dict(zip(CSV_COLUMNS, rec))))
+            rows.append(_parse_row(dict(zip(CSV_COLUMNS, rec)), self.csv, lineno))
         return rows
 
     def open_append(self):
@@ -132,15 +141,59 @@ class _Appender:
         self.fh.close()
 
 
-def _parse_row(d: dict) -> dict:
+_TEXT_COLUMNS = ("key", "signs", "calib_signs", "outcome", "reason")
+_INT_COLUMNS = ("trial", "iterations")
+
+
+def _decode_lines(path: Path, raw: bytes) -> list[str]:
+    """The lines of domain.csv; a line that is not UTF-8 is a :class:`RowError` naming it."""
+    lines = raw.splitlines()
+    for lineno, line in enumerate(lines, start=1):
+        try:
+            line.decode("utf-8")
+        except UnicodeDecodeError:
+            raise RowError(f"{path}, line {lineno}: not UTF-8 text ({line[:40]!r}); {_RECOVER}") from None
+    return [line.decode("utf-8") for line in lines]
+
+
+_RECOVER = "fix or delete that line (its run is made again on the next resume)"
+
+
+def _csv_fields(path: Path, lineno: int, line: str) -> list[str]:
+    try:
+        return next(csv.reader([line]), [])
+    except csv.Error as exc:
+        raise RowError(f"{path}, line {lineno}: not a CSV row ({exc}); {_RECOVER}") from None
+
+
+def _parse_row(d: dict, path: Path | str = "domain.csv", lineno: int | None = None) -> dict:
+    """A domain.csv row (strings) as values; a bad value is a :class:`RowError` naming the file,
+    the line and the field, and how to recover."""
+    from sonoservo.servo.stops import StopReason
+
+    where = f"{path}, line {lineno}" if lineno is not None else str(path)
     out = dict(d)
     for c in CSV_COLUMNS:
-        if c in ("key", "signs", "calib_signs", "outcome", "reason"):
+        if c in _TEXT_COLUMNS:
             continue
         v = d[c]
-        out[c] = float(v) if v != "" else float("nan")
-    out["trial"] = int(out["trial"])
-    out["iterations"] = int(out["iterations"])
+        try:
+            x = float(v) if v != "" else float("nan")
+        except ValueError:
+            raise RowError(f"{where}, field {c!r}: {v!r} is not a number; {_RECOVER}") from None
+        if c in _INT_COLUMNS:
+            if not (math.isfinite(x) and x == int(x) and x >= 0):
+                raise RowError(f"{where}, field {c!r}: {v!r} is not a whole number ≥ 0; {_RECOVER}")
+            x = int(x)
+        out[c] = x
+    if d["outcome"] not in OUTCOMES:
+        raise RowError(f"{where}, field 'outcome': {d['outcome']!r} is not one of {', '.join(OUTCOMES)}; "
+                       f"{_RECOVER}")
+    try:
+        StopReason(d["reason"])
+    except ValueError:
+        raise RowError(f"{where}, field 'reason': {d['reason']!r} is not a stop reason "
+                       f"({', '.join(r.value for r in StopReason)}); {_RECOVER}") from None
     return out
 
 

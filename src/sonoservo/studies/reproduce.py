@@ -29,7 +29,7 @@ geometry, feature configuration) and all sensors share the prefiltered volumes (
 
 Execution (:func:`run_reproduce`): ``workers=0`` runs everything in this process, one
 experiment after the other; otherwise a local Dask cluster of single-threaded worker
-processes (:func:`~.domain.local_cluster`) runs the experiments as tasks while the
+processes (:func:`~.common.local_cluster`) runs the experiments as tasks while the
 Fig. 7 sweep sends its runs to the same cluster, so both cores stay busy.
 
 Modules: :mod:`.common` (Setup, SensorPool, shared measurements and formatting),
@@ -314,15 +314,15 @@ def _run_on_cluster(names, volume: Volume, setup: Setup, results: dict, progress
     single-threaded processes (None: one per core); returns the number of workers."""
     from distributed import Client
 
-    from sonoservo.studies import domain as D
+    from sonoservo.studies.common import connect_scheduler, default_workers, local_cluster
 
     cluster = None
     if setup.scheduler is None:
-        n_workers = setup.workers or D.default_workers()
-        cluster = D.local_cluster(n_workers)
+        n_workers = setup.workers or default_workers()
+        cluster = local_cluster(n_workers)
         client = Client(cluster)
     else:
-        client = Client(setup.scheduler)
+        client = connect_scheduler(setup.scheduler, setup.scheduler_timeout)
         n_workers = len(client.nthreads())
     try:
         _run_with_client(client, n_workers, names, volume, setup, results, progress, echo)
