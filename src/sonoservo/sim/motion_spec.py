@@ -42,6 +42,8 @@ def _quantity(spec: str, key: str, text: str, units: dict, what: str) -> float:
             f"motion {spec!r}: {key}={text!r} needs a unit for {what}: one of {'|'.join(units)}"
             + (" (a unit is required)" if unit == "" else f", got {unit!r}")
         )
+    if not np.isfinite(value * units[unit]):
+        raise ValueError(f"motion {spec!r}: {key}={text!r} is not a finite {what}")
     return value * units[unit]
 
 
@@ -156,7 +158,11 @@ def _parse(spec: str) -> Motion:
         kind = kind.strip().lower()
         if not sep or kind not in ("sin", "breath"):
             raise ValueError(f"motion {spec!r}: cannot read {part!r}; {_MOTION_HELP}")
-        motions.append(_parse_profile(spec, kind, body))
+        try:
+            motions.append(_parse_profile(spec, kind, body))
+        except ValueError as exc:
+            msg = str(exc)
+            raise ValueError(msg if msg.startswith("motion ") else f"motion {spec!r}: {msg}") from None
     return motions[0] if len(motions) == 1 else ComposedMotion(*motions)
 
 
