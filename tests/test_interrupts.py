@@ -34,6 +34,15 @@ def vol(tmp_path_factory):
     return str(save_volume(default_phantom("small"), tmp_path_factory.mktemp("v") / "small.nrrd"))
 
 
+def _read(master) -> bytes:
+    """What the child printed in the next 0.2 s (b"" when nothing, or the terminal closed)."""
+    r, _, _ = select.select([master], [], [], 0.2)
+    try:
+        return os.read(master, 4096) if r else b""
+    except OSError:   # the child closed its terminal
+        return b""
+
+
 def _start(argv, wait_for: bytes, timeout: float = 120.0):
     """The CLI in a child process whose stderr/stdout is a terminal; returns (process, master fd)
     once ``wait_for`` was printed."""
@@ -47,12 +56,7 @@ def _start(argv, wait_for: bytes, timeout: float = 120.0):
         if proc.poll() is not None or time.monotonic() > t_end:
             proc.kill()
             raise AssertionError(f"{argv[0]} never printed {wait_for!r}:\n{seen.decode(errors='replace')}")
-        r, _, _ = select.select([master], [], [], 0.2)
-        if r:
-            try:
-                seen += os.read(master, 4096)
-            except OSError:
-                break
+        seen += _read(master)
     return proc, master, seen
 
 
@@ -60,12 +64,8 @@ def _finish(proc, master, timeout: float = 120.0) -> str:
     seen = b""
     t_end = time.monotonic() + timeout
     while proc.poll() is None and time.monotonic() < t_end:
-        r, _, _ = select.select([master], [], [], 0.2)
-        if r:
-            try:
-                seen += os.read(master, 4096)
-            except OSError:
-                break
+        seen += _read(master)
+    seen += _read(master)
     proc.wait(timeout=max(1.0, t_end - time.monotonic()))
     os.close(master)
     return seen.decode(errors="replace")

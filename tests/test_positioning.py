@@ -118,7 +118,7 @@ def test_cli_positioning_writes_outputs(tmp_path, small):
     rc = main(["positioning", "--volume", str(vol_path), "--desired-pose", "0,0,0,0,0,0",
                "--initial-error", "1,-1,1,-1,1,1", "--probe", "matrix", "--max-iter", "40",
                "--out", str(out), "--quiet", "--video", str(out / "run.gif")])
-    assert rc == 0
+    assert rc in (0, 1)   # converged, or the iteration limit (not converged: exit 1, docs/OUTCOMES.md)
     res = json.loads((out / "result.json").read_text())
     for key in ("converged", "reason", "iterations", "final_pose_error", "final_visual_error",
                 "mean_iteration_ms"):

@@ -151,10 +151,12 @@ def test_lag_beyond_the_speckle_loses_the_target(phantom, probe):
     assert res.lost and res.reason == StopReason.TARGET_LOST
     rho = res.column("correlation")
     assert np.all(rho[-5:] < 0.5) and rho[0] > 0.99
-    # disabled loss test: the same run goes on to the end
+    # disabled loss test: the same run goes on to the end, and its verdict follows the pose error
+    # (issue 13: it ends 28° off, it did not track the whole duration)
     res2 = _run(phantom, probe, motion="sin:tz=8mm,period=2s", duration=2.0,
                 control=ControlConfig(gain=0.5, matrix="desired"), loss_correlation=0.0)
-    assert res2.reason in (StopReason.ITERATION_LIMIT, StopReason.ROI_OUT_OF_VOLUME)
+    assert res2.reason in (StopReason.TARGET_LOST, StopReason.ROI_OUT_OF_VOLUME) and res2.lost
+    assert res2.reason is StopReason.ROI_OUT_OF_VOLUME or res2.tracked_time == pytest.approx(2.0)
 
 
 def test_config_rejects_bad_input():
