@@ -153,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt as exc:
-        how = "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"
+        how = "SIGTERM" if isinstance(exc, Terminated) else (str(exc) or "SIGINT")
         print(f"{name}: interrupted ({how})", file=sys.stderr)
         return EXIT_INTERRUPTED
     except (OSError, MemoryError) as exc:

@@ -218,18 +218,18 @@ def add_probe_options(p):
     g = p.add_argument_group("probe geometry (default: the paper's probes)")
     g.add_argument("--image-size", default=None, metavar="WxH",
                    help="2d/motorized: image size in pixels, width (u, lateral) x height (v, depth) "
-                        "(default: 250x250)")
+                        "(default: 250x250; at most 4096 a side)")
     g.add_argument("--pixel-size", default=None, metavar="MM[,MM]",
                    help="2d/motorized: pixel size sx[,sy] in mm (default: 0.6)")
     g.add_argument("--roi-size", default=None, metavar="WxH",
-                   help="2d/motorized: centred ROI in pixels, width x height (default: 100x150)")
+                   help="2d/motorized: centred ROI in pixels, width x height (default: 100x150; at most 4096 a side)")
     g.add_argument("--alpha", type=float, default=None, metavar="DEG",
                    help="motorized: motor step between the tilted frames, degrees (default: 1.4)")
     g.add_argument("--motor-offset", type=float, default=None, metavar="MM",
                    help="motorized: distance from the motor axis to the first image row, mm (default: 40)")
     g.add_argument("--block-size", default=None, metavar="NXxNYxNZ",
                    help="matrix: voxel block, width (x, lateral) x height (y, depth) x depth (z, "
-                        "elevation) (default: 80x60x41)")
+                        "elevation) (default: 80x60x41; at most 512 a side, 2^24 voxels in all)")
     g.add_argument("--voxel-size", default=None, metavar="MM[,MM,MM]",
                    help="matrix: voxel size in mm (default: 0.6)")
 

@@ -19,7 +19,8 @@ def register(sub):
         description="Positioning task (paper Fig. 6 and 8). The desired image is recorded at "
                     "--desired-pose; the probe starts at that pose composed with --initial-error "
                     "(expressed in the desired probe frame) and is servoed back. Units: mm, degrees, s. "
-                    "Writes DIR/result.json, DIR/trace.csv and plots.")
+                    "Writes DIR/result.json, DIR/trace.csv and plots. Exit status (docs/OUTCOMES.md): 0 "
+                    "converged, 1 another stop, 2 bad input, 3 a fault, 130 interrupted.")
     C.add_volume_options(p)
     C.add_feature_options(p)
     C.add_probe_options(p)

@@ -20,7 +20,8 @@ def register(sub):
                     "--desired-pose); the volume moves rigidly along --motion and the probe servoes "
                     "to keep the image, optionally with a Kalman predictor of the target velocity fed "
                     "forward (--kalman). Units: mm, degrees, s. Writes DIR/result.json, DIR/trace.csv "
-                    "and plots.")
+                    "and plots. Exit status (docs/OUTCOMES.md): 0 "
+                    "tracked the whole duration, 1 another stop, 2 bad input, 3 a fault, 130 interrupted.")
     C.add_volume_options(p)
     C.add_feature_options(p)
     C.add_probe_options(p)
