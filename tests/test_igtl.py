@@ -213,3 +213,47 @@ def test_reads_pyigtl_2d_and_lps_images(pair):
     np.testing.assert_array_equal(f.image, img.astype(np.float32))
     np.testing.assert_allclose(f.spacing, [0.5e-3, 0.25e-3], rtol=1e-6)
     assert f.image_to_reference[0, 0] == pytest.approx(-0.5e-3)  # LPS → RAS flips x and y
+
+
+def test_each_connection_is_a_session_and_a_client_leaving_prints_no_traceback(capfd):
+    """The server sees a client leave at once (no send needed, no pyigtl traceback); the next
+    client is a new session: nothing of the first one (commands, queued frames) reaches it;
+    the desired view (IMAGE DesiredImage) is read apart from the frames."""
+    with IGTLSimServerEndpoint(0) as ep:
+        with IGTLImageSource("127.0.0.1", ep.port, connect_timeout=3.0) as a:
+            assert ep.wait_client(3.0) and ep.session == 1
+            assert a.link.send_string("ProbeVelocity", encode_twist([1e-3, 0, 0, 0, 0, 0], seq=1))
+            deadline = time.monotonic() + 3.0
+            while ep.link._n_messages == 0 and time.monotonic() < deadline:
+                time.sleep(0.005)
+        deadline = time.monotonic() + 3.0
+        while ep.connected and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert not ep.connected and ep.link.fault_kind == "closed"
+        assert ep.send_frame(_image(), (1e-3, 1e-3), np.eye(4), timestamp=1.0) is False
+        with IGTLImageSource("127.0.0.1", ep.port, connect_timeout=3.0, pose_wait=0.3) as b:
+            assert ep.wait_client(3.0) and ep.session == 2
+            assert ep.poll_commands() == []  # the first client's command is gone with it
+            T = se3.pose_from_mm_deg([1, 2, 3, 0, 0, 5])
+            assert ep.send_frame(_image() + 1, (1e-3, 1e-3), T, timestamp=5.0, desired=True)
+            assert ep.send_frame(_image(), (1e-3, 1e-3), np.eye(4), timestamp=6.0)
+            f = b.wait_frame(3.0, newest=False)
+            assert f.device_name == "Image" and f.timestamp == pytest.approx(6.0)
+            d = b.desired_frame(3.0)
+            assert d.device_name == "DesiredImage" and d.image[0, 0] == 1
+            np.testing.assert_allclose(d.pose, T, atol=1e-6)
+    assert "Traceback" not in capfd.readouterr().err
+
+
+def test_a_server_that_leaves_is_diagnosed_by_the_client():
+    ep = IGTLSimServerEndpoint(0)
+    src = IGTLImageSource("127.0.0.1", ep.port, connect_timeout=3.0)
+    try:
+        assert ep.wait_client(3.0)
+        ep.close()
+        with pytest.raises(IGTLError, match=f"127.0.0.1:{ep.port}.*closed the connection"):
+            src.wait_frame(5.0)
+        with pytest.raises(IGTLError, match="cannot resolve host"):
+            IGTLLink.connect("no-such-host.invalid", 18944, timeout=30.0)
+    finally:
+        src.close()

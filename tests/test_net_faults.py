@@ -328,13 +328,13 @@ def test_each_client_gets_its_own_desired_view(tmp_path, capfd):
         assert rc == 0, captured
         res = json.loads((out / "result.json").read_text())
         assert res["reason"] in ("converged", "iteration_limit") and res["pose_error_source"] == "ErrorToDesired"
-        assert res["desired_source"].startswith("server: IMAGE 'DesiredImage'")
         trace = np.loadtxt(out / "trace.csv", delimiter=",", skiprows=1)
         e0 = trace[0, 27:33]  # the true error published by serve-sim at the first servo frame
         np.testing.assert_allclose(e0, ERR_MM_DEG, atol=0.1)  # it started at the start view
         e1 = np.asarray(res["final_pose_error"])
         assert np.linalg.norm(e1[:3]) < 0.3 * np.linalg.norm(ERR_MM_DEG[:3]), e1
         assert np.linalg.norm(e1[3:]) < 0.3 * np.linalg.norm(ERR_MM_DEG[3:]), e1
+        assert res["desired_source"].startswith("server: IMAGE 'DesiredImage'")
         rc, sout, serr = srv.end(signal.SIGINT)
     finally:
         srv.kill()
@@ -380,12 +380,15 @@ def test_interrupted_run_keeps_its_record_and_stops_the_robot(tmp_path, sig):
     assert src == 130 and "interrupted" in sout and "Traceback" not in serr, (src, sout, serr)
 
 
-def test_serve_sim_busy_port_iface_and_bad_options(tmp_path, capfd):
+def test_serve_sim_on_a_busy_port(capfd):
     with socket.create_server(("127.0.0.1", 0)) as busy:
         port = busy.getsockname()[1]
         rc = main(["serve-sim", "--igtl", str(port), "--phantom-size", "small", "--image-size", "96x96"])
     err = capfd.readouterr().err
     assert rc == 3 and f"127.0.0.1:{port}" in _one_line(err, "in use") and "Traceback" not in err
+
+
+def test_serve_sim_iface(capfd):
     rc = main(["serve-sim", "--igtl", "0", "--iface", "lo", "--phantom-size", "small", "--image-size", "96x96",
                "--client-timeout", "0.3", "--quiet"])
     cap = capfd.readouterr()
@@ -393,6 +396,9 @@ def test_serve_sim_busy_port_iface_and_bad_options(tmp_path, capfd):
     rc = main(["serve-sim", "--igtl", "0", "--iface", "nosuch0", "--phantom-size", "small", "--image-size", "96x96"])
     err = capfd.readouterr().err
     assert rc == 3 and "'nosuch0'" in _one_line(err, "no such network interface") and "lo" in err
+
+
+def test_serve_sim_bad_timing_options(capfd):
     for opt, val in (("--client-timeout", "-1"), ("--duration", "0"), ("--linger", "-2"), ("--rate", "-5")):
         rc = main(["serve-sim", opt, val])
         err = capfd.readouterr().err

@@ -20,6 +20,11 @@ From the imaging side (a PLUS server, or :class:`IGTLSimServerEndpoint`) to the 
     belongs to. :class:`IGTLImageSource` pairs them by timestamp (exact match first, waiting
     up to ``pose_wait`` for it: PLUS may send the TRANSFORM after the IMAGE; else the latest
     earlier pose, flagged by ``Frame.pose_timestamp``).
+``IMAGE "DesiredImage"`` and ``TRANSFORM "DesiredToReference"`` (per connection)
+    The desired view of a session and its probe pose (mm), sent once, first, on each client
+    connection by :class:`~sonoservo.bridges.serve_sim.SimServer`;
+    :meth:`IGTLImageSource.desired_frame` reads it (and never takes it as a stream frame), so
+    a client's target is always the one its own connection received.
 ``STRING "ProbeWrench"`` (optional)
     JSON ``{"force_N": [fx, fy, fz], "torque_Nm": [tx, ty, tz], "frame": "probe"}``.
 
@@ -38,6 +43,14 @@ Commands, from the servo side to the imaging/robot side (the chosen command chan
     Alternatively, a target probe pose T_reference_probe* (mm) for peers that move to poses
     (Slicer can send one). (OpenIGTLink device names hold at most 20 bytes, which rules out
     longer names such as "CommandedProbeToReference"; longer names are refused here.)
+
+Connections
+-----------
+A connection is a session: a server drops what a previous client left, a client never
+reconnects by itself. A peer that closes, resets, stalls in the middle of a message, or sends
+bytes that are not OpenIGTLink (a header that is not one, a body over
+:data:`~sonoservo.bridges.igtl_wire.MAX_BODY_BYTES`, a body that cannot be decoded) ends the
+connection with one log line, and :attr:`IGTLLink.fault` says what was received from where.
 
 Modules
 -------

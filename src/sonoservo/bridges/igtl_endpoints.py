@@ -51,6 +51,16 @@ class LinkPeer:
     def connected(self) -> bool:
         return self.link.connected
 
+    def close(self) -> None:
+        """Close the link."""
+        self.link.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
 
 # ---------------------------------------------------------------------------------------
 # the servo side: frames in
@@ -226,14 +236,9 @@ class IGTLImageSource(LinkPeer):
         return self.link.send_transform(name, T, timestamp)
 
     def close(self) -> None:
+        """Close the link if this source made it."""
         if self._owns:
             self.link.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 # ---------------------------------------------------------------------------------------
@@ -313,12 +318,3 @@ class IGTLSimServerEndpoint(LinkPeer):
         """The oldest pending command, waiting up to ``timeout`` s; None if none came."""
         m = self.link.wait_message(timeout)
         return None if m is None else decode_command(m)
-
-    def close(self) -> None:
-        self.link.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()

@@ -327,6 +327,16 @@ def _exchange(peer, sock, link, session: int | None = None) -> None:
         _send_pending(peer, sock, session)
 
 
+def _guarded(link, where: str, work) -> None:
+    """Run ``work()``; a WireFault or a bug of ours ends the link's session with one line."""
+    try:
+        work()
+    except WireFault as f:
+        link._end_session(f.kind, str(f))
+    except Exception as exc:  # a bug of ours: one line, the connection ends
+        link._end_session("error", f"internal error in the {where} thread: {type(exc).__name__}: {exc}")
+
+
 _CLASSES: dict = {}
 
 
@@ -358,23 +368,21 @@ def _peer_classes():
                     sock.close()
             return None
 
-        def _client_thread_function(self):
-            link = self._link
-            try:
-                while not self.communication_thread_stop_requested:
-                    self.socket = self._connect()
-                    if self.socket is not None:
-                        break
-                    time.sleep(0.05)
+        def _session(self):
+            while not self.communication_thread_stop_requested:
+                self.socket = self._connect()
                 if self.socket is not None:
-                    _nodelay(self.socket)
-                    link._begin_session(self.socket.getpeername()[:2])
-                    self._connected = True
-                    _exchange(self, self.socket, link)
-            except WireFault as f:
-                link._end_session(f.kind, str(f))
-            except Exception as exc:  # a bug of ours: one line, the link ends
-                link._end_session("error", f"internal error in the client thread: {type(exc).__name__}: {exc}")
+                    break
+                time.sleep(0.05)
+            if self.socket is not None:
+                _nodelay(self.socket)
+                self._link._begin_session(self.socket.getpeername()[:2])
+                self._connected = True
+                _exchange(self, self.socket, self._link)
+
+        def _client_thread_function(self):
+            try:
+                _guarded(self._link, "client", self._session)
             finally:
                 self._connected = False
                 if self.socket is not None:
@@ -388,13 +396,13 @@ def _peer_classes():
             sock.settimeout(0.01)
             session = link._begin_session(self.client_address[:2])
             srv._connected = True
-            try:
+
+            def work():
                 _exchange(srv, sock, link, session)
                 link._end_session("closed", "the server stopped")
-            except WireFault as f:
-                link._end_session(f.kind, str(f))
-            except Exception as exc:  # a bug of ours: one line, the connection ends
-                link._end_session("error", f"internal error in the server thread: {type(exc).__name__}: {exc}")
+
+            try:
+                _guarded(link, "server", work)
             finally:
                 srv._connected = False
 

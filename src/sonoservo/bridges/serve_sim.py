@@ -286,15 +286,6 @@ class SimServer(LinkPeer):
         st.final_error = [float(x) for x in se3.mm_deg_from_pose(se3.inv(self.T_desired) @ self.motion.T)]
         return st
 
-    def close(self) -> None:
-        self.endpoint.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
 
 # ---------------------------------------------------------------------------------------
 # a server in a 'spawn' child process
