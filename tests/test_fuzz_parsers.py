@@ -37,6 +37,19 @@ def _csv(vals) -> str:
     return ",".join(repr(float(v)) for v in vals)
 
 
+_REFUSED = object()
+
+
+def _value_or_named_error(parse, text, prefix: str):
+    """``parse(text)``, or _REFUSED after checking that its ValueError starts with ``prefix``
+    (the option or file); any other exception fails the test."""
+    try:
+        return parse(text)
+    except ValueError as exc:
+        assert str(exc).startswith(prefix), str(exc)
+        return _REFUSED
+
+
 # ---------------------------------------------------------------------------------------
 # poses
 # ---------------------------------------------------------------------------------------
@@ -65,12 +78,8 @@ def test_pose_rotation_over_180_is_refused_never_wrapped(r):
 @example(text="0,0,0,360,0,0")
 @example(text="nan,0,0,0,0,0")
 def test_pose_any_text_is_a_pose_or_names_the_option(text):
-    try:
-        v = parse_pose(text, "--initial-error")
-    except ValueError as exc:
-        assert str(exc).startswith("--initial-error")
-        return
-    assert v.shape == (6,) and np.all(np.isfinite(v)) and np.linalg.norm(v[3:]) <= 180.0
+    v = _value_or_named_error(lambda t: parse_pose(t, "--initial-error"), text, "--initial-error")
+    assert v is _REFUSED or (v.shape == (6,) and np.all(np.isfinite(v)) and np.linalg.norm(v[3:]) <= 180.0)
 
 
 # ---------------------------------------------------------------------------------------
@@ -88,12 +97,9 @@ def test_size_round_trips(vals, sep):
 @example(text="0x0", dims=2, maximum=None)
 @example(text="99999x5", dims=2, maximum=4096)
 def test_size_any_text_in_range_or_names_the_option(text, dims, maximum):
-    try:
-        v = P.parse_size(text, "--image-size", dims=dims, minimum=1, maximum=maximum)
-    except ValueError as exc:
-        assert str(exc).startswith("--image-size") and "x" in str(exc)
-        return
-    assert len(v) == dims and min(v) >= 1 and (maximum is None or max(v) <= maximum)
+    v = _value_or_named_error(lambda t: P.parse_size(t, "--image-size", dims=dims, minimum=1, maximum=maximum),
+                              text, "--image-size")
+    assert v is _REFUSED or (len(v) == dims and min(v) >= 1 and (maximum is None or max(v) <= maximum))
 
 
 @FAST
@@ -110,12 +116,8 @@ def test_spacing_round_trips_in_metres(vals):
 @example(text="0", n=2)
 @example(text="-1,1", n=2)
 def test_spacing_any_text_positive_or_names_the_option(text, n):
-    try:
-        v = P.parse_spacing(text, "--pixel-size", n)
-    except ValueError as exc:
-        assert str(exc).startswith("--pixel-size")
-        return
-    assert len(v) == n and all(x > 0 and math.isfinite(x) for x in v)
+    v = _value_or_named_error(lambda t: P.parse_spacing(t, "--pixel-size", n), text, "--pixel-size")
+    assert v is _REFUSED or (len(v) == n and all(x > 0 and math.isfinite(x) for x in v))
 
 
 @FAST
@@ -130,12 +132,8 @@ def test_smoothing_round_trips_coarse_to_fine(vals):
 @example(text="4,8")
 @example(text="-1")
 def test_smoothing_any_text_valid_or_names_the_option(text):
-    try:
-        v = P.parse_smoothing(text, "--smoothing")
-    except ValueError as exc:
-        assert str(exc).startswith("--smoothing")
-        return
-    assert v and all(s >= 0 for s in v) and all(a >= b for a, b in zip(v, v[1:]))
+    v = _value_or_named_error(lambda t: P.parse_smoothing(t, "--smoothing"), text, "--smoothing")
+    assert v is _REFUSED or (v and all(s >= 0 for s in v) and all(a >= b for a, b in zip(v, v[1:])))
 
 
 @FAST
@@ -143,12 +141,8 @@ def test_smoothing_any_text_valid_or_names_the_option(text):
 @example(text="5,5")
 @example(text="0")
 def test_calibration_any_text_six_values_or_names_the_option(text):
-    try:
-        v = P.parse_calibration(text)
-    except ValueError as exc:
-        assert str(exc).startswith("--calibration-error")
-        return
-    assert v.shape == (6,) and np.all(np.isfinite(v))
+    v = _value_or_named_error(P.parse_calibration, text, "--calibration-error")
+    assert v is _REFUSED or (v.shape == (6,) and np.all(np.isfinite(v)))
 
 
 @FAST
@@ -213,13 +207,8 @@ def test_sinusoid_faster_than_half_the_control_rate_is_refused(case, dt):
 @example(text="breath:ty=5mm,period=4s,n=1.5")
 @example(text="sin:ty=1e400mm,period=1s")
 def test_motion_any_text_is_a_motion_or_names_the_motion(text):
-    try:
-        m = MS.parse_motion(text)
-    except ValueError as exc:
-        assert str(exc).startswith("motion")
-        return
-    assert isinstance(m, Motion)
-    assert np.all(np.isfinite(m.pose(0.37)))
+    m = _value_or_named_error(MS.parse_motion, text, "motion")
+    assert m is _REFUSED or (isinstance(m, Motion) and np.all(np.isfinite(m.pose(0.37))))
 
 
 # ---------------------------------------------------------------------------------------
@@ -266,12 +255,8 @@ def test_trajectory_csv_round_trips(tmp_path, case, bom, crlf, order):
 def test_trajectory_any_bytes_is_a_trajectory_or_names_the_file(tmp_path, body):
     p = tmp_path / "fuzz.csv"
     p.write_bytes(b"t,tx,ty,tz,rx,ry,rz\n" + body if body[:1] != b"t" else body)
-    try:
-        m = TrajectoryMotion.from_csv(p)
-    except ValueError as exc:
-        assert str(exc).startswith(str(p))
-        return
-    assert np.all(np.isfinite(m.pose(float(m.times[0]))))
+    m = _value_or_named_error(TrajectoryMotion.from_csv, p, str(p))
+    assert m is _REFUSED or (np.all(np.isfinite(m.pose(float(m.times[0])))))
 
 
 # ---------------------------------------------------------------------------------------

@@ -255,3 +255,16 @@ def test_trajectory_csv_with_nul_byte_names_file_and_line(tmp_path):
     p.write_bytes(b"t,tx,ty,tz,rx,ry,rz\n0,0,0,0\x00,0,0,0\n")
     with pytest.raises(ValueError, match=r"nul\.csv, line 2"):
         TrajectoryMotion.from_csv(p)
+
+
+def test_reproduce_unreachable_scheduler_is_quick(tmp_path, small):
+    from sonoservo.studies.common import SchedulerError, Setup
+    from sonoservo.studies.reproduce import run_reproduce
+
+    t0 = time.monotonic()
+    with pytest.raises(SchedulerError, match=r"--scheduler tcp://127\.0\.0\.1:1: no Dask scheduler answered within 1 s"):
+        run_reproduce(small, Setup(out=tmp_path / "r", scheduler="tcp://127.0.0.1:1", scheduler_timeout=1.0),
+                      only="fig6ef", echo=lambda *a: None)
+    assert time.monotonic() - t0 < 10
+    with pytest.raises(ValueError, match="scheduler_timeout"):
+        Setup(scheduler_timeout=-1)

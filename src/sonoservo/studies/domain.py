@@ -44,6 +44,15 @@ Execution
     each worker once (``Client.scatter(..., broadcast=True)``) and every worker keeps one
     :class:`~sonoservo.features.sensor.Sensor` (its prefiltered volumes) for all its runs.
 
+Start checks and failures
+    Before any file is written: ``scheduler`` must answer within ``scheduler_timeout`` s
+    (else :class:`SchedulerError`, a ValueError naming the address) and the desired ROI
+    must lie inside the volume (:func:`check_desired_roi`). A call that fails before its
+    first run is recorded removes the domain.json / domain.csv it created, so a rerun with
+    other settings is not refused; once runs are recorded they stay (a rerun resumes). A
+    domain.csv row with a bad value is a :class:`RowError` naming the file, the line and
+    the field (fix or delete that line: its run is made again).
+
 Files in DIR
     ``domain.json`` (the settings; a rerun with other study settings is refused — only
     the grid and the number of trials may change), ``domain.csv`` (one row per run,
@@ -60,8 +69,9 @@ CSV columns
 
 Modules
     this one (settings, plan, classification, one run, execution, summary),
-    :mod:`.domain_store` (the files in DIR, resume, settings check) and
-    :mod:`.domain_plot` (the text table and the heat maps); their names are re-exported here.
+    :mod:`.domain_store` (the files in DIR, resume, settings check),
+    :mod:`.domain_plot` (the text table and the heat maps) and :mod:`.common` (the Dask
+    cluster); their names are re-exported here.
 """
 
 from __future__ import annotations
@@ -103,9 +113,9 @@ from sonoservo.tasks.positioning import PositioningConfig, TaskResult, run_posit
 from sonoservo.tasks.results import json_default, write_json
 
 
-__all__ = ["ACCEPTANCE_REGIONS", "CSV_COLUMNS", "FAILURE_REASONS", "OUTCOMES", "WORKER_ENV", "DomainSettings",
-           "DomainStore", "RowError", "RunSpec", "SchedulerError", "SettingsMismatch", "check_desired_roi", "classify", "default_workers", "format_table",
-           "local_cluster", "make_spec", "plan", "plot_domain", "pose_distance", "run_config", "run_domain",
+__all__ = ["ACCEPTANCE_REGIONS", "CSV_COLUMNS", "DEFAULT_SCHEDULER_TIMEOUT", "FAILURE_REASONS", "OUTCOMES",
+           "WORKER_ENV", "DomainSettings", "DomainStore", "RowError", "RunSpec", "SchedulerError", "SettingsMismatch",
+           "check_desired_roi", "classify", "connect_scheduler", "default_workers", "format_table", "local_cluster", "make_spec", "plan", "plot_domain", "pose_distance", "run_config", "run_domain",
            "run_key", "run_one", "summarize", "time_to_converge", "volume_fingerprint"]
 
 #: stop reasons that make a run "diverged" whatever its final error
