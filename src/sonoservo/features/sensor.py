@@ -30,6 +30,13 @@ pre-filter, on-line estimator and :class:`Observation`. Its ``outside`` is the f
 Pre-filter (``FeatureConfig.prefilter``): ``"volume"`` smooths the volume once per σ
 (3-D Gaussian, the fastest in simulation), ``"image"`` smooths each rendered frame
 in-plane (what a real scanner pipeline does). σ = 0 gives the paper's raw intensities.
+
+Acquisition effects (``effects``, an :class:`~sonoservo.imaging.effects.ImagingEffects`;
+docs/MODEL.md §10): applied to every simulated frame the sensor renders (the central image,
+the parallel or tilted stacks, the matrix block, :meth:`Sensor.full_image`), after the
+render and before the noise and the pre-filter; :meth:`Sensor.set_acquisition` gives them the
+time, the contact force and the tilt. External images get none. With ``effects=None`` the
+sensor is what it was (one test per render).
 """
 
 from __future__ import annotations
@@ -140,8 +147,11 @@ class Sensor:
     """Renders features and gradients of one probe in one volume (state: buffers, σ, estimator)."""
 
     def __init__(self, volume: Volume | None, probe, config: FeatureConfig, noise=None,
-                 volumes: dict | None = None, black_level: float = 0.0):
+                 volumes: dict | None = None, black_level: float = 0.0, effects=None):
         kind = probe.kind
+        # acquisition effects on simulated images only (none on external ones); empty = None
+        self.effects = effects if (volume is not None and effects) else None
+        self._eff = None
         self.external = volume is None   # frames come from outside (Sensor.for_images)
         self.black_level = float(black_level)
         self.revision = 0   # +1 whenever the feature geometry changes (σ, ROI shift)
@@ -332,6 +342,10 @@ class Sensor:
                                  f"{m}-pixel margin out of the {W}×{H} image")
             self._win = (slice(v_lo, v_lo + nv), slice(u_lo, u_lo + nu))
             self._roi_slices = probe.roi.slices
+        if self.effects is not None:   # the window grown by what the effects need, and its buffer
+            self._eff = self.effects.bind(self.volume_raw, probe, frames)
+            f = self._eff.frames
+            self._ebuf = self._buf if f is frames else np.empty((f.n_frames, f.nv, f.nu), np.float32)
         self.revision += 1
 
     # -- measurement -----------------------------------------------------------------
@@ -344,9 +358,28 @@ class Sensor:
         return self._estimator
 
     def reset(self) -> None:
-        """Reset the on-line estimator (new task)."""
+        """Reset the on-line estimator (new task) and the acquisition effects (t = 0, seed)."""
         if self._estimator is not None:
             self._estimator.reset()
+        if self.effects is not None:
+            self.effects.reset()
+
+    def set_acquisition(self, t: float = 0.0, force: float | None = None, tilt: float | None = None) -> None:
+        """The acquisition state of the next images, for the effects: time ``t`` (s), contact
+        ``force`` (N) and in-plane ``tilt`` to the skin normal (rad; see
+        :func:`~sonoservo.imaging.effects.contact_state`). Does nothing without effects; the
+        feature geometry (``revision``) does not change."""
+        if self.effects is not None:
+            self.effects.set_state(t, force, tilt)
+
+    def _render_effects(self, T, want_grad):
+        """Render the window (grown by the effects' rows) and apply the effects into ``_buf``."""
+        G = None
+        if want_grad:    # the exact gradient is the volume's: the effects do not change it
+            G = render_frames(self.volume, T, self.frames, out=self._buf, gradient=True,
+                              grad_out=self._gbuf).gradient
+        r = render_frames(self.volume, T, self._eff.frames, out=self._ebuf)
+        return self._eff.apply(r.images, T, self._buf), r.outside, G
 
     def _image_frames(self, image):
         """The external image's window as a (1, nv, nu) stack, and the "no echo" fraction."""
@@ -364,6 +397,8 @@ class Sensor:
         if self.external:
             imgs, outside = self._image_frames(T)
             G = None
+        elif self._eff is not None:
+            imgs, outside, G = self._render_effects(T, want_grad)
         else:
             r = render_frames(self.volume, T, self.frames, out=self._buf, gradient=want_grad,
                               grad_out=self._gbuf)
@@ -449,26 +484,34 @@ class Sensor:
 
             cfg = copy.copy(self.cfg)
             cfg.gradient, cfg.n_parallel = "filters", 5
-            ref = Sensor(self.volume_raw, self.probe, cfg, noise=self.noise, volumes=self._volumes)
+            ref = Sensor(self.volume_raw, self.probe, cfg, noise=self.noise, volumes=self._volumes,
+                         effects=self.effects)
             ref.set_sigma(self.sigma)
             ob = ref.observe(T)
         else:
             ob = self.observe(T) if self.cfg.gradient != "online" else None
         return ob.gx.copy(), ob.gy.copy(), ob.gz.copy()
 
+    def _display(self, T, fr):
+        """The frames ``fr`` rendered at T, with the acquisition effects (display)."""
+        if self.effects is None:
+            return render_frames(self.volume, T, fr).images
+        b = self.effects.bind(self.volume_raw, self.probe, fr)
+        out = np.empty((fr.n_frames, fr.nv, fr.nu), np.float32)
+        return b.apply(render_frames(self.volume, T, b.frames).images, T, out)
+
     def full_image(self, T: np.ndarray) -> np.ndarray:
-        """The whole central image (H, W) at pose T, for display (not in the hot loop)."""
+        """The whole central image (H, W) at pose T, for display (not in the hot loop), with
+        the acquisition effects."""
         if self.kind == "matrix":
             p = self.probe
-            fr = p.frames(margin=0)
-            r = render_frames(self.volume, T, fr)
-            return r.images[p.depth // 2]
+            return self._display(T, p.frames(margin=0))[p.depth // 2]
         p = self.probe
         if isinstance(p, MotorizedProbe):
             fr = MotorizedProbe.frames(p, full=True, angles=[0.0])
         else:
             fr = p.frames(full=True)
-        img = render_frames(self.volume, T, fr).images[0]
+        img = self._display(T, fr)[0]
         mask = p.fan_mask()
         if mask is not None:
             img = img * mask
@@ -487,10 +530,12 @@ def desired_outside_message(outside: float, sensor: Sensor) -> str:
             f"--block-size, --voxel-size)")
 
 
-def make_sensor(volume: Volume, probe_kind: str, config: FeatureConfig, probe=None, noise=None) -> Sensor:
-    """A sensor for ``probe_kind`` in {'2d', 'motorized', 'matrix'} (default probe geometry)."""
+def make_sensor(volume: Volume, probe_kind: str, config: FeatureConfig, probe=None, noise=None,
+                effects=None) -> Sensor:
+    """A sensor for ``probe_kind`` in {'2d', 'motorized', 'matrix'} (default probe geometry),
+    with optional acquisition ``effects`` (:func:`~sonoservo.imaging.effects_spec.parse_imaging`)."""
     if probe is None:
         probe = {"2d": Probe2D, "motorized": MotorizedProbe, "matrix": MatrixProbe}[probe_kind]()
     elif probe.kind != probe_kind:
         raise ValueError(f"probe kind {probe.kind!r} does not match {probe_kind!r}")
-    return Sensor(volume, probe, config, noise=noise)
+    return Sensor(volume, probe, config, noise=noise, effects=effects)
