@@ -64,7 +64,8 @@ from sonoservo import se3
 from sonoservo.features.online import init_motion_twist
 from sonoservo.servo.interaction import normal_equations
 from sonoservo.servo.kalman import target_velocity_from_normal_equations
-from sonoservo.servo.laws import ControlConfig, control_velocity, saturate, spectrum, visual_error
+from sonoservo.servo.laws import ControlConfig, control_velocity, saturate, scaled_solve, spectrum, visual_error
+from sonoservo.servo.robust import RobustConfig, RobustLaw
 from sonoservo.servo.schedule import CoarseToFine
 from sonoservo.servo.stops import StopConfig, StopMonitor, StopReason
 
@@ -89,6 +90,9 @@ class ServoConfig:
         the finest σ of the schedule).
     noise_aware_stop : widen the convergence tolerances by the noise floor measured at the
         desired frame (two looks at it, and the twist that noise alone commands).
+    robust : per-pixel weights (M-estimator, confidence map) and the intensity model of the
+        law (:class:`~sonoservo.servo.robust.RobustConfig`, docs/MODEL.md §11); the default
+        is the paper's law.
 
     >>> ServoConfig(task="tracking").task
     'tracking'
@@ -99,6 +103,7 @@ class ServoConfig:
     period: float = 0.04
     task: str = "positioning"
     noise_aware_stop: bool = True
+    robust: RobustConfig = field(default_factory=RobustConfig)
 
     def __post_init__(self):
         if not (math.isfinite(self.period) and self.period > 0):
@@ -123,6 +128,10 @@ class Command:
             predictor, during the open-loop start and on a stop);
         iteration : step index (0-based); switched : the coarse-to-fine schedule moved to
         the next σ after this step.
+    compensated_error : the visual error the stop tests use: C itself, or with a robust law
+        the weighted RMS of e less its photometric fit (grey levels); usable : the mean
+        weight of the ROI (1 without weights); photometric : θ of the intensity model
+        (offset grey levels, contrast, depth slope per mm; empty for ``constant``).
     """
 
     twist: np.ndarray
@@ -138,6 +147,9 @@ class Command:
     feedforward: np.ndarray
     iteration: int
     switched: bool = False
+    compensated_error: float = float("nan")
+    usable: float = 1.0
+    photometric: tuple = ()
 
     @property
     def stop(self) -> bool:
@@ -147,11 +159,12 @@ class Command:
 #: columns of :class:`ServoHistory` (CSV units: mm, deg, s, grey levels)
 HISTORY_COLUMNS = ("iteration", "visual_error", "correlation", "condition", "sigma_mm", "outside",
                    "open_loop", "saturated", "vx_mm_s", "vy_mm_s", "vz_mm_s", "wx_deg_s", "wy_deg_s",
-                   "wz_deg_s", "ffx_mm_s", "ffy_mm_s", "ffz_mm_s", "ffwx_deg_s", "ffwy_deg_s", "ffwz_deg_s")
+                   "wz_deg_s", "ffx_mm_s", "ffy_mm_s", "ffz_mm_s", "ffwx_deg_s", "ffwy_deg_s", "ffwz_deg_s",
+                   "compensated_error", "usable")
 _HC = {c: i for i, c in enumerate(HISTORY_COLUMNS)}
 _MMDEG = np.array([1e3, 1e3, 1e3, 180 / np.pi, 180 / np.pi, 180 / np.pi])
 #: from the SI values a step stores to the columns' units (σ m → mm, twists → mm/s, deg/s)
-_TO_UNITS = np.concatenate([[1.0, 1.0, 1.0, 1.0, 1e3, 1.0, 1.0, 1.0], _MMDEG, _MMDEG])
+_TO_UNITS = np.concatenate([[1.0, 1.0, 1.0, 1.0, 1e3, 1.0, 1.0, 1.0], _MMDEG, _MMDEG, [1.0, 1.0]])
 
 
 class ServoHistory:
@@ -186,6 +199,8 @@ class ServoHistory:
                  cmd.open_loop, cmd.saturated)
         r[8:14] = cmd.twist
         r[14:20] = cmd.feedforward
+        r[20] = cmd.compensated_error
+        r[21] = cmd.usable
         self._n += 1
 
     @property
@@ -258,6 +273,7 @@ class IntensityServo:
         self.observation = None
         self._frame_star = None
         self._g_star = None
+        self._robust = None
         self.k = 0
         self._H = np.empty((6, 6))
         self._b = np.empty(6)
@@ -300,9 +316,22 @@ class IntensityServo:
             if singular:
                 raise ValueError("the desired interaction matrix is singular: the desired ROI has no texture")
             self._gm = np.empty((3, n), np.float32) if self.cfg.control.matrix == "mean" else None
+        self._robust = self._new_robust_law(n)
         self.monitor = StopMonitor(self._stop_config(), self.cfg.control.gain)
         self._want_rho = self.cfg.task == "tracking" or self.cfg.stop.loss_correlation > 0
         self._restart()
+
+    def _new_robust_law(self, n: int) -> RobustLaw | None:
+        """The weighted / photometric law's state for this geometry (None: the paper's law)."""
+        rc = self.cfg.robust
+        if not rc.active:
+            return None
+        p = self.sensor.probe
+        if self.sensor.kind == "matrix":
+            shape, dy = (p.depth, p.height, p.width), p.voxel_size[1]
+        else:
+            shape, dy = (p.roi.height, p.roi.width), p.pixel_size[1]
+        return RobustLaw(rc, n, shape, dy)
 
     @property
     def desired_gradient(self):
@@ -418,8 +447,10 @@ class IntensityServo:
             v = open_loop_init_twist(j % self.n_open, sensor.cfg)
         elif reason is None:
             v, reason, message, cond, sat = self._law(ob, e, target_twist)
+        rl = self._robust
+        Cs = rl.compensated_error(e, rl.last) if (rl is not None and v is not None and not open_loop) else C
         if reason is None and not open_loop:
-            reason, message = self._closed_loop_stops(k, C, rho, v)
+            reason, message = self._closed_loop_stops(k, Cs, rho, v)
         if reason is None and open_loop and k + 1 >= self.cfg.stop.max_iter:
             reason = StopReason.ITERATION_LIMIT
             message = f"iteration limit {self.cfg.stop.max_iter} reached during the open-loop start"
@@ -428,7 +459,7 @@ class IntensityServo:
         if self.schedule is not None and not open_loop and reason in (None, StopReason.CONVERGED,
                                                                      StopReason.STALLED,
                                                                      StopReason.ITERATION_LIMIT):
-            switched = self._schedule(C, reason)
+            switched = self._schedule(Cs, reason)
             if switched and reason != StopReason.ITERATION_LIMIT:
                 reason, message = None, ""
         if reason is not None or v is None:
@@ -440,7 +471,8 @@ class IntensityServo:
         self._v_prev = v
         cmd = Command(v, reason, message, C, rho, cond, sigma, ob.outside, bool(open_loop), bool(sat),
                       self.feedforward.copy() if (self.predictor is not None and not open_loop
-                                                  and reason is None) else _ZERO6, k, switched)
+                                                  and reason is None) else _ZERO6, k, switched, Cs,
+                      1.0 if rl is None else rl.usable, tuple(rl.theta) if rl is not None else ())
         self.history.append(cmd)
         self.k = k + 1
         return cmd
@@ -468,11 +500,15 @@ class IntensityServo:
         return gm[0], gm[1], gm[2]
 
     def _law(self, ob, e, target_twist):
-        """(v, reason, message, condition, saturated) of the law with the optional feed-forward."""
+        """(v, reason, message, condition, saturated) of the law with the optional weights,
+        intensity model and feed-forward."""
         cc = self.cfg.control
         sensor = self.sensor
         gL = self._gradient_for_law(ob)
         H, b = self._H, self._b
+        rl = self._robust
+        if rl is not None:
+            return self._robust_law(rl, ob, e, gL, target_twist)
         normal_equations(*gL, sensor.x, sensor.y, self._z(), e, H, b)
         if cc.matrix == "desired":
             cond = self._cond_star
@@ -486,13 +522,44 @@ class IntensityServo:
         v, sat = saturate(v, cc.max_linear_speed, cc.max_angular_speed)
         return v, None, "", cond, sat
 
-    def _predict(self, gL, H, target_twist) -> np.ndarray:
+    def _robust_law(self, rl, ob, e, gL, target_twist):
+        """The law on √w-scaled rows, with the photometric parameters eliminated
+        (docs/MODEL.md §11); stops when too little of the ROI is usable."""
+        cc = self.cfg.control
+        sensor = self.sensor
+        H, b = self._H, self._b
+        w = rl.prepare(ob.s, e, ob.s, sensor.y)
+        rc = self.cfg.robust
+        if rc.min_usable > 0 and rl.usable < rc.min_usable:
+            return None, StopReason.UNUSABLE_IMAGE, rl.unusable_message(), float("nan"), False
+        ew = e
+        if w is not None:
+            *gL, ew = rl.scaled(*gL, e, w)
+        normal_equations(*gL, sensor.x, sensor.y, self._z(), ew, H, b)
+        Hw = H
+        if rl.m:
+            H, b, _ = rl.reduce(H, b, gL, sensor.x, sensor.y, self._z(), ew, w)
+        singular, cond = spectrum(H, self.cfg.stop.rcond)
+        if singular:
+            return None, StopReason.SINGULAR, ("the weighted L̂ᵀL̂ is singular (no usable image gradient "
+                                               "in the ROI)"), cond, False
+        if rl.m:
+            rl.estimate_theta(scaled_solve(H, b))
+        v = control_velocity(H, b, cc.gain, cc.law, cc.mu)
+        if self.predictor is not None:
+            v = v + self._predict(gL, Hw, target_twist, rl._sw if w is not None else None)
+        v, sat = saturate(v, cc.max_linear_speed, cc.max_angular_speed)
+        return v, None, "", cond, sat
+
+    def _predict(self, gL, H, target_twist, sw=None) -> np.ndarray:
         """The predicted target twist: measured as v_meas = v_applied − (L̂ᵀL̂)⁻¹L̂ᵀ(s_k − s_k−1)/dt
         (docs/MODEL.md §7), filtered by the predictor."""
         if self._has_prev:
             sensor = self.sensor
             if self._rev_prev == sensor.revision:   # the same feature geometry as the last step
                 np.subtract(self.observation.s, self._s_prev, out=self._ds)
+                if sw is not None:   # the weighted rows: √w·(s_k − s_k−1)
+                    self._ds *= sw
                 normal_equations(*gL, sensor.x, sensor.y, self._z(), self._ds, self._H2, self._b2)
                 vm = target_velocity_from_normal_equations(H, self._b2, self.cfg.period, self._v_prev)
             else:                                    # the ROI moved: s_k − s_k−1 mixes two windows

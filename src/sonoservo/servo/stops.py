@@ -33,6 +33,7 @@ class StopReason(str, Enum):
     FORCE_LIMIT = "force_limit"              # safety: contact force above its limit
     CONTACT_LOST = "contact_lost"            # force control: the probe left the skin
     STALE_IMAGE = "stale_image"              # safety: no new frame for too many periods
+    UNUSABLE_IMAGE = "unusable_image"        # robust law: too little of the ROI has weight (shadow, contact loss)
     JOINT_LIMIT = "joint_limit"
     USER_STOP = "user_stop"
     INTERRUPTED = "interrupted"              # SIGINT / SIGTERM: the run kept what it had measured
