@@ -282,3 +282,31 @@ def test_demo_on_the_small_phantom(tmp_path, capsys):
     assert main(["demo", "--phantom-size", "small", "--no-video", "--out", str(out)]) == 0
     r = json.loads((out / "result.json").read_text())
     assert r["reason"] == "converged" and np.abs(r["final_pose_error"]).max() < 0.1
+
+
+def test_a_failing_video_after_the_run_keeps_the_result(monkeypatch, capsys, vol, tmp_path):
+    from sonoservo.tasks import plots
+
+    def broken(*a, **k):
+        raise RuntimeError("ffmpeg died")
+
+    monkeypatch.setattr(plots, "write_video", broken)
+    out = tmp_path / "o"
+    assert _pos(vol, out, "--initial-error", "1,-1,1,1,-1,1", "--max-iter", "3", "--video", str(out / "run.gif")) == 3
+    assert "ffmpeg died" in _err(capsys)
+    r = json.loads((out / "result.json").read_text())
+    assert r["iterations"] == 3 and (out / "trace.csv").exists()
+
+
+def test_a_signal_waits_until_the_result_files_are_whole(tmp_path):
+    import signal
+
+    from sonoservo.cli import _common as C
+
+    with pytest.raises(KeyboardInterrupt):
+        with C.signals_deferred():
+            os.kill(os.getpid(), signal.SIGINT)
+            C.write_trace(tmp_path / "trace.csv", ["a"], [[1.0]])
+            C.write_json(tmp_path / "result.json", {"reason": "converged"})
+    assert json.loads((tmp_path / "result.json").read_text()) == {"reason": "converged"}
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

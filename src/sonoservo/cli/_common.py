@@ -9,6 +9,7 @@ CLI units are mm and degrees; everything is converted to SI here, once.
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import os
 import shutil
@@ -432,9 +433,7 @@ def _earlier_run(d: Path, names) -> list[Path]:
     """The entries of ``d`` that an earlier run wrote: ``names``, the "outputs" its result.json
     lists (inside ``d``), and left-over temporary files of an atomic write."""
     ours = set(names)
-    with contextlib.suppress(OSError, ValueError, AttributeError, TypeError):
-        import json
-
+    with contextlib.suppress(OSError, ValueError, AttributeError, TypeError):   # not ours, or not readable
         listed = json.loads((d / "result.json").read_text()).get("outputs") or []
         ours |= {Path(n).name for n in listed if Path(n).parent in (Path("."), Path(""))}
     temps = {f".{n}." for n in ours}
