@@ -61,6 +61,7 @@ from sonoservo.imaging.bmode import (
     slab_field,
     specular_model,
 )
+from sonoservo.imaging.effects_spec import rib_occluder
 from sonoservo.imaging.volume import Volume
 
 __all__ = [
@@ -77,6 +78,10 @@ __all__ = [
     "label_points",
     "log_compress",
 ]
+
+#: the rib's tissue (``occluder="rib"``): bright, its attenuation that of soft tissue (the
+#: view-dependent shadow is the ``Shadow`` effect's, not baked into the volume)
+BONE = Tissue("bone", density=40.0, amplitude=2.0, attenuation=0.55, impedance=7.8)
 
 #: Bump when the generator changes what it produces for a given config (cache key).
 FORMAT_VERSION = 1
@@ -144,6 +149,14 @@ class PhantomConfig:
         Minimum simulation samples per PSF σ on each axis (sets oversampling).
     tissues : tuple of Tissue
         The tissue table; label value = index.
+    occluder : "none" or "rib"
+        A strong reflector near the skin: ``"rib"`` paints the rib of
+        :func:`~sonoservo.imaging.effects_spec.rib_occluder` as a ``"bone"`` tissue (bright:
+        dense strong scatterers and a large impedance jump; appended to the table when
+        missing). Its shadow is view-dependent, so it is not baked into the volume (the bone's
+        attenuation in the table is that of soft tissue): the ``Shadow`` effect casts it along
+        the probe's beams (:meth:`occluders`). ``"none"`` (default) leaves the phantom and its
+        cache key as they were.
     """
 
     shape: tuple[int, int, int] = DEFAULT_SHAPE
@@ -168,11 +181,14 @@ class PhantomConfig:
     heterogeneity_db: float = 1.5
     samples_per_sigma: float = 1.5
     tissues: tuple[Tissue, ...] = field(default_factory=default_tissues)
+    occluder: str = "none"
 
     def __post_init__(self):
         object.__setattr__(self, "shape", tuple(int(n) for n in self.shape))
         object.__setattr__(self, "spacing", tuple(float(s) for s in self.spacing))
         object.__setattr__(self, "tissues", tuple(self.tissues))
+        if self.occluder == "rib" and all(t.name != "bone" for t in self.tissues):
+            object.__setattr__(self, "tissues", self.tissues + (BONE,))
         self.validate()
 
     # -- presets --------------------------------------------------------------------------
@@ -203,6 +219,8 @@ class PhantomConfig:
             v = getattr(self, name)
             if not (lo <= v <= hi):
                 raise ValueError(f"PhantomConfig.{name}={v}{unit}: expected [{lo:g}, {hi:g}]{unit}")
+        if self.occluder not in ("none", "rib"):
+            raise ValueError(f"PhantomConfig.occluder={self.occluder!r}: expected 'none' or 'rib'")
         if self.anatomy not in ("kidney", "uniform"):
             raise ValueError(f"PhantomConfig.anatomy={self.anatomy!r}: expected 'kidney' or 'uniform'")
         if self.tgc_db_cm_mhz is not None and not (0.0 <= self.tgc_db_cm_mhz <= 10.0):
@@ -245,8 +263,18 @@ class PhantomConfig:
         """PSF FWHM along (x, y, z) = (lateral, axial, elevation), m."""
         return np.array([self.psf_lateral, self.psf_axial, self.psf_elevation])
 
+    def occluders(self, attenuation_db_m: float = 4000.0) -> tuple:
+        """The occluders painted in the phantom (volume frame, m), for the ``Shadow`` effect
+        (``Shadow(occluders=config.occluders())``); () without one."""
+        if self.occluder == "none":
+            return ()
+        return (rib_occluder(self.shape, self.spacing, attenuation_db_m),)
+
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if d["occluder"] == "none":   # the configs made before the option keep their key
+            del d["occluder"]
+        return d
 
     def key(self) -> str:
         """Cache key: hash of the full config and FORMAT_VERSION."""
@@ -315,11 +343,30 @@ def _label_maps(config: PhantomConfig, axes: list[SimAxis], threads: int, progre
                 progress(0.3 * z1 / az.nf)
     else:
         lab_f.fill(config.tissue_index(config.uniform_tissue))
+    if config.occluder != "none":
+        _paint_occluders(config, axes, lab_f)
     ox = ax.h + ax.u * np.arange(nx)
     oy = ay.h + ay.u * np.arange(ny)
     oz = az.h + az.u * np.arange(nz)
     labels = np.ascontiguousarray(lab_f[oz][:, oy][:, :, ox])
     return lab_f, labels
+
+
+def _paint_occluders(config: PhantomConfig, axes: list[SimAxis], lab_f: np.ndarray) -> None:
+    """Paint the occluders as ``bone`` into the fine label map, in place."""
+    ax, ay, az = axes
+    xs, ys, zs = (a.coords(np.arange(a.nf)) for a in (ax, ay, az))
+    y0 = -(config.shape[1] - 1) / 2.0 * config.spacing[1]
+    bone = config.tissue_index("bone")
+    for o in config.occluders():
+        lo, hi = o.y_span(y0)
+        rows = np.flatnonzero((ys >= lo) & (ys <= hi))
+        if rows.size == 0:
+            continue
+        for k in range(az.nf):
+            inside = o.occupancy(xs[None, :], ys[rows][:, None], zs[k], y0, 1e-9) >= 0.5
+            sl = lab_f[k, rows[0]:rows[-1] + 1]
+            sl[inside] = bone
 
 
 def _slab_starts(axes: list[SimAxis]) -> tuple[list[int], int]:
