@@ -310,3 +310,16 @@ def test_a_signal_waits_until_the_result_files_are_whole(tmp_path):
             C.write_json(tmp_path / "result.json", {"reason": "converged"})
     assert json.loads((tmp_path / "result.json").read_text()) == {"reason": "converged"}
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_outcomes_doc_lists_every_stop_reason_and_exit_code():
+    from pathlib import Path
+
+    from sonoservo.servo.stops import StopReason, exit_code
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "OUTCOMES.md").read_text()
+    rows = [line.split("|")[1] for line in doc.splitlines() if line.startswith("| `")]
+    for r in StopReason:   # a row of the stop-reason table for each
+        assert any(f"`{r.value}`" in cell for cell in rows), r.value
+    for code in {exit_code(r) for r in StopReason} | {2}:
+        assert f"\n| {code} |" in doc, code

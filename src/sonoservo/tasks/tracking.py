@@ -513,7 +513,7 @@ def _result(run: _Run, trace, nrows, reason, message, t_lost, T_img) -> Tracking
                  else desired_img.copy())
     sensor.reset()
     lost = reason in (StopReason.TARGET_LOST, StopReason.ROI_OUT_OF_VOLUME, StopReason.DIVERGED,
-                      StopReason.SINGULAR, StopReason.CONTACT_LOST)
+                      StopReason.SINGULAR, StopReason.CONTACT_LOST, StopReason.UNUSABLE_IMAGE)
     vt = tr[:, c_vt:c_vt + 6] if len(tr) else np.zeros((1, 6))
     extra = {
         "probe": cfg.probe, "probe_geometry": geometry, "gradient": fc.gradient, "matrix": cc.matrix,
