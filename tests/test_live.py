@@ -256,7 +256,7 @@ def test_motion_step_mode_and_config_errors():
         with pytest.raises(ValueError, match=word):
             SimServerConfig(**kw)
     cfg = SimServerConfig(initial_error=ERR)
-    assert cfg.desired_frames == 0  # the desired view goes as IMAGE DesiredImage, once per session
+    assert cfg.desired_frames == 1
     np.testing.assert_allclose(se3.mm_deg_from_pose(cfg.start_pose), ERR_MM_DEG, atol=1e-9)
 
 

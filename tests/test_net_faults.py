@@ -398,8 +398,11 @@ def test_serve_sim_iface(capfd):
     assert rc == 3 and "'nosuch0'" in _one_line(err, "no such network interface") and "lo" in err
 
 
-def test_serve_sim_bad_timing_options(capfd):
-    for opt, val in (("--client-timeout", "-1"), ("--duration", "0"), ("--linger", "-2"), ("--rate", "-5")):
+def test_serve_sim_bad_timing_options_and_output_paths(capfd, tmp_path):
+    (tmp_path / "notes.txt").write_text("mine")
+    for opt, val in (("--client-timeout", "-1"), ("--duration", "0"), ("--linger", "-2"), ("--rate", "-5"),
+                     ("--log-commands", str(tmp_path / "notes.txt" / "c.jsonl")),
+                     ("--save-desired", str(tmp_path / "desired.png"))):
         rc = main(["serve-sim", opt, val])
         err = capfd.readouterr().err
         assert rc == 2 and opt in err and "Traceback" not in err, (opt, err)

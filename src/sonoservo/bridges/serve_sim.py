@@ -32,10 +32,10 @@ Each client connection is a session of its own: the probe starts again at
 ``pose·exp(initial_error)`` and the session's first message is its desired view, IMAGE
 ``"DesiredImage"`` (the frame at ``pose``) with TRANSFORM ``"DesiredToReference"`` (``pose``, mm),
 so that a client (``sonoservo run``) always servos to the true target, whatever clients came
-before (a port probe, an earlier run). With ``desired_frames`` N > 0 the first N frames of
-the stream also show the desired view before the probe is at the start pose (the
-ground-truth ``ErrorToDesired`` is zero on those), for clients that take their first image as
-the target.
+before (a port probe, an earlier run). With ``desired_frames`` N > 0 (default: 1 with a
+non-zero ``initial_error``) the first N frames of the stream also show the desired view
+before the probe is at the start pose (the ground-truth ``ErrorToDesired`` is zero on
+those), for clients that take their first image as the target.
 
 pyigtl installs signal handlers in its server: create :class:`SimServer` in the main thread of
 its process. :class:`SimServerProcess` runs one in a ``spawn`` child process (never ``fork``

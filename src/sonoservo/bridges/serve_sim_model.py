@@ -38,9 +38,10 @@ class SimServerConfig:
     initial_error : (6,) start offset in the desired probe frame (t m, θu rad):
         the probe starts at ``pose·exp(initial_error)``.
     desired_frames : frames of the stream, in each client session, that show the desired view
-        before the probe is at the start pose (None or 0: none; the desired view is always
-        sent first as IMAGE ``DesiredImage``; N > 0 serves clients that take their first
-        image as the target, such as ``sonoservo run --desired first``).
+        before the probe is at the start pose (None: 1 with a non-zero initial error, else 0),
+        for clients that take their first image as the target (``sonoservo run --desired
+        first``, a viewer); the desired view is also always sent first, apart, as IMAGE
+        ``DesiredImage``.
     rate : frames per second (Hz).
     intensity_noise : variance (grey²) of Gaussian pixel noise added to each frame.
     image_size : (W, H) pixels. pixel_size : (s_u, s_v) m.
@@ -101,7 +102,7 @@ class SimServerConfig:
         if not (math.isfinite(self.linger) and self.linger >= 0):
             raise ValueError(f"linger must be ≥ 0 s, got {self.linger!r}")
         if self.desired_frames is None:
-            self.desired_frames = 0
+            self.desired_frames = 1 if any(x != 0 for x in self.initial_error) else 0
         if int(self.desired_frames) != self.desired_frames or self.desired_frames < 0:
             raise ValueError(f"desired_frames must be an integer ≥ 0 or None, got {self.desired_frames!r}")
         self.desired_frames = int(self.desired_frames)

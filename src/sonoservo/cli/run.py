@@ -45,7 +45,8 @@ free-flying probe (a dry run: the images do not follow it).
 
 Every run ends with a reason (converged, iteration_limit, stalled, diverged, stale_image,
 velocity/workspace/force limits, roi_out_of_volume, singular_interaction_matrix, error),
-logged, written to DIR/result.json with the trace DIR/trace.csv (positioning's columns —
+logged, written to DIR/result.json with the trace DIR/trace.csv (--out: one run per folder,
+an earlier run's files are refused unless --overwrite) (positioning's columns —
 pose error = the true error if the server publishes TRANSFORM "ErrorToDesired", else the
 measured pose relative to the desired frame's — then the frame index and timestamp, the
 measured pose and the published true error), and the robot is commanded to zero velocity.
@@ -141,7 +142,7 @@ def register(sub):
                    help="stop when the visual error stays above RATIO × its minimum for FRAMES frames "
                         "(default: %(default)s)")
     g = p.add_argument_group("output")
-    g.add_argument("--out", default="out/run", metavar="DIR", help="output folder (default: %(default)s)")
+    C.add_output_options(g, "out/run")
     g.add_argument("--no-plots", action="store_true", help="write result.json and trace.csv only")
     g.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=run)
@@ -332,7 +333,7 @@ def run(args) -> int:
     live, safety = build_config(args)
     host, port = parse_address(args.igtl)
     desired = load_desired(args.desired)
-    out = C.out_dir(args.out)
+    out = C.run_dir(args.out, args.overwrite)
     t0 = time.time()
     how = None
     with _Signals() as sig:

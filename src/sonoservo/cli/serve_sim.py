@@ -43,8 +43,9 @@ Sessions: each client connection is a session of its own. The probe starts again
 view, IMAGE "DesiredImage" (the frame at --desired-pose) with TRANSFORM "DesiredToReference"
 (--desired-pose, mm), which `sonoservo run` takes as its target: whatever came before (a port
 probe, a client that sent garbage, an earlier run), a run servos to the true target. With
---desired-frames N the first N frames of the stream also show the desired view (for clients
-that take their first image as the target: `run --desired first`, a viewer). A client that
+--desired-frames N (default 1 with a non-zero --initial-error) the first N frames of each
+session's stream also show the desired view (for clients that take their first image as the
+target: `run --desired first`, a viewer). A client that
 sends bytes that are not OpenIGTLink, resets or stalls is dropped with one line saying so,
 and the next one is served.
 
@@ -78,8 +79,8 @@ def register(sub):
                         "(default: none)")
     g.add_argument("--desired-frames", type=int, default=None, metavar="N",
                    help="frames of each session's stream showing the desired view before the probe is "
-                        "at the start pose (default: 0; the desired view is always sent first as "
-                        "IMAGE DesiredImage)")
+                        "at the start pose (default: 1 with a non-zero --initial-error, else 0; the "
+                        "desired view is also always sent first, apart, as IMAGE DesiredImage)")
     g.add_argument("--rate", type=float, default=25.0, metavar="HZ", help="frame rate in Hz (default: %(default)s)")
     g.add_argument("--image-size", default="250x250", metavar="WxH",
                    help="frame size in pixels, width (columns, lateral) x height (rows, depth) "
@@ -168,6 +169,10 @@ def run(args) -> int:
     from sonoservo.servo.stops import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_STOPPED
 
     cfg = build_config(args)
+    if args.save_desired:
+        C.check_output_file(args.save_desired, "--save-desired", (".npy",))
+    if args.log_commands:
+        C.check_output_file(args.log_commands, "--log-commands")
     if not args.quiet:
         logging.basicConfig(level=logging.INFO, format="serve-sim: %(message)s")
     stop = _Stop()
