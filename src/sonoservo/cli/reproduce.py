@@ -44,6 +44,7 @@ def run(args) -> int:
     from sonoservo.studies.report import text_table
     from sonoservo.studies.reproduce import Setup, run_reproduce, select_experiments
 
+    from sonoservo.servo.stops import EXIT_OK, EXIT_STOPPED
     from sonoservo.studies.reproduce import EXPERIMENTS
 
     names = select_experiments(args.only)  # bad names fail before any work
@@ -70,10 +71,10 @@ def run(args) -> int:
     print()
     print(f"total wall time {res['wall_s']:.1f} s (machine shared with other work: elapsed time, not a "
           f"benchmark); wrote {out}/report.md, results.json")
-    if res["failed"]:
+    if res["failed"]:   # an experiment that failed (its error is in report.md): exit status 1
         print(f"failed: {', '.join(res['failed'])} (see report.md)", file=sys.stderr)
-        return 1
-    return 0
+        return EXIT_STOPPED
+    return EXIT_OK
 
 
 __all__ = ["register", "run"]
