@@ -380,6 +380,34 @@ def test_interrupted_run_keeps_its_record_and_stops_the_robot(tmp_path, sig):
     assert src == 130 and "interrupted" in sout and "Traceback" not in serr, (src, sout, serr)
 
 
+def test_run_interrupted_while_waiting_for_the_desired_view(tmp_path):
+    connected = threading.Event()
+
+    def silent(conn, peer):
+        connected.set()
+        peer.drain(conn, 30.0)
+
+    peer = FakeServer(silent)
+    out = tmp_path / "run"
+    run = subprocess.Popen([sys.executable, "-m", "sonoservo", "run", "--igtl", f"127.0.0.1:{peer.port}",
+                            "--first-frame-timeout", "60", "--out", str(out), "--no-plots", "--quiet"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+    try:
+        assert connected.wait(60), run.communicate()
+        time.sleep(0.3)
+        run.send_signal(signal.SIGTERM)
+        _, err = run.communicate(timeout=60)
+    finally:
+        if run.poll() is None:
+            run.kill()
+        peer.close()
+    assert run.returncode == 130 and "Traceback" not in err, err
+    res = json.loads((out / "result.json").read_text())
+    assert res["reason"] == "interrupted" and res["iterations"] == 0
+    assert "SIGTERM" in res["message"] and "waiting for the desired view" in res["message"], res["message"]
+    assert (out / "trace.csv").read_text().splitlines()[0].startswith("iteration,")
+
+
 def test_serve_sim_on_a_busy_port(capfd):
     with socket.create_server(("127.0.0.1", 0)) as busy:
         port = busy.getsockname()[1]

@@ -209,7 +209,7 @@ class IGTLImageSource(LinkPeer):
 
     def _check_link(self) -> None:
         if self.link.fault is not None and self.link.role == "client":
-            raise IGTLError(f"the connection to {self.link.host}:{self.link.port} ended: {self.link.fault}")
+            raise IGTLError(f"the connection ended: {self.link.fault}")
 
     def desired_frame(self, timeout: float = 10.0, name: str = DESIRED_NAME) -> IGTLFrame:
         """The desired view the server sent on this connection (IMAGE ``name``, with its pose

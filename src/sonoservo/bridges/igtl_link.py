@@ -217,7 +217,9 @@ class IGTLLink:
         return n
 
     def _end_session(self, kind: str, text: str) -> None:
-        """A connection ended: one log line (info for an ordinary end), kept in :attr:`fault`."""
+        """A connection ended: kept in :attr:`fault`, and one log line: a warning for a client
+        that misbehaved (a server's view), info for an ordinary end or on a client (its caller
+        gets the fault as an :class:`IGTLError`), an error for a bug of ours."""
         peer = "?" if self.peer_address is None else f"{self.peer_address[0]}:{self.peer_address[1]}"
         who = "client" if self.role == "server" else "server"
         msg = f"OpenIGTLink {who} {peer}: {text}"
@@ -225,10 +227,8 @@ class IGTLLink:
             self.fault, self.fault_kind = msg, kind
             self._partial = None
             self._cond.notify_all()
-        if self._closed or kind == "closed":
-            log.info("%s", msg)
-        else:
-            log.warning("%s", msg)
+        level = logging.INFO if (self._closed or kind == "closed" or self.role == "client") else logging.WARNING
+        log.log(logging.ERROR if text.startswith("internal error") else level, "%s", msg)
 
     def _progress(self, what, got, n) -> None:
         self._partial = None if what is None else (what, got, n, time.monotonic())

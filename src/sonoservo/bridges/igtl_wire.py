@@ -318,13 +318,16 @@ def _send_pending(peer, sock, session: int | None = None) -> None:
 
 
 def _exchange(peer, sock, link, session: int | None = None) -> None:
-    """Receive and send on ``sock`` until ``peer`` is stopped; WireFault ends it."""
+    """Receive (up to 16 messages at a time) and send on ``sock`` until ``peer`` is stopped,
+    then send what is still queued (a last zero twist); WireFault ends it."""
     while not peer.communication_thread_stop_requested:
-        while (msg := read_message(sock, link.stall_timeout, progress=link._progress)) is not None:
+        for _ in range(16):
+            msg = read_message(sock, link.stall_timeout, progress=link._progress)
+            if msg is None:
+                break
             peer.incoming_messages[msg.device_name] = msg
-            if peer.communication_thread_stop_requested:
-                return
         _send_pending(peer, sock, session)
+    _send_pending(peer, sock, session)
 
 
 def _guarded(link, where: str, work) -> None:

@@ -23,8 +23,25 @@ if the file says otherwise, as PLUS does. :func:`write_sequence` writes the same
 fields: 1.5 s for 10 000 fields, 3.8 s for 15 000; NRRD through ``pynrrd``, because ITK cannot
 read a 2-D + list NRRD), so PLUS, 3D Slicer (Sequences) and this module read it.
 
-Reading MetaImage goes through SimpleITK, which exposes the per-frame fields as metadata
-keys; reading NRRD goes through ``pynrrd``.
+Reading MetaImage is done here (the header is text up to ``ElementDataFile``; SimpleITK
+refuses PLUS's tracker buffers, ``DimSize = 0 0 n`` with ``ElementType = MET_OTHER``, and does
+not name a missing data file); reading NRRD goes through ``pynrrd``. What PLUS's readers do is
+done here too: ``UltrasoundImageOrientation`` (NRRD: ``ultrasound image orientation``) flips
+the pixels to ``MF`` — line-major codes (``FM``, ``NM``, …, RF data) are flipped to ``FM`` and
+transposed, so that rows are depth (:func:`~sonoservo.bridges.plus_sequence.orient_frames`);
+the image status of a frame is ``ImageStatus`` (NRRD: ``Status``); a transform without its
+``…TransformStatus`` is ``INVALID``; frames without pixels (tracker buffers, calibration
+recordings, orientation ``XX``) keep their transforms; ``Kinds`` must say a list of 2-D frames
+(a 3-D volume is refused, naming :func:`~sonoservo.imaging.volume.load_volume`).
+
+>>> import tempfile, pathlib
+>>> seq = Sequence(np.arange(6, dtype=np.uint8).reshape(1, 2, 3), header={"UltrasoundImageOrientation": "UN"})
+>>> path = write_sequence(pathlib.Path(tempfile.mkdtemp()) / "un.seq.nrrd", seq)
+>>> read_sequence(path).frames[0].tolist()          # flipped to MF on reading
+[[5, 4, 3], [2, 1, 0]]
+>>> read_sequence(path, orientation=None).header["UltrasoundImageOrientation"]
+'UN'
+
 
 The :class:`Sequence` itself and the unit conversions are in
 :mod:`sonoservo.bridges.plus_sequence`, the freehand reconstruction (:func:`reconstruct_volume`)
@@ -42,11 +59,13 @@ import numpy as np
 
 from sonoservo.bridges.plus_sequence import (
     _MET_NAMES,
+    _MET_TYPES,
     Sequence,
     SequenceError,
     image_to_probe_centered,
     matrix_from_plus,
     matrix_to_plus,
+    orient_frames,
 )
 from sonoservo.bridges.reconstruct import reconstruct_volume
 
@@ -151,19 +170,29 @@ def _suffix(path: Path) -> str:
     return path.suffix.lower()
 
 
-def _orient_to_mf(frames: np.ndarray, orientation: str, src: str) -> np.ndarray:
-    o = (orientation or "MF").strip().upper()
-    if len(o) < 2 or o[0] not in "MU" or o[1] not in "FN":
-        raise SequenceError(f"{src}: UltrasoundImageOrientation {orientation!r} not understood "
-                            "(expected MF, MN, UF or UN, optionally followed by A/D)")
-    if o[0] == "U":
-        frames = frames[:, :, ::-1]
-    if o[1] == "N":
-        frames = frames[:, ::-1, :]
-    return np.ascontiguousarray(frames)
+#: the header names of PLUS's NRRD flavour → the MetaImage names this module keeps
+_NRRD_NAMES = {"ultrasound image orientation": "UltrasoundImageOrientation",
+               "ultrasound image type": "UltrasoundImageType"}
+_VOLUME_HINT = ("; load a volume with sonoservo.imaging.volume.load_volume (or --volume FILE)")
 
 
-def _build(frames, fields: dict, header: dict, spacing_mm, src: str, orientation: str) -> Sequence:
+def _check_kinds(kinds: list[str], ndim: int, src: str, field: str) -> None:
+    """Refuse what is not a list of 2-D frames: a 3-D volume, a sequence of volumes, colour."""
+    k = [x.lower() for x in kinds]
+    if "vector" in k:
+        raise SequenceError(f"{src}: {field} {' '.join(kinds)}: vector (colour) frames are not supported; "
+                            "scalar (grey-level) frames are expected")
+    dom = k.count("domain")
+    if ndim == 3 and k and (dom == 3 or k[2] not in ("list", "time")):
+        raise SequenceError(f"{src}: {field} {' '.join(kinds)}: a 3-D volume, not a sequence of 2-D frames "
+                            f"(expected 'domain domain list')" + _VOLUME_HINT)
+    if ndim >= 4:
+        raise SequenceError(f"{src}: {ndim} axes ({field} {' '.join(kinds) or 'not given'}): a sequence of "
+                            "3-D volumes is not supported; a sequence of 2-D frames is expected")
+
+
+def _build(frames, fields: dict, header: dict, spacing_mm, src: str, orientation: str,
+           status_key: str = "ImageStatus") -> Sequence:
     n = frames.shape[0]
     per_frame: list[dict[str, str]] = [{} for _ in range(n)]
     for key, value in fields.items():
@@ -191,7 +220,7 @@ def _build(frames, fields: dict, header: dict, spacing_mm, src: str, orientation
             if vals.size != 16:
                 raise SequenceError(f"{src}: frame {i}: {name}Transform has {vals.size} numbers, expected 16")
             T[i] = matrix_from_plus(vals.reshape(4, 4), name)
-            st[i] = "OK" if s is None else s
+            st[i] = "INVALID" if s is None else s   # PLUS: a transform without its status is invalid
         transforms[name], status[name] = T, st
     ts = np.full(n, np.nan)
     img_status = np.full(n, "OK", dtype=object)
@@ -202,48 +231,130 @@ def _build(frames, fields: dict, header: dict, spacing_mm, src: str, orientation
                 ts[i] = float(t)
             except ValueError:
                 raise SequenceError(f"{src}: frame {i}: Timestamp {t!r} is not a number") from None
-        s = d.pop("ImageStatus", None)
+        s = d.pop(status_key, None)
         if s is not None:
             img_status[i] = s
-    orient = header.get("UltrasoundImageOrientation", "MF")
-    if orientation == "MF":
-        frames = _orient_to_mf(frames, orient, src)
-        header["UltrasoundImageOrientation"] = "MF" + orient.strip()[2:]
     sp = np.asarray(spacing_mm, dtype=float)[:2] * 1e-3
     if not np.all(np.isfinite(sp)) or np.any(sp <= 0):
         raise SequenceError(f"{src}: pixel spacing must be > 0, file says {(sp * 1e3).tolist()} mm")
+    if orientation == "MF":
+        o_file = header.get("UltrasoundImageOrientation", "MF")
+        frames, header["UltrasoundImageOrientation"] = orient_frames(frames, o_file, src)
+        if frames.size and o_file.strip().upper()[:1] in ("F", "N"):   # line-major: transposed
+            sp = sp[::-1]
     return Sequence(frames, transforms, status, ts, sp, img_status, header, per_frame, src)
 
 
-def _read_mha(path: Path, orientation) -> Sequence:
-    import SimpleITK as sitk
+def _mha_header(path: Path) -> tuple[dict, int]:
+    """The MetaImage header fields (in file order) and the offset of the data after it."""
+    fields: dict[str, str] = {}
+    with open(path, "rb") as f:
+        while True:
+            raw = f.readline()
+            if not raw:
+                raise SequenceError(f"{path}: not a MetaImage file: no ElementDataFile line ends the header")
+            line = raw.decode("latin-1").strip()
+            if not line:
+                continue
+            key, sep, value = line.partition("=")
+            if not sep:
+                raise SequenceError(f"{path}: not a MetaImage header line (expected 'Key = value'): {line[:80]!r}")
+            key = key.strip()
+            fields[key] = value.strip()
+            if key.lower() == "elementdatafile":
+                return fields, f.tell()
+            if len(fields) == 1 and key.lower() not in ("objecttype", "ndims"):
+                raise SequenceError(f"{path}: not a MetaImage file (it starts with {key!r}, expected "
+                                    "ObjectType or NDims)")
 
-    src = str(path)
-    reader = sitk.ImageFileReader()
-    reader.SetFileName(src)
+
+def _mha_ints(path, hdr: dict, key: str, n: int | None = None) -> list[int]:
+    text = hdr.get(key)
     try:
-        img = reader.Execute()
-    except RuntimeError as exc:
-        last = str(exc).strip().splitlines()[-1] if str(exc).strip() else "unknown error"
-        raise SequenceError(f"{src}: unreadable ({last})") from None
-    if img.GetNumberOfComponentsPerPixel() != 1:
-        raise SequenceError(f"{src}: {img.GetNumberOfComponentsPerPixel()} components per pixel; "
-                            "scalar (grey-level) frames are expected")
-    arr = sitk.GetArrayFromImage(img)
-    if img.GetDimension() == 2:
-        arr = arr[None]
-    elif img.GetDimension() != 3:
-        raise SequenceError(f"{src}: a sequence of 2-D frames is expected, the file is {img.GetDimension()}-D")
+        vals = [int(x) for x in str(text).split()]
+    except ValueError:
+        vals = []
+    if text is None or not vals or (n is not None and len(vals) != n) or min(vals) < 0:
+        raise SequenceError(f"{path}: {key} = {text!r}: expected {n or 'some'} whole numbers ≥ 0")
+    return vals
+
+
+def _mha_pixels(path: Path, hdr: dict, offset: int, count: int, dtype: np.dtype) -> np.ndarray:
+    """``count`` pixels of ``dtype`` from the MetaImage data (local or ElementDataFile)."""
+    name = hdr.get("ElementDataFile", "LOCAL")
+    if name.upper() == "LOCAL":
+        data_path, start = path, offset
+    elif name.upper().startswith("LIST") or "%" in name or " " in name:
+        raise SequenceError(f"{path}: ElementDataFile = {name}: a list of data files is not supported; "
+                            "expected LOCAL or one file name")
+    else:
+        data_path, start = (path.parent / name), int(hdr.get("HeaderSize", "0") or 0)
+        if not data_path.is_file():
+            raise SequenceError(f"{path}: ElementDataFile = {name}: the data file {data_path} does not exist")
+    nbytes = count * dtype.itemsize
+    with open(data_path, "rb") as f:
+        f.seek(start)
+        raw = f.read()
+    if hdr.get("CompressedData", "False").strip().lower() == "true":
+        try:
+            raw = zlib.decompressobj().decompress(raw, nbytes + 1)
+        except zlib.error as exc:
+            raise SequenceError(f"{data_path}: CompressedData = True but the data does not inflate ({exc})") from None
+    if len(raw) < nbytes:
+        raise SequenceError(f"{data_path}: {len(raw)} bytes of pixel data, expected {nbytes} "
+                            f"(DimSize {hdr.get('DimSize')}, {hdr.get('ElementType')}): the file is cut short")
+    return np.frombuffer(raw[:nbytes], dtype=dtype).astype(dtype.newbyteorder("="), copy=True)
+
+
+def _read_mha(path: Path, orientation) -> Sequence:
+    src = str(path)
+    hdr, offset = _mha_header(path)
+    nd = _mha_ints(path, hdr, "NDims", 1)[0]
+    dims = _mha_ints(path, hdr, "DimSize", nd)
+    kinds = hdr.get("Kinds", "").split()
+    frames_given = any(k.startswith("Seq_Frame") for k in hdr)
+    if nd == 3 and not kinds and not frames_given:
+        raise SequenceError(f"{src}: a 3-D image without Kinds and without per-frame fields (Seq_Frame…): "
+                            "a volume, not a PLUS sequence" + _VOLUME_HINT)
+    if nd not in (2, 3) or (kinds and len(kinds) != nd):
+        _check_kinds(kinds, max(nd, 4), src, "Kinds")
+    _check_kinds(kinds, nd, src, "Kinds")
+    channels = int(hdr.get("ElementNumberOfChannels", "1") or 1)
+    if channels != 1:
+        raise SequenceError(f"{src}: ElementNumberOfChannels = {channels}; scalar (grey-level) frames are expected")
+    W, H = dims[0], dims[1]
+    n = dims[2] if nd == 3 else 1
+    et = hdr.get("ElementType", "")
+    if W * H == 0:       # a tracker buffer: transforms, no pixels (PLUS writes MET_OTHER or any type)
+        dtype = np.dtype(_MET_TYPES.get(et, np.uint8))
+        arr = np.zeros((n, H, W), dtype)
+    else:
+        if et not in _MET_TYPES:
+            raise SequenceError(f"{src}: ElementType = {et!r}: expected one of {', '.join(_MET_TYPES)}")
+        dtype = np.dtype(_MET_TYPES[et]).newbyteorder(
+            ">" if hdr.get("BinaryDataByteOrderMSB", "False").strip().lower() == "true" else "<")
+        arr = _mha_pixels(path, hdr, offset, n * H * W, dtype).reshape(n, H, W)
     fields, header = {}, {}
-    for k in img.GetMetaDataKeys():
-        if k.startswith("ITK_") or k.startswith("NRRD_"):
-            continue
-        v = img.GetMetaData(k)
+    for k, v in hdr.items():
         if k.startswith("Seq_Frame"):
             fields[k] = v
         elif k.lower() not in _MHA_STRUCTURAL:
-            header[k] = v.strip()
-    return _build(arr, fields, header, img.GetSpacing(), src, orientation)
+            header[k] = v
+    sp = [float(x) for x in hdr.get("ElementSpacing", "1 1 1").split()[:2]] or [1.0, 1.0]
+    return _build(arr, fields, header, sp, src, orientation)
+
+
+def _nrrd_data_file(path: Path, hdr: dict) -> None:
+    """A detached NRRD's data file must exist (named in the error)."""
+    name = hdr.get("data file", hdr.get("datafile"))
+    if name is None:
+        return
+    name = str(name).strip()
+    if name.upper().startswith("LIST") or "%" in name or " " in name:
+        raise SequenceError(f"{path}: data file: {name}: a list of data files is not supported")
+    full = path.parent / name
+    if not full.is_file():
+        raise SequenceError(f"{path}: data file: {name}: the data file {full} does not exist")
 
 
 def _read_nrrd(path: Path, orientation) -> Sequence:
@@ -254,17 +365,24 @@ def _read_nrrd(path: Path, orientation) -> Sequence:
                             "(pip install pynrrd)") from None
     src = str(path)
     try:
-        data, hdr = nrrd.read(src, index_order="C")
+        hdr = nrrd.read_header(src)
+        sizes = [int(x) for x in hdr.get("sizes", [])]
+        kinds = [str(k) for k in hdr.get("kinds", [])]
+        _check_kinds(kinds, len(sizes), src, "kinds")
+        if len(sizes) >= 2 and sizes[0] * sizes[1] == 0:   # a tracker buffer: no pixels to read
+            data = np.zeros((sizes[2] if len(sizes) > 2 else 1, sizes[1], sizes[0]), np.uint8)
+        else:
+            _nrrd_data_file(path, hdr)
+            data, hdr = nrrd.read(src, index_order="C")
+    except SequenceError:
+        raise
     except Exception as exc:  # pynrrd raises its own NRRDError and OSError subclasses
         raise SequenceError(f"{src}: unreadable NRRD ({exc})") from None
-    kinds = [str(k).lower() for k in hdr.get("kinds", [])]
     if data.ndim == 2:
         data = data[None]
     if data.ndim != 3:
         raise SequenceError(f"{src}: a sequence of 2-D frames is expected, the NRRD has {data.ndim} axes "
                             f"(kinds {kinds})")
-    if kinds and kinds[0] == "vector":
-        raise SequenceError(f"{src}: vector (colour) frames are not supported")
     # spacing of the two image axes (file order: u then v)
     sp = [1.0, 1.0]
     if "space directions" in hdr:
@@ -279,9 +397,12 @@ def _read_nrrd(path: Path, orientation) -> Sequence:
     for k, v in hdr.items():
         if k.startswith("Seq_Frame"):
             fields[k] = v
+        elif k.lower() in _NRRD_NAMES:
+            header[_NRRD_NAMES[k.lower()]] = str(v).strip()
         elif k.lower() not in _NRRD_STRUCTURAL:
             header[k] = str(v).strip()
-    return _build(np.ascontiguousarray(data), fields, header, sp, src, orientation)
+    # PLUS's NRRD flavour names the image status of a frame "Status"
+    return _build(np.ascontiguousarray(data), fields, header, sp, src, orientation, status_key="Status")
 
 
 def read_sequence(path, orientation: str | None = "MF") -> Sequence:
@@ -348,7 +469,9 @@ def _frame_lines(seq: Sequence, nrrd: bool) -> list[tuple[str, str]]:
             out.append((p + name + "TransformStatus", _check_text(f"frame {i} {name} status", st, nrrd)))
         if np.isfinite(seq.timestamps[i]):
             out.append((p + "Timestamp", _fmt(seq.timestamps[i])))
-        out.append((p + "ImageStatus", _check_text(f"frame {i} image status", seq.image_status[i], nrrd)))
+        # the image status of a frame: "ImageStatus" in MetaImage, "Status" in PLUS's NRRD flavour
+        out.append((p + ("Status" if nrrd else "ImageStatus"),
+                    _check_text(f"frame {i} image status", seq.image_status[i], nrrd)))
         for k, v in seq.frame_fields[i].items():
             if not re.fullmatch(r"[A-Za-z0-9_]+", str(k)):
                 raise SequenceError(f"frame {i}: field name {k!r} must be letters, digits or _")
@@ -364,6 +487,9 @@ def _header_fields(seq: Sequence, structural: set, nrrd: bool) -> dict[str, str]
         if not re.fullmatch(r"[A-Za-z0-9_]+", k):
             raise SequenceError(f"header field name {k!r} must be letters, digits or _")
         hdr[k] = _check_text(f"header field {k}", v, nrrd)
+    if nrrd:   # PLUS's NRRD flavour names these two with spaces, in lower case
+        back = {v: k for k, v in _NRRD_NAMES.items()}
+        hdr = {back.get(k, k): v for k, v in hdr.items()}
     return hdr
 
 
@@ -371,6 +497,7 @@ def _write_mha(path: Path, seq: Sequence, compress: bool) -> None:
     frames = np.ascontiguousarray(seq.frames)
     dt = frames.dtype.newbyteorder("<") if frames.dtype.byteorder == ">" else frames.dtype
     raw = frames.astype(dt, copy=False).tobytes()
+    compress = compress and len(raw) > 0   # a tracker buffer (no pixels): nothing to compress
     data = zlib.compress(raw, 6) if compress else raw
     n, H, W = frames.shape
     sp = seq.pixel_spacing * 1e3

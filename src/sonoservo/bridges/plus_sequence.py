@@ -16,6 +16,7 @@ __all__ = [
     "Sequence",
     "SequenceError",
     "image_to_probe_centered",
+    "orient_frames",
     "matrix_from_plus",
     "matrix_to_plus",
 ]
@@ -70,6 +71,49 @@ def image_to_probe_centered(width: int, height: int, pixel_spacing) -> np.ndarra
     M[0, 3] = -sx * (width - 1) / 2.0
     M[1, 3] = -sy * (height - 1) / 2.0
     return M
+
+
+# ---------------------------------------------------------------------------------------
+# image orientation (PLUS's US_IMAGE_ORIENTATION codes)
+# ---------------------------------------------------------------------------------------
+def orient_frames(frames: np.ndarray, orientation: str | None, src: str = "<array>") -> tuple[np.ndarray, str]:
+    """Frames (n, rows, columns) stored in PLUS orientation ``orientation`` → PLUS's working
+    orientation ``MF`` (marked side at u = 0, far from the transducer at the bottom, v = depth),
+    and the orientation they are now in.
+
+    B-mode codes (``MF``, ``MN``, ``UF``, ``UN``: columns then rows) are flipped as PLUS does;
+    line-major codes (``FM``, ``NM``, ``FU``, ``NU``: columns along the depth, one scan line
+    per row, as RF data is stored) are flipped to ``FM`` as PLUS does, then transposed, so that
+    rows are depth here too. A third letter (``A``/``D``, the volume slice order) is kept.
+    ``XX`` (unknown) is left as stored when the frames hold pixels (the returned code stays
+    ``XX``); frames without pixels (a tracker buffer) need no orientation.
+
+    >>> f = np.arange(6).reshape(1, 2, 3)
+    >>> orient_frames(f, "UN")[0][0].tolist(), orient_frames(f, "UN")[1]
+    ([[5, 4, 3], [2, 1, 0]], 'MF')
+    >>> g, o = orient_frames(f, "NM")   # 2 scan lines of 3 samples, near→far reversed
+    >>> g.shape, o, g[0, :, 0].tolist()
+    ((1, 3, 2), 'MF', [2, 1, 0])
+    """
+    o = (orientation or "MF").strip().upper()
+    if o == "XX" or frames.size == 0:
+        return frames, (orientation or "MF").strip()
+    a, b, rest = o[:1], o[1:2], o[2:]
+    if a in ("M", "U") and b in ("F", "N") and rest in ("", "A", "D"):
+        if a == "U":
+            frames = frames[:, :, ::-1]
+        if b == "N":
+            frames = frames[:, ::-1, :]
+        return np.ascontiguousarray(frames), "MF" + rest
+    if a in ("F", "N") and b in ("M", "U") and rest in ("", "A", "D"):
+        if a == "N":
+            frames = frames[:, :, ::-1]
+        if b == "U":
+            frames = frames[:, ::-1, :]
+        return np.ascontiguousarray(frames.transpose(0, 2, 1)), "MF" + rest
+    raise SequenceError(f"{src}: UltrasoundImageOrientation {orientation!r} not understood (expected a PLUS "
+                        "code: MF, MN, UF, UN (B-mode), FM, NM, FU, NU (line-major, e.g. RF), optionally "
+                        "followed by A or D, or XX for unknown)")
 
 
 # ---------------------------------------------------------------------------------------

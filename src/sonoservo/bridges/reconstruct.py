@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from sonoservo.bridges.plus_sequence import Sequence, SequenceError, _split_name, image_to_probe_centered
+from sonoservo.bridges.plus_sequence import Sequence, SequenceError, _split_name
 from sonoservo.imaging.volume import Volume
 
 __all__ = ["reconstruct_volume"]
@@ -122,11 +122,25 @@ def _fill_holes(values: np.ndarray, known: np.ndarray, radius: int) -> tuple[np.
 # ---------------------------------------------------------------------------------------
 # the steps of the reconstruction
 # ---------------------------------------------------------------------------------------
-def _image_to_probe(image_to_probe, W: int, H: int, pixel_spacing) -> np.ndarray:
-    """The pixel → probe calibration (4×4, m per pixel), checked; None: the centred probe
-    frame with the sequence's pixel spacing."""
+def _image_to_probe(image_to_probe, sequence: Sequence, probe: str) -> np.ndarray:
+    """The pixel → probe calibration (4×4, m per pixel), checked. None: the sequence's own
+    ``ImageTo<probe>`` transform when it holds one (valid and the same on every frame), else an
+    error — a file's pixel spacing (PLUS writes 1 mm) is no calibration."""
     if image_to_probe is None:
-        return image_to_probe_centered(W, H, pixel_spacing)
+        name = f"ImageTo{probe}"
+        if name not in sequence.transforms:
+            W, H = sequence.image_size
+            raise SequenceError(
+                f"{sequence.source}: image_to_probe is None and the sequence holds no {name} transform: give the "
+                f"pixel → probe calibration (4×4, m per pixel), e.g. matrix_from_plus(ImageToProbe_mm, "
+                f"'ImageToProbe') from the PLUS configuration file, or image_to_probe_centered({W}, {H}, "
+                f"pixel_spacing) for this project's centred probe frame at a known pixel size")
+        T, ok = sequence.transform(name)
+        if not ok.any() or not np.allclose(T[ok], T[ok][0], rtol=0, atol=1e-12):
+            raise SequenceError(f"{sequence.source}: the {name} transform of the sequence is "
+                                f"{'never valid' if not ok.any() else 'not the same on every frame'}; "
+                                "give image_to_probe (4×4, m per pixel)")
+        image_to_probe = T[ok][0]
     M = np.asarray(image_to_probe, dtype=float)
     if M.shape != (4, 4) or not np.all(np.isfinite(M)):
         raise SequenceError(f"image_to_probe must be a finite 4×4 matrix (m per pixel), got shape {M.shape}")
@@ -150,6 +164,8 @@ def _clip_rectangle(clip, W: int, H: int) -> tuple[int, int, int, int]:
     rectangle ``(u, v, width, height)`` cut to the W×H image (None: the whole image)."""
     if clip is None:
         return 0, 0, W, H
+    if len(tuple(clip)) != 4 or any(int(x) != x for x in clip) or int(clip[2]) < 1 or int(clip[3]) < 1:
+        raise SequenceError(f"clip must be (u, v, width, height) whole pixels, width and height ≥ 1, got {clip!r}")
     cu, cv, cw, ch = (int(x) for x in clip)
     u_lo, v_lo = max(cu, 0), max(cv, 0)
     u_hi, v_hi = min(cu + cw, W), min(cv + ch, H)
@@ -179,12 +195,20 @@ def _frames_to_use(sequence: Sequence, T_ref_probe: np.ndarray, ok: np.ndarray, 
     return np.flatnonzero(use)
 
 
-def _grid(T_ref_img: np.ndarray, rect, sp: np.ndarray, max_voxels: float, src: str):
-    """The grid bounding the frames' clip-rectangle corners (PLUS's rule): its minimum corner
-    ``lo`` (3,) m and its size (nx, ny, nz); refuses more than ``max_voxels`` voxels."""
-    u_lo, v_lo, u_hi, v_hi = rect
-    corners = np.array([[u_lo, v_lo, 0, 1], [u_hi - 1, v_lo, 0, 1],
-                        [u_lo, v_hi - 1, 0, 1], [u_hi - 1, v_hi - 1, 0, 1]], dtype=float).T
+def _extent_corners(clip, W: int, H: int) -> tuple[int, int, int, int]:
+    """The image corners that bound the grid, PLUS's ``AddImageToExtent``: (0, 0)–(W−1, H−1), or
+    with a clip rectangle (u, v, w, h) its origin and origin + size (not −1), cut to the image."""
+    if clip is None:
+        return 0, 0, W - 1, H - 1
+    cu, cv, cw, ch = (int(x) for x in clip)
+    return max(cu, 0), max(cv, 0), min(cu + cw, W - 1), min(cv + ch, H - 1)
+
+
+def _grid(T_ref_img: np.ndarray, corners_px, sp: np.ndarray, max_voxels: float, src: str):
+    """The grid bounding the frames' corner pixels ``corners_px`` = (u0, v0, u1, v1) (PLUS's rule):
+    its minimum corner ``lo`` (3,) m and its size (nx, ny, nz); refuses more than ``max_voxels``."""
+    u0, v0, u1, v1 = corners_px
+    corners = np.array([[u0, v0, 0, 1], [u1, v0, 0, 1], [u0, v1, 0, 1], [u1, v1, 0, 1]], dtype=float).T
     pts = np.einsum("fij,jc->fci", T_ref_img[:, :3, :], corners).reshape(-1, 3)
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     shape_xyz = np.floor((hi - lo) / sp + 1e-9).astype(np.int64) + 1
@@ -229,8 +253,9 @@ def reconstruct_volume(sequence: Sequence, image_to_probe=None, spacing=0.5e-3,
     sequence : :class:`Sequence`.
     image_to_probe : (4, 4), m per pixel
         Calibration mapping pixel (u, v, 0, 1) into the probe frame in metres (PLUS's
-        ``ImageToProbe`` with its top three rows ÷ 1000). ``None``: the centred probe frame
-        of this project with the sequence's pixel spacing (:func:`image_to_probe_centered`).
+        ``ImageToProbe`` with its top three rows ÷ 1000; this project's centred frame:
+        :func:`image_to_probe_centered`). ``None``: the sequence's own ``ImageTo<probe>``
+        transform; a :class:`SequenceError` when it has none.
     spacing : float or (3,) m
         Voxel size (> 0).
     transform_name : ``"ProbeToX"``
@@ -242,7 +267,8 @@ def reconstruct_volume(sequence: Sequence, image_to_probe=None, spacing=0.5e-3,
     interpolation : ``"linear"`` (trilinear splat, default) or ``"nearest"`` (PLUS's
         NEAREST_NEIGHBOR).
     clip : (u, v, width, height) pixels, optional
-        Clip rectangle of the image used (default: whole image).
+        Clip rectangle of the image used (default: whole image); the grid bounds its corners
+        (u, v) and (u + width, v + height) as PLUS's does.
     fill_holes : int
         Radius (voxels) of the gaps between slices to fill; 0 leaves holes empty.
     frames : indices or bool mask, optional
@@ -264,14 +290,16 @@ def reconstruct_volume(sequence: Sequence, image_to_probe=None, spacing=0.5e-3,
     if interpolation not in ("nearest", "linear"):
         raise SequenceError(f"interpolation must be 'nearest' or 'linear', got {interpolation!r}")
     W, H = sequence.image_size
-    M = _image_to_probe(image_to_probe, W, H, sequence.pixel_spacing)
+    if W * H == 0:
+        raise SequenceError(f"{src}: the frames hold no pixels ({W}×{H}: a tracker buffer); nothing to reconstruct")
+    M = _image_to_probe(image_to_probe, sequence, probe)
     sp = _voxel_spacing(spacing)
     rect = _clip_rectangle(clip, W, H)
     idx = _frames_to_use(sequence, T_ref_probe, ok, frames)
     if idx.size == 0:
         raise SequenceError(f"{src}: no frame with a valid {probe}To{ref} transform and image to reconstruct")
     T_ref_img = T_ref_probe[idx] @ M
-    lo, shape_xyz = _grid(T_ref_img, rect, sp, max_voxels, src)
+    lo, shape_xyz = _grid(T_ref_img, _extent_corners(clip, W, H), sp, max_voxels, src)
     acc, wsum = _splat_frames(sequence.frames, idx, T_ref_img, rect, lo, sp, shape_xyz, interpolation)
     known = wsum > 1e-12
     values = np.zeros_like(acc)

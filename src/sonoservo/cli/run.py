@@ -265,6 +265,7 @@ class _Signals:
 
     def __init__(self):
         self.armed, self.got, self._old = True, None, {}
+        self.phase = "while connecting"
 
     def _handler(self, signum, _frame):
         self.got = signal.Signals(signum).name
@@ -282,8 +283,9 @@ class _Signals:
             signal.signal(s, h)
 
 
-def _session(args, live, safety, host, port, desired):
-    """Connect, choose the target, servo: (LiveResult, how the target was chosen)."""
+def _session(args, live, safety, host, port, desired, sig):
+    """Connect, choose the target, servo: (LiveResult, how the target was chosen). ``sig``
+    (:class:`_Signals`) is told the phase, and disarmed once the loop has ended."""
     from sonoservo.bridges.igtl import IGTLError, IGTLImageSource
     from sonoservo.bridges.robots import RobotError
     from sonoservo.servo.safety import SafetySupervisor
@@ -300,6 +302,7 @@ def _session(args, live, safety, host, port, desired):
         return live_outcome(StopReason.ERROR, str(exc), live), how
     robot = None
     try:
+        sig.phase = "while waiting for the desired view"
         if desired is None:
             try:
                 desired = source.desired_frame(live.first_frame_timeout)
@@ -309,12 +312,15 @@ def _session(args, live, safety, host, port, desired):
             except IGTLError as exc:
                 return live_outcome(StopReason.ERROR, str(exc), live), how
             how = f"server: IMAGE {desired.device_name!r} of this connection, timestamp {desired.timestamp:.6f}"
+        sig.phase = "while connecting to the robot"
         try:
             robot = make_robot_arg(args, source, live.period)
         except RobotError as exc:
             raise ValueError(str(exc)) from None
         prog = C.Progress(live.stop.max_iter, "run", enabled=None if not args.quiet else False)
+        sig.phase = "as the servo loop ended"  # run_live itself returns an interrupt in the loop
         res = run_live(source, robot, live, SafetySupervisor(safety), desired=desired, progress=prog)
+        sig.armed = False  # closing the robot (its zero twist) and writing the outputs: not interrupted
         prog.close()
         return res, how
     finally:
@@ -338,10 +344,10 @@ def run(args) -> int:
     how = None
     with _Signals() as sig:
         try:
-            res, how = _session(args, live, safety, host, port, desired)
-        except KeyboardInterrupt as exc:  # before the loop (connecting, waiting for the target)
-            res = live_outcome(StopReason.INTERRUPTED, f"interrupted ({exc or 'SIGINT'}) before the servo "
-                               f"loop started (server {host}:{port})", live)
+            res, how = _session(args, live, safety, host, port, desired, sig)
+        except KeyboardInterrupt as exc:  # outside the loop (connecting, waiting for the target)
+            res = live_outcome(StopReason.INTERRUPTED, f"interrupted ({exc or 'SIGINT'}) {sig.phase} "
+                               f"(server {host}:{port}), 0 frames kept", live)
         sig.armed = False
         C.write_trace(out / "trace.csv", LIVE_TRACE_COLUMNS, res.trace)
         s = C.write_result(out, res, t0, igtl=f"{host}:{port}", desired_source=how)

@@ -94,7 +94,6 @@ _TRUE = ["true_tx_mm", "true_ty_mm", "true_tz_mm", "true_rx_deg", "true_ry_deg",
 LIVE_TRACE_COLUMNS = TRACE_COLUMNS + ["frame_index", "frame_timestamp_s", "saturated"] + _POSE + _TRUE
 _NC = len(LIVE_TRACE_COLUMNS)
 LIVE_TRACE_GROUPS = {**TRACE_GROUPS, "pose": _POSE, "true_error": _TRUE}
-_SAFE_REASONS = (StopReason.CONVERGED, StopReason.ITERATION_LIMIT)
 
 
 
@@ -255,7 +254,9 @@ def run_live(source, robot, config: LiveConfig | None = None, supervisor: Safety
             reason, message = run.loop(nxt if first or nxt is not None else frame)
     except KeyboardInterrupt as exc:  # finish() stops the robot
         return run.finish(StopReason.INTERRUPTED, f"interrupted ({exc or 'SIGINT'}) after {run.k} frames")
-    except (RobotError, IGTLError, ConnectionError, FrameError) as exc:
+    except IGTLError as exc:  # the message names the peer and what it did
+        return run.finish(StopReason.ERROR, str(exc))
+    except (RobotError, ConnectionError, FrameError) as exc:
         return run.finish(StopReason.ERROR, f"{type(exc).__name__}: {exc}")
     return run.finish(reason, message)
 
@@ -264,7 +265,7 @@ def live_outcome(reason: StopReason, message: str, config: LiveConfig | None = N
     """The :class:`LiveResult` of a live run that ended before it had a source or a robot
     (the server could not be reached, an interrupt while connecting): no frame, no trace."""
     run = _Live(None, None, config or LiveConfig(), SafetySupervisor(SafetyConfig()), None)
-    log.log(logging.WARNING, "live servo ended (%s): %s", reason.value, message)
+    log.info("live servo ended (%s): %s", reason.value, message)
     return run.result(reason, message)
 
 
@@ -450,8 +451,8 @@ class _Live:
         if self.n_old:
             message += (f" ({self.n_old} frames whose timestamp was not newer than the last one "
                         f"processed were skipped)")
-        lvl = logging.INFO if reason in _SAFE_REASONS else logging.WARNING
-        log.log(lvl, "live servo ended (%s): %s", reason.value, message)
+        # info: the result carries the reason to the caller (`run` prints it, once)
+        log.info("live servo ended (%s): %s", reason.value, message)
         self.stop_robot()
         return self.result(reason, message)
 
