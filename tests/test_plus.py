@@ -278,3 +278,213 @@ def test_reconstruction_matches_plus(tmp_path):
         for name in seq.transforms:
             np.testing.assert_allclose(back.transforms[name], seq.transforms[name], atol=1e-15)
         np.testing.assert_array_equal(back.timestamps, seq.timestamps)
+
+
+# ---------------------------------------------------------------------------------------
+# what PLUS's readers do (issue 14, item 5): synthetic files in PLUS's layouts, then PLUS's
+# own test recordings when the shared data folder is present
+# ---------------------------------------------------------------------------------------
+def _plus_nrrd(path, frames, orientation="UN", fields=None):
+    """A NRRD in PLUS's flavour (lower-case spaced keys, per-frame 'Status')."""
+    import nrrd
+
+    hdr = {"kinds": ["domain", "domain", "list"], "space dimension": 2,
+           "space directions": np.array([[0.2, 0.0], [0.0, 0.3], [np.nan, np.nan]]),
+           "encoding": "raw", "ultrasound image orientation": orientation,
+           "ultrasound image type": "BRIGHTNESS", **(fields or {})}
+    nrrd.write(str(path), frames, hdr, index_order="C")
+    return path
+
+
+def _mha_text(path, dims, etype="MET_UCHAR", kinds="domain domain list", data=b"", extra=(), datafile="LOCAL"):
+    lines = ["ObjectType = Image", f"NDims = {len(dims)}", "BinaryData = True", "BinaryDataByteOrderMSB = False",
+             "CompressedData = False", f"DimSize = {' '.join(map(str, dims))}"]
+    lines += [f"Kinds = {kinds}"] if kinds else []
+    lines += ["ElementSpacing = 0.2 0.3 1", f"ElementType = {etype}", *extra, f"ElementDataFile = {datafile}"]
+    path.write_bytes(("\n".join(lines) + "\n").encode() + data)
+    return path
+
+
+def test_nrrd_orientation_key_status_and_absent_transform_status(tmp_path):
+    frames = np.arange(2 * 3 * 4, dtype=np.uint8).reshape(2, 3, 4)
+    T = "1 0 0 10 0 1 0 20 0 0 1 30 0 0 0 1"
+    p = _plus_nrrd(tmp_path / "un.igs.nrrd", frames, "UN", {
+        "Seq_Frame0000_ProbeToTrackerTransform": T, "Seq_Frame0000_ProbeToTrackerTransformStatus": "OK",
+        "Seq_Frame0000_Status": "OK", "Seq_Frame0001_ProbeToTrackerTransform": T,   # no status: INVALID
+        "Seq_Frame0001_Status": "INVALID"})
+    seq = read_sequence(p)
+    np.testing.assert_array_equal(seq.frames, frames[:, ::-1, ::-1])     # UN → MF, as PLUS flips it
+    assert seq.header["UltrasoundImageOrientation"] == "MF"
+    assert seq.header["UltrasoundImageType"] == "BRIGHTNESS"
+    assert list(seq.image_status) == ["OK", "INVALID"] and seq.frame_fields == [{}, {}]
+    assert list(seq.transform_status["ProbeToTracker"]) == ["OK", "INVALID"]
+    assert seq.valid("ProbeToTracker").tolist() == [True, False]
+    np.testing.assert_allclose(seq.transforms["ProbeToTracker"][1, :3, 3], [0.01, 0.02, 0.03])
+    # written back in PLUS's flavour, and read again the same
+    out = write_sequence(tmp_path / "back.seq.nrrd", seq)
+    text = out.read_bytes().split(b"\n\n")[0].decode()
+    assert "ultrasound image orientation:=MF" in text and "Seq_Frame0001_Status:=INVALID" in text
+    back = read_sequence(out)
+    np.testing.assert_array_equal(back.frames, seq.frames)
+    assert list(back.image_status) == ["OK", "INVALID"]
+    assert list(back.transform_status["ProbeToTracker"]) == ["OK", "INVALID"]
+    raw = read_sequence(p, orientation=None)
+    np.testing.assert_array_equal(raw.frames, frames)
+    assert raw.header["UltrasoundImageOrientation"] == "UN"
+
+
+def test_tracker_buffer_without_pixels_reads_and_writes_back(tmp_path):
+    T = "0 -1 0 5 1 0 0 -7 0 0 1 2.5 0 0 0 1"
+    extra = ["UltrasoundImageOrientation = XX", "UltrasoundImageType = XX"]
+    for i in range(3):
+        extra += [f"Seq_Frame{i:04d}_ProbeToTrackerTransform = {T}", f"Seq_Frame{i:04d}_Timestamp = {i * 0.5}",
+                  f"Seq_Frame{i:04d}_ImageStatus = INVALID"]
+        if i != 1:
+            extra.append(f"Seq_Frame{i:04d}_ProbeToTrackerTransformStatus = OK")
+    p = _mha_text(tmp_path / "tracker.igs.mha", (0, 0, 3), "MET_OTHER", extra=extra)
+    seq = read_sequence(p)
+    assert seq.frames.shape == (3, 0, 0) and seq.n_frames == 3
+    assert seq.header["UltrasoundImageOrientation"] == "XX"
+    assert list(seq.transform_status["ProbeToTracker"]) == ["OK", "INVALID", "OK"]
+    np.testing.assert_allclose(seq.transforms["ProbeToTracker"][0, :3, 3], [0.005, -0.007, 0.0025])
+    np.testing.assert_allclose(seq.timestamps, [0.0, 0.5, 1.0])
+    for suffix in (".igs.mha", ".seq.nrrd"):
+        back = read_sequence(write_sequence(tmp_path / f"b{suffix}", seq))
+        assert back.frames.shape == (3, 0, 0)
+        np.testing.assert_allclose(back.transforms["ProbeToTracker"], seq.transforms["ProbeToTracker"], atol=1e-15)
+        assert list(back.transform_status["ProbeToTracker"]) == ["OK", "INVALID", "OK"]
+        assert list(back.image_status) == ["INVALID"] * 3
+
+
+def test_line_major_data_is_read_with_its_orientation(tmp_path):
+    # NM: 2 scan lines (rows) of 5 samples (columns), samples stored far → near
+    data = np.arange(10, dtype="<i2").reshape(1, 2, 5)
+    extra = ["UltrasoundImageOrientation = NM", "UltrasoundImageType = RF_REAL", "Seq_Frame0000_Timestamp = 1"]
+    p = _mha_text(tmp_path / "rf.igs.mha", (5, 2, 1), "MET_SHORT", data=data.tobytes(), extra=extra)
+    seq = read_sequence(p)
+    assert seq.frames.shape == (1, 5, 2) and seq.frames.dtype == np.int16   # rows = depth
+    np.testing.assert_array_equal(seq.frames[0], data[0, :, ::-1].T)     # NM → FM (flip), then transposed
+    np.testing.assert_allclose(seq.pixel_spacing, [0.3e-3, 0.2e-3])      # the axes swapped too
+    assert seq.header["UltrasoundImageOrientation"] == "MF"
+    back = read_sequence(write_sequence(tmp_path / "b.igs.mha", seq))
+    np.testing.assert_array_equal(back.frames, seq.frames)
+    np.testing.assert_array_equal(read_sequence(p, orientation=None).frames, data)
+    with pytest.raises(SequenceError, match="'QQ' not understood.*FM, NM"):
+        read_sequence(_mha_text(tmp_path / "q.igs.mha", (5, 2, 1), "MET_SHORT", data=data.tobytes(),
+                                extra=["UltrasoundImageOrientation = QQ", "Seq_Frame0000_Timestamp = 1"]))
+
+
+def test_kinds_a_volume_is_not_a_stack_of_frames(tmp_path):
+    vol = np.zeros((4, 3, 2), np.uint8)
+    p = _mha_text(tmp_path / "vol.mha", (2, 3, 4), kinds="domain domain domain", data=vol.tobytes())
+    with pytest.raises(SequenceError, match="vol.mha.*Kinds domain domain domain: a 3-D volume.*load_volume"):
+        read_sequence(p)
+    p = _mha_text(tmp_path / "plain.mha", (2, 3, 4), kinds=None, data=vol.tobytes())
+    with pytest.raises(SequenceError, match="plain.mha.*a volume, not a PLUS sequence"):
+        read_sequence(p)
+    import nrrd
+
+    nrrd.write(str(tmp_path / "vol.nrrd"), vol, {"kinds": ["domain"] * 3}, index_order="C")
+    with pytest.raises(SequenceError, match="vol.nrrd.*kinds domain domain domain: a 3-D volume"):
+        read_sequence(tmp_path / "vol.nrrd")
+
+
+def test_a_missing_data_file_is_named(tmp_path):
+    p = _mha_text(tmp_path / "seq.mhd", (2, 2, 1), datafile="seq_frames.raw",
+                  extra=["Seq_Frame0000_Timestamp = 1"])
+    with pytest.raises(SequenceError, match=r"seq.mhd: ElementDataFile = seq_frames.raw: the data file .*"
+                                            r"seq_frames.raw does not exist"):
+        read_sequence(p)
+    (tmp_path / "seq_frames.raw").write_bytes(bytes([1, 2, 3, 4]))
+    assert read_sequence(p).frames.tolist() == [[[1, 2], [3, 4]]]
+    (tmp_path / "seq_frames.raw").write_bytes(bytes([1, 2]))
+    with pytest.raises(SequenceError, match="2 bytes of pixel data, expected 4"):
+        read_sequence(p)
+    (tmp_path / "d.nhdr").write_text("NRRD0004\ntype: uint8\ndimension: 3\nsizes: 2 2 1\n"
+                                     "kinds: domain domain list\nencoding: raw\ndata file: d_frames.raw\n")
+    with pytest.raises(SequenceError, match=r"d.nhdr: data file: d_frames.raw: the data file .*d_frames.raw"):
+        read_sequence(tmp_path / "d.nhdr")
+
+
+def test_reconstruction_clip_grid_is_plus_and_none_is_an_error():
+    seq, M = _sweep(step_mm=0.5, n=5)
+    clip = (5, 4, 30, 20)
+    vol = reconstruct_volume(seq, M, 0.5e-3, clip=clip, fill_holes=0)
+    # PLUS's AddImageToExtent: corners (u, v) and (u + w, v + h), not (u + w − 1, v + h − 1)
+    c = np.array([[5, 4, 0, 1], [35, 4, 0, 1], [5, 24, 0, 1], [35, 24, 0, 1]], float)
+    pts = np.concatenate([(c @ (T @ M).T)[:, :3] for T in seq.transforms["ProbeToReference"]])
+    lo, hi = pts.min(0), pts.max(0)
+    np.testing.assert_allclose(vol.origin, lo, atol=1e-12)
+    assert vol.shape_xyz == tuple(int(x) for x in np.floor((hi - lo) / 0.5e-3 + 1e-9) + 1)
+    with pytest.raises(SequenceError, match="image_to_probe is None.*no ImageToProbe transform.*matrix_from_plus"):
+        reconstruct_volume(seq, None, 0.5e-3)
+    with_cal = Sequence(seq.frames, {**seq.transforms, "ImageToProbe": M}, pixel_spacing=seq.pixel_spacing)
+    a = reconstruct_volume(with_cal, None, 0.5e-3, fill_holes=0)
+    b = reconstruct_volume(seq, M, 0.5e-3, fill_holes=0)
+    np.testing.assert_array_equal(a.data, b.data)
+
+
+def _shared_recordings():
+    from conftest import shared_data_dir
+
+    d = shared_data_dir()
+    return None if d is None or not (d / "plus_testimages").is_dir() else d / "plus_testimages"
+
+
+PLUS_TEST = _shared_recordings()
+needs_plus_test = pytest.mark.skipif(PLUS_TEST is None, reason="../shared/data/plus_testimages not present")
+
+#: what each of PLUS's test recordings holds: frames (n, rows, columns) after reading (MF),
+#: dtype, the orientation in the file and after, transforms, image status counts
+PLUS_RECORDINGS = {
+    "NrrdSample.igs.nrrd": ((1, 256, 256), np.int16, "MFA", "MFA", [], {"OK": 1}),
+    "NwirePhantomFreehand.igs.nrrd": ((97, 616, 820), np.uint8, "MFA", "MFA",
+                                      ["ProbeToTracker", "ReferenceToTracker", "StylusToTracker"], {"OK": 97}),
+    "ReferenceToRASCalibration.igs.mha": ((93, 0, 0), np.uint8, "XX", "XX",
+                                          ["ReferenceToTracker", "StylusToTracker"], {"INVALID": 93}),
+    "SyntheticTrackerBuffer20.igs.mha": ((20, 1, 1), np.uint8, "MFA", "MFA", ["ToolToTracker"], {"OK": 20}),
+    "UltrasonixLinearRfData.igs.mha": ((1, 2080, 256), np.int16, "NM", "MF", [], {"OK": 1}),
+    "WaterTankBottomTranslationTrackerBuffer-trimmed.igs.mha": (
+        (801, 0, 0), np.uint8, "XX", "XX", ["ProbeToTracker", "ReferenceToTracker", "StylusToTracker"],
+        {"INVALID": 801}),
+}
+
+
+def _same(a: Sequence, b: Sequence) -> None:
+    assert a.frames.dtype == b.frames.dtype
+    np.testing.assert_array_equal(a.frames, b.frames)
+    assert sorted(a.transforms) == sorted(b.transforms)
+    for k in a.transforms:
+        np.testing.assert_allclose(a.transforms[k], b.transforms[k], rtol=0, atol=1e-15)
+        assert list(a.transform_status[k]) == list(b.transform_status[k])
+    assert list(a.image_status) == list(b.image_status)
+    np.testing.assert_array_equal(a.timestamps, b.timestamps)
+    np.testing.assert_allclose(a.pixel_spacing, b.pixel_spacing)
+    assert a.header.get("UltrasoundImageOrientation") == b.header.get("UltrasoundImageOrientation")
+    assert a.frame_fields == b.frame_fields
+
+
+@needs_plus_test
+@pytest.mark.parametrize("name", sorted(PLUS_RECORDINGS))
+def test_every_plus_test_recording_reads_and_writes_back(name, tmp_path):
+    shape, dtype, o_file, o_read, tnames, img_status = PLUS_RECORDINGS[name]
+    seq = read_sequence(PLUS_TEST / name)
+    assert seq.frames.shape == shape and seq.frames.dtype == dtype
+    assert sorted(seq.transforms) == tnames
+    assert seq.header["UltrasoundImageOrientation"] == o_read
+    assert read_sequence(PLUS_TEST / name, orientation=None).header["UltrasoundImageOrientation"] == o_file
+    got = dict(zip(*np.unique(seq.image_status.astype(str), return_counts=True)))
+    assert {k: int(v) for k, v in got.items()} == img_status
+    for tn in tnames:   # every transform of these files has its status, all finite
+        assert np.all(np.isfinite(seq.transforms[tn]))
+    if name == "NwirePhantomFreehand.igs.nrrd":
+        assert not seq.valid("StylusToTracker").any() and seq.valid("ProbeToTracker").all()
+        np.testing.assert_allclose(seq.transforms["ProbeToTracker"][0, :3, 3], [-0.190886, -0.0980911, -1.94907])
+    if name == "SyntheticTrackerBuffer20.igs.mha":
+        np.testing.assert_allclose(seq.transforms["ToolToTracker"][:3, 2, 3], [0.030, 0.031, 0.032])
+        assert seq.frame_fields[0] == {"FrameNumber": "1", "UnfilteredTimestamp": "1.0"}
+    if name == "UltrasonixLinearRfData.igs.mha":   # NM → MF: rows are the 2080 samples along depth
+        raw = read_sequence(PLUS_TEST / name, orientation=None)
+        np.testing.assert_array_equal(seq.frames[0], raw.frames[0][:, ::-1].T)
+    for suffix in (".igs.mha", ".seq.nrrd"):
+        _same(read_sequence(write_sequence(tmp_path / f"back{suffix}", seq)), seq)
