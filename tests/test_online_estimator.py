@@ -56,3 +56,31 @@ def test_forgetting_weights_newest_sample_most(reference):
     assert _expected(G, n_ls, beta) == pytest.approx((3e4 + 0.5 * 7e4 + 0.25 * 2e4) / 1.75)
     reversed_ = (0.25 * 3e4 + 0.5 * 7e4 + 1.0 * 2e4) / 1.75
     assert abs(float(gz.mean()) - reversed_) > 0.1 * abs(reversed_)
+
+
+@pytest.mark.parametrize("model", ["gain", "affine"])
+def test_a_gain_change_between_images_is_not_read_as_gz(model):
+    """Images of a plane moving in elevation (I = base + gz·z) whose grey levels also get an
+    offset (and a contrast change) from image to image, as when the scanner's gain drifts:
+    with the photometric model the estimate is the true gz; without it the change is taken for
+    an elevation derivative."""
+    x, y = _roi(24, 32)
+    rng = np.random.default_rng(1)
+    nv, nu = x.shape
+    ests = {m: OnlineGradientEstimator(x, y, PS, n_ls=3, beta=0.9, photometric=m) for m in ("constant", model)}
+    m = ests["constant"].margin
+    base = 100 + 40 * rng.standard_normal((nv + 2 * m, nu + 2 * m))
+    gz_true = 5e3 * rng.standard_normal((nv + 2 * m, nu + 2 * m))   # grey/m, zero mean: 5 grey per mm
+    step = np.eye(4)
+    step[2, 3] = D
+    for k in range(5):
+        offset, contrast = 3.0 * k, (0.02 * k if model == "affine" else 0.0)
+        img = ((1 + contrast) * (base + gz_true * D * k) + offset).astype(np.float32)
+        for est in ests.values():
+            est.update(img, None if k == 0 else step)
+    core = gz_true[m:m + nv, m:m + nu]
+    err = {k: float(np.sqrt(np.mean((e.gz - core) ** 2)) / np.sqrt(np.mean(core ** 2))) for k, e in ests.items()}
+    assert err[model] < 0.25, err
+    assert err["constant"] > 0.3, err
+    with pytest.raises(ValueError, match="photometric"):
+        OnlineGradientEstimator(x, y, PS, photometric="tgc")

@@ -71,6 +71,12 @@ class OnlineGradientEstimator:
         part of each measured motion, so that they stay attached to the tissue rather
         than to the pixel (a pixel sees another physical point once the probe moves
         in-plane; without this the estimate lags by the in-plane displacement).
+    photometric : keyframe mode only — ``"constant"`` (default: grey levels keep their
+        value between images), ``"gain"`` or ``"affine"``: a scanner's gain (an offset of
+        the log-compressed grey levels) or gain and contrast may change between the
+        keyframe and the current image; the change is fitted on each sample (least squares
+        of Y − gz·F on [1] or [1, I] over the ROI, with the current gz) and removed from Y,
+        so that it is not read as an elevation derivative (docs/MODEL.md §11).
 
     Model. Between iterations k and k+1, T_k_k1 = (R, t) is the pose of the frame at
     k+1 in the frame at k (odometry). Pixel P = (x, y, 0) at k+1 sees the physical
@@ -83,7 +89,7 @@ class OnlineGradientEstimator:
 
     def __init__(self, x, y, pixel_size, n_ls=3, beta=0.9, eps=None, d0=None, gz0=0.0,
                  in_plane="mean", reference="keyframe", max_inplane_px=6.0,
-                 track=True):
+                 track=True, photometric="constant"):
         if reference not in ("keyframe", "previous"):
             raise ValueError(f"reference must be 'keyframe' or 'previous', got {reference!r}")
         self.reference = reference
@@ -92,6 +98,7 @@ class OnlineGradientEstimator:
         #: displacement the keyframe warp may need
         self.margin = online_margin(reference, self.max_inplane_px)
         self.track = bool(track) and reference == "keyframe"
+        self.set_photometric(photometric)
         x = np.asarray(x, dtype=np.float32)
         y = np.asarray(y, dtype=np.float32)
         if x.ndim != 2 or x.shape != y.shape:
@@ -147,6 +154,15 @@ class OnlineGradientEstimator:
         self._mom = np.array([np.mean(xx * xx), np.mean(yy * yy), np.mean(xx * yy), np.mean(xx), np.mean(yy)])
         self._xy_max = float(np.max(np.abs(xx))), float(np.max(np.abs(yy)))
         self.reset()
+
+    def set_photometric(self, model: str) -> None:
+        """The intensity change allowed between the keyframe and the current image:
+        ``"constant"``, ``"gain"`` (an offset) or ``"affine"`` (offset and contrast); the
+        servo's intensity models ``affine+depth`` maps to ``"affine"``."""
+        model = {"affine+depth": "affine"}.get(model, model)
+        if model not in ("constant", "gain", "affine"):
+            raise ValueError(f"photometric must be 'constant', 'gain' or 'affine', got {model!r}")
+        self.photometric = model
 
     @classmethod
     def from_probe(cls, probe, **kwargs) -> OnlineGradientEstimator:
@@ -279,6 +295,8 @@ class OnlineGradientEstimator:
             slot = (self._slot + 1) % self.n_ls
             _keyframe_kernel(img, self._key, self.x, self.y, Ma, m, 1.0 / sx, 1.0 / sy,
                              self._F[slot], self._Y[slot])
+            if self.photometric != "constant":
+                self._remove_photometric(img[m:m + nv, m:m + nu], self._F[slot], self._Y[slot])
             _ls_kernel(self._F, self._Y, self._bw[slot], self.eps, self._gz, self._upd)
             self._slot = slot
             self.n_samples += 1
@@ -286,6 +304,20 @@ class OnlineGradientEstimator:
             self._key[...] = img
             self._M_acc = np.eye(4)
         return self._cgx, self._cgy, self._gz
+
+    def _remove_photometric(self, I, F, Y) -> None:
+        """Fit Y − gz·F ≈ a (+ b·I) over the pixels of the sample and remove it from Y."""
+        ok = F != 0.0
+        if np.count_nonzero(ok) < 16:
+            return
+        r = (Y - self._gz * F)[ok].astype(np.float64)
+        if self.photometric == "gain":
+            Y[ok] -= np.float32(np.median(r))
+            return
+        Iv = I[ok].astype(np.float64)
+        A = np.stack([np.ones_like(Iv), Iv], axis=1)
+        coef = np.linalg.lstsq(A, r, rcond=None)[0]
+        Y[ok] -= (coef[0] + coef[1] * Iv).astype(np.float32)
 
 
 @nb.njit(cache=True, fastmath=True)

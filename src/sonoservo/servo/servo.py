@@ -317,6 +317,9 @@ class IntensityServo:
                 raise ValueError("the desired interaction matrix is singular: the desired ROI has no texture")
             self._gm = np.empty((3, n), np.float32) if self.cfg.control.matrix == "mean" else None
         self._robust = self._new_robust_law(n)
+        if self.online and self.cfg.robust.intensity != "constant":
+            # the estimator's samples compare two images: the same intensity model there
+            sensor.estimator.set_photometric(self.cfg.robust.intensity)
         self.monitor = StopMonitor(self._stop_config(), self.cfg.control.gain)
         self._want_rho = self.cfg.task == "tracking" or self.cfg.stop.loss_correlation > 0
         self._restart()
