@@ -195,6 +195,8 @@ def test_run_reports_a_server_that_stalls_in_a_message(tmp_path, capfd):
     assert rc == 1 and res["reason"] == "stale_image", res
     assert "arriving slowly" in res["message"] and "IMAGE 'Image'" in res["message"], res["message"]
     assert "Traceback" not in err
+    tw = peer.twists()  # the robot link existed: its stop went out while the message was stalled
+    assert tw and tw[-1]["linear_mm_s"] == [0.0] * 3 and tw[-1]["angular_rad_s"] == [0.0] * 3, tw
 
 
 def _old_frames(conn, peer):

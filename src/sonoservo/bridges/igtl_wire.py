@@ -118,10 +118,11 @@ class WireFault(Exception):
         self.kind = kind
 
 
-def _recv_exact(sock, n: int, stall: float, what: str | None, progress=None) -> bytes | None:
+def _recv_exact(sock, n: int, stall: float, what: str | None, progress=None, idle=None) -> bytes | None:
     """``n`` bytes from ``sock`` (a socket with a short timeout). None when ``what`` is None (a
     header) and nothing at all came before the timeout; WireFault when the peer closes, resets
-    or sends nothing for ``stall`` s in the middle. ``progress(got, n)`` is told of each chunk."""
+    or sends nothing for ``stall`` s in the middle. ``progress(got, n)`` is told of each chunk;
+    ``idle()`` is called at each timeout in the middle (it may send, or raise to give up)."""
     buf = bytearray()
     last = time.monotonic()
     while len(buf) < n:
@@ -130,6 +131,8 @@ def _recv_exact(sock, n: int, stall: float, what: str | None, progress=None) -> 
         except (socket.timeout, BlockingIOError):
             if not buf and what is None:
                 return None
+            if idle is not None:
+                idle()
             if time.monotonic() - last > stall:
                 raise WireFault("stalled", f"the peer stopped sending in the middle of "
                                 f"{what or 'a header'} ({len(buf)} of {n} bytes, nothing for {stall:g} s)") from None
@@ -151,13 +154,14 @@ def _recv_exact(sock, n: int, stall: float, what: str | None, progress=None) -> 
     return bytes(buf)
 
 
-def read_message(sock, stall: float = 5.0, max_body: int = MAX_BODY_BYTES, progress=None):
+def read_message(sock, stall: float = 5.0, max_body: int = MAX_BODY_BYTES, progress=None, idle=None):
     """Read one OpenIGTLink message from ``sock`` (a connected socket with a short timeout):
     the decoded pyigtl message; None when nothing is pending, or for a well-formed message
     of a type pyigtl does not decode (skipped: OpenIGTLink peers send STATUS and others);
     :class:`WireFault` when the connection cannot go on. ``progress(what, got, n)`` follows a
-    body as it arrives (what: ``"IMAGE 'Image'"``)."""
-    raw = _recv_exact(sock, HEADER_SIZE, stall, None)
+    body as it arrives (what: ``"IMAGE 'Image'"``); ``idle()`` is called while a message is
+    slow to arrive."""
+    raw = _recv_exact(sock, HEADER_SIZE, stall, None, idle=idle)
     if raw is None:
         return None
     try:
@@ -166,7 +170,7 @@ def read_message(sock, stall: float = 5.0, max_body: int = MAX_BODY_BYTES, progr
         raise WireFault("garbage", str(exc)) from None
     what = f"{h['message_type']} {h['device_name']!r}"
     cb = None if progress is None else (lambda got, n: progress(what, got, n))
-    body = _recv_exact(sock, h["body_size"], stall, what, cb) if h["body_size"] else b""
+    body = _recv_exact(sock, h["body_size"], stall, what, cb, idle) if h["body_size"] else b""
     if progress is not None:
         progress(None, 0, 0)
     MessageBase = _pyigtl().MessageBase
@@ -319,10 +323,17 @@ def _send_pending(peer, sock, session: int | None = None) -> None:
 
 def _exchange(peer, sock, link, session: int | None = None) -> None:
     """Receive (up to 16 messages at a time) and send on ``sock`` until ``peer`` is stopped,
-    then send what is still queued (a last zero twist); WireFault ends it."""
+    then send what is still queued (a last zero twist); WireFault ends it. While a message is
+    slow to arrive, what is queued is still sent (a stop command is not held up by a stall)."""
+
+    def idle():
+        _send_pending(peer, sock, session)
+        if peer.communication_thread_stop_requested:
+            raise WireFault("closed", "the link was closed while a message was arriving")
+
     while not peer.communication_thread_stop_requested:
         for _ in range(16):
-            msg = read_message(sock, link.stall_timeout, progress=link._progress)
+            msg = read_message(sock, link.stall_timeout, progress=link._progress, idle=idle)
             if msg is None:
                 break
             peer.incoming_messages[msg.device_name] = msg
