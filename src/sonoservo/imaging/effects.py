@@ -344,17 +344,18 @@ class ImagingEffects:
 
 
 def _geometry(probe, frames: Frames):
-    """In-plane image indices of the window, depth (nv, nu) m, face position ξ (nv, nu) m,
-    and the face's extent (lo, hi) m."""
+    """In-plane image indices of the window, depth m and face position ξ m of its pixels
+    ((nv, 1) and (1, nu) for a linear probe, (nv, nu) for a convex one), the face's extent
+    (lo, hi) m and the convex radius R (0 linear)."""
     sx, sy = probe.pixel_size[:2]
     R = float(getattr(probe, "convex_radius", 0.0) or 0.0)
     u = frames.u_lo + np.arange(frames.nu, dtype=np.float64)
     v = frames.v_lo + np.arange(frames.nv, dtype=np.float64)
-    X = np.broadcast_to(sx * (u - probe.u0), (frames.nv, frames.nu))
-    Y = np.broadcast_to(sy * v[:, None], (frames.nv, frames.nu))
+    X = sx * (u - probe.u0)[None, :]
+    Y = sy * v[:, None]
     if R <= 0:
         half = 0.5 * probe.width * sx
-        return u, v, np.array(Y), np.array(X), (-half, half), R
+        return u, v, Y, X, (-half, half), R
     r = np.hypot(X, Y + R)
     phi = np.arctan2(X, Y + R)
     half = 0.5 * R * probe.convex_fov
@@ -427,16 +428,17 @@ class EffectBinding:
         F = st.force or 0.0
         d0 = self.comp.source_depth(self.depth, F)
         sx, sy = self.probe.pixel_size[:2]
-        if self.R > 0:      # along the ray from the apex
-            r0 = self.R + d0
-            phi = self.xi / self.R
-            rows = (r0 * np.cos(phi) - self.R) / sy
-            cols = self.probe.u0 + r0 * np.sin(phi) / sx - self.window.u_lo
-        else:
-            rows = d0 / sy
-            cols = np.broadcast_to(np.arange(self.window.nu, dtype=np.float64), d0.shape)
-        rows = np.clip(rows - self.frames.v_lo, 0.0, ext.shape[1] - 1.0)
-        cols = np.clip(cols, 0.0, ext.shape[2] - 1.0)
+        if self.R <= 0:     # along the columns: one source row per row
+            rows = np.clip(d0[:, 0] / sy - self.frames.v_lo, 0.0, ext.shape[1] - 1.001)
+            r0 = rows.astype(np.intp)
+            w = (rows - r0).astype(np.float32)[None, :, None]
+            a = ext[:, r0, :]
+            out[...] = a + (ext[:, r0 + 1, :] - a) * w
+            return
+        r0 = self.R + d0    # along the ray from the apex
+        phi = self.xi / self.R
+        rows = np.clip((r0 * np.cos(phi) - self.R) / sy - self.frames.v_lo, 0.0, ext.shape[1] - 1.0)
+        cols = np.clip(self.probe.u0 + r0 * np.sin(phi) / sx - self.window.u_lo, 0.0, ext.shape[2] - 1.0)
         _bilinear(ext, rows, cols, out)
 
     def _shadow(self, out: np.ndarray, T: np.ndarray) -> None:
