@@ -380,7 +380,7 @@ def test_kinds_a_volume_is_not_a_stack_of_frames(tmp_path):
     with pytest.raises(SequenceError, match="vol.mha.*Kinds domain domain domain: a 3-D volume.*load_volume"):
         read_sequence(p)
     p = _mha_text(tmp_path / "plain.mha", (2, 3, 4), kinds=None, data=vol.tobytes())
-    with pytest.raises(SequenceError, match="plain.mha.*a volume, not a PLUS sequence"):
+    with pytest.raises(SequenceError, match="plain.mha.*without per-frame fields.*a volume"):
         read_sequence(p)
     import nrrd
 

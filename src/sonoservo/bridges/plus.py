@@ -313,9 +313,9 @@ def _read_mha(path: Path, orientation) -> Sequence:
     dims = _mha_ints(path, hdr, "DimSize", nd)
     kinds = hdr.get("Kinds", "").split()
     frames_given = any(k.startswith("Seq_Frame") for k in hdr)
-    if nd == 3 and not kinds and not frames_given:
-        raise SequenceError(f"{src}: a 3-D image without Kinds and without per-frame fields (Seq_Frame…): "
-                            "a volume, not a PLUS sequence" + _VOLUME_HINT)
+    if nd == 3 and dims[2] > 1 and not frames_given:   # PLUS writes 'Kinds = domain domain list' on volumes too
+        raise SequenceError(f"{src}: a 3-D image ({' × '.join(map(str, dims))}) without per-frame fields "
+                            "(Seq_Frame…): a volume (e.g. a reconstruction), not a PLUS sequence" + _VOLUME_HINT)
     if nd not in (2, 3) or (kinds and len(kinds) != nd):
         _check_kinds(kinds, max(nd, 4), src, "Kinds")
     _check_kinds(kinds, nd, src, "Kinds")
