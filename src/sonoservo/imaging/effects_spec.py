@@ -75,6 +75,8 @@ class Occluder:
             raise ValueError(f"Occluder.kind={self.kind!r}: expected 'rib' or 'needle'")
         if self.height is None:
             object.__setattr__(self, "height", self.width / 2 if self.kind == "rib" else self.width)
+        for name in ("depth", "width", "height", "x", "z", "angle", "attenuation_db_m"):
+            object.__setattr__(self, name, float(getattr(self, name)))
         for name, lo, hi in (("depth", 0.0, 1.0), ("width", 1e-5, 0.2), ("height", 1e-5, 0.2),
                              ("x", -1.0, 1.0), ("z", -1.0, 1.0), ("angle", -math.pi / 2, math.pi / 2),
                              ("attenuation_db_m", 1e-3, 1e5)):
