@@ -239,3 +239,36 @@ def test_unusable_image_stops_with_its_reason(smooth_volume):
     assert cmd.reason is StopReason.UNUSABLE_IMAGE
     assert "usable" in cmd.message and "no echo" in cmd.message
     assert not np.any(cmd.twist)
+
+
+# ---------------------------------------------------------------------------------------
+# the task with the simulator's acquisition effects (--imaging) and the robust law
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("model", ["constant", "gain"])
+def test_positioning_task_under_a_gain_step(model):
+    from sonoservo.imaging.phantom import default_phantom
+    from sonoservo.tasks.positioning import PositioningConfig, run_positioning
+
+    cfg = PositioningConfig.from_mm_deg(initial_error=(1, -1, 1, 1, -1, 1),
+                                        features=FeatureConfig(gradient="filters", smoothing=(2e-3,)),
+                                        probe_model=Probe2D(width=90, height=90, roi_size=(60, 80)),
+                                        imaging="gain:step=4dB,at=0.5s", intensity_model=model)
+    r = run_positioning(default_phantom("small"), cfg)
+    assert r.extra["imaging"] == "gain:step=4dB,at=0.5s" and r.extra["intensity_model"] == model
+    err = np.abs(r.final_pose_error)
+    if model == "gain":
+        assert r.reason is StopReason.CONVERGED and err.max() < 0.1, (r.reason, err)
+        assert r.final_visual_error > 10      # the raw grey levels did change: +4 dB ≈ 17 grey levels
+    else:
+        assert r.reason is not StopReason.CONVERGED or err.max() > 0.1, (r.reason, err)
+
+
+def test_task_configs_refuse_bad_imaging_and_robust_settings():
+    from sonoservo.tasks.positioning import PositioningConfig
+
+    with pytest.raises(ValueError, match="imaging"):
+        PositioningConfig(imaging="gain:drift=6")
+    with pytest.raises(ValueError, match="weights"):
+        PositioningConfig(weights="tukey+huber")
+    with pytest.raises(ValueError, match="intensity"):
+        PositioningConfig(intensity_model="linear")

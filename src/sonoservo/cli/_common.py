@@ -114,6 +114,29 @@ def add_disturbance_options(p):
                         "alternate +,−,+), or 6 values tx,ty,tz,rx,ry,rz (mm, deg) (paper: 5,5; default 0)")
 
 
+def add_imaging_options(p):
+    """--imaging (the simulated scanner's acquisition effects) and the robust law's --weights and
+    --intensity-model (docs/MODEL.md §10–§11)."""
+    from sonoservo.imaging.effects_spec import IMAGING_HELP
+    from sonoservo.servo.robust import INTENSITY_MODELS, WEIGHTS
+
+    g = p.add_argument_group("imaging effects and robust law (docs/MODEL.md §10–§11)")
+    g.add_argument("--imaging", default="none", metavar="SPEC",
+                   help="acquisition effects of the simulated scanner, profiles joined by '+' "
+                        "(e.g. gain:drift=6dB,period=10s+shadow:rib); " + IMAGING_HELP + " (default: none)")
+    g.add_argument("--weights", default="none", metavar="{" + ",".join(WEIGHTS) + "}[+confidence]",
+                   help="per-pixel weights in the law: an M-estimator on a MAD scale (huber, tukey), the "
+                        "ultrasound confidence map (confidence), or both (tukey+confidence) (default: none)")
+    g.add_argument("--intensity-model", default="constant", choices=list(INTENSITY_MODELS),
+                   help="intensity change estimated with the motion: gain (an offset: a gain change in dB), "
+                        "affine (offset and contrast), affine+depth (and TGC) (default: constant, the paper)")
+
+
+def imaging_kwargs(args) -> dict:
+    """The task config's imaging and robust-law fields of --imaging, --weights, --intensity-model."""
+    return {"imaging": args.imaging, "weights": args.weights, "intensity_model": args.intensity_model}
+
+
 def check_numbers(args, rules) -> None:
     """Each (option, test, expected) of ``rules`` whose value is set must pass ``test``; else a
     ValueError naming the option, the value and the expected range."""

@@ -26,6 +26,7 @@ def register(sub):
     C.add_probe_options(p)
     C.add_control_options(p)
     C.add_disturbance_options(p)
+    C.add_imaging_options(p)
     C.add_odometry_option(p, "positioning")
     g = p.add_argument_group("task")
     g.add_argument("--initial-error", default="10,-8,10,-10,-10,6", metavar="TX,TY,TZ,RX,RY,RZ",
@@ -55,7 +56,8 @@ def build_config(args):
         desired_pose=tuple(C.mm_deg_to_si(parse_pose(args.desired_pose, "--desired-pose"))),
         n_frames=args.frames, seed=args.seed, robot=args.robot, odometry=C.odometry_config(args, "positioning"),
         probe_model=C.probe_from_args(args, args.probe, args.frames),
-        **C.force_kwargs(args), **C.disturbance_kwargs(args))
+        **C.force_kwargs(args), **C.disturbance_kwargs(args),
+        **C.imaging_kwargs(args))
 
 
 VIDEO_SUFFIXES = (".mp4", ".gif", ".m4v", ".mov")
@@ -99,9 +101,7 @@ def run(args) -> int:
 
 
 def _sensor(volume, cfg):
-    from sonoservo.features.sensor import make_sensor
-
-    return make_sensor(volume, cfg.probe, cfg.features, probe=cfg.make_probe())
+    return cfg.make_sensor(volume)
 
 
 def print_summary(res, out):

@@ -27,6 +27,7 @@ def register(sub):
     C.add_probe_options(p)
     C.add_control_options(p, gain=1.5, max_iter=1_000_000)
     C.add_disturbance_options(p)
+    C.add_imaging_options(p)
     g = p.add_argument_group("task")
     g.add_argument("--motion", default="sin:ty=7mm,tz=15mm,period=5s",
                    help="motion of the volume: 'none', 'sin:AXIS=VALUE,...,period=Ts[,phase=Ddeg]', "
@@ -117,14 +118,14 @@ def build_config(args):
         loss_correlation=args.loss_correlation, loss_patience=args.loss_patience, lost_error=lost,
         max_outside=args.max_outside, settle_time=args.settle, n_frames=args.frames, seed=args.seed, robot=args.robot,
         probe_model=C.probe_from_args(args, args.probe, args.frames),
-        **C.force_kwargs(args), **C.disturbance_kwargs(args))
+        **C.force_kwargs(args), **C.disturbance_kwargs(args),
+        **C.imaging_kwargs(args))
     if cfg.n_iterations > args.max_iter:
         cfg.duration = (args.max_iter - 1) * cfg.period
     return cfg
 
 
 def run(args) -> int:
-    from sonoservo.features.sensor import make_sensor
     from sonoservo.servo.stops import exit_code
     from sonoservo.tasks.tracking import TRACE_COLUMNS, run_tracking
 
@@ -133,7 +134,7 @@ def run(args) -> int:
     t0 = time.time()
     try:
         volume = C.load_volume_arg(args)
-        sensor = make_sensor(volume, cfg.probe, cfg.features, probe=cfg.make_probe())
+        sensor = cfg.make_sensor(volume)
         prog = C.Progress(cfg.n_iterations, "tracking", enabled=None if not args.quiet else False)
         res = run_tracking(volume, cfg, sensor=sensor, progress=prog)
         prog.close()

@@ -89,6 +89,13 @@ class Contact:
         self.v_prev = v
         return v
 
+    def acquisition_state(self, T_p) -> tuple[float, float]:
+        """(force N, in-plane tilt rad) of the probe at ``T_p`` on the skin, for the imaging
+        effects (:meth:`~sonoservo.features.sensor.Sensor.set_acquisition`; static, no noise)."""
+        from sonoservo.imaging.effects import contact_state
+
+        return contact_state(self.model, T_p)
+
     def depth_change(self) -> float:
         """The probe's y displacement relative to the skin (m, + = deeper) since it was at the
         set-point force, from the last measured force: (F − F*)/k̂."""

@@ -67,6 +67,12 @@ class SetupConfig:
     probe_model : the probe's geometry (a :class:`~sonoservo.imaging.probes.Probe2D`,
         :class:`~sonoservo.imaging.probes.MotorizedProbe` or :class:`~sonoservo.imaging.probes.MatrixProbe`
         of kind ``probe``); None → the paper's probe of that kind (:meth:`make_probe`).
+    imaging : acquisition effects of the simulated scanner, an ``--imaging`` spec
+        (docs/MODEL.md §10, e.g. ``"gain:drift=6dB,period=10s+shadow:rib"``; ``"none"``);
+        imaging_dynamic_range_db : the log compression's dynamic range the gains act on (dB).
+    weights, intensity_model : the robust law (docs/MODEL.md §11): ``"none"``, ``"huber"``,
+        ``"tukey"``, ``"confidence"`` or ``"tukey+confidence"``…; ``"constant"``, ``"gain"``,
+        ``"affine"`` or ``"affine+depth"``.
     """
 
     probe: str = "2d"
@@ -81,6 +87,10 @@ class SetupConfig:
     contact_stiffness: float = 1000.0
     force_noise: float = 0.03
     probe_model: object = None
+    imaging: str = "none"
+    imaging_dynamic_range_db: float = 60.0
+    weights: str = "none"
+    intensity_model: str = "constant"
 
     def __post_init__(self):
         if self.probe not in ("2d", "motorized", "matrix"):
@@ -107,6 +117,33 @@ class SetupConfig:
             raise ValueError("force control shifts the ROI inside the image: use the 2d or motorized probe")
         if not (self.contact_stiffness > 0 and self.force_gain > 0 and self.force_noise >= 0):
             raise ValueError("contact_stiffness (N/m) and force_gain (1/s) must be > 0, force_noise (N) ≥ 0")
+        self.make_effects()    # the spec is read (and refused) now, not in the loop
+        self.robust_config()
+
+    def make_sensor(self, volume, features=None):
+        """The task's :class:`~sonoservo.features.sensor.Sensor` of ``volume``: its probe, the
+        feature settings (``features``, default the config's) and the acquisition effects."""
+        return make_sensor(volume, self.probe, self.features if features is None else features,
+                           probe=self.make_probe(), effects=self.make_effects())
+
+    def make_effects(self):
+        """The :class:`~sonoservo.imaging.effects.ImagingEffects` of ``imaging`` (None without)."""
+        from sonoservo.imaging.effects_spec import parse_imaging
+
+        fx = parse_imaging(self.imaging, self.imaging_dynamic_range_db, seed=self.seed)
+        return fx if fx else None
+
+    def imaging_fields(self) -> dict:
+        """result.json's record of the imaging effects and the robust law of the run."""
+        fx = self.make_effects()
+        return {"imaging": fx.spec() if fx is not None else "none", "weights": self.weights,
+                "intensity_model": self.intensity_model}
+
+    def robust_config(self):
+        """The law's :class:`~sonoservo.servo.robust.RobustConfig` (weights, intensity model)."""
+        from sonoservo.servo.robust import RobustConfig
+
+        return RobustConfig(weights=self.weights, intensity=self.intensity_model)
 
 
     def noise_models(self, sensor, rng):
@@ -178,6 +215,8 @@ def _record(trace, k, cmd, err, dt, dt_it):
     trace[k, "twist"] = se3.mm_deg_from_vector(cmd.twist)
     trace[k, "outside"] = cmd.outside
     trace[k, "iteration_ms"] = dt_it * 1e3
+    trace[k, "compensated_error"] = cmd.compensated_error
+    trace[k, "usable"] = cmd.usable
 
 
 def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | None = None,
@@ -198,9 +237,8 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
     ('converged', True)
     """
     cfg = config
-    fc = cfg.features
     if sensor is None:
-        sensor = make_sensor(volume, cfg.probe, fc, probe=cfg.make_probe())
+        sensor = cfg.make_sensor(volume)
     rng = np.random.default_rng(cfg.seed)
     pose_noise = cfg.noise_models(sensor, rng)
     sensor.reset()
@@ -211,12 +249,14 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
     T_ee_des = calib.ee_pose(T_des)
     # T: the end-effector pose (= the image pose the controller believes, nominal calibration)
     T = T_ee_des @ se3.pose_from_vector(np.asarray(cfg.initial_error))
-    servo = IntensityServo(sensor, ServoConfig(control=cfg.control, stop=cfg.stop, period=dt))
-    servo.set_desired(T_des)
+    servo = IntensityServo(sensor, ServoConfig(control=cfg.control, stop=cfg.stop, period=dt,
+                                               robust=cfg.robust_config()))
     robot = make_probe_robot(cfg.robot, T)
     contact = (Contact(sensor.probe, T_ee_des, cfg.force, cfg.contact_stiffness, cfg.force_noise,
                        cfg.force_gain, seed=int(rng.integers(2**31)))
                if cfg.force > 0 else None)
+    sensor.set_acquisition(0.0, *(contact.acquisition_state(T_ee_des) if contact is not None else (None, None)))
+    servo.set_desired(T_des)
     roi_v0 = sensor.probe.roi_offset[1] if contact is not None else 0
     nmax = cfg.stop.max_iter
     trace = Trace(TRACE_COLUMNS, nmax, groups=TRACE_GROUPS)
@@ -306,6 +346,8 @@ class _Loop:
             odo = se3.inv(M_prev) @ M        # differences of the noisy absolute poses
         else:
             odo = se3.inv(T_prev) @ T        # the robot's own (encoder) odometry
+        sensor.set_acquisition(k * cfg.period, *(self.contact.acquisition_state(T) if self.contact is not None
+                                                 else (None, None)))
         cmd = self.servo.step(calib.true_image_pose(T), odometry=odo)
         if self.initial_img is None:
             self.initial_img = self.servo.observation.image.copy()
@@ -336,4 +378,5 @@ def _extra(cfg, geometry, floors, contact, T_des, pose0) -> dict:
             "intensity_noise_variance": cfg.intensity_noise,
             "pose_noise": [cfg.pose_noise[0] * 1e3, float(np.rad2deg(cfg.pose_noise[1]))],
             "calibration_error": [float(x) for x in se3.mm_deg_from_vector(cfg.calibration_error)],
-            "initial_pose_error": [float(x) for x in se3.mm_deg_from_pose(se3.inv(T_des) @ pose0)]}
+            "initial_pose_error": [float(x) for x in se3.mm_deg_from_pose(se3.inv(T_des) @ pose0)],
+            **cfg.imaging_fields()}

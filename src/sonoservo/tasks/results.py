@@ -94,7 +94,7 @@ TWIST_COLUMNS = ["vx_mm_s", "vy_mm_s", "vz_mm_s", "wx_deg_s", "wy_deg_s", "wz_de
 #: the twist the one commanded (mm/s, deg/s, probe frame), outside the fraction of samples
 #: outside the volume
 TRACE_COLUMNS = (["iteration", "time_s", "visual_error", "sigma_mm"] + POSE_ERROR_COLUMNS + TWIST_COLUMNS
-                 + ["outside", "iteration_ms"])
+                 + ["outside", "iteration_ms", "compensated_error", "usable"])
 #: named groups of trace columns
 TRACE_GROUPS = {"pose_error": POSE_ERROR_COLUMNS, "twist": TWIST_COLUMNS}
 
@@ -156,7 +156,7 @@ TRACKING_TRACE_COLUMNS = (["iteration", "time_s", "phase", "visual_error", "corr
                  + ["target_" + a for a in _AX] + list(_AX) + list(_TW)
                  + ["vhat_" + a for a in _TW] + ["vtrue_" + a for a in _TW]
                  + ["gz_pixel", "gz_updated", "gz_ratio", "saturated", "outside", "iteration_ms",
-                    "force_n", "roi_shift_px"])
+                    "force_n", "roi_shift_px", "compensated_error", "usable"])
 _COL = {c: i for i, c in enumerate(TRACKING_TRACE_COLUMNS)}
 #: named groups of six trace columns
 TRACKING_TRACE_GROUPS = {"target": ["target_" + a for a in _AX], "pose_error": list(_AX), "twist": list(_TW),

@@ -77,7 +77,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from sonoservo import se3
-from sonoservo.features.sensor import FeatureConfig, Sensor, make_sensor
+from sonoservo.features.sensor import FeatureConfig, Sensor
 from sonoservo.imaging.probes import geometry_mm
 from sonoservo.servo.kalman import TargetVelocityKalman
 from sonoservo.servo.laws import ControlConfig
@@ -269,7 +269,7 @@ def _setup(volume, cfg: TrackingConfig, sensor) -> _Run:
     if len(fc.smoothing) > 1:  # the task starts at the goal: the finest σ of a schedule
         fc = dataclasses.replace(fc, smoothing=(fc.smoothing[-1],))
     if sensor is None:
-        sensor = make_sensor(volume, cfg.probe, fc, probe=cfg.make_probe())
+        sensor = cfg.make_sensor(volume, fc)
     elif sensor.kind != cfg.probe:
         raise ValueError(f"sensor: a {sensor.kind} probe sensor was given for a {cfg.probe} task")
     rng = np.random.default_rng(cfg.seed)
@@ -281,7 +281,8 @@ def _setup(volume, cfg: TrackingConfig, sensor) -> _Run:
     calib = CalibrationError(tuple(cfg.calibration_error))        # true image = ee · ΔT
     T_des = se3.pose_from_vector(np.asarray(cfg.desired_pose, float))    # desired image in F_v
     servo = IntensityServo(sensor, ServoConfig(control=cfg.control, period=dt, task="tracking",
-                                               stop=cfg.stop_config()), predictor=kf)
+                                               stop=cfg.stop_config(), robust=cfg.robust_config()), predictor=kf)
+    sensor.set_acquisition(0.0, cfg.force if cfg.force > 0 else None, 0.0 if cfg.force > 0 else None)
     servo.set_desired(T_des)
     n_pre = servo.n_open
     gstar = servo.desired_gradient
@@ -352,6 +353,8 @@ def _record(run: _Run, trace: Trace, k, t, phase, Mt, T_vol_ee, T_img, cmd, v, d
         trace[k, "gz_ratio"] = 1.0
     trace[k, "saturated"] = float(cmd.saturated)
     trace[k, "outside"] = cmd.outside
+    trace[k, "compensated_error"] = cmd.compensated_error
+    trace[k, "usable"] = cmd.usable
     trace[k, "iteration_ms"] = dt_it * 1e3
     if run.contact is not None:
         trace[k, "force_n"] = run.contact.last_force
@@ -396,6 +399,8 @@ def _loop(run: _Run, progress):
                     # d(penetration)/dt
                     tt = np.full(6, np.nan)
                     tt[1] = v_prev[1] - (run.contact.last_force - f_prev) / (run.contact.k_hat * dt)
+            run.sensor.set_acquisition(max(t, 0.0), *(run.contact.acquisition_state(T_vol_ee)
+                                                      if run.contact is not None else (None, None)))
             cmd = servo.step(T_img, odometry=odo, applied_twist=v_prev, target_twist=tt)
             v, reason, message = cmd.twist, cmd.reason, cmd.message
             if reason is None and run.contact is not None and phase:
@@ -508,7 +513,6 @@ def _result(run: _Run, trace, nrows, reason, message, t_lost, T_img) -> Tracking
         max_err = rms_err = np.zeros(6)
         max_C = rms_C = 0.0
         tracked = 0.0
-    n_track = cfg.n_iterations
     final_img = (sensor.observe(T_img, gradient=False).image.copy() if T_img is not None   # the last image seen
                  else desired_img.copy())
     sensor.reset()
@@ -528,7 +532,7 @@ def _result(run: _Run, trace, nrows, reason, message, t_lost, T_img) -> Tracking
         "noise_floor": noise_floor, "intensity_noise_variance": cfg.intensity_noise,
         "pose_noise": [cfg.pose_noise[0] * 1e3, float(np.rad2deg(cfg.pose_noise[1]))],
         "calibration_error": [float(x) for x in se3.mm_deg_from_vector(cfg.calibration_error)],
-        "saturated_fraction": n_sat / max(n_loop, 1),
+        "saturated_fraction": n_sat / max(n_loop, 1), **cfg.imaging_fields(),
         "force_n": cfg.force,
         "median_iteration_ms": float(np.median(tr[:, col["iteration_ms"]])) if len(tr) else None,
         "max_target_speed_mm_s": float(np.linalg.norm(vt[:, :3], axis=1).max()),
