@@ -313,12 +313,15 @@ def _read_mha(path: Path, orientation) -> Sequence:
     dims = _mha_ints(path, hdr, "DimSize", nd)
     kinds = hdr.get("Kinds", "").split()
     frames_given = any(k.startswith("Seq_Frame") for k in hdr)
+    if nd not in (2, 3):
+        raise SequenceError(f"{src}: NDims = {nd} (Kinds {' '.join(kinds) or 'not given'}): a sequence of 2-D "
+                            "frames is expected (NDims = 3, Kinds = domain domain list)")
+    if kinds and len(kinds) != nd:
+        raise SequenceError(f"{src}: Kinds = {' '.join(kinds)}: {len(kinds)} entries for NDims = {nd}")
+    _check_kinds(kinds, nd, src, "Kinds")
     if nd == 3 and dims[2] > 1 and not frames_given:   # PLUS writes 'Kinds = domain domain list' on volumes too
         raise SequenceError(f"{src}: a 3-D image ({' × '.join(map(str, dims))}) without per-frame fields "
                             "(Seq_Frame…): a volume (e.g. a reconstruction), not a PLUS sequence" + _VOLUME_HINT)
-    if nd not in (2, 3) or (kinds and len(kinds) != nd):
-        _check_kinds(kinds, max(nd, 4), src, "Kinds")
-    _check_kinds(kinds, nd, src, "Kinds")
     channels = int(hdr.get("ElementNumberOfChannels", "1") or 1)
     if channels != 1:
         raise SequenceError(f"{src}: ElementNumberOfChannels = {channels}; scalar (grey-level) frames are expected")
