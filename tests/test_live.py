@@ -42,6 +42,8 @@ from sonoservo.servo.stops import StopReason
 ERR_MM_DEG = (1.0, 1.5, 0.0, 1.5, 0.0, 1.0)
 ERR = tuple(np.concatenate([np.array(ERR_MM_DEG[:3]) * 1e-3, np.deg2rad(ERR_MM_DEG[3:])]))
 IMAGE = (96, 96)  # the small phantom is 96 × 96 × 64 voxels of 0.6 mm
+_P0, _T0 = LIVE_TRACE_COLUMNS.index("pose_x_mm"), LIVE_TRACE_COLUMNS.index("true_tx_mm")
+POSE_COLS, TRUE_COLS = slice(_P0, _P0 + 6), slice(_T0, _T0 + 6)  # measured pose, true error
 
 
 def live_config(max_iter, **kw):
@@ -95,7 +97,7 @@ def test_loop_closes_over_serve_sim(small_phantom):
     assert np.linalg.norm(e1[:3]) < 0.4 * np.linalg.norm(e0[:3])
     assert np.linalg.norm(e1[3:]) < 0.4 * np.linalg.norm(e0[3:])
     # the measured pose columns are the received ProbeToReference (= the error here)
-    np.testing.assert_allclose(tr[:, 21:27], tr[:, 27:33], atol=1e-3)
+    np.testing.assert_allclose(tr[:, POSE_COLS], tr[:, TRUE_COLS], atol=1e-3)
     # the server moved by the commands it received
     assert stats is not None and stats["commands"] >= res.iterations and stats["invalid_commands"] == 0
     assert np.linalg.norm(stats["final_error"][:3]) < 0.5 * np.linalg.norm(ERR_MM_DEG[:3])
@@ -356,5 +358,5 @@ def test_local_loop_with_a_given_desired_image_and_a_slow_start(small_phantom, m
     assert np.linalg.norm(se3.mm_deg_from_pose(robot.pose())[:3]) < 0.5 * np.linalg.norm(ERR_MM_DEG[:3])
     s = res.summary()
     assert s["pose_error_source"] == "none" and s["final_pose_error"] is None
-    assert np.all(np.isnan(res.trace[:, 4:10])) and np.all(np.isfinite(res.trace[:, 21:27]))
+    assert np.all(np.isnan(res.trace[:, 4:10])) and np.all(np.isfinite(res.trace[:, POSE_COLS]))
     json.dumps(s)  # JSON-ready

@@ -29,6 +29,7 @@ pyigtl = pytest.importorskip("pyigtl")
 
 from sonoservo.bridges.igtl_wire import WireFault, pack_header, read_message  # noqa: E402
 from sonoservo.cli import main  # noqa: E402
+from sonoservo.tasks.live import LIVE_TRACE_COLUMNS  # noqa: E402
 
 ERR_MM_DEG = (1.0, 1.5, 0.0, 1.5, 0.0, 1.0)  # as tests/test_live.py: in the basin on the small phantom
 ENV = dict(os.environ, NUMBA_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
@@ -331,7 +332,8 @@ def test_each_client_gets_its_own_desired_view(tmp_path, capfd):
         res = json.loads((out / "result.json").read_text())
         assert res["reason"] in ("converged", "iteration_limit") and res["pose_error_source"] == "ErrorToDesired"
         trace = np.loadtxt(out / "trace.csv", delimiter=",", skiprows=1)
-        e0 = trace[0, 27:33]  # the true error published by serve-sim at the first servo frame
+        t0 = LIVE_TRACE_COLUMNS.index("true_tx_mm")
+        e0 = trace[0, t0:t0 + 6]  # the true error published by serve-sim at the first servo frame
         np.testing.assert_allclose(e0, ERR_MM_DEG, atol=0.1)  # it started at the start view
         e1 = np.asarray(res["final_pose_error"])
         assert np.linalg.norm(e1[:3]) < 0.3 * np.linalg.norm(ERR_MM_DEG[:3]), e1
