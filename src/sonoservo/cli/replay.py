@@ -40,6 +40,19 @@ no tracked pose, no pixels, a frame index out of range, bad options); 3 a fault;
 """
 
 
+#: the on-line estimator's options (those of `sonoservo run`, without an open-loop start)
+_ESTIMATOR = (
+    ("--n-ls", {"type": int, "default": 3, "help": "window N_LS of the on-line estimator (default: %(default)s)"}),
+    ("--beta", {"type": float, "default": 0.9,
+                "help": "forgetting factor β in (0, 1] of the on-line estimator (default: %(default)s)"}),
+    ("--d0", {"type": float, "default": None, "metavar": "MM",
+              "help": "elevation motion (mm) between two gz samples of the estimator (default: one pixel)"}),
+    ("--online-reference", {"default": "keyframe", "choices": ["keyframe", "previous"],
+                            "help": "the estimator compares with the image at its last gz update (keyframe) "
+                                    "or with the previous image (default: %(default)s)"}),
+)
+
+
 def register(sub):
     p = sub.add_parser("replay", help="the servo run offline on a recorded tracked sequence (PLUS file)",
                        description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -65,13 +78,8 @@ def register(sub):
     g.add_argument("--smoothing", default="4", metavar="MM[,MM...]",
                    help=C.SMOOTHING_HELP + "; each image is filtered in-plane with the finest σ of a list "
                         "(default: %(default)s)")
-    g.add_argument("--n-ls", type=int, default=3, help="on-line estimator window N_LS (default: %(default)s)")
-    g.add_argument("--beta", type=float, default=0.9,
-                   help="on-line estimator forgetting factor β in (0, 1] (default: %(default)s)")
-    g.add_argument("--d0", type=float, default=None, metavar="MM",
-                   help="on-line estimator: elevation motion (mm) between gz samples (default: one pixel)")
-    g.add_argument("--online-reference", default="keyframe", choices=["keyframe", "previous"],
-                   help="on-line gz estimator reference image (default: %(default)s)")
+    for flag, kw in _ESTIMATOR:
+        g.add_argument(flag, **kw)
     g.add_argument("--black-level", type=float, default=0.0, metavar="GREY",
                    help="grey level at or below which a pixel is 'no echo' (default: %(default)s)")
     g = p.add_argument_group("control law")
