@@ -332,11 +332,11 @@ class ImagingEffects:
         sh = self.of(Shadow)
         if not sh:
             return None
-        key = (id(volume), volume.data.shape)
-        if key not in self._fields:
+        hit = self._fields.get(id(volume))
+        if hit is None or hit[0] is not volume:     # the volume is kept: its id is not reused
             data = sum(s.field(volume).data.astype(np.float32) for s in sh)
-            self._fields[key] = Volume(np.ascontiguousarray(data, np.float32), volume.spacing)
-        return self._fields[key]
+            hit = self._fields[id(volume)] = (volume, Volume(np.ascontiguousarray(data, np.float32), volume.spacing))
+        return hit[1]
 
     def bind(self, volume: Volume, probe, frames: Frames) -> "EffectBinding":
         """Precompute what the effects need for the window ``frames`` of ``probe`` in ``volume``."""
@@ -390,7 +390,9 @@ class EffectBinding:
             from sonoservo.imaging.effects_spec import scan_lines
 
             self.lines = scan_lines(probe, frames, self.depth, self.R)
-            self._abuf = np.empty((self.lines.frames.n_frames, self.lines.frames.nv, self.lines.frames.nu), np.float32)
+            lf = self.lines.frames
+            self._abuf = np.empty((lf.n_frames, lf.nv, lf.nu), np.float32)
+            self._cbuf = np.empty_like(self._abuf)
             self.amax = float(self.att.data.max()) or 1.0
             self.bright = max((s.bright for s in fx.of(Shadow) if s.bright is not None), default=None)
 
@@ -446,7 +448,7 @@ class EffectBinding:
         dens = render_frames(self.att, T, ln.frames, out=self._abuf).images
         np.maximum(dens, 0.0, out=dens)
         dens *= ln.valid
-        cum = np.cumsum(dens, axis=ln.axis, dtype=np.float32)
+        cum = np.cumsum(dens, axis=ln.axis, out=self._cbuf)
         cum -= 0.5 * dens
         cum *= np.float32(2.0 * ln.step * self.k)   # two-way dB → grey
         A, a = ln.at_pixels(cum), ln.at_pixels(dens)
