@@ -272,3 +272,21 @@ def test_task_configs_refuse_bad_imaging_and_robust_settings():
         PositioningConfig(weights="tukey+huber")
     with pytest.raises(ValueError, match="intensity"):
         PositioningConfig(intensity_model="linear")
+
+
+def test_confidence_weights_are_eroded_by_the_prefilter_reach():
+    """Pixels that the pre-filter mixed with a lost scan line are not trusted either: the weight
+    map is eroded over confidence_erosion × σ."""
+    from sonoservo.servo.robust import RobustLaw
+
+    rng = np.random.default_rng(2)
+    img = (100 + 20 * rng.standard_normal((30, 40))).astype(np.float32)
+    img[:, :10] = 3.0                                   # ten lost scan lines
+    s = img.reshape(-1)
+    y = np.repeat(np.arange(30) * 0.5e-3, 40).astype(np.float32)
+    law = RobustLaw(RobustConfig(weights="confidence"), s.size, (30, 40), 0.5e-3)
+    w0 = law.prepare(s, np.zeros_like(s), s, y, sigma=0.0).reshape(30, 40).copy()
+    w1 = law.prepare(s, np.zeros_like(s), s, y, sigma=1e-3).reshape(30, 40)   # r = 2σ = 4 pixels
+    assert w0[:, :10].max() < 0.1 and w0[:, 12:].min() > 0.9
+    assert w1[:, 10:14].max() < 0.1 and w1[:, 15:].min() > 0.9
+    assert law.usable < 0.7

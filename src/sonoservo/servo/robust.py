@@ -68,7 +68,10 @@ class RobustConfig:
     confidence_beta : attenuation of the confidence per grey level of excess echo and metre
         of depth (1/(grey·m)); confidence_floor : the grey level of "no echo" (noise);
         confidence_smooth : depth (m) over which the echo level is averaged;
-        confidence_reflector : echo (× the tissue's median echo) above which a reflector attenuates.
+        confidence_reflector : echo (× the tissue's median echo) above which a reflector attenuates;
+        confidence_erosion : the map is eroded (a minimum filter) over this many pre-filter σ, so
+        that the pixels the pre-filter mixed with a shadow or a lost scan line are not trusted
+        either (0: no erosion).
     min_usable : the run stops (``UNUSABLE_IMAGE``) when the mean weight of the ROI
         falls below this fraction (0 disables).
 
@@ -85,6 +88,7 @@ class RobustConfig:
     confidence_floor: float = 8.0
     confidence_smooth: float = 1.5e-3
     confidence_reflector: float = 1.5
+    confidence_erosion: float = 2.0
     min_usable: float = 0.25
 
     def __post_init__(self):
@@ -100,6 +104,8 @@ class RobustConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"RobustConfig.{name} must be > 0, got {v!r}")
+        if not (math.isfinite(self.confidence_erosion) and self.confidence_erosion >= 0):
+            raise ValueError(f"RobustConfig.confidence_erosion must be ≥ 0 (pre-filter σ), got {self.confidence_erosion!r}")
         if not (0.0 <= self.min_usable < 1.0):
             raise ValueError(f"RobustConfig.min_usable must be in [0, 1), got {self.min_usable!r}")
 
@@ -322,9 +328,9 @@ class RobustLaw:
         np.subtract(e, (th @ P).astype(np.float32), out=self._r)
         return self._r
 
-    def prepare(self, s, e, image, y):
+    def prepare(self, s, e, image, y, sigma: float = 0.0):
         """The weights of this step (None when there are none) from the features s, the error
-        e (N,), the ROI image (the feature shape) and the depths y (N,, m)."""
+        e (N,), the ROI image (the feature shape), the depths y (N,, m) and the pre-filter σ (m)."""
         cfg = self.cfg
         if self.m:
             photometric_columns(cfg.intensity, s, y, out=self._P)
@@ -335,6 +341,12 @@ class RobustLaw:
             for k in range(planes.shape[0]):
                 confidence_map(planes[k], self.pixel_size, cfg.confidence_beta, cfg.confidence_floor,
                                cfg.confidence_smooth, cfg.confidence_reflector, out=conf[k])
+            r = int(math.ceil(cfg.confidence_erosion * sigma / self.pixel_size))
+            if r > 0:
+                from scipy.ndimage import minimum_filter
+
+                size = (1,) * (conf.ndim - 2) + (2 * r + 1, 2 * r + 1)
+                conf[...] = minimum_filter(conf, size=size, mode="nearest")
             w = self.w
             w[:] = conf.reshape(-1)
             self.dead_columns = float(np.mean(conf.max(axis=-2) < 0.1))

@@ -531,7 +531,7 @@ class IntensityServo:
         cc = self.cfg.control
         sensor = self.sensor
         H, b = self._H, self._b
-        w = rl.prepare(ob.s, e, ob.s, sensor.y)
+        w = rl.prepare(ob.s, e, ob.s, sensor.y, sensor.sigma)
         rc = self.cfg.robust
         if rc.min_usable > 0 and rl.usable < rc.min_usable:
             return None, StopReason.UNUSABLE_IMAGE, rl.unusable_message(), float("nan"), False
