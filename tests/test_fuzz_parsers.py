@@ -412,6 +412,8 @@ _VALUES = st.sampled_from([b"", b"0", b"-1", b"nan", b"inf", b"1e30", b"99999 99
 
 @FAST
 @given(fmt=st.sampled_from([f for f in _FORMATS if f[0] in _FIELDS]), which=st.integers(0, 7), value=_VALUES)
+@example(fmt=(".mha", True), which=3, value=b"-1")  # NDims = -1: SimpleITK itself crashed (segfault)
+@example(fmt=(".mha", False), which=0, value=b"99999 99999 99999")
 def test_volume_header_field_corrupted(volume_files, tmp_path, fmt, which, value):
     def mutate(raw, suffix):
         key = _FIELDS[suffix][which]
