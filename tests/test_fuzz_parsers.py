@@ -24,8 +24,9 @@ from sonoservo.sim import motion_spec as MS
 from sonoservo.sim.motion import AXES, Motion, SinusoidalMotion, TrajectoryMotion
 from sonoservo.studies import domain_store as DS
 
-FAST = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-FEW = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+_QUIET = {"deadline": None, "database": None, "suppress_health_check": [HealthCheck.function_scoped_fixture]}
+FAST = settings(max_examples=150, **_QUIET)
+FEW = settings(max_examples=100, **_QUIET)
 
 #: text made of the characters the parsers care about, and some they do not
 NUMBERISH = st.text(alphabet="0123456789.,-+eExX× naifINF_\t", max_size=30)
