@@ -284,3 +284,18 @@ def test_force_tracking_stops_when_the_contact_is_lost(phantom, probe):
         TrackingConfig(force=-1.0)
     with pytest.raises(ValueError, match="ROI"):
         TrackingConfig(probe="matrix", force=1.0)
+
+
+def test_tracking_refuses_a_motion_it_cannot_see(capsys):
+    """A sinusoid faster than half the control rate, or a profile that starts after the tracked
+    time, is refused by the task config and by the CLI (exit 2, one line naming --motion)."""
+    from sonoservo.cli import main
+    from sonoservo.tasks.tracking import TrackingConfig
+
+    with pytest.raises(ValueError, match="half the control rate"):
+        TrackingConfig(motion="sin:ty=5mm,period=0.05s", period=0.04, duration=2.0)
+    with pytest.raises(ValueError, match="motion"):
+        TrackingConfig(motion="sin:ty=5mm,period=2s,start=5s", period=0.04, duration=2.0)
+    assert main(["tracking", "--motion", "sin:ty=5mm,period=0.05s", "--out", "/nonexistent-never-made"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--motion" in err[0] and "Traceback" not in err[0]

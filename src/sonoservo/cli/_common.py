@@ -312,6 +312,9 @@ def add_force_options(g):
     g.add_argument("--force-gain", type=float, default=3.0, help="force-control gain λ_f in 1/s (default: %(default)s)")
     g.add_argument("--stiffness", type=float, default=1000.0,
                    help="simulated tissue contact stiffness, N/m (default: %(default)s)")
+    g.add_argument("--desired-force", type=float, default=None, metavar="NEWTONS",
+                   help="the contact force under which the desired image was acquired, for the force-"
+                        "dependent imaging effects (--imaging compression:…) (default: the --force set point)")
 
 
 def force_kwargs(args) -> dict:
@@ -319,8 +322,10 @@ def force_kwargs(args) -> dict:
     check_numbers(args, [
         ("--force", lambda v: math.isfinite(v) and v >= 0, "a contact force ≥ 0 N (0 = no force control)"),
         ("--force-gain", _finite_pos, "a force gain λ_f > 0 (1/s)"),
-        ("--stiffness", _finite_pos, "a contact stiffness > 0 N/m")])
-    return {"force": args.force, "force_gain": args.force_gain, "contact_stiffness": args.stiffness}
+        ("--stiffness", _finite_pos, "a contact stiffness > 0 N/m"),
+        ("--desired-force", lambda v: math.isfinite(v) and v >= 0, "a contact force ≥ 0 N")])
+    return {"force": args.force, "force_gain": args.force_gain, "contact_stiffness": args.stiffness,
+            "desired_force": args.desired_force}
 
 
 # One odometry vocabulary for every command: what the on-line gz estimator is told about the

@@ -101,7 +101,7 @@ def build_config(args):
     if not (args.duration >= 0 and np.isfinite(args.duration)):
         raise ValueError(f"--duration must be ≥ 0 s, got {args.duration}")
     fc = C.feature_config(args, args.probe)
-    motion = parse_motion(args.motion)
+    motion = parse_motion(args.motion, period=args.period, duration=args.duration)
     q = _mm_deg_pair(args.kalman_q, "--kalman-q", 2)
     r = _mm_deg_pair(args.kalman_r, "--kalman-r", 2)
     if min(r) <= 0:

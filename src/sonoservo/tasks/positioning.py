@@ -13,6 +13,7 @@ Every run ends with a :class:`~sonoservo.servo.stops.StopReason`; the per-iterat
 from __future__ import annotations
 
 import functools
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -69,7 +70,9 @@ class SetupConfig:
         of kind ``probe``); None → the paper's probe of that kind (:meth:`make_probe`).
     imaging : acquisition effects of the simulated scanner, an ``--imaging`` spec
         (docs/MODEL.md §10, e.g. ``"gain:drift=6dB,period=10s+shadow:rib"``; ``"none"``);
-        imaging_dynamic_range_db : the log compression's dynamic range the gains act on (dB).
+        imaging_dynamic_range_db : the log compression's dynamic range the gains act on (dB);
+        desired_force : the contact force (N) under which the desired image was acquired, for
+        the effects that depend on it (compression); None: the set point ``force``.
     weights, intensity_model : the robust law (docs/MODEL.md §11): ``"none"``, ``"huber"``,
         ``"tukey"``, ``"confidence"`` or ``"tukey+confidence"``…; ``"constant"``, ``"gain"``,
         ``"affine"`` or ``"affine+depth"``.
@@ -89,6 +92,7 @@ class SetupConfig:
     probe_model: object = None
     imaging: str = "none"
     imaging_dynamic_range_db: float = 60.0
+    desired_force: float | None = None
     weights: str = "none"
     intensity_model: str = "constant"
 
@@ -117,6 +121,8 @@ class SetupConfig:
             raise ValueError("force control shifts the ROI inside the image: use the 2d or motorized probe")
         if not (self.contact_stiffness > 0 and self.force_gain > 0 and self.force_noise >= 0):
             raise ValueError("contact_stiffness (N/m) and force_gain (1/s) must be > 0, force_noise (N) ≥ 0")
+        if self.desired_force is not None and not (math.isfinite(self.desired_force) and self.desired_force >= 0):
+            raise ValueError(f"desired_force is the contact force of the desired image in N, ≥ 0, got {self.desired_force}")
         self.make_effects()    # the spec is read (and refused) now, not in the loop
         self.robust_config()
 
@@ -137,7 +143,7 @@ class SetupConfig:
         """result.json's record of the imaging effects and the robust law of the run."""
         fx = self.make_effects()
         return {"imaging": fx.spec() if fx is not None else "none", "weights": self.weights,
-                "intensity_model": self.intensity_model}
+                "intensity_model": self.intensity_model, "desired_force_n": self.desired_force}
 
     def robust_config(self):
         """The law's :class:`~sonoservo.servo.robust.RobustConfig` (weights, intensity model)."""
@@ -255,7 +261,8 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
     contact = (Contact(sensor.probe, T_ee_des, cfg.force, cfg.contact_stiffness, cfg.force_noise,
                        cfg.force_gain, seed=int(rng.integers(2**31)))
                if cfg.force > 0 else None)
-    sensor.set_acquisition(0.0, *(contact.acquisition_state(T_ee_des) if contact is not None else (None, None)))
+    f_des, tilt_des = contact.acquisition_state(T_ee_des) if contact is not None else (None, None)
+    sensor.set_acquisition(0.0, cfg.desired_force if cfg.desired_force is not None else f_des, tilt_des)
     servo.set_desired(T_des)
     roi_v0 = sensor.probe.roi_offset[1] if contact is not None else 0
     nmax = cfg.stop.max_iter

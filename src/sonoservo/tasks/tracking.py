@@ -93,7 +93,7 @@ from sonoservo.tasks.results import TrackingResult, _AX, _COL, _TW  # noqa: F401
 from sonoservo.tasks.trace import Trace
 from sonoservo.imaging.volume import Volume
 from sonoservo.sim.motion import Motion, SinusoidalMotion, StaticMotion, twist_in_frame
-from sonoservo.sim.motion_spec import parse_motion
+from sonoservo.sim.motion_spec import check_motion, parse_motion
 
 __all__ = ["TrackingConfig", "TrackingResult", "run_tracking", "TRACE_COLUMNS", "FIG9_MOTION",
            "proportional_lag"]
@@ -190,6 +190,8 @@ class TrackingConfig(SetupConfig):
             raise ValueError(f"duration must be ≥ 0 s, got {self.duration}")
         if not (np.isfinite(self.period) and self.period > 0):
             raise ValueError(f"period must be > 0 s, got {self.period}")
+        # a motion faster than half the control rate, or outside the tracked time, is not seen
+        check_motion(self.motion, self.period, self.duration, "motion")
         dp = np.asarray(self.desired_pose, dtype=float)
         if dp.shape != (6,) or not np.all(np.isfinite(dp)):
             raise ValueError(f"desired_pose must be 6 finite numbers (t m, θu rad), got {self.desired_pose}")
@@ -282,7 +284,8 @@ def _setup(volume, cfg: TrackingConfig, sensor) -> _Run:
     T_des = se3.pose_from_vector(np.asarray(cfg.desired_pose, float))    # desired image in F_v
     servo = IntensityServo(sensor, ServoConfig(control=cfg.control, period=dt, task="tracking",
                                                stop=cfg.stop_config(), robust=cfg.robust_config()), predictor=kf)
-    sensor.set_acquisition(0.0, cfg.force if cfg.force > 0 else None, 0.0 if cfg.force > 0 else None)
+    f_des = cfg.desired_force if cfg.desired_force is not None else (cfg.force if cfg.force > 0 else None)
+    sensor.set_acquisition(0.0, f_des, 0.0 if f_des is not None else None)
     servo.set_desired(T_des)
     n_pre = servo.n_open
     gstar = servo.desired_gradient
