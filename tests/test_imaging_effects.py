@@ -361,3 +361,23 @@ def test_spec_round_trip_property(g, period, phase, at, slope, frac, side, k, de
     fx = ImagingEffects([GainDrift(g, period, phase), GainStep(g, at), TGC(slope, at_s=at),
                          ContactLoss(fraction=frac, side=side), Compression(stiffness=k, decay=decay)])
     _same(parse_imaging(fx.spec()), fx)
+
+
+def test_view_shows_the_imaging_effects(tmp_path):
+    """`sonoservo view --imaging` renders the image a task's sensor sees: the rib's shadow
+    darkens columns of the default phantom's image, a gain step after --time brightens it."""
+    from sonoservo.cli import main
+
+    def view(*extra):
+        out = tmp_path / f"v{len(list(tmp_path.iterdir()))}.npy"
+        assert main(["view", "--phantom-size", "small", "--image-size", "90x90", "--roi-size", "60x60",
+                     "--out", str(out.with_suffix(".png")), "--image", str(out), *extra]) == 0
+        return np.load(out)
+
+    plain = view()
+    shadow = view("--imaging", "shadow:rib")
+    gain = view("--imaging", "gain:step=6dB,at=1s", "--time", "2")
+    early = view("--imaging", "gain:step=6dB,at=1s", "--time", "0.5")
+    cols = (plain - shadow).mean(axis=0)
+    assert cols.max() > 20 and np.sort(cols)[len(cols) // 2] < 1.0   # some columns darkened, most not
+    assert (gain - plain).mean() > 10 and np.allclose(early, np.clip(plain, 0, 255), atol=1e-3)

@@ -176,6 +176,7 @@ def write_run_video(res, sensor, path, period=0.04, max_frames=200):
     frames = []
     for k in list(range(0, n, step)) + [n - 1]:
         T = res.poses[k]
+        sensor.set_acquisition(k * period)   # the time-dependent imaging effects of that frame
         full = sensor.full_image(T)
         ob = sensor.observe(T, gradient=False)
         diff = np.clip(difference_image(ob.image, res.desired_roi), 0, 255).astype(np.uint8)

@@ -28,10 +28,21 @@ def register(sub):
     p.add_argument("--out", required=True, metavar="PNG", help="output figure (PNG)")
     p.add_argument("--image", default=None, metavar="FILE.npy",
                    help="also save the rendered probe image as float32 [row v, column u]")
+    p.add_argument("--imaging", default="none", metavar="SPEC",
+                   help="the simulated scanner's acquisition effects (as on positioning: e.g. shadow:rib, "
+                        "gain:step=6dB, contact:loss=0.2, compression:stiffness=1000N/m) (default: none)")
+    p.add_argument("--time", type=float, default=0.0, metavar="S",
+                   help="the time of the image for time-dependent effects (gain drift, steps), s (default: 0)")
+    p.add_argument("--force", type=float, default=None, metavar="NEWTONS",
+                   help="the contact force for force-dependent effects (compression), N (default: none)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    import math
+
+    from sonoservo.features.sensor import FeatureConfig, Sensor
+    from sonoservo.imaging.effects_spec import parse_imaging
     from sonoservo.imaging.probes import Probe2D
     from sonoservo.imaging.render import render_frames
 
@@ -43,9 +54,16 @@ def run(args) -> int:
         C.check_output_file(args.image, "--image", (".npy",))
     probe = Probe2D(width=w, height=h, pixel_size=ps, roi_size=(min(rw, w), min(rh, h)))
     T = pose_from_mm_deg(parse_pose(args.pose, "--pose"))
+    fx = parse_imaging(args.imaging)
+    C.check_numbers(args, [("--time", math.isfinite, "a time in s"),
+                           ("--force", lambda v: math.isfinite(v) and v >= 0, "a contact force ≥ 0 N")])
     volume = C.load_volume_arg(args)
     r = render_frames(volume, T, probe.frames(full=True))
     img = r.images[0]
+    if fx:   # the same effects as a task's sensor applies to its renders
+        sensor = Sensor(volume, probe, FeatureConfig(gradient="filters", smoothing=(0.0,)), effects=fx)
+        sensor.set_acquisition(args.time, args.force, 0.0 if args.force is not None else None)
+        img = sensor.full_image(T)
     if args.image:
         np.save(args.image, img.astype(np.float32))
     draw_view(volume, probe, T, img, args.out, outside=r.outside)
