@@ -46,7 +46,8 @@ import numpy as np
 
 from sonoservo.servo.laws import scaled_solve
 
-__all__ = ["measure_target_velocity", "target_velocity_from_normal_equations", "TargetVelocityKalman"]
+__all__ = ["measure_target_velocity", "target_velocity_from_normal_equations", "TargetVelocityKalman",
+           "DelayPredictor"]
 
 
 def target_velocity_from_normal_equations(H: np.ndarray, Lt_ds: np.ndarray, dt: float,
@@ -198,6 +199,7 @@ class TargetVelocityKalman:
         self.P = np.zeros((6, self.order, self.order))
         self.initialized = False
         self.n_updates = 0
+        self.t = None        # time (s) of the state, for the timestamped steps (update_at)
 
     # -- filter steps ------------------------------------------------------------------
     def predict(self) -> None:
@@ -206,6 +208,65 @@ class TargetVelocityKalman:
             return
         self.x = self.x @ self.F.T
         self.P = self.F @ self.P @ self.F.T + self.Q
+
+    def _transition(self, dt: float):
+        """(F, Q) of a time update by ``dt`` seconds (the model of the class docstring)."""
+        if self.order == 2:
+            F = np.array([[1.0, dt], [0.0, 1.0]])
+            Q1 = np.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]])
+        else:
+            F, Q1 = np.array([[1.0]]), np.array([[dt]])
+        return F, self.q[:, None, None] * Q1[None]
+
+    def predict_by(self, dt: float) -> None:
+        """Time update by ``dt`` ≥ 0 seconds (irregular sampling, missing frames)."""
+        if not self.initialized or dt <= 0:
+            return
+        F, Q = self._transition(float(dt))
+        self.x = self.x @ F.T
+        self.P = F @ self.P @ F.T + Q
+
+    def update_at(self, t: float, v_meas) -> None:
+        """Feed one measurement (6,) of the target twist taken at time ``t`` (s): the state is
+        predicted from its own time by the actual Δt, then corrected (NaN components: no
+        correction on those axes). Times must not decrease.
+
+        >>> kf = TargetVelocityKalman(0.04, q=1e-2, r=1e-6)
+        >>> kf.update_at(0.0, np.full(6, 0.01)); kf.update_at(0.1, np.full(6, 0.02))
+        >>> bool(kf.estimate_at(0.2)[0] > 0.02)       # accelerating: predicted beyond the last
+        True
+        """
+        t = float(t)
+        z = np.asarray(v_meas, dtype=float).reshape(-1)
+        if z.shape != (6,):
+            raise ValueError(f"v_meas: expected a twist of shape (6,), got {np.shape(v_meas)}")
+        mask = np.isfinite(z)
+        if not self.initialized:
+            if not mask.all():
+                return
+            self.x[:, 0] = z
+            self.P[:, 0, 0] = self.r
+            if self.order == 2:
+                self.P[:, 1, 1] = self.p0_acceleration
+            self.initialized = True
+        else:
+            if self.t is not None and t < self.t - 1e-9:
+                raise ValueError(f"update_at: measurement time {t} s is before the state's {self.t} s")
+            self.predict_by(t - self.t if self.t is not None else 0.0)
+            if mask.any():
+                self._correct(np.where(mask, z, 0.0), mask)
+        self.t = t
+        self.n_updates += 1
+
+    def estimate_at(self, t: float) -> np.ndarray:
+        """Target twist (6,) predicted at time ``t`` (s) from the last :meth:`update_at`
+        (zeros before any measurement)."""
+        if not self.initialized:
+            return np.zeros(6)
+        v = self.x[:, 0].copy()
+        if self.order == 2 and self.t is not None:
+            v += (float(t) - self.t) * self.x[:, 1]
+        return v
 
     def _correct(self, z: np.ndarray, mask: np.ndarray) -> None:
         S = self.P[:, 0, 0] + self.r  # (6,)
@@ -279,3 +340,83 @@ class TargetVelocityKalman:
             f"predict_ahead={self.predict_ahead}, order={self.order})"
         )
 
+
+
+class DelayPredictor:
+    """The Smith-predictor-like prediction of a delayed loop (docs/MODEL.md §12), the servo's
+    ``predictor`` when images carry timestamps.
+
+    An image acquired at ``t_img`` gives the error e(t_img); the command computed from it acts
+    from ``t_act`` (≥ t_img: image latency, computation, command latency). With x = L̂⁺e the
+    pose of the probe relative to the target (§8.3: ṡ = L (v_p − v_target)), over
+    [t_img, t_act] the probe moves by Δp (``probe_motion``: known from the robot's odometry and
+    the commands in flight, (6,) in the probe frame of the image) and the target by
+    ∫ v̂_target dt ≈ τ·v̂((t_img + t_act)/2), τ = t_act − t_img (exact for a linearly varying
+    twist). The law at the time the command acts is then
+
+        v = −λ L̂⁺e − λ (Δp − τ v̂_mid) + v̂_target(t_act + (n_a − ½) dt),
+
+    n_a = ``kalman.predict_ahead`` (1: the middle of the period the command acts over).
+    Without the filter (``kalman=None``) v̂ = 0: the probe's own motion only (positioning);
+    with ``compensate=False`` the latency is not compensated (Δp = τ = 0, v̂ taken at the
+    image time as if it were current): the "no prediction" reference.
+
+    The filter is fed timestamped measurements (:meth:`measure`): the mean target twist over
+    two consecutive used frames, at the middle of their interval, so that the Kalman filter
+    predicts by the actual Δt (irregular sampling, missing frames) and updates only on a new
+    frame.
+
+    >>> p = DelayPredictor(None, period=0.04)
+    >>> ff, corr = p.terms(0.0, 0.1, np.array([1e-3, 0, 0, 0, 0, 0]), gain=2.0)
+    >>> float(corr[0])                                # −λ Δp: the probe already moved 1 mm
+    -0.002
+    """
+
+    def __init__(self, kalman: TargetVelocityKalman | None, period: float, compensate: bool = True):
+        self.kalman = kalman
+        self.period = float(period)
+        self.compensate = bool(compensate)
+        self.reset()
+
+    @property
+    def measures(self) -> bool:
+        """Whether the servo must measure the target twist (a filter is present)."""
+        return self.kalman is not None
+
+    def reset(self) -> None:
+        if self.kalman is not None:
+            self.kalman.reset()
+        self.n = 0
+        self.delay_sum = 0.0
+        self.delay_max = 0.0
+
+    def update(self, v_meas) -> np.ndarray:
+        """The untimed protocol of the servo's predictor (one call per period)."""
+        return self.kalman.update(v_meas) if self.kalman is not None else np.zeros(6)
+
+    def measure(self, t_prev: float, t_img: float, v_meas) -> None:
+        """A target-twist measurement averaged over [t_prev, t_img] (two frames' times)."""
+        if self.kalman is not None and t_img > t_prev:
+            self.kalman.update_at(0.5 * (t_prev + t_img), v_meas)
+
+    def terms(self, t_img: float, t_act: float, probe_motion, gain: float):
+        """(v̂_target at the time the command acts, the delay correction −λ(Δp − τ v̂_mid)), (6,) each."""
+        kf = self.kalman
+        tau = max(float(t_act) - float(t_img), 0.0)
+        self.n += 1
+        self.delay_sum += tau
+        self.delay_max = max(self.delay_max, tau)
+        if not self.compensate:
+            ff = kf.estimate_at(t_img + (kf.predict_ahead - 0.5) * self.period) if kf is not None else np.zeros(6)
+            return ff, np.zeros(6)
+        ahead = kf.predict_ahead if kf is not None else 1.0
+        ff = kf.estimate_at(t_act + (ahead - 0.5) * self.period) if kf is not None else np.zeros(6)
+        v_mid = kf.estimate_at(0.5 * (t_img + t_act)) if kf is not None else np.zeros(6)
+        dp = np.zeros(6) if probe_motion is None else np.asarray(probe_motion, dtype=float)
+        return ff, -float(gain) * (dp - tau * v_mid)
+
+    def report(self) -> dict:
+        """result.json's record: the prediction horizon t_act − t_img it measured (ms)."""
+        return {"predicted": self.n, "compensate": self.compensate,
+                "mean_horizon_ms": round(self.delay_sum / max(self.n, 1) * 1e3, 4),
+                "max_horizon_ms": round(self.delay_max * 1e3, 4)}

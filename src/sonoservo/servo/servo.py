@@ -412,7 +412,8 @@ class IntensityServo:
             self.set_desired(self._frame_star)
 
     # -- one iteration ----------------------------------------------------------------------
-    def step(self, frame, odometry=None, applied_twist=None, target_twist=None) -> Command:
+    def step(self, frame, odometry=None, applied_twist=None, target_twist=None, image_time=None,
+             act_time=None, probe_motion=None) -> Command:
         """One servo iteration on ``frame`` (a true image pose for a simulated sensor, an
         image (H, W) for external frames); returns the :class:`Command` for this period.
 
@@ -423,7 +424,13 @@ class IntensityServo:
             target twist against it.
         target_twist : (6,) external measurement of the target twist (m/s, rad/s; e.g. from a
             force sensor); its finite entries replace the image-based measurement.
+        image_time, act_time, probe_motion : a delayed loop (docs/MODEL.md §12, with a
+            :class:`~sonoservo.servo.kalman.DelayPredictor`): the frame's acquisition time and
+            the time the command will act (s), and the probe's motion (6,) between them (probe
+            frame of the image); ``applied_twist`` is then the mean probe twist since the
+            previous frame. None: the untimed loop.
         """
+        self._timing, self._v_fb = (image_time, act_time, probe_motion), None
         if self.s_star is None:
             raise RuntimeError("set_desired() must be called before step()")
         sensor = self.sensor
@@ -470,6 +477,7 @@ class IntensityServo:
         if self.predictor is not None:   # the feed-forward's next measurement compares with s
             np.copyto(self._s_prev, s)
             self._rev_prev = sensor.revision
+            self._t_prev = image_time
         self._has_prev = True
         self._v_prev = v
         cmd = Command(v, reason, message, C, rho, cond, sigma, ob.outside, bool(open_loop), bool(sat),
@@ -521,7 +529,7 @@ class IntensityServo:
                 return None, StopReason.SINGULAR, "L̂ᵀL̂ is singular (no image gradient in the ROI)", cond, False
         v = control_velocity(H, b, cc.gain, cc.law, cc.mu)
         if self.predictor is not None:
-            v = v + self._predict(gL, H, target_twist)
+            v = v + self._predict(gL, H, target_twist, v_fb=v)
         v, sat = saturate(v, cc.max_linear_speed, cc.max_angular_speed)
         return v, None, "", cond, sat
 
@@ -550,28 +558,62 @@ class IntensityServo:
             rl.estimate_theta(scaled_solve(H, b))
         v = control_velocity(H, b, cc.gain, cc.law, cc.mu)
         if self.predictor is not None:
-            v = v + self._predict(gL, Hw, target_twist, rl._sw if w is not None else None)
+            v = v + self._predict(gL, Hw, target_twist, rl._sw if w is not None else None, v_fb=v)
         v, sat = saturate(v, cc.max_linear_speed, cc.max_angular_speed)
         return v, None, "", cond, sat
 
-    def _predict(self, gL, H, target_twist, sw=None) -> np.ndarray:
+    def _predict(self, gL, H, target_twist, sw=None, v_fb=None) -> np.ndarray:
         """The predicted target twist: measured as v_meas = v_applied − (L̂ᵀL̂)⁻¹L̂ᵀ(s_k − s_k−1)/dt
-        (docs/MODEL.md §7), filtered by the predictor."""
+        (docs/MODEL.md §7), filtered by the predictor. A timed step (``image_time``) measures over
+        the frames' own interval and adds the delay correction (:meth:`_predict_timed`)."""
+        t_img = getattr(self, "_timing", (None,))[0]
+        if t_img is not None and hasattr(self.predictor, "terms"):
+            return self._predict_timed(gL, H, target_twist, sw, v_fb)
         if self._has_prev:
-            sensor = self.sensor
-            if self._rev_prev == sensor.revision:   # the same feature geometry as the last step
-                np.subtract(self.observation.s, self._s_prev, out=self._ds)
-                if sw is not None:   # the weighted rows: √w·(s_k − s_k−1)
-                    self._ds *= sw
-                normal_equations(*gL, sensor.x, sensor.y, self._z(), self._ds, self._H2, self._b2)
-                vm = target_velocity_from_normal_equations(H, self._b2, self.cfg.period, self._v_prev)
-            else:                                    # the ROI moved: s_k − s_k−1 mixes two windows
-                vm = np.full(6, np.nan)
-            if target_twist is not None:
-                tt = np.asarray(target_twist, float)
-                vm = np.where(np.isfinite(tt), tt, vm)
+            vm = self._measured_target_twist(gL, H, target_twist, sw, self.cfg.period)
             self.feedforward = np.asarray(self.predictor.update(vm), float)
         return self.feedforward
+
+    def _measured_target_twist(self, gL, H, target_twist, sw, dt) -> np.ndarray:
+        """v_meas over the last interval dt (NaN where the ROI moved), external entries first."""
+        sensor = self.sensor
+        if self._rev_prev == sensor.revision and dt > 0:
+            np.subtract(self.observation.s, self._s_prev, out=self._ds)
+            if sw is not None:
+                self._ds *= sw
+            normal_equations(*gL, sensor.x, sensor.y, self._z(), self._ds, self._H2, self._b2)
+            vm = target_velocity_from_normal_equations(H, self._b2, dt, self._v_prev)
+        else:
+            vm = np.full(6, np.nan)
+        if target_twist is not None:
+            tt = np.asarray(target_twist, float)
+            vm = np.where(np.isfinite(tt), tt, vm)
+        return vm
+
+    def _predict_timed(self, gL, H, target_twist, sw, v_fb) -> np.ndarray:
+        """The delayed loop (docs/MODEL.md §12): the filter measures over the frames' interval, then
+        v̂_target at the time the command acts plus the correction −λ(Δp − τ v̂) are returned."""
+        pr, (t_img, t_act, dp) = self.predictor, self._timing
+        t_prev = getattr(self, "_t_prev", None)
+        if pr.measures and self._has_prev and t_prev is not None:
+            pr.measure(t_prev, t_img, self._measured_target_twist(gL, H, target_twist, sw, t_img - t_prev))
+        self._v_fb, self._t_img_last = v_fb, t_img   # the feedback part, for hold()
+        return self._timed_terms(t_act if t_act is not None else t_img, dp)
+
+    def _timed_terms(self, t_act, dp) -> np.ndarray:
+        ff, corr = self.predictor.terms(self._t_img_last, t_act, dp, self.cfg.control.gain)
+        self.feedforward, self.delay_correction = np.asarray(ff, float), np.asarray(corr, float)
+        return self.feedforward + self.delay_correction
+
+    def hold(self, act_time, probe_motion):
+        """A tick without a new frame (docs/MODEL.md §12): the last image's feedback with the
+        prediction brought to ``act_time`` and the probe motion (6,) since that image; returns
+        (twist, saturated), or None without a closed-loop last step (the caller holds its twist)."""
+        if getattr(self, "_v_fb", None) is None or not hasattr(self.predictor, "terms"):
+            return None
+        cc = self.cfg.control
+        return saturate(self._v_fb + self._timed_terms(act_time, probe_motion), cc.max_linear_speed,
+                        cc.max_angular_speed)
 
     def _closed_loop_stops(self, k, C, rho, v) -> tuple[StopReason | None, str]:
         """The task's stop tests after a closed-loop step: (reason or None, message)."""
