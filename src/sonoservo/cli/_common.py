@@ -454,7 +454,7 @@ def add_output_options(g, default: str):
 #: what a run writes in its folder (besides the files result.json lists under "outputs")
 RUN_FILES = ("result.json", "trace.csv", "visual_error.png", "pose_error.png", "difference_initial.png",
              "difference_final.png", "target_motion.png", "gz_pixel.png", "target_velocity.png", "force.png",
-             "run.mp4", "run.gif")
+             "run.mp4", "run.gif", "run.rrd")
 
 
 def _earlier_run(d: Path, names) -> list[Path]:
@@ -507,11 +507,23 @@ def signals_deferred():
         raise KeyboardInterrupt
 
 
+_RUN_CONFIG: dict | None = None   # the resolved options of the command being run (cli.main sets it)
+
+
+def set_run_config(config: dict | None) -> None:
+    """The resolved configuration ``{"command", "options"}`` that result.json stores as "config"."""
+    global _RUN_CONFIG
+    _RUN_CONFIG = config
+
+
 def write_result(out, res, t0=None, **fields) -> dict:
     """DIR/result.json of a run: its summary, then ``fields`` (the volume, the link, …), then the
-    wall time since ``t0`` (time.time()) when given, written atomically. Returns what was written."""
+    wall time since ``t0`` (time.time()) when given, then "config" (every option's final value:
+    ``--config result.json`` repeats the run), written atomically. Returns what was written."""
     s = res.summary()
     s.update(fields)
+    if _RUN_CONFIG is not None:
+        s["config"] = _RUN_CONFIG
     if t0 is not None:
         s["wall_time_s"] = round(time.time() - t0, 2)
     write_json(Path(out) / "result.json", s)
@@ -525,6 +537,8 @@ def write_interrupted(out, command: str, t0=None, columns=None, **fields) -> dic
          "message": "interrupted (SIGINT/SIGTERM) before the first iteration", **fields}
     if t0 is not None:
         s["wall_time_s"] = round(time.time() - t0, 2)
+    if _RUN_CONFIG is not None:
+        s["config"] = _RUN_CONFIG
     with signals_deferred():
         if columns is not None:
             write_trace(Path(out) / "trace.csv", columns, [])

@@ -10,6 +10,7 @@ import numpy as np
 from sonoservo.servo.laws import difference_image
 from sonoservo.se3 import parse_pose
 from sonoservo.cli import _common as C
+from sonoservo.cli import add_record_option, check_record, output_name
 
 
 def register(sub):
@@ -42,6 +43,7 @@ def register(sub):
     g.add_argument("--video", default=None, metavar="FILE",
                    help="write an animation (.mp4 or .gif): probe image with its ROI beside the difference "
                         "image (checked before the run; an existing file needs --overwrite)")
+    add_record_option(g)
     g.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=run)
 
@@ -84,6 +86,7 @@ def run(args) -> int:
 
     cfg = build_config(args)
     video = check_video(args.video, args.overwrite)
+    record = check_record(args.record, args.overwrite)
     out = C.run_dir(args.out, args.overwrite)
     t0 = time.time()
     try:
@@ -95,7 +98,8 @@ def run(args) -> int:
     except KeyboardInterrupt:
         C.write_interrupted(out, "positioning", t0, TRACE_COLUMNS)
         raise
-    write_outputs(res, sensor, out, video=video, period=cfg.period, t0=t0, volume=volume.source)
+    write_outputs(res, sensor, out, video=video, period=cfg.period, t0=t0, record=record, bounds=volume,
+                  volume=volume.source)
     print_summary(res, out)
     return exit_code(res.reason, "positioning")
 
@@ -114,17 +118,18 @@ def print_summary(res, out):
           f"difference_initial.png, difference_final.png")
 
 
-def write_outputs(res, sensor, out: Path, video=None, period=0.04, t0=None, **fields):
+def write_outputs(res, sensor, out: Path, video=None, period=0.04, t0=None, record=None, bounds=None, **fields):
     """The result files of a positioning run: trace.csv and result.json first (written whole, a
-    signal waits for them), then the plots, the difference images and the video (``video``, a
-    path). ``fields`` go into result.json (:func:`~sonoservo.cli._common.write_result`)."""
+    signal waits for them), then the plots, the difference images, the video (``video``, a
+    path) and the Rerun recording (``record``, a path; ``bounds`` the volume whose box it shows).
+    ``fields`` go into result.json (:func:`~sonoservo.cli._common.write_result`)."""
     from sonoservo.tasks import plots
     from sonoservo.tasks.positioning import TRACE_COLUMNS
 
     out = Path(out)
     with C.signals_deferred():
         C.write_trace(out / "trace.csv", TRACE_COLUMNS, res.trace)
-        C.write_result(out, res, t0, outputs=_outputs(out, video), **fields)
+        C.write_result(out, res, t0, outputs=_outputs(out, video, record), **fields)
     if not len(res.trace):
         return
     t = res.trace[:, 1]
@@ -142,15 +147,19 @@ def write_outputs(res, sensor, out: Path, video=None, period=0.04, t0=None, **fi
                           "final difference image")
     if video:
         write_run_video(res, sensor, video, period)
+    if record:
+        from sonoservo.tasks.record import record_run
+
+        record_run(record, res, sensor, volume=bounds, period=period)
 
 
-def _outputs(out: Path, video) -> list[str]:
+def _outputs(out: Path, video, record=None) -> list[str]:
     """The files of this run (result.json's "outputs"): names inside ``out``, else full paths."""
     names = ["result.json", "trace.csv", "visual_error.png", "pose_error.png", "difference_initial.png",
              "difference_final.png"]
-    if video is not None:
-        v = Path(video)
-        names.append(v.name if v.absolute().parent == out.absolute() else str(v))
+    for v in (video, record):
+        if v is not None:
+            names.append(output_name(out, v))
     return names
 
 

@@ -10,6 +10,7 @@ import numpy as np
 from sonoservo.servo.laws import difference_image
 from sonoservo.se3 import parse_pose
 from sonoservo.cli import _common as C
+from sonoservo.cli import add_record_option, check_record, output_name
 
 
 def register(sub):
@@ -72,6 +73,7 @@ def register(sub):
                         "(default: %(default)s)")
     o = p.add_argument_group("output")
     C.add_output_options(o, "out/tracking")
+    add_record_option(o)
     o.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=run)
 
@@ -130,6 +132,7 @@ def run(args) -> int:
     from sonoservo.tasks.tracking import TRACE_COLUMNS, run_tracking
 
     cfg = build_config(args)
+    record = check_record(args.record, args.overwrite)
     out = C.run_dir(args.out, args.overwrite)
     t0 = time.time()
     try:
@@ -141,7 +144,11 @@ def run(args) -> int:
     except KeyboardInterrupt:
         C.write_interrupted(out, "tracking", t0, TRACE_COLUMNS, motion_spec=args.motion)
         raise
-    write_outputs(res, out, t0=t0, volume=volume.source, motion_spec=args.motion)
+    write_outputs(res, out, t0=t0, volume=volume.source, motion_spec=args.motion, record=record)
+    if record:
+        from sonoservo.tasks.record import record_run
+
+        record_run(record, res, sensor, volume=volume, period=cfg.period, desired_pose=cfg.desired_pose)
     print_summary(res, out)
     return exit_code(res.reason, "tracking")
 
@@ -168,9 +175,10 @@ _PLOTS = ["target_motion.png", "visual_error.png", "pose_error.png", "gz_pixel.p
           "difference_final.png"]
 
 
-def write_outputs(res, out: Path, t0=None, **fields):
+def write_outputs(res, out: Path, t0=None, record=None, **fields):
     """Result files of a tracking run: trace.csv and result.json first (written whole, a signal
-    waits for them; ``fields`` go into result.json), then the plots of the paper's Fig. 9 and 10."""
+    waits for them; ``fields`` go into result.json; ``record``, the Rerun recording's path written
+    after, is listed in its "outputs"), then the plots of the paper's Fig. 9 and 10."""
     from sonoservo.tasks import plots
     from sonoservo.tasks.tracking import TRACE_COLUMNS
 
@@ -178,8 +186,8 @@ def write_outputs(res, out: Path, t0=None, **fields):
     force = res.extra.get("force_n", 0) > 0
     with C.signals_deferred():
         C.write_trace(out / "trace.csv", TRACE_COLUMNS, res.trace)
-        C.write_result(out, res, t0, outputs=["result.json", "trace.csv", *_PLOTS] + (["force.png"] if force else []),
-                       **fields)
+        names = ["result.json", "trace.csv", *_PLOTS] + (["force.png"] if force else [])
+        C.write_result(out, res, t0, outputs=names + ([output_name(out, record)] if record else []), **fields)
     if not len(res.trace):
         return
     tr = res.trace
