@@ -360,3 +360,43 @@ def test_local_loop_with_a_given_desired_image_and_a_slow_start(small_phantom, m
     assert s["pose_error_source"] == "none" and s["final_pose_error"] is None
     assert np.all(np.isnan(res.trace[:, 4:10])) and np.all(np.isfinite(res.trace[:, POSE_COLS]))
     json.dumps(s)  # JSON-ready
+
+
+# ---------------------------------------------------------------------------------------
+# the robust law on the live loop: a gain step on the frames
+# ---------------------------------------------------------------------------------------
+GAIN_STEP = "gain:step=6dB,at=0.2s"
+
+
+def test_served_frames_carry_the_gain_step(small_phantom):
+    scene = SimScene(small_phantom, IMAGE, (0.6e-3, 0.6e-3), dtype="float32", imaging=GAIN_STEP)
+    plain = SimScene(small_phantom, IMAGE, (0.6e-3, 0.6e-3), dtype="float32")
+    scene.set_time(0.1)
+    assert np.median(np.abs(scene.render(np.eye(4)) - plain.render(np.eye(4)))) < 1e-4  # before the step
+    scene.set_time(0.3)
+    d = scene.render(np.eye(4)) - plain.render(np.eye(4))
+    assert np.median(d) == pytest.approx(25.5, abs=0.01)  # 6 dB of 60 dB over 255 grey levels
+    with pytest.raises(ValueError, match="imaging"):
+        SimServerConfig(imaging="gain:bogus=1")
+
+
+def _gain_step_run(vol, model):
+    scene = SimScene(vol, IMAGE, (0.6e-3, 0.6e-3), imaging=GAIN_STEP)
+    robot = SimRobot(pose=se3.pose_from_vector(np.asarray(ERR)), dt=0.04)
+    src = LocalSimSource(scene, robot, desired=np.eye(4), frame_period=0.04)
+    cfg = live_config(200, intensity_model=model)
+    res = run_live(src, robot, cfg, desired=None)
+    e = se3.mm_deg_from_pose(robot.pose())
+    return res, np.linalg.norm(e[:3]), np.linalg.norm(e[3:])
+
+
+def test_live_loop_with_a_gain_step_converges_with_the_gain_model(small_phantom):
+    res, t_mm, r_deg = _gain_step_run(small_phantom, "gain")
+    assert res.reason is StopReason.CONVERGED, res.message
+    assert t_mm < 0.1 and r_deg < 0.2, (t_mm, r_deg)
+    assert res.summary()["intensity_model"] == "gain" and res.summary()["weights"] == "none"
+    plain, t0_mm, r0_deg = _gain_step_run(small_phantom, "constant")
+    assert plain.reason is not StopReason.CONVERGED
+    assert t0_mm > 10 * t_mm and r0_deg > 10 * r_deg, (t0_mm, r0_deg)
+    with pytest.raises(ValueError, match="weights"):
+        live_config(10, weights="bogus")

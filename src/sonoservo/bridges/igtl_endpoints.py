@@ -7,6 +7,7 @@ those of :mod:`sonoservo.bridges.igtl`; both run over an
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 
@@ -29,7 +30,21 @@ from sonoservo.bridges.igtl_wire import (
     encode_wrench,
 )
 
-__all__ = ["IGTLFrame", "IGTLImageSource", "IGTLSimServerEndpoint", "LinkPeer"]
+__all__ = ["IGTLFrame", "IGTLImageSource", "IGTLSimServerEndpoint", "LinkPeer", "ScenePublisher",
+           "SCENE_DESIRED_NAME"]
+
+log = logging.getLogger("sonoservo.bridges.igtl_link")
+
+#: TRANSFORM of the desired probe pose published to 3D Slicer (:class:`ScenePublisher`)
+SCENE_DESIRED_NAME = "DesiredProbe"
+
+
+def centred_image_to_probe(W: int, H: int, sx: float, sy: float) -> np.ndarray:
+    """Pixel (u, v, 0, 1) → the probe frame (m): x_p along u, y_p along v (depth), origin at the
+    image centre (docs/MODEL.md §1)."""
+    P = np.eye(4)
+    P[0, 0], P[1, 1], P[0, 3], P[1, 3] = sx, sy, -sx * (W - 1) / 2, -sy * (H - 1) / 2
+    return P
 
 
 class LinkPeer:
@@ -73,7 +88,9 @@ class IGTLFrame:
     ----------
     image : float32 (nv, nu), indexed ``[v, u]``.
     spacing : (2,) m — (s_u, s_v), from the IMAGE matrix (or the source's override).
-    timestamp : s, the sender's clock.
+    timestamp : s, the sender's clock; the arrival time (``time.time()``) when the sender gives
+        none (timestamp 0, as the official OpenIGTLink examples send): ``timestamp_source``
+        says which (``"sender"`` or ``"arrival"``).
     index : int — count of IMAGE messages received by this link before this one (gaps
         between successive frames = frames the consumer skipped).
     message_id : the sender's frame counter (header v2 message id), or None.
@@ -93,6 +110,7 @@ class IGTLFrame:
     pose_timestamp: float | None
     image_to_reference: np.ndarray
     device_name: str
+    timestamp_source: str = "sender"
 
     @property
     def pose_matched(self) -> bool:
@@ -114,6 +132,7 @@ class IGTLImageSource(LinkPeer):
     pose_wait : s to wait for the TRANSFORM with an image's timestamp once a pose stream exists.
     link : an existing :class:`IGTLLink` to share (then ``host``/``port`` are ignored).
     stall_timeout : s a message may stop half-way before the connection is given up.
+    header_version : OpenIGTLink header version of what this client sends (1 or 2).
 
     With ``image_name`` None the IMAGE ``DesiredImage`` (a session's desired view, read by
     :meth:`desired_frame`) is not taken as a frame. When the connection ends (the server left,
@@ -123,10 +142,11 @@ class IGTLImageSource(LinkPeer):
 
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *, image_name: str | None = None,
                  pose_name: str | None = POSE_NAME, pixel_spacing=None, connect_timeout: float = 5.0,
-                 pose_wait: float = 0.05, link: IGTLLink | None = None, stall_timeout: float = 5.0):
+                 pose_wait: float = 0.05, link: IGTLLink | None = None, stall_timeout: float = 5.0,
+                 header_version: int = 1):
         self._owns = link is None
-        self.link = (IGTLLink.connect(host, port, timeout=connect_timeout, stall_timeout=stall_timeout)
-                     if link is None else link)
+        self.link = (IGTLLink.connect(host, port, timeout=connect_timeout, stall_timeout=stall_timeout,
+                                      header_version=header_version) if link is None else link)
         self.image_name = image_name
         self.pose_name = pose_name
         self.pose_wait = float(pose_wait)
@@ -139,6 +159,8 @@ class IGTLImageSource(LinkPeer):
             self.pixel_spacing = None
         self._last_index: int | None = None
         self._exclude = () if image_name is not None else (DESIRED_NAME,)
+        #: ``"sender"``, or ``"arrival"`` once an IMAGE came with timestamp 0 (None: no IMAGE yet)
+        self.timestamp_source: str | None = None
 
     def _frame(self, message, index: int, wait_pose: bool, pose_name: str | None = None) -> IGTLFrame:
         img = np.asarray(message.image)
@@ -170,6 +192,14 @@ class IGTLImageSource(LinkPeer):
         ts = float(message.timestamp)
         pose = pose_ts = None
         pose_name = pose_name or self.pose_name
+        wall, seq = getattr(message, "_sonoservo_arrival", (time.time(), None))
+        if ts == 0.0:  # the sender gives no time: the arrival time, the pose received before it
+            self._no_timestamp(message)
+            got = None if pose_name is None or seq is None else self.link.transform_arrived_before(pose_name, seq)
+            pose, pose_ts = (None, None) if got is None else (got[0], wall)
+            ts, pose_name = wall, None
+        elif self.timestamp_source is None:
+            self.timestamp_source = "sender"
         if pose_name is not None:
             got = self.link.transform_at(pose_name, ts)
             if got is None and wait_pose and self.link.has_transform(pose_name):
@@ -180,7 +210,15 @@ class IGTLImageSource(LinkPeer):
                 pose, pose_ts = got
         mid = int(message.message_id) if getattr(message, "header_version", 1) >= 2 else None
         return IGTLFrame(np.ascontiguousarray(img2, dtype=np.float32), spacing, ts, index, mid,
-                         pose, pose_ts, image_to_ref, message.device_name)
+                         pose, pose_ts, image_to_ref, message.device_name,
+                         "arrival" if float(message.timestamp) == 0.0 else "sender")
+
+    def _no_timestamp(self, message) -> None:
+        if self.timestamp_source != "arrival":
+            self.timestamp_source = "arrival"
+            log.info("OpenIGTLink server %s:%s: IMAGE %r carries no timestamp (0): each frame takes its "
+                     "arrival time, and the TRANSFORM received just before it as its pose",
+                     self.link.host, self.link.port, message.device_name)
 
     def latest(self) -> IGTLFrame | None:
         """The newest frame received (possibly one already returned: see ``index``), without
@@ -290,8 +328,7 @@ class IGTLSimServerEndpoint(LinkPeer):
         H, W = im.shape
         sx, sy = _check_vec("spacing", spacing, 2)
         if image_to_probe is None:
-            P = np.eye(4)
-            P[0, 0], P[1, 1], P[0, 3], P[1, 3] = sx, sy, -sx * (W - 1) / 2, -sy * (H - 1) / 2
+            P = centred_image_to_probe(W, H, sx, sy)
         else:
             P = np.asarray(image_to_probe, dtype=float)
         if pose is not None:
@@ -318,3 +355,60 @@ class IGTLSimServerEndpoint(LinkPeer):
         """The oldest pending command, waiting up to ``timeout`` s; None if none came."""
         m = self.link.wait_message(timeout)
         return None if m is None else decode_command(m)
+
+
+# ---------------------------------------------------------------------------------------
+# a 3-D scene for 3D Slicer: the image in place, the probe and the desired pose
+# ---------------------------------------------------------------------------------------
+class ScenePublisher(LinkPeer):
+    """Client that publishes the scene to 3D Slicer (an OpenIGTLinkIF connector in server
+    mode at ``host:port``): per frame TRANSFORM ``ProbeToReference`` (the probe pose), IMAGE
+    ``image_name`` whose matrix places the image in the reference (volume) frame, and TRANSFORM
+    ``DesiredProbe`` (the desired pose), all in mm with the frame's timestamp.
+
+    The IMAGE's matrix is OpenIGTLink's: columns i (along u), j (along v, depth) and k (the
+    plane normal), each the unit axis times the pixel size, and the position of the image's
+    centre pixel ((W−1)/2, (H−1)/2); pixel (u, v) is at ``pose · P · (u, v, 0, 1)`` with ``P``
+    the centred pixel → probe map of docs/MODEL.md §1. The reference frame is sent as Slicer's
+    RAS. Publishing never stops the caller: when Slicer leaves, one line says so and the
+    following frames are not published (:attr:`lost`).
+    """
+
+    def __init__(self, host: str, port: int, *, connect_timeout: float = 5.0, header_version: int = 1,
+                 image_name: str = IMAGE_NAME, pose_name: str = POSE_NAME, desired_name: str = SCENE_DESIRED_NAME):
+        try:
+            self.link = IGTLLink.connect(host, port, timeout=connect_timeout, header_version=header_version)
+        except IGTLError as exc:
+            raise IGTLError(f"3D Slicer (an OpenIGTLinkIF server connector) at {host}:{port}: {exc}") from None
+        self.image_name, self.pose_name, self.desired_name = image_name, pose_name, desired_name
+        self.published = 0
+        self.lost = False
+
+    def publish(self, image, spacing, pose, desired=None, timestamp: float | None = None,
+                image_to_reference=None) -> bool:
+        """Publish one frame: ``image`` [v, u], ``spacing`` (s_u, s_v) m, ``pose`` the probe
+        pose T_reference_probe (4×4, m; None: only ``image_to_reference``, the pixel → reference
+        map, 4×4 m per pixel), ``desired`` the desired pose (4×4 m or None). False once Slicer
+        has left."""
+        if self.lost:
+            return False
+        ts = time.time() if timestamp is None else float(timestamp)
+        im = np.asarray(image)
+        sx, sy = _check_vec("spacing", spacing, 2)
+        if image_to_reference is None:
+            if pose is None:
+                raise ValueError("publish needs the probe pose or the image_to_reference matrix")
+            image_to_reference = np.asarray(pose, float) @ centred_image_to_probe(im.shape[1], im.shape[0], sx, sy)
+        ok = True
+        if pose is not None:
+            ok = self.link.send_transform(self.pose_name, pose, ts)
+        ok = ok and self.link.send_image(im, (sx, sy), image_to_reference, self.image_name, ts, self.published)
+        if ok and desired is not None:
+            ok = self.link.send_transform(self.desired_name, desired, ts)
+        if not ok:
+            self.lost = True
+            log.warning("3D Slicer at %s:%s: the connection ended (%s); the scene is no longer published",
+                        self.link.host, self.link.port, self.link.fault or "no peer")
+            return False
+        self.published += 1
+        return True

@@ -44,6 +44,7 @@ import numpy as np
 from sonoservo.bridges.igtl_wire import (
     _TIME_TOL,
     DEFAULT_PORT,
+    HEADER_VERSIONS,
     IMAGE_NAME,
     TARGET_NAME,
     VELOCITY_NAME,
@@ -83,7 +84,9 @@ class _Inbox(dict):
 class _Image:
     message: object
     index: int
-    arrival: float
+    arrival: float  # time.monotonic()
+    wall: float     # time.time(): the frame's time when the sender gives none
+    seq: int        # count of the messages received before it (pairing by arrival order)
 
 
 class IGTLLink:
@@ -99,10 +102,20 @@ class IGTLLink:
     peer's); when one ends on a fault, :attr:`fault` says what happened (``fault_kind``:
     ``closed``, ``reset``, ``garbage``, ``stalled``, ``error``). ``stall_timeout`` s: a message
     that stops half-way for that long ends the connection.
+
+    ``header_version`` : the OpenIGTLink header version of the messages sent (1: readable by
+    every OpenIGTLink release, the default; 2: with the extended header and message id, for
+    OpenIGTLink 3 peers). Received messages whose body does not match the header's CRC are
+    dropped and counted in :attr:`bad_crc` (with one log line for each of the first ones).
     """
 
     def __init__(self, peer, role: str, host: str, port: int, *, max_images: int = 8,
-                 history: int = 256, max_commands: int = 4096, stall_timeout: float = 5.0):
+                 history: int = 256, max_commands: int = 4096, stall_timeout: float = 5.0,
+                 header_version: int = 1):
+        if header_version not in HEADER_VERSIONS:
+            raise ValueError(f"OpenIGTLink header version must be 1 or 2, got {header_version!r}")
+        self.header_version = int(header_version)
+        self.bad_crc = 0
         self._peer = peer
         self.role = role
         self.host = host
@@ -230,6 +243,17 @@ class IGTLLink:
         level = logging.INFO if (self._closed or kind == "closed" or self.role == "client") else logging.WARNING
         log.log(logging.ERROR if text.startswith("internal error") else level, "%s", msg)
 
+    def _bad_crc(self, what: str, got: int, expected: int) -> None:
+        """A message whose body does not match its CRC was dropped (the peer's thread)."""
+        with self._cond:
+            self.bad_crc += 1
+            n = self.bad_crc
+        peer = "?" if self.peer_address is None else f"{self.peer_address[0]}:{self.peer_address[1]}"
+        if n <= 10:
+            log.warning("OpenIGTLink %s %s: dropped %s: its body's CRC-64 is %#018x, the header says %#018x "
+                        "(%d bad so far%s)", "client" if self.role == "server" else "server", peer, what,
+                        got, expected, n, "; further ones are only counted" if n == 10 else "")
+
     def _progress(self, what, got, n) -> None:
         self._partial = None if what is None else (what, got, n, time.monotonic())
 
@@ -260,7 +284,7 @@ class IGTLLink:
             if mtype == "IMAGE":
                 if len(self._images) == self._images.maxlen:
                     self.dropped_images += 1
-                self._images.append(_Image(message, self._n_images, now))
+                self._images.append(_Image(message, self._n_images, now, time.time(), self._n_messages))
                 self._n_images += 1
             elif mtype == "TRANSFORM":
                 h = self._transforms.setdefault(name, deque(maxlen=self._history))
@@ -310,6 +334,7 @@ class IGTLLink:
         if not self._peer.is_connected():
             return False
         message._sonoservo_session = self.session  # a server drops it if another client came since
+        message.header_version = self.header_version
         return bool(self._peer.send_message(message, wait=False))
 
     def send_transform(self, name: str, T, timestamp: float | None = None) -> bool:
@@ -361,8 +386,7 @@ class IGTLLink:
         M_mm[:3, :] *= 1e3  # pixel → mm
         msg = pyigtl.ImageMessage(im[None], ijk_to_world_matrix=M_mm, world_coordinate_system="ras",
                                   timestamp=timestamp, device_name=str(name))
-        if message_id is not None:
-            msg.header_version = 2
+        if message_id is not None:  # sent with header version 2 only (see header_version)
             msg.message_id = int(message_id) & 0xFFFFFFFF
         return self._send(msg)
 
@@ -421,6 +445,15 @@ class IGTLLink:
                 best = (h[0][0], h[0][1])
         return _pose_from_mm(best[1]), best[0]
 
+    def transform_arrived_before(self, name: str, seq: int):
+        """The newest TRANSFORM ``name`` received before message number ``seq`` (arrival order:
+        for senders whose timestamps are all 0), as ``(T, ts)``, or None."""
+        with self._cond:
+            for ts, M, n in reversed(self._transforms.get(name, ())):
+                if n <= seq:
+                    return _pose_from_mm(M), ts
+        return None
+
     def has_transform(self, name: str) -> bool:
         with self._cond:
             return bool(self._transforms.get(name))
@@ -449,6 +482,7 @@ class IGTLLink:
                         if newest:
                             break
                 if found is not None:
+                    found.message._sonoservo_arrival = (found.wall, found.seq)
                     return found.message, found.index
                 left = end - time.monotonic()
                 if left <= 0 or self._closed or (self.fault is not None and self.role == "client"):

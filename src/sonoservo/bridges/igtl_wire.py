@@ -42,6 +42,8 @@ __all__ = [
     "pack_header",
     "WireFault",
     "read_message",
+    "crc64",
+    "HEADER_VERSIONS",
 ]
 
 DEFAULT_PORT = 18944
@@ -58,6 +60,9 @@ HEADER_SIZE = 58  # bytes: version, type[12], device name[20], timestamp, body s
 #: the largest body accepted (bytes): a 4096×4096 float32 frame is 64 MiB
 MAX_BODY_BYTES = 256 * 2 ** 20
 _HEADER = struct.Struct("> H 12s 20s I I Q Q")
+#: header versions this bridge sends: 1 (OpenIGTLink 1.x/2.x, PLUS-era peers, the default) or 2
+#: (OpenIGTLink 3: an extended header with the message id; 1.x peers cannot parse it)
+HEADER_VERSIONS = (1, 2)
 log = logging.getLogger("sonoservo.bridges.igtl_link")
 _TIME_TOL = 1e-6  # s: two messages sent with the same timestamp decode equal to ~1 ns
 _RAS_FROM_LPS = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -96,6 +101,21 @@ def parse_header(raw: bytes, max_body: int = MAX_BODY_BYTES) -> dict:
                          f"the {max_body} accepted")
     return {"header_version": ver, "message_type": mt, "device_name": dn,
             "timestamp": sec + frac / 2.0 ** 32, "body_size": size, "crc": crc}
+
+
+_CRC64 = None
+
+
+def crc64(data: bytes) -> int:
+    """The CRC of an OpenIGTLink body: CRC-64 ECMA-182 (polynomial 0x42F0E1EBA9EA3693, initial
+    value 0, not reflected, no final XOR), as ``igtl_util.c`` computes it; the header's CRC field
+    holds it for the whole body (extended header, content and metadata)."""
+    global _CRC64
+    if _CRC64 is None:
+        import crcmod  # a dependency of pyigtl (C extension)
+
+        _CRC64 = crcmod.mkCrcFun(0x142F0E1EBA9EA3693, rev=False, initCrc=0, xorOut=0)
+    return int(_CRC64(bytes(data)))
 
 
 def pack_header(message_type: str, device_name: str, body_size: int, timestamp: float = 0.0,
@@ -154,13 +174,15 @@ def _recv_exact(sock, n: int, stall: float, what: str | None, progress=None, idl
     return bytes(buf)
 
 
-def read_message(sock, stall: float = 5.0, max_body: int = MAX_BODY_BYTES, progress=None, idle=None):
+def read_message(sock, stall: float = 5.0, max_body: int = MAX_BODY_BYTES, progress=None, idle=None,
+                 bad_crc=None):
     """Read one OpenIGTLink message from ``sock`` (a connected socket with a short timeout):
-    the decoded pyigtl message; None when nothing is pending, or for a well-formed message
-    of a type pyigtl does not decode (skipped: OpenIGTLink peers send STATUS and others);
-    :class:`WireFault` when the connection cannot go on. ``progress(what, got, n)`` follows a
-    body as it arrives (what: ``"IMAGE 'Image'"``); ``idle()`` is called while a message is
-    slow to arrive."""
+    the decoded pyigtl message; None when nothing is pending, for a well-formed message of a
+    type pyigtl does not decode (skipped: OpenIGTLink peers send STATUS and others), or for one
+    whose body does not match the header's CRC (:func:`crc64`; dropped, the framing being
+    intact, and told to ``bad_crc(what, got, expected)``); :class:`WireFault` when the
+    connection cannot go on. ``progress(what, got, n)`` follows a body as it arrives (what:
+    ``"IMAGE 'Image'"``); ``idle()`` is called while a message is slow to arrive."""
     raw = _recv_exact(sock, HEADER_SIZE, stall, None, idle=idle)
     if raw is None:
         return None
@@ -173,6 +195,11 @@ def read_message(sock, stall: float = 5.0, max_body: int = MAX_BODY_BYTES, progr
     body = _recv_exact(sock, h["body_size"], stall, what, cb, idle) if h["body_size"] else b""
     if progress is not None:
         progress(None, 0, 0)
+    got = crc64(body)
+    if got != h["crc"]:
+        if bad_crc is not None:
+            bad_crc(what, got, h["crc"])
+        return None
     MessageBase = _pyigtl().MessageBase
     msg = MessageBase.create_message(h["message_type"])
     if msg is None:
@@ -333,7 +360,8 @@ def _exchange(peer, sock, link, session: int | None = None) -> None:
 
     while not peer.communication_thread_stop_requested:
         for _ in range(16):
-            msg = read_message(sock, link.stall_timeout, progress=link._progress, idle=idle)
+            msg = read_message(sock, link.stall_timeout, progress=link._progress, idle=idle,
+                               bad_crc=link._bad_crc)
             if msg is None:
                 break
             peer.incoming_messages[msg.device_name] = msg

@@ -12,8 +12,8 @@ sent, once per frame, all with the frame's timestamp (in this order):
     ``TRANSFORM "ErrorToDesired"`` — the true pose error T_desired⁻¹·T_probe (simulation only:
     the desired pose is ``pose``); ``TRANSFORM "ProbeToReference"`` — T_volume_probe, the
     reference frame being the volume frame (docs/MODEL.md §1); ``IMAGE "Image"`` — the full frame [v, u]
-    (uint8 by default) whose matrix carries the pixel spacing and places it in the volume,
-    header v2 with the frame counter as message id.
+    (uint8 by default) whose matrix carries the pixel spacing and places it in the volume;
+    header version 1 (``igtl_version=2``: version 2, the frame counter as message id).
 received:
     ``STRING "ProbeVelocity"`` — a probe twist (JSON, mm/s and rad/s, frame "probe" or
     "base" = the volume axes, ``duration_s``); ``TRANSFORM "TargetToReference"`` — a target
@@ -37,6 +37,12 @@ non-zero ``initial_error``) the first N frames of the stream also show the desir
 before the probe is at the start pose (the ground-truth ``ErrorToDesired`` is zero on
 those), for clients that take their first image as the target.
 
+With ``imaging`` the frames carry acquisition effects (a gain step, a TGC, shadows:
+:func:`~sonoservo.imaging.effects_spec.parse_imaging`) at the session's stream time (frames
+sent / rate; the desired view is at t = 0). With ``slicer`` the scene is also published to a 3D
+Slicer connector (:class:`~sonoservo.bridges.igtl_endpoints.ScenePublisher`: the frame in
+place, ``ProbeToReference``, ``DesiredProbe``).
+
 pyigtl installs signal handlers in its server: create :class:`SimServer` in the main thread of
 its process. :class:`SimServerProcess` runs one in a ``spawn`` child process (never ``fork``
 after numba ran), for tests and scripts.
@@ -57,7 +63,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from sonoservo import se3
-from sonoservo.bridges.igtl_endpoints import IGTLSimServerEndpoint, LinkPeer
+from sonoservo.bridges.igtl_endpoints import IGTLSimServerEndpoint, LinkPeer, ScenePublisher
 from sonoservo.bridges.igtl_wire import DEFAULT_PORT
 from sonoservo.bridges.serve_sim_model import LocalSimSource, SimScene, SimServerConfig, _Motion
 
@@ -87,6 +93,7 @@ class SimServerStats:
     commands: int = 0
     invalid_commands: int = 0
     clients: int = 0      # client sessions served (each got its own desired view and start)
+    scene_published: int = 0  # frames published to 3D Slicer (config.slicer)
     jumped: bool = False  # this session's desired frames were shown and the probe moved to the start pose
     stream_s: float = 0.0
     final_pose: list = field(default_factory=list)
@@ -110,13 +117,22 @@ class SimServer(LinkPeer):
     def __init__(self, volume, config: SimServerConfig | None = None, port: int = 0,
                  local_only: bool = True, iface: str | None = None):
         self.config = cfg = config or SimServerConfig()
-        self.scene = SimScene(volume, cfg.image_size, cfg.pixel_size, cfg.intensity_noise, cfg.seed, cfg.dtype)
+        self.scene = SimScene(volume, cfg.image_size, cfg.pixel_size, cfg.intensity_noise, cfg.seed, cfg.dtype,
+                              imaging=cfg.imaging)
         self.T_desired = cfg.desired_pose
         self.T_start = cfg.start_pose
         self.motion = _Motion(self.T_desired if cfg.desired_frames > 0 else self.T_start, cfg)
         self.stats = SimServerStats()
         self.scene.render(self.T_desired)  # loads the render kernel before any client waits on it
-        self.endpoint = IGTLSimServerEndpoint(port, local_only=local_only, iface=iface)
+        self.endpoint = IGTLSimServerEndpoint(port, local_only=local_only, iface=iface,
+                                              header_version=cfg.igtl_version)
+        self.scene_pub = None
+        if cfg.slicer is not None:
+            try:
+                self.scene_pub = ScenePublisher(*cfg.slicer, header_version=cfg.igtl_version)
+            except BaseException:
+                self.endpoint.close()
+                raise
         self._log = None
         self.session = 0          # the client session being streamed (IGTLLink.session)
         self._session_frames = 0  # frames sent in it
@@ -134,6 +150,7 @@ class SimServer(LinkPeer):
     def desired_image(self) -> np.ndarray:
         """The frame at the desired pose, without noise (what the client should servo to)."""
         noise, self.scene.noise = self.scene.noise, None
+        self.scene.set_time(0.0)
         try:
             return self.scene.render(self.T_desired)
         finally:
@@ -173,6 +190,7 @@ class SimServer(LinkPeer):
         if self.config.integration == "realtime":
             self.motion.advance(time.monotonic())
         T = self.motion.T.copy()
+        self.scene.set_time(self._session_frames / self.config.rate)
         img = self.scene.render(T)
         ts = time.time()
         ep = self.endpoint
@@ -182,6 +200,8 @@ class SimServer(LinkPeer):
             return False
         self.stats.frames_sent += 1
         self._session_frames += 1
+        if self.scene_pub is not None and self.scene_pub.publish(img, self.scene.pixel_size, T, self.T_desired, ts):
+            self.stats.scene_published += 1
         if self._session_frames == self.config.desired_frames:
             # the desired view has been shown: the probe is now at the start pose
             self.motion.T = self.T_start.copy()
@@ -206,6 +226,7 @@ class SimServer(LinkPeer):
         self._session_frames = 0
         self.motion = _Motion(self.T_desired if cfg.desired_frames > 0 else self.T_start, cfg)
         self.motion.t_last = time.monotonic()
+        self.scene.set_time(0.0)
         img = self.scene.render(self.T_desired)
         ok = self.endpoint.send_frame(img, self.scene.pixel_size, self.T_desired, timestamp=time.time(),
                                       frame_id=self.stats.frames_sent, desired=True)
@@ -276,6 +297,12 @@ class SimServer(LinkPeer):
             if self._log is not None:
                 self._log.close()
                 self._log = None
+
+    def close(self) -> None:
+        """Close the server and the 3D Slicer connection."""
+        if self.scene_pub is not None:
+            self.scene_pub.close()
+        self.endpoint.close()
 
     def _finish(self) -> SimServerStats:
         if self.config.integration == "realtime" and self.motion.t_last is not None:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sonoservo import se3
-from sonoservo.bridges.igtl_endpoints import IGTLFrame
+from sonoservo.bridges.igtl_endpoints import IGTLFrame, centred_image_to_probe
 from sonoservo.bridges.igtl_wire import IMAGE_NAME, _check_vec
 from sonoservo.bridges.robot_base import clamp_twist, twist_base_to_probe
 from sonoservo.sim.carriers import FreeProbe
@@ -55,6 +55,13 @@ class SimServerConfig:
     client_timeout : s to wait for the first client (None: forever).
     once : end when the client disconnects (else wait for another one).
     command_log : path of a JSON-lines file recording every received command (None: off).
+    igtl_version : OpenIGTLink header version of the messages sent: 1 (every OpenIGTLink
+        release, PLUS-era peers) or 2 (OpenIGTLink 3; the IMAGE's message id is the frame counter).
+    imaging : acquisition effects of the simulated scanner (``--imaging`` text of
+        :func:`~sonoservo.imaging.effects_spec.parse_imaging`, e.g. ``"gain:step=6dB,at=1s"``;
+        the time is that of the client session's stream), None for none.
+    slicer : ``(host, port)`` of a 3D Slicer OpenIGTLinkIF server connector to publish the
+        scene to (:class:`~sonoservo.bridges.igtl_endpoints.ScenePublisher`), None for none.
     """
 
     pose: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -75,6 +82,9 @@ class SimServerConfig:
     client_timeout: float | None = None
     once: bool = False
     command_log: str | None = None
+    igtl_version: int = 1
+    imaging: str | None = None
+    slicer: tuple | None = None
 
     def __post_init__(self):
         self.pose = tuple(_vec6("pose", self.pose))
@@ -112,6 +122,14 @@ class SimServerConfig:
             raise ValueError(f"dtype must be 'uint8' or 'float32', got {self.dtype!r}")
         if self.client_timeout is not None and not (self.client_timeout > 0):
             raise ValueError(f"client_timeout must be > 0 s or None, got {self.client_timeout!r}")
+        if self.igtl_version not in (1, 2):
+            raise ValueError(f"igtl_version must be 1 or 2, got {self.igtl_version!r}")
+        if self.imaging in ("", "none"):
+            self.imaging = None
+        if self.imaging is not None:
+            from sonoservo.imaging.effects_spec import parse_imaging
+
+            parse_imaging(self.imaging)  # ValueError naming what cannot be read
 
     @property
     def desired_pose(self) -> np.ndarray:
@@ -137,7 +155,7 @@ class SimScene:
     """
 
     def __init__(self, volume, image_size=(250, 250), pixel_size=(0.6e-3, 0.6e-3),
-                 intensity_noise: float = 0.0, seed: int = 0, dtype: str = "uint8"):
+                 intensity_noise: float = 0.0, seed: int = 0, dtype: str = "uint8", imaging: str | None = None):
         from sonoservo.imaging.probes import Probe2D
         from sonoservo.sim.noise import IntensityNoise
 
@@ -151,6 +169,19 @@ class SimScene:
         self.dtype = dtype
         self._buf = np.empty((1, H, W), np.float32)
         self.outside = 0.0
+        self.effects = self._bound = None
+        if imaging not in (None, "", "none"):
+            from sonoservo.imaging.effects_spec import parse_imaging
+
+            self.effects = parse_imaging(imaging, seed=seed)
+            self._bound = self.effects.bind(volume, self.probe, self.frames)
+            f = self._bound.frames
+            self._ebuf = np.empty((f.n_frames, f.nv, f.nu), np.float32)
+
+    def set_time(self, t: float) -> None:
+        """The acquisition time (s) of the next frames, for the effects (a gain step at t)."""
+        if self.effects is not None:
+            self.effects.set_state(t)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -161,9 +192,14 @@ class SimScene:
         """The frame [v, u] at probe pose ``T`` (4×4, volume frame, m); sets ``outside``."""
         from sonoservo.imaging.render import render_frames
 
-        r = render_frames(self.volume, np.asarray(T, float), self.frames, out=self._buf)
+        T = np.asarray(T, float)
+        if self._bound is not None:
+            r = render_frames(self.volume, T, self._bound.frames, out=self._ebuf)
+            img = self._bound.apply(r.images, T, self._buf)[0]
+        else:
+            r = render_frames(self.volume, T, self.frames, out=self._buf)
+            img = r.images[0]
         self.outside = float(r.outside)
-        img = r.images[0]
         if self.noise is not None:
             img = self.noise.apply(img, inplace=True)
         if self.dtype == "uint8":
@@ -266,10 +302,14 @@ class LocalSimSource:
 
     ``max_frames`` : after that many frames :meth:`wait_frame` raises TimeoutError (the stream
     stopped). ``desired`` : 4×4 desired pose for :meth:`true_error` (None: unknown).
+    ``frame_period`` : s between frames, the acquisition time of the scene's effects (frame n
+    at n·frame_period; the desired frame at 0).
     """
 
-    def __init__(self, scene: SimScene, robot, max_frames: int | None = None, desired=None):
+    def __init__(self, scene: SimScene, robot, max_frames: int | None = None, desired=None,
+                 frame_period: float = 0.04):
         self.scene = scene
+        self.frame_period = float(frame_period)
         self.robot = robot
         self.max_frames = max_frames
         self.desired = None if desired is None else np.asarray(desired, float)
@@ -280,6 +320,7 @@ class LocalSimSource:
         if self.max_frames is not None and self.n >= self.max_frames:
             raise TimeoutError(f"no new frame (the local stream stopped after {self.max_frames})")
         T = self.robot.pose()
+        self.scene.set_time(self.n * self.frame_period)
         f = self._frame_at(T, self.n)
         if self.desired is not None:
             self._errors = {self.n: se3.inv(self.desired) @ T}
@@ -290,14 +331,14 @@ class LocalSimSource:
         """The frame at the ``desired`` pose (TimeoutError when none was given)."""
         if self.desired is None:
             raise TimeoutError("this local source has no desired pose")
+        self.scene.set_time(0.0)
         return self._frame_at(self.desired, -1)
 
     def _frame_at(self, T, n: int) -> IGTLFrame:
         img = self.scene.render(T).astype(np.float32)
         H, W = img.shape
         sx, sy = self.scene.pixel_size
-        P = np.eye(4)
-        P[0, 0], P[1, 1], P[0, 3], P[1, 3] = sx, sy, -sx * (W - 1) / 2, -sy * (H - 1) / 2
+        P = centred_image_to_probe(W, H, sx, sy)
         return IGTLFrame(img, np.array([sx, sy]), float(n), n, n, T, float(n), T @ P, IMAGE_NAME)
 
     def true_error(self, frame) -> np.ndarray | None:

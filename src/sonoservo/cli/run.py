@@ -38,6 +38,14 @@ Gauss-Newton control law on the current interaction matrix → safety supervisor
 and acceleration limits, workspace box, contact force, stale-image watchdog, "no echo"
 ROI fraction, divergence) → robot.
 
+OpenIGTLink header version of what run sends (commands, the 3D Slicer scene): 1 by default,
+readable by every OpenIGTLink release; --igtl-version 2 for OpenIGTLink 3 peers.
+3D Slicer (--slicer HOST:PORT, docs/SLICER.md): each processed frame is published to an
+OpenIGTLinkIF server connector, IMAGE "Image" in place at the measured probe pose with TRANSFORMs
+"ProbeToReference" and "DesiredProbe".
+Robust law (docs/MODEL.md §11): --weights (huber, tukey, confidence, tukey+confidence) and
+--intensity-model (gain: a gain change in dB, affine, affine+depth), as positioning's.
+
 Robots (--robot): igtl = velocity commands over the same OpenIGTLink connection (STRING
 "ProbeVelocity", as serve-sim takes them); ur = Universal Robots through ur_rtde (speedL);
 franka = franky; ros2 = geometry_msgs/TwistStamped on --ros2-twist-topic; sim = a local
@@ -51,7 +59,10 @@ pose error = the true error if the server publishes TRANSFORM "ErrorToDesired", 
 measured pose relative to the desired frame's — then the frame index and timestamp, the
 measured pose and the published true error), and the robot is commanded to zero velocity.
 A frame whose timestamp is not newer than the last one processed (out of order, old) is
-skipped and counted; a server that closes or resets the connection, stalls in the middle of
+skipped and counted; a sender that gives no timestamps (0, as the official OpenIGTLink example
+servers) has each frame take its arrival time and the TRANSFORM received just before it as its
+pose (said once in the log, and in result.json "frame_timestamps"); a message whose CRC-64
+does not match its body is dropped with one line and counted (result.json "bad_crc"); a server that closes or resets the connection, stalls in the middle of
 a message or sends bytes that are not OpenIGTLink ends the run with reason "error" and what
 was received from where; an unknown host is reported at once ("cannot resolve host").
 Ctrl-C (SIGINT) or SIGTERM: the robot is sent the zero twist, and result.json (reason
@@ -86,6 +97,12 @@ def register(sub):
                    help="the target: the server's desired view of this connection (IMAGE DesiredImage), "
                         "the first image received, or a full frame [v, u] (default: %(default)s)")
     C.add_odometry_option(g, "run")
+    g.add_argument("--igtl-version", type=int, default=1, choices=[1, 2],
+                   help="OpenIGTLink header version of the messages run sends: 1 (every release) or 2 "
+                        "(OpenIGTLink 3) (default: %(default)s)")
+    g.add_argument("--slicer", default=None, metavar="HOST:PORT",
+                   help="publish each frame in place, the probe and the desired pose to a 3D Slicer "
+                        "OpenIGTLinkIF server connector (a bare PORT means 127.0.0.1; docs/SLICER.md)")
     g = p.add_argument_group("robot")
     g.add_argument("--robot", default="igtl", choices=["sim", "igtl", "ur", "franka", "ros2"],
                    help="robot adapter (default: %(default)s)")
@@ -117,6 +134,7 @@ def register(sub):
     g.add_argument("--no-init-return", action="store_true",
                    help="do not move back after the open-loop elevation start (the paper moves one way only)")
     C.add_control_options(p, matrix_choices=("current",))
+    _robust_options(p)
     g = p.add_argument_group("stop criteria")
     g.add_argument("--visual-tol", type=float, default=1.0, metavar="GREY",
                    help="converged: visual error (RMS grey levels) below this ... (default: %(default)s)")
@@ -148,17 +166,29 @@ def register(sub):
     p.set_defaults(func=run)
 
 
-def parse_address(text: str) -> tuple[str, int]:
-    """'HOST:PORT' or 'PORT' → (host, port)."""
+def _robust_options(p):
+    from sonoservo.servo.robust import INTENSITY_MODELS, WEIGHTS
+
+    g = p.add_argument_group("robust law (docs/MODEL.md §11)")
+    g.add_argument("--weights", default="none", metavar="{" + ",".join(WEIGHTS) + "}[+confidence]",
+                   help="per-pixel weights in the law: an M-estimator on a MAD scale (huber, tukey), the "
+                        "ultrasound confidence map (confidence), or both (tukey+confidence) (default: none)")
+    g.add_argument("--intensity-model", default="constant", choices=list(INTENSITY_MODELS),
+                   help="intensity change estimated with the motion: gain (an offset: a gain change in dB), "
+                        "affine (offset and contrast), affine+depth (and TGC) (default: constant, the paper)")
+
+
+def parse_address(text: str, option: str = "--igtl") -> tuple[str, int]:
+    """'HOST:PORT' or 'PORT' → (host, port); ValueError naming ``option``."""
     s = str(text).strip()
     host, _, port = s.rpartition(":")
     host = host or "127.0.0.1"
     try:
         p = int(port)
     except ValueError:
-        raise ValueError(f"--igtl: expected HOST:PORT (e.g. 127.0.0.1:18944), got {text!r}") from None
+        raise ValueError(f"{option}: expected HOST:PORT (e.g. 127.0.0.1:18944), got {text!r}") from None
     if not 1 <= p <= 65535:
-        raise ValueError(f"--igtl: port must be in 1..65535, got {p}")
+        raise ValueError(f"{option}: port must be in 1..65535, got {p}")
     return host, p
 
 
@@ -204,7 +234,8 @@ def build_config(args):
                       roi_offset=ints(args.roi_offset, "--roi-offset"),
                       first_frame_timeout=args.first_frame_timeout, frame_timeout=args.frame_timeout,
                       max_duration=args.duration, black_level=args.black_level,
-                      odometry=C.odometry_config(args, "run"))
+                      odometry=C.odometry_config(args, "run"), weights=_weights(args.weights),
+                      intensity_model=args.intensity_model)
     sv = C.parse_floats(args.safety_speed, "--safety-speed", 2)
     sa = C.parse_floats(args.safety_accel, "--safety-accel", 2)
     dv = C.parse_floats(args.divergence, "--divergence", 2)
@@ -223,6 +254,16 @@ def build_config(args):
                           period=args.period, stale_periods=args.stale_periods, max_roi_outside=args.max_black,
                           divergence_ratio=dv[0], divergence_patience=int(dv[1]))
     return live, safety
+
+
+def _weights(text):
+    from sonoservo.servo.robust import RobustConfig
+
+    try:
+        RobustConfig(weights=text)
+    except ValueError as exc:
+        raise ValueError(f"--weights: {exc}") from None
+    return text
 
 
 def make_robot_arg(args, source, period):
@@ -297,11 +338,17 @@ def _session(args, live, safety, host, port, desired, sig):
     how = args.desired if isinstance(desired, np.ndarray) else "first image" if desired == "first" else None
     try:
         source = IGTLImageSource(host, port, image_name=args.image_name, pose_name=pose_name,
-                                 pixel_spacing=ps, connect_timeout=args.connect_timeout)
+                                 pixel_spacing=ps, connect_timeout=args.connect_timeout,
+                                 header_version=args.igtl_version)
     except IGTLError as exc:
         return live_outcome(StopReason.ERROR, str(exc), live), how
-    robot = None
+    robot = scene = None
     try:
+        if args.slicer is not None:
+            try:
+                scene = _scene(args, live)
+            except IGTLError as exc:
+                return live_outcome(StopReason.ERROR, str(exc), live), how
         sig.phase = "while waiting for the desired view"
         if desired is None:
             try:
@@ -319,7 +366,7 @@ def _session(args, live, safety, host, port, desired, sig):
             raise ValueError(str(exc)) from None
         prog = C.Progress(live.stop.max_iter, "run", enabled=None if not args.quiet else False)
         sig.phase = "as the servo loop ended"  # run_live itself returns an interrupt in the loop
-        res = run_live(source, robot, live, SafetySupervisor(safety), desired=desired, progress=prog)
+        res = run_live(source, robot, live, SafetySupervisor(safety), desired=desired, progress=prog, scene=scene)
         sig.armed = False  # closing the robot (its zero twist) and writing the outputs: not interrupted
         prog.close()
         return res, how
@@ -329,7 +376,20 @@ def _session(args, live, safety, host, port, desired, sig):
                 robot.close()
             except Exception as exc:  # already reported by the loop
                 print(f"sonoservo run: warning: closing the robot: {exc}", file=sys.stderr)
+        if scene is not None:
+            scene.close()
         source.close()
+
+
+def _scene(args, live):
+    """The 3D Slicer publisher of --slicer; a connection failure is a network fault (named)."""
+    from sonoservo.bridges.igtl import IGTLError, ScenePublisher
+
+    host, port = parse_address(args.slicer, "--slicer")
+    try:
+        return ScenePublisher(host, port, connect_timeout=args.connect_timeout, header_version=args.igtl_version)
+    except IGTLError as exc:
+        raise IGTLError(f"--slicer: {exc}") from None
 
 
 def run(args) -> int:
@@ -338,6 +398,8 @@ def run(args) -> int:
 
     live, safety = build_config(args)
     host, port = parse_address(args.igtl)
+    if args.slicer is not None:
+        parse_address(args.slicer, "--slicer")
     desired = load_desired(args.desired)
     out = C.run_dir(args.out, args.overwrite)
     t0 = time.time()

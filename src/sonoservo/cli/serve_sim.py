@@ -24,7 +24,8 @@ Messages sent, once per frame, with the frame's timestamp:
   TRANSFORM "ProbeToReference"  probe pose in the volume frame (the reference), mm
   IMAGE     "Image"             the frame [rows = depth v, columns = lateral u], uint8 by
                                 default; its matrix carries the pixel size and places it
-                                in the volume; header v2, message id = frame counter
+                                in the volume; header version 1 (--igtl-version 2: version
+                                2, message id = frame counter)
 Messages received:
   STRING    "ProbeVelocity"     JSON {"linear_mm_s": [vx, vy, vz], "angular_rad_s": [wx, wy,
                                 wz], "frame": "probe"|"base", "seq": n, "duration_s": s|null}
@@ -32,6 +33,17 @@ Messages received:
                                 stops the probe
   TRANSFORM "TargetToReference" a target probe pose (mm), reached along the geodesic at the
                                 clamped speeds
+
+Header version: 1 by default, which every OpenIGTLink release (1.x included), PLUS and 3D
+Slicer read; --igtl-version 2 sends OpenIGTLink 3's extended header (with the message id).
+Received messages whose CRC-64 does not match their body are dropped with one line.
+
+3D Slicer (--slicer HOST:PORT, docs/SLICER.md): the scene is also published to an
+OpenIGTLinkIF connector in server mode: per frame TRANSFORM "ProbeToReference", IMAGE "Image"
+placed in the volume frame (Slicer's RAS) and TRANSFORM "DesiredProbe" (the desired pose).
+
+Acquisition effects (--imaging SPEC, e.g. gain:step=6dB,at=1s): applied to the frames served,
+at the session's stream time (frames sent / --rate; the desired view is at t = 0).
 
 Motion: each twist is held from its arrival until the next command, or for its duration_s
 (then the probe stops by itself); the pose is integrated over the elapsed time before each
@@ -69,6 +81,12 @@ def register(sub):
     g.add_argument("--client-timeout", type=float, default=None, metavar="S",
                    help="give up if no client connects within S seconds (default: wait forever)")
     g.add_argument("--once", action="store_true", help="end when the client disconnects")
+    g.add_argument("--igtl-version", type=int, default=1, choices=[1, 2],
+                   help="OpenIGTLink header version sent: 1 (every release, PLUS-era peers) or 2 "
+                        "(OpenIGTLink 3, message id = frame counter) (default: %(default)s)")
+    g.add_argument("--slicer", default=None, metavar="HOST:PORT",
+                   help="also publish the scene (image in place, probe and desired pose) to a 3D Slicer "
+                        "OpenIGTLinkIF server connector (a bare PORT means 127.0.0.1; docs/SLICER.md)")
     C.add_volume_options(p)
     g = p.add_argument_group("probe and images")
     g.add_argument("--desired-pose", "--pose", dest="pose", default="0,0,0,0,0,0", metavar="X,Y,Z,RX,RY,RZ",
@@ -92,6 +110,10 @@ def register(sub):
     g.add_argument("--dtype", default="uint8", choices=["uint8", "float32"],
                    help="pixel type sent (default: %(default)s)")
     g.add_argument("--seed", type=int, default=0, help="noise seed (default: %(default)s)")
+    g.add_argument("--imaging", default="none", metavar="SPEC",
+                   help="acquisition effects on the frames served, profiles joined by '+' (e.g. "
+                        "gain:step=6dB,at=1s, gain:drift=6dB,period=10s); the time is the session's "
+                        "stream time (default: none)")
     g.add_argument("--save-desired", default=None, metavar="FILE.npy",
                    help="write the noise-free frame at --pose (float32 [v, u]) for `run --desired`")
     g = p.add_argument_group("motion")
@@ -113,6 +135,7 @@ def register(sub):
 
 def build_config(args):
     from sonoservo.bridges.serve_sim import SimServerConfig
+    from sonoservo.cli.run import parse_address
 
     ims = C.parse_size(args.image_size, "--image-size", legacy_comma=True)
     ps = C.parse_spacing(args.pixel_size, "--pixel-size", 2)
@@ -135,7 +158,22 @@ def build_config(args):
         max_linear_speed=ms[0] * 1e-3, max_angular_speed=float(np.deg2rad(ms[1])),
         duration=args.duration, max_frames=args.max_frames, linger=args.linger,
         integration=args.integration, dtype=args.dtype, seed=args.seed,
-        client_timeout=args.client_timeout, once=args.once, command_log=args.log_commands)
+        client_timeout=args.client_timeout, once=args.once, command_log=args.log_commands,
+        igtl_version=args.igtl_version, imaging=_imaging(args.imaging),
+        slicer=None if args.slicer is None else parse_address(args.slicer, "--slicer"))
+
+
+def _imaging(spec):
+    """--imaging: the text, checked (ValueError naming the option and what cannot be read)."""
+    from sonoservo.imaging.effects_spec import parse_imaging
+
+    if spec in (None, "", "none"):
+        return None
+    try:
+        parse_imaging(spec)
+    except ValueError as exc:
+        raise ValueError(f"--imaging: {exc}") from None
+    return spec
 
 
 class _Stop:

@@ -64,6 +64,7 @@ from threadpoolctl import threadpool_limits
 from sonoservo import se3
 from sonoservo.features.sensor import FeatureConfig, FrameError, Sensor
 from sonoservo.servo.laws import ControlConfig
+from sonoservo.servo.robust import RobustConfig
 from sonoservo.servo.safety import SafetyConfig, SafetySupervisor
 from sonoservo.servo.servo import IntensityServo, ServoConfig
 from sonoservo.servo.stops import StopConfig, StopReason
@@ -119,6 +120,10 @@ class LiveConfig:
         volume, lost contact); their fraction is the supervisor's ``roi_outside``.
     odometry : ``"auto"``, ``"image"`` (frame TRANSFORMs) or ``"robot"`` (``robot.pose()``).
     error_name : TRANSFORM name of the true pose error published by the peer (None: ignore).
+    weights, intensity_model : the robust law (:class:`~sonoservo.servo.robust.RobustConfig`,
+        docs/MODEL.md §11): per-pixel weights ``"none"``, ``"huber"``, ``"tukey"``,
+        ``"confidence"`` (or an M-estimator ``+confidence``), and the intensity change estimated
+        with the motion ``"constant"`` (the paper), ``"gain"``, ``"affine"``, ``"affine+depth"``.
     """
 
     features: FeatureConfig = field(default_factory=FeatureConfig)
@@ -133,6 +138,8 @@ class LiveConfig:
     black_level: float = 0.0
     odometry: str = "auto"
     error_name: str | None = ERROR_NAME
+    weights: str = "none"
+    intensity_model: str = "constant"
 
     def __post_init__(self):
         if not (math.isfinite(self.period) and self.period > 0):
@@ -158,6 +165,12 @@ class LiveConfig:
             raise ValueError(f"black_level must be a finite grey level, got {self.black_level!r}")
         if self.odometry not in ("auto", "image", "robot"):
             raise ValueError(f"odometry must be 'auto', 'image' or 'robot', got {self.odometry!r}")
+        self.robust  # ValueError naming a bad weights or intensity model
+
+    @property
+    def robust(self) -> RobustConfig:
+        """The law's weights and intensity model."""
+        return RobustConfig(weights=self.weights, intensity=self.intensity_model)
 
     @property
     def wait(self) -> float:
@@ -211,7 +224,7 @@ def _true_error(source, frame, name):
 
 
 def run_live(source, robot, config: LiveConfig | None = None, supervisor: SafetySupervisor | None = None,
-             desired=None, progress=None) -> LiveResult:
+             desired=None, progress=None, scene=None) -> LiveResult:
     """Servo ``robot`` on the frames of ``source`` (see the module docstring).
 
     Parameters
@@ -228,6 +241,8 @@ def run_live(source, robot, config: LiveConfig | None = None, supervisor: Safety
         TimeoutError if it sends none), ``"first"`` (the first frame received), a 2-D array (a
         full frame of the source's size) or an IGTLFrame.
     progress : optional ``progress(k, C)`` called every 25 frames.
+    scene : optional :class:`~sonoservo.bridges.igtl_endpoints.ScenePublisher` (3D Slicer): each
+        processed frame is published in place at its measured pose, with the desired pose.
 
     Returns a :class:`LiveResult`; the robot has been sent a zero velocity. A
     KeyboardInterrupt (SIGINT, or SIGTERM turned into one by the caller) returns the
@@ -238,6 +253,7 @@ def run_live(source, robot, config: LiveConfig | None = None, supervisor: Safety
 
     cfg = config or LiveConfig()
     run = _Live(source, robot, cfg, supervisor or SafetySupervisor(SafetyConfig(period=cfg.period)), progress)
+    run.scene = scene
     try:
         if desired is None:
             desired = source.desired_frame(cfg.first_frame_timeout)
@@ -269,6 +285,23 @@ def live_outcome(reason: StopReason, message: str, config: LiveConfig | None = N
     return run.result(reason, message)
 
 
+def _link_facts(source, scene) -> dict:
+    """What result.json says of the wire: the frames' time source, the messages dropped for a
+    bad CRC, the header version sent, the frames published to 3D Slicer."""
+    link = getattr(source, "link", None)
+    out = {}
+    ts = getattr(source, "timestamp_source", None)
+    if ts is not None:
+        out["frame_timestamps"] = ts if ts == "sender" else "arrival (the sender's timestamps are 0)"
+    if link is not None:
+        out["bad_crc"] = int(getattr(link, "bad_crc", 0))
+        out["igtl_version"] = int(getattr(link, "header_version", 1))
+    if scene is not None:
+        out["slicer"] = {"address": f"{scene.link.host}:{scene.link.port}", "published": scene.published,
+                         "lost": scene.lost}
+    return out
+
+
 class _Live:
     """The state of one live run: the source, the robot, the supervisor, the sensor and servo."""
 
@@ -284,6 +317,7 @@ class _Live:
         self.n_missed = 0
         self.n_old = 0
         self.key_prev = self.M_prev = self.t_prev = None
+        self.scene = None
 
     # -- set-up -------------------------------------------------------------------------
     def first_frame(self):
@@ -297,7 +331,8 @@ class _Live:
         cfg = self.cfg
         self.sensor = make_sensor_for(frame.image.shape, frame.spacing, cfg)
         stop = dataclasses.replace(cfg.stop, max_outside=1.0)   # "no echo" is the supervisor's test
-        self.servo = IntensityServo(self.sensor, ServoConfig(control=cfg.control, stop=stop, period=cfg.period))
+        self.servo = IntensityServo(self.sensor, ServoConfig(control=cfg.control, stop=stop, period=cfg.period,
+                                                             robust=cfg.robust))
         self.servo.warm_up(frame.image)
         key0 = (frame.message_id, frame.timestamp)
         if desired is None:
@@ -415,6 +450,8 @@ class _Live:
         dt_it = time.perf_counter() - t0
         self.t_loop += dt_it
         self.record(frame, cmd, M, sent, sat, dt_it)
+        if self.scene is not None:
+            self.scene.publish(frame.image, frame.spacing, M, self.T_des, frame.timestamp)
         if reason is not None:
             return reason, message
         if self.progress is not None and self.k % 25 == 0:
@@ -470,7 +507,8 @@ class _Live:
               "init_return": bool(getattr(fc, "init_return", False)),
               "pose_error_source": self.err_src, "robot": "none" if self.robot is None else getattr(self.robot, "name", type(self.robot).__name__),
               "wall_time_s": round(time.monotonic() - self.t_start, 3), "missed_frames": self.n_missed,
-              "old_frames": self.n_old}
+              "old_frames": self.n_old, "weights": cfg.weights, "intensity_model": cfg.intensity_model}
+        ex.update(_link_facts(self.source, self.scene))
         desired_img = None
         if self.sensor is not None:
             p = self.sensor.probe
