@@ -111,6 +111,7 @@ class _Stats:
         self.n, self.total, self.lo, self.hi = 0, 0.0, math.inf, -math.inf
 
     def add(self, x: float) -> None:
+        x = float(x)
         self.n += 1
         self.total += x
         self.lo = min(self.lo, x)

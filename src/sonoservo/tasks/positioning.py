@@ -76,6 +76,12 @@ class SetupConfig:
     weights, intensity_model : the robust law (docs/MODEL.md §11): ``"none"``, ``"huber"``,
         ``"tukey"``, ``"confidence"`` or ``"tukey+confidence"``…; ``"constant"``, ``"gain"``,
         ``"affine"`` or ``"affine+depth"``.
+    timing : a :class:`~sonoservo.sim.timing.TimingConfig` (image latency and jitter, image
+        rate, dropped frames, command latency; docs/MODEL.md §12) or None: the ideal loop (an
+        immediate image every period, the results of the untimed loop bit for bit);
+        predict : the delayed loop's prediction, ``"none"``, ``"smith"`` (the probe's own
+        motion since the image) or, tracking only, ``"kalman"`` (smith + the Kalman prediction
+        of the target twist to the time the command acts).
     """
 
     probe: str = "2d"
@@ -95,6 +101,11 @@ class SetupConfig:
     desired_force: float | None = None
     weights: str = "none"
     intensity_model: str = "constant"
+    timing: object = None
+    predict: str = "none"
+
+    #: the prediction modes the task accepts
+    _PREDICT = ("none", "smith")
 
     def __post_init__(self):
         if self.probe not in ("2d", "motorized", "matrix"):
@@ -125,6 +136,14 @@ class SetupConfig:
             raise ValueError(f"desired_force is the contact force of the desired image in N, ≥ 0, got {self.desired_force}")
         self.make_effects()    # the spec is read (and refused) now, not in the loop
         self.robust_config()
+        from sonoservo.tasks.timed import check_timing
+
+        self.timing, self.predict = check_timing(self.timing, self.predict, self.force, self._PREDICT)
+
+    @property
+    def timed(self) -> bool:
+        """Whether the task runs the delayed loop (timing options given)."""
+        return self.timing is not None and self.timing.active
 
     def make_sensor(self, volume, features=None):
         """The task's :class:`~sonoservo.features.sensor.Sensor` of ``volume``: its probe, the
@@ -256,7 +275,8 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
     # T: the end-effector pose (= the image pose the controller believes, nominal calibration)
     T = T_ee_des @ se3.pose_from_vector(np.asarray(cfg.initial_error))
     servo = IntensityServo(sensor, ServoConfig(control=cfg.control, stop=cfg.stop, period=dt,
-                                               robust=cfg.robust_config()))
+                                               robust=cfg.robust_config()),
+                           predictor=_timed_predictor(cfg))
     robot = make_probe_robot(cfg.robot, T)
     contact = (Contact(sensor.probe, T_ee_des, cfg.force, cfg.contact_stiffness, cfg.force_noise,
                        cfg.force_gain, seed=int(rng.integers(2**31)))
@@ -292,7 +312,7 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
         desired_roi=servo.desired_image,
         initial_roi=initial_img,
         final_roi=last.image.copy(),
-        extra=_extra(cfg, geometry, servo.floors, contact, T_des, poses[0]),
+        extra=_extra(cfg, geometry, servo.floors, contact, T_des, poses[0], loop),
     )
 
 
@@ -322,14 +342,16 @@ class _Loop:
     poses: np.ndarray
     initial_img: np.ndarray | None = None
     t_loop: float = 0.0
+    n: int = 0               # iterations run
+    driver: object = None    # the delayed loop's TimedDriver (docs/MODEL.md §12), made at its first tick
 
     def run(self, T, progress) -> tuple[int, StopReason, str]:
-        n = 0
+        n = self.n = 0
         try:
             M_prev = T_prev = None
             for k in range(self.cfg.stop.max_iter):
                 cmd, T_prev, M_prev, T = self.step(k, T, T_prev, M_prev)
-                n = k + 1
+                n = self.n = k + 1
                 if cmd.stop:
                     return n, cmd.reason, cmd.message
                 if progress is not None and k % 25 == 0:
@@ -344,6 +366,8 @@ class _Loop:
 
     def step(self, k, T, T_prev, M_prev):
         """Iteration k at end-effector pose T: observe, command, move, record."""
+        if self.cfg.timed and k >= self.servo.n_open:   # after the on-line estimator's open-loop start
+            return self._timed_step(k, T, T_prev, M_prev)
         cfg, calib, sensor = self.cfg, self.calib, self.servo.sensor
         t0 = time.perf_counter()
         M = self.pose_noise.perturb(T) if self.pose_noise is not None else T   # measured pose
@@ -372,7 +396,36 @@ class _Loop:
         return cmd, T, M, T_next
 
 
-def _extra(cfg, geometry, floors, contact, T_des, pose0) -> dict:
+    def _timed_step(self, k, T, T_prev, M_prev):
+        """Tick k of the delayed loop: the newest arrived frame, the command queued with the
+        command latency, the world advanced to the next tick (docs/MODEL.md §12)."""
+        from sonoservo.tasks.timed import TimedDriver
+
+        cfg, calib, sensor, dt = self.cfg, self.calib, self.servo.sensor, self.cfg.period
+        t0 = time.perf_counter()
+        noise = self.pose_noise if cfg.odometry == "pose" else None
+        if self.driver is None:
+            self.driver = TimedDriver(
+                self.servo, self.robot, cfg.timing, dt, k * dt, cfg.seed,
+                image_pose=lambda ta, Te: calib.true_image_pose(Te),
+                measured=lambda ta, Te: noise.perturb(Te) if noise is not None else Te,
+                acquisition=lambda ta, Te: sensor.set_acquisition(ta, None, None))
+            if T_prev is not None:   # the untimed open-loop start hands its last image over
+                self.driver.prev = ((k - 1) * dt, T_prev, M_prev if noise is not None else T_prev)
+        drv = self.driver
+        _, v = drv.tick(k * dt)
+        cmd = drv.record_command(k)
+        if self.initial_img is None and self.servo.observation is not None:
+            self.initial_img = self.servo.observation.image.copy()
+        T_next = self.robot.pose().copy()
+        dt_it = time.perf_counter() - t0
+        self.t_loop += dt_it
+        self.poses[k + 1] = calib.true_image_pose(T_next)
+        _record(self.trace, k, cmd, se3.mm_deg_from_pose(se3.inv(self.T_des) @ self.poses[k]), dt, dt_it)
+        return cmd, T, T, T_next
+
+
+def _extra(cfg, geometry, floors, contact, T_des, pose0, loop=None) -> dict:
     """result.json's fields of a positioning run beside the outcome: its settings and floors."""
     fc = cfg.features
     return {"probe": cfg.probe, "probe_geometry": geometry, "gradient": fc.gradient,
@@ -386,4 +439,23 @@ def _extra(cfg, geometry, floors, contact, T_des, pose0) -> dict:
             "pose_noise": [cfg.pose_noise[0] * 1e3, float(np.rad2deg(cfg.pose_noise[1]))],
             "calibration_error": [float(x) for x in se3.mm_deg_from_vector(cfg.calibration_error)],
             "initial_pose_error": [float(x) for x in se3.mm_deg_from_pose(se3.inv(T_des) @ pose0)],
-            **cfg.imaging_fields()}
+            **cfg.imaging_fields(), **({} if not (cfg.timed or cfg.predict != "none") else _timing_fields(cfg, loop))}
+
+
+def _timed_predictor(cfg):
+    """The delayed loop's predictor (docs/MODEL.md §12; None: the untimed loop or no prediction)."""
+    if not cfg.timed:
+        return None
+    from sonoservo.tasks.timed import make_predictor
+
+    return make_predictor(cfg.predict, None, cfg.period)
+
+
+def _timing_fields(cfg, loop) -> dict:
+    """result.json's timing record and the overshoot of a positioning run (docs/MODEL.md §12)."""
+    from sonoservo.tasks.timed import overshoot, timing_report
+
+    rep = timing_report(loop.driver if loop is not None else None, cfg.timing, cfg.predict)
+    if loop is not None and loop.n:   # (mm, deg) past zero on the side opposite to the start
+        rep["overshoot"] = overshoot(loop.trace.column("pose_error", loop.n), tol=1e-3)
+    return rep
