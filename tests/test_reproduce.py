@@ -264,3 +264,23 @@ def test_dask_cluster_runs_experiments_beside_fig7(synthetic, tmp_path):
     md = (tmp_path / "report.md").read_text()
     for rel in _links(md):
         assert (tmp_path / rel).is_file()
+
+
+def test_beyond_the_paper_effects(small, tmp_path):
+    """The "effects" experiment runs each acquisition effect with the law plain and robust: one
+    report row per case, both variants recorded (compression: the plain law only), the robust
+    options change the run, and the error plot is written."""
+    from sonoservo.studies.beyond import CASES
+
+    res = RP.run_reproduce(small, tiny_setup(tmp_path / "o", max_iter=40, duration=0.6), only="effects",
+                           echo=lambda *a: None)
+    ex = res["experiments"]["effects"]
+    assert "error" not in ex, ex.get("error")
+    assert [r["experiment"] for r in ex["rows"]] == ["beyond"] * len(CASES)
+    assert all(r["status"] in ("matches", "MISSES") for r in ex["rows"])
+    runs = ex["figures"]["runs"]
+    for name, (_, spec, kind, _, robust) in CASES.items():
+        assert set(runs[name]) == ({"plain", "robust"} if robust else {"plain"}), name
+        if robust:
+            assert runs[name]["plain"]["figures"] != runs[name]["robust"]["figures"], name
+    assert (tmp_path / "o" / ex["plots"]["error norms"]).is_file()

@@ -27,6 +27,7 @@ def register(sub):
     C.add_probe_options(p)
     C.add_control_options(p, max_iter=1000)
     C.add_disturbance_options(p)
+    C.add_imaging_options(p)
     C.add_odometry_option(p, "domain")
     g = p.add_argument_group("study")
     g.add_argument("--translations", default="1,3,5,7,9,11", metavar="MM,…",
@@ -75,7 +76,7 @@ def build_settings(args):
         probe=args.probe, features=fc, control=C.control_config(args), stop=C.stop_config(args),
         period=args.period, desired_pose=tuple(C.mm_deg_to_si(parse_pose(args.desired_pose, "--desired-pose"))),
         n_frames=args.frames, seed=0, odometry=C.odometry_config(args, "domain"),
-        probe_model=C.probe_from_args(args, args.probe, args.frames), **dist)
+        probe_model=C.probe_from_args(args, args.probe, args.frames), **dist, **C.imaging_kwargs(args))
     try:
         return DomainSettings(base=base, translations_mm=C.parse_floats(args.translations, "--translations"),
                               rotations_deg=C.parse_floats(args.rotations, "--rotations"), trials=args.trials,

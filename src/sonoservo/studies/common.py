@@ -185,13 +185,15 @@ class SensorPool:
         self.volumes: dict = {}
         self._sensors: dict = {}
 
-    def get(self, probe, features: FeatureConfig, fresh: bool = False) -> Sensor:
+    def get(self, probe, features: FeatureConfig, fresh: bool = False, effects=None) -> Sensor:
         """The sensor for ``probe`` and ``features``; ``fresh`` builds a new one (still sharing
         the prefiltered volumes), for runs that change the sensor (the ROI shift of force
-        control)."""
+        control); so do ``effects`` (acquisition effects, docs/MODEL.md §10): such a sensor
+        is never shared."""
         key = (type(probe).__name__, repr(probe), repr(features))
+        fresh = fresh or effects is not None
         if fresh or key not in self._sensors:
-            s = Sensor(self.volume, probe, features, volumes=self.volumes)
+            s = Sensor(self.volume, probe, features, volumes=self.volumes, effects=effects)
             if fresh:
                 return s
             self._sensors[key] = s

@@ -305,16 +305,15 @@ _local = threading.local()
 
 def _sensor_for(volume: Volume, volume_id: str, cfg: PositioningConfig):
     """The worker thread's sensor for this volume and feature config (built once, ~1 s)."""
-    key = (volume_id, cfg.probe, cfg.n_frames, repr(cfg.probe_model), repr(cfg.features))
+    key = (volume_id, cfg.probe, cfg.n_frames, repr(cfg.probe_model), repr(cfg.features), cfg.imaging,
+           cfg.imaging_dynamic_range_db)
     cache = getattr(_local, "sensors", None)
     if cache is None:
         cache = _local.sensors = {}
     s = cache.get(key)
     if s is None:
-        from sonoservo.features.sensor import make_sensor
-
         cache.clear()  # one volume / config at a time per worker
-        s = cache[key] = make_sensor(volume, cfg.probe, cfg.features, probe=cfg.make_probe())
+        s = cache[key] = cfg.make_sensor(volume)   # its probe, features and imaging effects
     return s
 
 

@@ -16,6 +16,8 @@ fig9      tracking the Fig. 9 sinusoid: λ = 1.5 and 10, L̂ current (on-line) a
           and without the Kalman feed-forward; Fig. 10 (gz of one pixel)
 robot3d   §VI-B: force/vision positioning with the motorized probe on the Viper arm
 exvivo    §VI-D: the ex-vivo-like tracking (8 s period), with and without the Kalman filter
+effects   beyond the paper: each acquisition effect (gain drift, gain + TGC, shadow, contact
+          loss, compression) with the robust options off and on (:mod:`.beyond`)
 ========  ==================================================================================
 
 The dict an experiment returns: ``name``, ``title``, ``figures`` (JSON-ready numbers),
@@ -61,6 +63,7 @@ from sonoservo.studies.common import (  # noqa: F401 (re-exported)
     error_at_time,
     settle_iteration,
 )
+from sonoservo.studies.beyond import effects  # noqa: F401 (re-exported)
 from sonoservo.studies.fig6 import fig6ef, fig6gj  # noqa: F401 (re-exported)
 from sonoservo.studies.fig7 import fig7  # noqa: F401 (re-exported)
 from sonoservo.studies.fig8 import fig8  # noqa: F401 (re-exported)
@@ -139,6 +142,8 @@ EXPERIMENTS = {
     "fig9": (fig9, "Fig. 9–10: tracking a sinusoid, λ, L̂ vs L_s*, Kalman; gz of one pixel"),
     "robot3d": (robot3d, "§VI-B: force/vision positioning with the motorized probe on the arm"),
     "exvivo": (exvivo, "§VI-D: ex-vivo-like tracking with and without the Kalman filter"),
+    "effects": (effects, "beyond the paper: acquisition effects (gain, TGC, shadow, contact loss, "
+                         "compression), the law plain and robust"),
 }
 
 
