@@ -22,7 +22,7 @@ from sonoservo.servo.kalman import DelayPredictor
 from sonoservo.servo.servo import Command
 from sonoservo.sim.timing import PREDICT_MODES, CommandQueue, ImageTimeline, TimingConfig
 
-__all__ = ["TimedDriver", "make_predictor", "check_timing", "timing_report", "overshoot"]
+__all__ = ["TimedDriver", "make_predictor", "check_timing", "timing_report", "overshoot", "tracking_tick"]
 
 
 def check_timing(timing, predict: str, force: float, modes=PREDICT_MODES):
@@ -138,6 +138,38 @@ class TimedDriver:
             return Command(self.v.copy(), None, "", nan, nan, nan, self.servo.sensor.sigma, 0.0, False, False,
                            np.zeros(6), k)
         return dataclasses.replace(self.cmd, twist=self.v.copy(), feedforward=self.servo.feedforward.copy())
+
+
+def tracking_tick(run, t: float, T_ee, M_prev, v_prev):
+    """One tick of the tracking task's delayed loop (``run`` a tracking ``_Run``); the driver is
+    made at the first tick (t = 0, after the estimator's untimed open-loop start, which hands its
+    last image over). Returns (command to record, twist sent, end-effector pose at the next tick,
+    seconds the tick took)."""
+    import time
+
+    cfg, motion, calib = run.cfg, run.motion, run.calib
+    t0 = time.perf_counter()
+    if run.driver is None:
+        noise = run.pose_noise if cfg.odometry == "pose" else None
+
+        def in_volume(ta, Te):
+            return se3.inv(motion.pose(max(ta, 0.0))) @ Te
+
+        def measured(ta, Te):
+            if cfg.odometry == "tissue":
+                return in_volume(ta, Te)
+            return noise.perturb(Te) if noise is not None else Te
+
+        run.driver = TimedDriver(run.servo, run.carrier, cfg.timing, cfg.period, t, cfg.seed,
+                                 image_pose=lambda ta, Te: calib.true_image_pose(in_volume(ta, Te)),
+                                 measured=measured, compensated=cfg.odometry == "compensated",
+                                 acquisition=lambda ta, Te: run.sensor.set_acquisition(max(ta, 0.0), None, None))
+        if M_prev is not None:   # the last image of the open-loop start, one period before
+            run.driver.prev = (t - cfg.period, T_ee @ se3.exp_twist(-cfg.period * np.asarray(v_prev)), M_prev)
+    drv = run.driver
+    k = run.servo.k
+    drv.tick(t)
+    return drv.record_command(k), drv.v, run.carrier.pose().copy(), time.perf_counter() - t0
 
 
 def timing_report(driver: TimedDriver | None, timing, predict: str) -> dict:

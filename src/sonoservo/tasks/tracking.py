@@ -90,10 +90,12 @@ from sonoservo.tasks.positioning import SetupConfig, ended_by, pair_of
 from sonoservo.tasks.results import TRACKING_TRACE_COLUMNS as TRACE_COLUMNS
 from sonoservo.tasks.results import TRACKING_TRACE_GROUPS as TRACE_GROUPS
 from sonoservo.tasks.results import TrackingResult, _AX, _COL, _TW  # noqa: F401
+from sonoservo.tasks.timed import make_predictor, timing_report, tracking_tick
 from sonoservo.tasks.trace import Trace
 from sonoservo.imaging.volume import Volume
 from sonoservo.sim.motion import Motion, SinusoidalMotion, StaticMotion, twist_in_frame
 from sonoservo.sim.motion_spec import check_motion, parse_motion
+from sonoservo.sim.timing import PREDICT_MODES
 
 __all__ = ["TrackingConfig", "TrackingResult", "run_tracking", "TRACE_COLUMNS", "FIG9_MOTION",
            "proportional_lag"]
@@ -178,8 +180,13 @@ class TrackingConfig(SetupConfig):
     rcond: float = 1e-12
     gz_pixel: tuple | None = None
 
+    _PREDICT = PREDICT_MODES
+
     def __post_init__(self):
         super().__post_init__()
+        if self.kalman and self.predict == "smith":   # smith with the filter is 'kalman' (§12)
+            self.predict = "kalman"
+        self.kalman = self.kalman or self.predict == "kalman"
         if isinstance(self.motion, str):
             self.motion = parse_motion(self.motion)
         elif self.motion is None:
@@ -263,6 +270,7 @@ class _Run:
     n_loop: int = 0
     n_sat: int = 0
     rows: int = 0         # trace rows recorded so far
+    driver: object = None  # the delayed loop's TimedDriver (docs/MODEL.md §12)
 
 
 def _setup(volume, cfg: TrackingConfig, sensor) -> _Run:
@@ -283,7 +291,8 @@ def _setup(volume, cfg: TrackingConfig, sensor) -> _Run:
     calib = CalibrationError(tuple(cfg.calibration_error))        # true image = ee · ΔT
     T_des = se3.pose_from_vector(np.asarray(cfg.desired_pose, float))    # desired image in F_v
     servo = IntensityServo(sensor, ServoConfig(control=cfg.control, period=dt, task="tracking",
-                                               stop=cfg.stop_config(), robust=cfg.robust_config()), predictor=kf)
+                                               stop=cfg.stop_config(), robust=cfg.robust_config()),
+                           predictor=make_predictor(cfg.predict, kf, dt) if cfg.timed else kf)
     f_des = cfg.desired_force if cfg.desired_force is not None else (cfg.force if cfg.force > 0 else None)
     sensor.set_acquisition(0.0, f_des, 0.0 if f_des is not None else None)
     servo.set_desired(T_des)
@@ -346,7 +355,7 @@ def _record(run: _Run, trace: Trace, k, t, phase, Mt, T_vol_ee, T_img, cmd, v, d
     trace[k, "vhat"] = se3.mm_deg_from_vector(cmd.feedforward)
     xi = run.motion.twist(t) if phase else np.zeros(6)
     trace[k, "vtrue"] = se3.mm_deg_from_vector(twist_in_frame(xi, T_vol_ee))
-    if ob.gz is not None:
+    if ob is not None and ob.gz is not None:   # (None: the delayed loop before its first frame)
         trace[k, "gz_pixel"] = float(ob.gz[run.pflat]) * 1e-3
         trace[k, "gz_ratio"] = float(np.dot(ob.gz, run.servo.desired_gradient[2])) / run.gzs_norm2
         if run.servo.online:
@@ -383,35 +392,39 @@ def _loop(run: _Run, progress):
             Mt = motion.pose(t) if phase else M0
             T_vol_ee = se3.inv(Mt) @ T_ee
             T_img = calib.true_image_pose(T_vol_ee)
-            t0 = time.perf_counter()
-            # odometry: measured probe motion (robot side) or relative to the tissue
-            P = T_vol_ee if cfg.odometry == "tissue" else T_ee
-            Mm = run.pose_noise.perturb(P) if (run.pose_noise is not None and cfg.odometry == "pose") else P
-            odo = se3.inv(M_prev) @ Mm if M_prev is not None else None
-            if odo is not None and cfg.odometry == "compensated" and phase:
-                # the motion relative to the tissue: the probe's, less the predicted target twist
-                odo = odo @ se3.exp_twist(-dt * servo.feedforward)
-            M_prev = Mm
-            tt = Hc = None
-            if run.contact is not None and phase:   # the F/T reading of this image's pose
-                v_rel = v_prev - twist_in_frame(motion.twist(t), T_vol_ee)  # relative to the skin
-                Hc = run.contact.measure(T_vol_ee, T_world=T_ee, v_rel=v_rel)
-                if run.kf is not None:
-                    # y_p is under force control and the ROI follows the depth: the image no longer
-                    # sees the target's y motion, the force does: skin velocity = probe velocity −
-                    # d(penetration)/dt
-                    tt = np.full(6, np.nan)
-                    tt[1] = v_prev[1] - (run.contact.last_force - f_prev) / (run.contact.k_hat * dt)
-            run.sensor.set_acquisition(max(t, 0.0), *(run.contact.acquisition_state(T_vol_ee)
-                                                      if run.contact is not None else (None, None)))
-            cmd = servo.step(T_img, odometry=odo, applied_twist=v_prev, target_twist=tt)
-            v, reason, message = cmd.twist, cmd.reason, cmd.message
-            if reason is None and run.contact is not None and phase:
-                v, reason, message = _force_step(run, cmd, Hc)
-                f_prev = run.contact.last_force
-            T_ee = run.carrier.step(v, dt)
-            v_prev = v
-            dt_it = time.perf_counter() - t0
+            if phase and cfg.timed:   # the delayed loop (docs/MODEL.md §12)
+                cmd, v, T_ee, dt_it = tracking_tick(run, t, T_ee, M_prev, v_prev)
+                reason, message = cmd.reason, cmd.message
+            else:
+                t0 = time.perf_counter()
+                # odometry: measured probe motion (robot side) or relative to the tissue
+                P = T_vol_ee if cfg.odometry == "tissue" else T_ee
+                Mm = run.pose_noise.perturb(P) if (run.pose_noise is not None and cfg.odometry == "pose") else P
+                odo = se3.inv(M_prev) @ Mm if M_prev is not None else None
+                if odo is not None and cfg.odometry == "compensated" and phase:
+                    # the motion relative to the tissue: the probe's, less the predicted target twist
+                    odo = odo @ se3.exp_twist(-dt * servo.feedforward)
+                M_prev = Mm
+                tt = Hc = None
+                if run.contact is not None and phase:   # the F/T reading of this image's pose
+                    v_rel = v_prev - twist_in_frame(motion.twist(t), T_vol_ee)  # relative to the skin
+                    Hc = run.contact.measure(T_vol_ee, T_world=T_ee, v_rel=v_rel)
+                    if run.kf is not None:
+                        # y_p is under force control and the ROI follows the depth: the image no longer
+                        # sees the target's y motion, the force does: skin velocity = probe velocity −
+                        # d(penetration)/dt
+                        tt = np.full(6, np.nan)
+                        tt[1] = v_prev[1] - (run.contact.last_force - f_prev) / (run.contact.k_hat * dt)
+                run.sensor.set_acquisition(max(t, 0.0), *(run.contact.acquisition_state(T_vol_ee)
+                                                          if run.contact is not None else (None, None)))
+                cmd = servo.step(T_img, odometry=odo, applied_twist=v_prev, target_twist=tt)
+                v, reason, message = cmd.twist, cmd.reason, cmd.message
+                if reason is None and run.contact is not None and phase:
+                    v, reason, message = _force_step(run, cmd, Hc)
+                    f_prev = run.contact.last_force
+                T_ee = run.carrier.step(v, dt)
+                v_prev = v
+                dt_it = time.perf_counter() - t0
             if phase:
                 run.t_loop += dt_it
                 run.n_loop += 1
@@ -539,6 +552,7 @@ def _result(run: _Run, trace, nrows, reason, message, t_lost, T_img) -> Tracking
         "force_n": cfg.force,
         "median_iteration_ms": float(np.median(tr[:, col["iteration_ms"]])) if len(tr) else None,
         "max_target_speed_mm_s": float(np.linalg.norm(vt[:, :3], axis=1).max()),
+        **({} if not (cfg.timed or cfg.predict != "none") else timing_report(run.driver, cfg.timing, cfg.predict)),
     }
     st = tr[tr[:, col["time_s"]] >= cfg.settle_time - 1e-9] if len(tr) else tr
     extra["settle_time_s"] = cfg.settle_time
