@@ -60,7 +60,7 @@ def test_image_and_pose_round_trip(pair, dtype):
     np.testing.assert_allclose(f.pose[:3, 3], T[:3, 3], atol=1e-7)  # m (sent as mm, float32)
     np.testing.assert_allclose(f.pose[:3, :3], T[:3, :3], atol=1e-6)
     assert f.pose_matched and f.timestamp == pytest.approx(1234.5, abs=1e-6)
-    assert f.message_id == 41 and f.index == 0
+    assert f.message_id is None and f.index == 0  # header v1 (the default) carries no message id
     np.testing.assert_allclose(f.image_to_reference[:3, [0, 1, 3]],
                                _expected_image_to_ref(T, 7, 5, 0.3e-3, 0.6e-3)[:3, [0, 1, 3]], atol=1e-7)
     np.testing.assert_allclose(src.latest_pose(), f.pose)
@@ -76,7 +76,7 @@ def test_frames_in_order_or_newest(pair):
     while src.link.images_received < 4 and time.monotonic() < deadline:
         time.sleep(0.005)
     newest = src.wait_frame(1.0)
-    assert newest.index == 3 and newest.image[0, 0] == 3 and newest.message_id == 3
+    assert newest.index == 3 and newest.image[0, 0] == 3 and newest.message_id is None  # v1
     assert src.latest().index == 3
     with pytest.raises(TimeoutError, match="no new IMAGE"):
         src.wait_frame(0.05)
@@ -257,3 +257,165 @@ def test_a_server_that_leaves_is_diagnosed_by_the_client():
             IGTLLink.connect("no-such-host.invalid", 18944, timeout=30.0)
     finally:
         src.close()
+
+
+# ---------------------------------------------------------------------------------------
+# the wire as the OpenIGTLink spec writes it, read by a minimal parser written from the spec
+# (not the bridge's nor pyigtl's): header version 1 by default, CRC-64 ECMA-182, and the
+# IMAGE matrix of the 3D Slicer scene
+# ---------------------------------------------------------------------------------------
+import socket  # noqa: E402
+import struct  # noqa: E402
+
+
+def spec_crc64(data: bytes) -> int:
+    """CRC-64 ECMA-182, bit by bit: polynomial 0x42F0E1EBA9EA3693, init 0, MSB first, no XOR."""
+    crc = 0
+    for byte in data:
+        crc ^= byte << 56
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x42F0E1EBA9EA3693) if crc & (1 << 63) else (crc << 1)
+            crc &= 0xFFFFFFFFFFFFFFFF
+    return crc
+
+
+def spec_read(sock):
+    """One message: (version, type, name, sec, frac, body, crc ok) from the 58-byte v1 header
+    (uint16 version, char[12] type, char[20] name, uint64 timestamp, uint64 body size, uint64 CRC)."""
+    def exact(n):
+        buf = b""
+        while len(buf) < n:
+            chunk = sock.recv(n - len(buf))
+            assert chunk, "the peer closed the connection"
+            buf += chunk
+        return buf
+
+    ver, mtype, name, sec, frac, size, crc = struct.unpack(">H12s20sIIQQ", exact(58))
+    body = exact(size)
+    return ver, mtype.rstrip(b"\0").decode(), name.rstrip(b"\0").decode(), sec, frac, body, spec_crc64(body) == crc
+
+
+def spec_image(body):
+    """IMAGE body v1: uint16 version, uint8 components, scalar type, endian, coordinate; uint16
+    size[3]; float32 T[3], S[3], N[3], P[3] (axes × spacing, P = the image centre); uint16
+    sub-volume offset[3], size[3]; the pixels."""
+    head = struct.unpack(">HBBBBHHH12f6H", body[:72])
+    size = head[5:8]
+    t, s, n, p = (np.array(head[8 + 3 * k:11 + 3 * k]) for k in range(4))
+    return {"version": head[0], "type": head[2], "coord": head[4], "size": size, "t": t, "s": s, "n": n,
+            "centre": p, "pixels": body[72:]}
+
+
+def _spec_server():
+    srv = socket.create_server(("127.0.0.1", 0))
+    srv.settimeout(10)
+    return srv, srv.getsockname()[1]
+
+
+def test_images_go_with_header_version_1_by_default_and_2_on_request():
+    for version in (1, 2):
+        ep = IGTLSimServerEndpoint(0, header_version=version)
+        try:
+            with socket.create_connection(("127.0.0.1", ep.port), timeout=10) as sock:
+                assert ep.wait_client(5.0)
+                ep.send_frame(_image(), (1e-3, 2e-3), np.eye(4), timestamp=12.5, frame_id=7)
+                got = [spec_read(sock) for _ in range(2)]
+        finally:
+            ep.close()
+        (v0, t0, n0, *_, ok0), (v1, t1, n1, sec, frac, body, ok1) = got
+        assert (t0, n0, t1, n1) == ("TRANSFORM", "ProbeToReference", "IMAGE", "Image")
+        assert v0 == v1 == version and ok0 and ok1 and (sec, frac) == (12, 2 ** 31)
+        if version == 1:
+            im = spec_image(body)
+            assert im["version"] == 1 and im["type"] == 3 and im["size"] == (7, 5, 1)  # uint8, i = u, j = v
+            assert im["pixels"] == _image().tobytes() and len(body) == 72 + 35
+        else:  # the extended header: its size 12, then the message id
+            assert struct.unpack(">HHII", body[:12])[0] == 12 and struct.unpack(">HHII", body[:12])[3] == 7
+
+
+def test_a_message_with_a_bad_crc_is_dropped_and_counted(caplog):
+    srv, port = _spec_server()
+    src = None
+    try:
+        src = IGTLImageSource("127.0.0.1", port, connect_timeout=5.0, pose_name=None)
+        conn, _ = srv.accept()
+        good = [pyigtl.ImageMessage(np.full((1, 4, 6), k, np.uint8), timestamp=100.0 + k,
+                                    device_name="Image").pack() for k in range(3)]
+        bad = bytearray(good[1])
+        bad[-1] ^= 0xFF  # one pixel changed after the CRC was computed
+        with caplog.at_level("WARNING", logger="sonoservo.bridges.igtl_link"):
+            conn.sendall(good[0] + bytes(bad) + good[2])
+            frames = [src.wait_frame(5.0, newest=False) for _ in range(2)]
+            conn.close()
+        assert [f.timestamp for f in frames] == [100.0, 102.0]
+        assert [int(f.image[0, 0]) for f in frames] == [0, 2]  # the corrupted frame was never used
+        assert src.link.bad_crc == 1
+        lines = [r.getMessage() for r in caplog.records if "CRC" in r.getMessage()]
+        assert len(lines) == 1 and "IMAGE 'Image'" in lines[0] and "127.0.0.1" in lines[0], lines
+    finally:
+        if src is not None:
+            src.close()
+        srv.close()
+
+
+def test_zero_timestamps_take_the_arrival_time_and_the_pose_before():
+    srv, port = _spec_server()
+    src = None
+    try:
+        src = IGTLImageSource("127.0.0.1", port, connect_timeout=5.0)
+        conn, _ = srv.accept()
+        t0 = time.time()
+        for k in range(3):
+            T = np.eye(4)
+            T[0, 3] = 10.0 * k  # mm
+            conn.sendall(pyigtl.TransformMessage(T, timestamp=0, device_name="ProbeToReference").pack()
+                         + pyigtl.ImageMessage(np.full((1, 4, 6), k, np.uint8), timestamp=0,
+                                               device_name="Image").pack())
+        frames = [src.wait_frame(5.0, newest=False) for _ in range(3)]
+        conn.close()
+        ts = [f.timestamp for f in frames]
+        assert ts[0] >= t0 - 1.0 and ts[0] <= ts[1] <= ts[2] and len(set(ts)) == 3
+        assert [f.timestamp_source for f in frames] == ["arrival"] * 3 and src.timestamp_source == "arrival"
+        assert [f.pose[0, 3] for f in frames] == pytest.approx([0.0, 0.01, 0.02])  # its own pose, m
+    finally:
+        if src is not None:
+            src.close()
+        srv.close()
+
+
+def test_scene_for_slicer_places_the_image_where_the_probe_pose_puts_it():
+    from sonoservo.bridges.igtl import ScenePublisher
+
+    srv, port = _spec_server()
+    pub = None
+    try:
+        pub = ScenePublisher("127.0.0.1", port)
+        conn, _ = srv.accept()
+        conn.settimeout(10)
+        W, H, sx, sy = 9, 5, 0.6e-3, 0.9e-3
+        T = se3.pose_from_mm_deg([12.0, -7.0, 30.0, 20.0, -35.0, 50.0])
+        Td = se3.pose_from_mm_deg([1.0, 2.0, 3.0, 0.0, 0.0, 10.0])
+        assert pub.publish(_image(H, W), (sx, sy), T, Td, timestamp=5.0)
+        msgs = {(m[1], m[2]): m for m in (spec_read(conn) for _ in range(3))}
+        conn.close()
+    finally:
+        if pub is not None:
+            pub.close()
+        srv.close()
+    assert set(msgs) == {("TRANSFORM", "ProbeToReference"), ("IMAGE", "Image"), ("TRANSFORM", "DesiredProbe")}
+    assert all(m[0] == 1 and m[6] for m in msgs.values())  # header v1, CRCs right
+    im = spec_image(msgs["IMAGE", "Image"][5])
+    assert im["size"] == (W, H, 1) and im["coord"] == 1  # RAS
+    # pixel (i, j) = centre + (i − (W−1)/2)·T + (j − (H−1)/2)·S (mm), per the spec
+    def pixel_mm(i, j):
+        return im["centre"] + (i - (W - 1) / 2) * im["t"] + (j - (H - 1) / 2) * im["s"]
+
+    for u, v in [(0, 0), (W - 1, H - 1), (W - 1, 0)]:
+        p_probe = np.array([(u - (W - 1) / 2) * sx, (v - (H - 1) / 2) * sy, 0.0, 1.0])  # docs/MODEL.md §1
+        np.testing.assert_allclose(pixel_mm(u, v), (T @ p_probe)[:3] * 1e3, atol=1e-3)
+    np.testing.assert_allclose(np.linalg.norm(im["t"]), sx * 1e3, rtol=1e-6)
+    np.testing.assert_allclose(np.cross(im["t"], im["s"]) / np.linalg.norm(np.cross(im["t"], im["s"])),
+                               T[:3, 2], atol=1e-6)  # the plane normal is the probe's z axis
+    desired = np.array(struct.unpack(">12f", msgs["TRANSFORM", "DesiredProbe"][5])).reshape(4, 3).T
+    np.testing.assert_allclose(desired[:, :3], Td[:3, :3], atol=1e-6)
+    np.testing.assert_allclose(desired[:, 3], Td[:3, 3] * 1e3, atol=1e-4)
