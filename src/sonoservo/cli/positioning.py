@@ -10,6 +10,7 @@ import numpy as np
 from sonoservo.servo.laws import difference_image
 from sonoservo.se3 import parse_pose
 from sonoservo.cli import _common as C
+from sonoservo.cli._timing import add_timing_options, timing_kwargs
 from sonoservo.cli import add_record_option, check_record, output_name
 
 
@@ -28,6 +29,7 @@ def register(sub):
     C.add_control_options(p)
     C.add_disturbance_options(p)
     C.add_imaging_options(p)
+    add_timing_options(p, "positioning")
     C.add_odometry_option(p, "positioning")
     g = p.add_argument_group("task")
     g.add_argument("--initial-error", default="10,-8,10,-10,-10,6", metavar="TX,TY,TZ,RX,RY,RZ",
@@ -59,7 +61,7 @@ def build_config(args):
         n_frames=args.frames, seed=args.seed, robot=args.robot, odometry=C.odometry_config(args, "positioning"),
         probe_model=C.probe_from_args(args, args.probe, args.frames),
         **C.force_kwargs(args), **C.disturbance_kwargs(args),
-        **C.imaging_kwargs(args))
+        **C.imaging_kwargs(args), **timing_kwargs(args))
 
 
 VIDEO_SUFFIXES = (".mp4", ".gif", ".m4v", ".mov")

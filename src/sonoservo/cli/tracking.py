@@ -10,6 +10,7 @@ import numpy as np
 from sonoservo.servo.laws import difference_image
 from sonoservo.se3 import parse_pose
 from sonoservo.cli import _common as C
+from sonoservo.cli._timing import add_timing_options, timing_kwargs
 from sonoservo.cli import add_record_option, check_record, output_name
 
 
@@ -29,6 +30,7 @@ def register(sub):
     C.add_control_options(p, gain=1.5, max_iter=1_000_000)
     C.add_disturbance_options(p)
     C.add_imaging_options(p)
+    add_timing_options(p, "tracking")
     g = p.add_argument_group("task")
     g.add_argument("--motion", default="sin:ty=7mm,tz=15mm,period=5s",
                    help="motion of the volume: 'none', 'sin:AXIS=VALUE,...,period=Ts[,phase=Ddeg]', "
@@ -121,7 +123,7 @@ def build_config(args):
         max_outside=args.max_outside, settle_time=args.settle, n_frames=args.frames, seed=args.seed, robot=args.robot,
         probe_model=C.probe_from_args(args, args.probe, args.frames),
         **C.force_kwargs(args), **C.disturbance_kwargs(args),
-        **C.imaging_kwargs(args))
+        **C.imaging_kwargs(args), **timing_kwargs(args))
     if cfg.n_iterations > args.max_iter:
         cfg.duration = (args.max_iter - 1) * cfg.period
     return cfg
