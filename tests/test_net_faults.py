@@ -438,3 +438,36 @@ def test_serve_sim_bad_timing_options_and_output_paths(capfd, tmp_path):
         rc = main(["serve-sim", opt, val])
         err = capfd.readouterr().err
         assert rc == 2 and opt in err and "Traceback" not in err, (opt, err)
+
+
+# ---------------------------------------------------------------------------------------
+# senders without timestamps (the official OpenIGTLink examples) and corrupted messages
+# ---------------------------------------------------------------------------------------
+def _zero_timestamps(conn, peer):
+    conn.sendall(desired_bytes(0))
+    for k in range(120):
+        img = _texture(0.3 * np.sin(k / 5.0))
+        data = frame_bytes(0, k, img)
+        if k % 10 == 5:  # one corrupted IMAGE in ten: its last pixel changed after the CRC
+            data = bytearray(data)
+            data[-1] ^= 0x55
+            data = bytes(data)
+        conn.sendall(data)
+        peer.drain(conn, 0.04)
+    peer.drain(conn, 1.0)
+
+
+def test_run_servos_on_frames_without_timestamps_and_drops_bad_crcs(tmp_path, capfd):
+    peer = FakeServer(_zero_timestamps)
+    try:
+        rc, res, out = run_cli(peer.port, tmp_path, "--max-iter", "30", "--stale-periods", "25")
+    finally:
+        peer.close()
+    err = capfd.readouterr().err
+    assert peer.error is None, peer.error
+    assert res["reason"] != "stale_image" and res["iterations"] >= 20, res  # was 0 before
+    assert res["frame_timestamps"].startswith("arrival") and res["old_frames"] == 0, res
+    assert res["bad_crc"] >= 3 and res["igtl_version"] == 1, res
+    assert "Traceback" not in err
+    tw = peer.twists()
+    assert tw and tw[-1]["linear_mm_s"] == [0.0] * 3
