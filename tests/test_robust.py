@@ -286,7 +286,7 @@ def test_confidence_weights_are_eroded_by_the_prefilter_reach():
     y = np.repeat(np.arange(30) * 0.5e-3, 40).astype(np.float32)
     law = RobustLaw(RobustConfig(weights="confidence"), s.size, (30, 40), 0.5e-3)
     w0 = law.prepare(s, np.zeros_like(s), s, y, sigma=0.0).reshape(30, 40).copy()
-    w1 = law.prepare(s, np.zeros_like(s), s, y, sigma=1e-3).reshape(30, 40)   # r = 2σ = 4 pixels
+    w1 = law.prepare(s, np.zeros_like(s), s, y, sigma=2e-3).reshape(30, 40)   # r = 1σ = 4 pixels
     assert w0[:, :10].max() < 0.1 and w0[:, 12:].min() > 0.9
     assert w1[:, 10:14].max() < 0.1 and w1[:, 15:].min() > 0.9
-    assert law.usable < 0.7
+    assert law.usable == pytest.approx(0.75, abs=0.02)   # the part with signal (before the erosion): 30 of 40 columns

@@ -72,8 +72,10 @@ class RobustConfig:
         confidence_erosion : the map is eroded (a minimum filter) over this many pre-filter σ, so
         that the pixels the pre-filter mixed with a shadow or a lost scan line are not trusted
         either (0: no erosion).
-    min_usable : the run stops (``UNUSABLE_IMAGE``) when the mean weight of the ROI
-        falls below this fraction (0 disables).
+    min_usable : the run stops (``UNUSABLE_IMAGE``) when the usable part of the ROI falls
+        below this fraction (0 disables): with ``confidence``, the mean confidence before its
+        erosion (the part that carries signal); else the mean M-estimator weight (the part
+        that agrees with the desired image; by the MAD at least about half of it).
 
     >>> RobustConfig().active
     False
@@ -88,7 +90,7 @@ class RobustConfig:
     confidence_floor: float = 8.0
     confidence_smooth: float = 1.5e-3
     confidence_reflector: float = 1.5
-    confidence_erosion: float = 2.0
+    confidence_erosion: float = 1.0
     min_usable: float = 0.25
 
     def __post_init__(self):
@@ -315,6 +317,7 @@ class RobustLaw:
         self.theta = np.zeros(m)
         self.scale = float("nan")
         self.dead_columns = 0.0
+        self.signal = 1.0
         self.last = None
 
     def _photometric_residual(self, e: np.ndarray, w: np.ndarray | None) -> np.ndarray:
@@ -341,6 +344,8 @@ class RobustLaw:
             for k in range(planes.shape[0]):
                 confidence_map(planes[k], self.pixel_size, cfg.confidence_beta, cfg.confidence_floor,
                                cfg.confidence_smooth, cfg.confidence_reflector, out=conf[k])
+            self.signal = float(conf.mean(dtype=np.float64))   # the part with signal, before the erosion
+            self.dead_columns = float(np.mean(conf.max(axis=-2) < 0.1))
             r = int(math.ceil(cfg.confidence_erosion * sigma / self.pixel_size))
             if r > 0:
                 from scipy.ndimage import minimum_filter
@@ -349,7 +354,6 @@ class RobustLaw:
                 conf[...] = minimum_filter(conf, size=size, mode="nearest")
             w = self.w
             w[:] = conf.reshape(-1)
-            self.dead_columns = float(np.mean(conf.max(axis=-2) < 0.1))
         if cfg.estimator is not None:
             r = self._photometric_residual(e, w)
             self.scale = mad_scale(r if w is None else r[w > 0.5] if np.count_nonzero(w > 0.5) > 10 else r,
@@ -361,7 +365,10 @@ class RobustLaw:
                 w[:] = mw
             else:
                 w *= mw
-        self.usable = 1.0 if w is None else float(w.mean(dtype=np.float64))
+        if cfg.confidence:
+            self.usable = self.signal
+        else:
+            self.usable = 1.0 if w is None else float(w.mean(dtype=np.float64))
         self.last = w
         return w
 
