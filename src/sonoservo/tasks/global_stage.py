@@ -1,0 +1,264 @@
+"""The global stage of positioning (docs/GLOBAL.md §3): from far away to the intensity law's basin.
+
+:func:`global_stage` registers the current image (rendered at ``T_start`` from the rendering
+volume, as the scanner would give it) in a prior volume of the region
+(:mod:`sonoservo.servo.registration`), registers the desired image the same way (or takes the
+desired pose in the prior's frame), and moves the probe by the relative pose between the
+two, ``ΔT = T̂_prior_cur⁻¹ · T̂_prior_des``, under pose control: a bounded-velocity pose servo
+on a :class:`~sonoservo.sim.carriers.FreeProbe`, ``v = λ log(T⁻¹ T_goal)`` scaled down to
+``max_speed``, so only the robot's relative motion (its encoders) is used and the prior's
+frame need not be known in the robot's. The pose reached is where the intensity law takes
+over (:func:`positioning_from`, then :func:`~sonoservo.tasks.positioning.run_positioning`).
+
+:func:`bounded_search` is the stage without a prior volume: an elevation sweep and a grid of
+tilts about the current pose, within limits, imaged from the rendering volume; it returns the
+pose whose image best matches the desired image (masked NCC).
+
+>>> from sonoservo.imaging.phantom import default_phantom
+>>> from sonoservo.imaging.probes import Probe2D
+>>> vol = default_phantom("small")
+>>> probe = Probe2D(width=64, height=64, roi_size=(32, 32))
+>>> reg = RegistrationConfig(rot_range=np.deg2rad(10), rot_step=np.deg2rad(5), z_range=8e-3)
+>>> T0 = se3.pose_from_mm_deg([4, -3, 5, 6, -5, 4])
+>>> r = global_stage(vol, vol, T0, np.eye(4), probe, GlobalConfig(registration=reg))
+>>> bool(np.abs(se3.mm_deg_from_pose(r.pose)).max() < 1.0), r.reached
+(True, True)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sonoservo import se3
+from sonoservo.imaging.probes import Probe2D
+from sonoservo.imaging.render import render_frames
+from sonoservo.imaging.volume import Volume
+from sonoservo.servo.registration import RegistrationConfig, RegistrationResult, SliceRegistration, batch_ncc
+from sonoservo.sim.carriers import FreeProbe
+
+__all__ = ["GlobalConfig", "GlobalResult", "global_stage", "pose_servo", "SearchConfig", "SearchResult",
+           "bounded_search", "positioning_from", "RegistrationConfig"]
+
+
+@dataclass
+class GlobalConfig:
+    """The global stage (SI units).
+
+    registration : the slice-to-volume registration's settings.
+    period : s, control period of the pose servo; gain : λ (1/s).
+    max_speed : (m/s, rad/s) bounds of the commanded twist (translation, rotation norms).
+    tol : (m, rad) the pose servo stops within this of the goal; max_time : s.
+    """
+
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    period: float = 0.04
+    gain: float = 2.0
+    max_speed: tuple = (0.02, float(np.deg2rad(20.0)))
+    tol: tuple = (0.01e-3, float(np.deg2rad(0.01)))
+    max_time: float = 30.0
+
+    def __post_init__(self):
+        for name in ("period", "gain", "max_time"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("max_speed", "tol"):
+            v = np.asarray(getattr(self, name), float)
+            if v.shape != (2,) or not np.all(np.isfinite(v)) or np.any(v <= 0):
+                raise ValueError(f"{name} must be (translation, rotation) > 0, got {getattr(self, name)!r}")
+
+
+@dataclass
+class GlobalResult:
+    """What the global stage did.
+
+    pose : (4, 4) the probe pose reached (rendering volume's F_v, m).
+    goal : (4, 4) the pose it aimed at; move : (4, 4) the relative move ΔT commanded.
+    current, desired : the registrations of the current and (when given as an image) desired
+        images in the prior (:class:`~sonoservo.servo.registration.RegistrationResult`).
+    path : (n, 4, 4) poses of the pose servo; motion_time : s of motion; reached : within tol.
+    compute_time : s of registration (wall clock).
+    """
+
+    pose: np.ndarray
+    goal: np.ndarray
+    move: np.ndarray
+    current: RegistrationResult
+    desired: RegistrationResult | None
+    path: np.ndarray
+    motion_time: float
+    reached: bool
+    compute_time: float
+
+    def summary(self) -> dict:
+        """JSON-ready (mm, deg, s)."""
+        return {"pose_mm_deg": [round(float(x), 4) for x in se3.mm_deg_from_pose(self.pose)],
+                "move_mm_deg": [round(float(x), 4) for x in se3.mm_deg_from_pose(self.move)],
+                "current_registration": self.current.summary(),
+                "desired_registration": self.desired.summary() if self.desired is not None else None,
+                "motion_time_s": round(self.motion_time, 3), "reached": bool(self.reached),
+                "compute_time_s": round(self.compute_time, 3)}
+
+
+def pose_servo(T_start, T_goal, config: GlobalConfig | None = None) -> tuple[np.ndarray, float, bool]:
+    """Move a free-flying probe from ``T_start`` to ``T_goal`` (4×4, m): ``v = λ log(T⁻¹ T_goal)``,
+    scaled down to ``max_speed``, integrated over ``period``. Returns (path (n, 4, 4), motion time
+    s, reached).
+
+    >>> path, t, ok = pose_servo(np.eye(4), se3.pose_from_mm_deg([20, 0, 0, 0, 0, 10]))
+    >>> ok, bool(np.allclose(path[-1], se3.pose_from_mm_deg([20, 0, 0, 0, 0, 10]), atol=1e-4)), t > 1.0
+    (True, True, True)
+    """
+    cfg = config or GlobalConfig()
+    robot = FreeProbe(np.asarray(T_start, float))
+    vmax, wmax = (float(x) for x in cfg.max_speed)
+    tol_t, tol_r = (float(x) for x in cfg.tol)
+    path = [robot.pose().copy()]
+    n_max = int(np.ceil(cfg.max_time / cfg.period))
+    for _ in range(n_max):
+        e = se3.log_pose(se3.inv(robot.pose()) @ T_goal)
+        if np.linalg.norm(e[:3]) < tol_t and np.linalg.norm(e[3:]) < tol_r:
+            return np.array(path), (len(path) - 1) * cfg.period, True
+        v = cfg.gain * e
+        scale = max(1.0, np.linalg.norm(v[:3]) / vmax, np.linalg.norm(v[3:]) / wmax)
+        # never overshoot within one period
+        scale = max(scale, cfg.gain * cfg.period)
+        path.append(robot.step(v / scale, cfg.period).copy())
+    e = se3.log_pose(se3.inv(robot.pose()) @ T_goal)
+    return np.array(path), n_max * cfg.period, bool(np.linalg.norm(e[:3]) < tol_t and np.linalg.norm(e[3:]) < tol_r)
+
+
+def _image(volume: Volume, T, probe: Probe2D) -> np.ndarray:
+    return render_frames(volume, T, probe.frames(full=True)).images[0].copy()
+
+
+def global_stage(volume: Volume, prior: Volume | SliceRegistration, T_start, desired, probe: Probe2D | None = None,
+                 config: GlobalConfig | None = None) -> GlobalResult:
+    """Register, move, hand over (module docstring).
+
+    Parameters
+    ----------
+    volume : the rendering volume (what the scanner sees); its F_v is the simulator's world.
+    prior : the prior Volume of the region, or a :class:`SliceRegistration` of it (its pyramid
+        is reused across calls).
+    T_start : (4, 4) the probe's pose in ``volume``'s F_v (m); only its image is used.
+    desired : (4, 4) the desired probe pose in the *prior's* F_v, or the desired image (H, W)
+        (of ``probe``'s size), registered in the prior too.
+    probe : the 2-D probe (default: the paper's).
+    config : :class:`GlobalConfig`.
+    """
+    cfg = config or GlobalConfig()
+    probe = probe or Probe2D()
+    reg = prior if isinstance(prior, SliceRegistration) else SliceRegistration(prior, cfg.registration)
+    T_start = np.asarray(T_start, float)
+    t0 = time.perf_counter()
+    cur = reg.register(_image(volume, T_start, probe), probe.pixel_size)
+    d = np.asarray(desired, float)
+    if d.shape == (4, 4):
+        des, T_prior_des = None, d
+    elif d.shape == (probe.height, probe.width):
+        des = reg.register(d, probe.pixel_size)
+        T_prior_des = des.pose
+    else:
+        raise ValueError(f"desired must be a 4×4 pose in the prior's frame or a {probe.height}×{probe.width} "
+                         f"image, got shape {d.shape}")
+    compute = time.perf_counter() - t0
+    move = se3.inv(cur.pose) @ T_prior_des
+    goal = T_start @ move
+    path, t_move, ok = pose_servo(T_start, goal, cfg)
+    return GlobalResult(path[-1], goal, move, cur, des, path, t_move, ok, compute)
+
+
+def positioning_from(pose, T_desired, base=None, **changes):
+    """The :class:`~sonoservo.tasks.positioning.PositioningConfig` that starts the intensity law at
+    ``pose`` (4×4, F_v) towards ``T_desired`` (4×4): ``initial_error = T_des⁻¹ · pose`` as (t, θu),
+    the other fields from ``base`` (default ``PositioningConfig()``) and ``changes``.
+
+    >>> cfg = positioning_from(se3.pose_from_mm_deg([1, 0, 0, 0, 0, 0]), np.eye(4))
+    >>> np.round(np.asarray(cfg.initial_error) * 1e3, 3).tolist()[:3]
+    [1.0, 0.0, 0.0]
+    """
+    from sonoservo.tasks.positioning import PositioningConfig
+
+    base = base if base is not None else PositioningConfig()
+    err = se3.vector_from_pose(se3.inv(np.asarray(T_desired, float)) @ np.asarray(pose, float))
+    return dataclasses.replace(base, initial_error=tuple(float(x) for x in err),
+                               desired_pose=tuple(float(x) for x in se3.vector_from_pose(T_desired)), **changes)
+
+
+@dataclass
+class SearchConfig:
+    """The bounded search without a prior (SI units): an elevation sweep ``±z_range`` by
+    ``z_step`` about the current pose, then tilts (θu_x, θu_y) ``±tilt_range`` by ``tilt_step``
+    at the best elevation, then the sweep again at the best tilt; ``speed`` (m/s, rad/s) times
+    the motion. The limits are the safety box of the search."""
+
+    z_range: float = 0.02
+    z_step: float = 1e-3
+    tilt_range: float = float(np.deg2rad(20.0))
+    tilt_step: float = float(np.deg2rad(2.0))
+    speed: tuple = (0.01, float(np.deg2rad(10.0)))
+
+    def __post_init__(self):
+        for name in ("z_range", "z_step", "tilt_range", "tilt_step"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+
+
+@dataclass
+class SearchResult:
+    """pose : (4, 4) best pose found (F_v); score : its NCC with the desired image; poses (n, 4, 4)
+    and scores (n,) of every image taken; motion_time : s along the search path."""
+
+    pose: np.ndarray
+    score: float
+    poses: np.ndarray
+    scores: np.ndarray
+    motion_time: float
+
+
+def bounded_search(volume: Volume, T_start, desired_image, probe: Probe2D | None = None,
+                   config: SearchConfig | None = None) -> SearchResult:
+    """Search about ``T_start`` (module docstring) for the image that best matches ``desired_image``.
+
+    >>> from sonoservo.imaging.phantom import default_phantom
+    >>> vol = default_phantom("small")
+    >>> probe = Probe2D(width=64, height=64, roi_size=(32, 32))
+    >>> want = _image(vol, np.eye(4), probe)
+    >>> r = bounded_search(vol, se3.pose_from_mm_deg([0, 0, 6, 4, 0, 0]), want, probe)
+    >>> bool(abs(se3.mm_deg_from_pose(r.pose)[2]) < 1.5), r.score > 0.8
+    (True, True)
+    """
+    cfg = config or SearchConfig()
+    probe = probe or Probe2D()
+    want = np.asarray(desired_image, np.float64)
+    if want.shape != (probe.height, probe.width):
+        raise ValueError(f"desired_image must be {probe.height}×{probe.width}, got {want.shape}")
+    mask = want > 0
+    frames = probe.frames(full=True)
+    nz = int(np.floor(cfg.z_range / cfg.z_step + 1e-9))
+    zs = np.arange(-nz, nz + 1) * cfg.z_step
+    na = int(np.floor(cfg.tilt_range / cfg.tilt_step + 1e-9))
+    a = np.arange(-na, na + 1) * cfg.tilt_step
+    T0 = np.asarray(T_start, float)
+    poses, scores = [], []
+
+    def take(cands):
+        imgs = np.stack([render_frames(volume, T, frames).images[0] for T in cands])
+        sc = batch_ncc(imgs, want, mask)
+        poses.extend(cands)
+        scores.extend(sc)
+        return cands[int(np.argmax(sc))]
+
+    best_z = take([T0 @ se3.pose_from_vector([0, 0, z, 0, 0, 0]) for z in zs])
+    best = take([best_z @ se3.pose_from_vector([0, 0, 0, rx, ry, 0]) for rx in a for ry in a])
+    best = take([best @ se3.pose_from_vector([0, 0, z, 0, 0, 0]) for z in zs / 4])
+    P, S = np.array(poses), np.array(scores)
+    k = int(np.argmax(S))
+    vt, vr = (float(x) for x in cfg.speed)
+    # path: the two sweeps (out and back) and the raster of tilts
+    t = 2 * (2 * cfg.z_range) / vt + 2 * (2 * cfg.z_range / 4) / vt + (len(a) + 1) * (2 * cfg.tilt_range) / vr
+    return SearchResult(P[k], float(S[k]), P, S, t)
