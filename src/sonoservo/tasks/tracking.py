@@ -523,7 +523,7 @@ def _result(run: _Run, trace, nrows, reason, message, t_lost, T_img) -> Tracking
         max_err = np.abs(err).max(axis=0)
         rms_err = np.sqrt(np.mean(err * err, axis=0))
         Cs = tr[:, col["visual_error"]]
-        max_C, rms_C = float(Cs.max()), float(np.sqrt(np.mean(Cs * Cs)))
+        max_C, rms_C = float(np.nanmax(Cs)), float(np.sqrt(np.nanmean(Cs * Cs)))   # (NaN: no frame yet, §12)
         tracked = float(tr[-1, col["time_s"]])
     else:
         max_err = rms_err = np.zeros(6)
@@ -542,7 +542,7 @@ def _result(run: _Run, trace, nrows, reason, message, t_lost, T_img) -> Tracking
         "kalman": bool(cfg.kalman), "odometry": cfg.odometry, "robot": cfg.robot,
         "smoothing_mm": fc.smoothing[-1] * 1e3, "prefilter": fc.prefilter,
         "init_iterations": n_pre, "lost_time_s": t_lost,
-        "min_correlation": float(tr[:, col["correlation"]].min()) if len(tr) else None,
+        "min_correlation": float(np.nanmin(tr[:, col["correlation"]])) if len(tr) else None,
         "loss_correlation": cfg.loss_correlation, "loss_patience": cfg.loss_patience,
         "lost_error": [cfg.lost_error[0] * 1e3, float(np.rad2deg(cfg.lost_error[1]))],
         "noise_floor": noise_floor, "intensity_noise_variance": cfg.intensity_noise,
@@ -561,7 +561,7 @@ def _result(run: _Run, trace, nrows, reason, message, t_lost, T_img) -> Tracking
         extra["steady_max_pose_error"] = [round(float(x), 6) for x in np.abs(es).max(axis=0)]
         extra["steady_rms_pose_error"] = [round(float(x), 6) for x in np.sqrt(np.mean(es * es, axis=0))]
         extra["steady_max_translation_error_mm"] = float(np.linalg.norm(es[:, :3], axis=1).max())
-        extra["steady_max_visual_error"] = float(st[:, col["visual_error"]].max())
+        extra["steady_max_visual_error"] = float(np.nanmax(st[:, col["visual_error"]]))
     else:
         extra["steady_max_pose_error"] = extra["steady_rms_pose_error"] = None
         extra["steady_max_translation_error_mm"] = extra["steady_max_visual_error"] = None
