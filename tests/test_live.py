@@ -139,11 +139,66 @@ def _read_lines(stream, q):
     q.put(None)
 
 
+class _SlicerStub:
+    """A 3D Slicer OpenIGTLinkIF server connector on 127.0.0.1: records what one client sends."""
+
+    def __init__(self):
+        import socket
+
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.messages: list = []
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        from sonoservo.bridges.igtl_wire import WireFault, read_message
+
+        self.sock.settimeout(200)
+        try:
+            conn, _ = self.sock.accept()
+        except OSError:
+            return
+        conn.settimeout(0.05)
+        with conn:
+            while True:
+                try:
+                    m = read_message(conn, stall=5.0)
+                except WireFault:
+                    return
+                if m is not None:
+                    self.messages.append(m)
+
+    def check_scene(self, W, H, s, desired):
+        """Each IMAGE's pixel (0, 0) and (W−1, H−1) land where its TRANSFORM ProbeToReference
+        (same timestamp) puts them; DesiredProbe is ``desired`` (mm)."""
+        self.thread.join(20)  # the sender has closed: everything it sent was read
+        poses = {m.timestamp: np.asarray(m.matrix, float) for m in self.messages
+                 if m.message_type == "TRANSFORM" and m.device_name == "ProbeToReference"}
+        images = [m for m in self.messages if m.message_type == "IMAGE"]
+        assert images and all(m.header_version == 1 for m in self.messages)
+        for m in images:
+            T = poses[m.timestamp]
+            M = np.asarray(m.ijk_to_world_matrix, float)  # pyigtl: pixel (i, j, k) → RAS, mm
+            for u, v in [(0, 0), (W - 1, H - 1)]:
+                p = T @ [(u - (W - 1) / 2) * s, (v - (H - 1) / 2) * s, 0.0, 1.0]
+                np.testing.assert_allclose(M @ [u, v, 0, 1], p, atol=1e-2)
+        des = [np.asarray(m.matrix, float) for m in self.messages if m.device_name == "DesiredProbe"]
+        assert len(des) == len(images)
+        np.testing.assert_allclose(des[-1], desired, atol=1e-4)
+        return len(images)
+
+    def close(self):
+        self.sock.close()
+
+
 def test_cli_run_against_a_serve_sim_process(small_phantom, tmp_path, capsys):
     env = dict(os.environ, NUMBA_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    slicer_sim, slicer_run = _SlicerStub(), _SlicerStub()
     cmd = [sys.executable, "-m", "sonoservo", "serve-sim", "--igtl", "0", "--phantom-size", "small",
            "--image-size", "96,96", "--initial-error", ",".join(str(x) for x in ERR_MM_DEG),
-           "--duration", "60", "--once", "--client-timeout", "120", "--quiet"]
+           "--duration", "60", "--once", "--client-timeout", "120", "--quiet",
+           "--slicer", f"127.0.0.1:{slicer_sim.port}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
     lines: queue.Queue = queue.Queue()
     threading.Thread(target=_read_lines, args=(proc.stdout, lines), daemon=True).start()
@@ -163,13 +218,17 @@ def test_cli_run_against_a_serve_sim_process(small_phantom, tmp_path, capsys):
         rc = main(["run", "--igtl", f"127.0.0.1:{port}", "--robot", "igtl", "--max-iter", "20",
                    "--roi-size", "60,60", "--smoothing", "2", "--d0", "1.2", "--init-speed", "10",
                    "--first-frame-timeout", "30", "--stale-periods", "25", "--out", str(out),
-                   "--no-plots", "--quiet"])
+                   "--no-plots", "--quiet", "--weights", "huber", "--intensity-model", "gain",
+                   "--slicer", str(slicer_run.port)])
         printed = capsys.readouterr().out
         assert rc == 0, printed
         res = json.loads((out / "result.json").read_text())
         assert res["reason"] == "iteration_limit" and res["iterations"] == 20
         assert res["robot"] == "igtl" and res["pose_error_source"] == "ErrorToDesired"
         assert res["image_size"] == [96, 96] and res["roi"]["width"] == 60
+        assert res["weights"] == "huber" and res["intensity_model"] == "gain"
+        assert res["igtl_version"] == 1 and res["bad_crc"] == 0 and res["frame_timestamps"] == "sender"
+        assert res["slicer"]["published"] == 20 and not res["slicer"]["lost"]
         header = (out / "trace.csv").read_text().splitlines()[0]
         assert header.split(",") == LIVE_TRACE_COLUMNS
         trace = np.loadtxt(out / "trace.csv", delimiter=",", skiprows=1)
@@ -180,7 +239,12 @@ def test_cli_run_against_a_serve_sim_process(small_phantom, tmp_path, capsys):
         while (line := lines.get(timeout=5)) is not None:
             tail.append(line)
         assert any("client_left" in t for t in tail)
+        # 3D Slicer saw the probe plane in place: serve-sim's true pose, run's measured one
+        assert slicer_sim.check_scene(96, 96, 0.6, np.eye(4)) >= 20
+        assert slicer_run.check_scene(96, 96, 0.6, np.eye(4)) == 20
     finally:
+        slicer_sim.close()
+        slicer_run.close()
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=10)
