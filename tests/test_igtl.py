@@ -264,6 +264,7 @@ def test_a_server_that_leaves_is_diagnosed_by_the_client():
 # (not the bridge's nor pyigtl's): header version 1 by default, CRC-64 ECMA-182, and the
 # IMAGE matrix of the 3D Slicer scene
 # ---------------------------------------------------------------------------------------
+import contextlib  # noqa: E402
 import socket  # noqa: E402
 import struct  # noqa: E402
 
@@ -306,10 +307,22 @@ def spec_image(body):
             "centre": p, "pixels": body[72:]}
 
 
-def _spec_server():
+@contextlib.contextmanager
+def _spec_server(connect):
+    """A bare server socket on 127.0.0.1 and ``connect(port)``'s client: (client, connection)."""
     srv = socket.create_server(("127.0.0.1", 0))
     srv.settimeout(10)
-    return srv, srv.getsockname()[1]
+    client = None
+    try:
+        client = connect(srv.getsockname()[1])
+        conn, _ = srv.accept()
+        conn.settimeout(10)
+        with conn:
+            yield client, conn
+    finally:
+        if client is not None:
+            client.close()
+        srv.close()
 
 
 def test_images_go_with_header_version_1_by_default_and_2_on_request():
@@ -334,11 +347,7 @@ def test_images_go_with_header_version_1_by_default_and_2_on_request():
 
 
 def test_a_message_with_a_bad_crc_is_dropped_and_counted(caplog):
-    srv, port = _spec_server()
-    src = None
-    try:
-        src = IGTLImageSource("127.0.0.1", port, connect_timeout=5.0, pose_name=None)
-        conn, _ = srv.accept()
+    with _spec_server(lambda port: IGTLImageSource("127.0.0.1", port, pose_name=None)) as (src, conn):
         good = [pyigtl.ImageMessage(np.full((1, 4, 6), k, np.uint8), timestamp=100.0 + k,
                                     device_name="Image").pack() for k in range(3)]
         bad = bytearray(good[1])
@@ -352,18 +361,10 @@ def test_a_message_with_a_bad_crc_is_dropped_and_counted(caplog):
         assert src.link.bad_crc == 1
         lines = [r.getMessage() for r in caplog.records if "CRC" in r.getMessage()]
         assert len(lines) == 1 and "IMAGE 'Image'" in lines[0] and "127.0.0.1" in lines[0], lines
-    finally:
-        if src is not None:
-            src.close()
-        srv.close()
 
 
 def test_zero_timestamps_take_the_arrival_time_and_the_pose_before():
-    srv, port = _spec_server()
-    src = None
-    try:
-        src = IGTLImageSource("127.0.0.1", port, connect_timeout=5.0)
-        conn, _ = srv.accept()
+    with _spec_server(lambda port: IGTLImageSource("127.0.0.1", port)) as (src, conn):
         t0 = time.time()
         for k in range(3):
             T = np.eye(4)
@@ -377,31 +378,17 @@ def test_zero_timestamps_take_the_arrival_time_and_the_pose_before():
         assert ts[0] >= t0 - 1.0 and ts[0] <= ts[1] <= ts[2] and len(set(ts)) == 3
         assert [f.timestamp_source for f in frames] == ["arrival"] * 3 and src.timestamp_source == "arrival"
         assert [f.pose[0, 3] for f in frames] == pytest.approx([0.0, 0.01, 0.02])  # its own pose, m
-    finally:
-        if src is not None:
-            src.close()
-        srv.close()
 
 
 def test_scene_for_slicer_places_the_image_where_the_probe_pose_puts_it():
     from sonoservo.bridges.igtl import ScenePublisher
 
-    srv, port = _spec_server()
-    pub = None
-    try:
-        pub = ScenePublisher("127.0.0.1", port)
-        conn, _ = srv.accept()
-        conn.settimeout(10)
+    with _spec_server(lambda port: ScenePublisher("127.0.0.1", port)) as (pub, conn):
         W, H, sx, sy = 9, 5, 0.6e-3, 0.9e-3
         T = se3.pose_from_mm_deg([12.0, -7.0, 30.0, 20.0, -35.0, 50.0])
         Td = se3.pose_from_mm_deg([1.0, 2.0, 3.0, 0.0, 0.0, 10.0])
         assert pub.publish(_image(H, W), (sx, sy), T, Td, timestamp=5.0)
         msgs = {(m[1], m[2]): m for m in (spec_read(conn) for _ in range(3))}
-        conn.close()
-    finally:
-        if pub is not None:
-            pub.close()
-        srv.close()
     assert set(msgs) == {("TRANSFORM", "ProbeToReference"), ("IMAGE", "Image"), ("TRANSFORM", "DesiredProbe")}
     assert all(m[0] == 1 and m[6] for m in msgs.values())  # header v1, CRCs right
     im = spec_image(msgs["IMAGE", "Image"][5])

@@ -140,39 +140,20 @@ def _read_lines(stream, q):
 
 
 class _SlicerStub:
-    """A 3D Slicer OpenIGTLinkIF server connector on 127.0.0.1: records what one client sends."""
+    """A 3D Slicer OpenIGTLinkIF server connector on 127.0.0.1: records what one client sends
+    (the fake peer of tests/test_net_faults.py, reading until the client leaves)."""
 
     def __init__(self):
-        import socket
+        from test_net_faults import FakeServer
 
-        self.sock = socket.create_server(("127.0.0.1", 0))
-        self.port = self.sock.getsockname()[1]
-        self.messages: list = []
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-
-    def _run(self):
-        from sonoservo.bridges.igtl_wire import WireFault, read_message
-
-        self.sock.settimeout(200)
-        try:
-            conn, _ = self.sock.accept()
-        except OSError:
-            return
-        conn.settimeout(0.05)
-        with conn:
-            while True:
-                try:
-                    m = read_message(conn, stall=5.0)
-                except WireFault:
-                    return
-                if m is not None:
-                    self.messages.append(m)
+        self.peer = FakeServer(lambda conn, peer: peer.drain(conn, 300.0))
+        self.port = self.peer.port
 
     def check_scene(self, W, H, s, desired):
         """Each IMAGE's pixel (0, 0) and (W−1, H−1) land where its TRANSFORM ProbeToReference
         (same timestamp) puts them; DesiredProbe is ``desired`` (mm)."""
-        self.thread.join(20)  # the sender has closed: everything it sent was read
+        self.peer.thread.join(20)  # the sender has closed: everything it sent was read
+        self.messages = self.peer.received
         poses = {m.timestamp: np.asarray(m.matrix, float) for m in self.messages
                  if m.message_type == "TRANSFORM" and m.device_name == "ProbeToReference"}
         images = [m for m in self.messages if m.message_type == "IMAGE"]
@@ -189,7 +170,7 @@ class _SlicerStub:
         return len(images)
 
     def close(self):
-        self.sock.close()
+        self.peer.close()
 
 
 def test_cli_run_against_a_serve_sim_process(small_phantom, tmp_path, capsys):

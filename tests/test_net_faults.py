@@ -471,3 +471,27 @@ def test_run_servos_on_frames_without_timestamps_and_drops_bad_crcs(tmp_path, ca
     assert "Traceback" not in err
     tw = peer.twists()
     assert tw and tw[-1]["linear_mm_s"] == [0.0] * 3
+
+
+def test_an_unreachable_slicer_is_one_line_naming_it(tmp_path, capfd):
+    with socket.socket() as s:  # a free port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        dead = s.getsockname()[1]
+    peer = FakeServer(lambda conn, p: p.drain(conn, 5.0))
+    try:
+        rc, res, _ = run_cli(peer.port, tmp_path, "--slicer", str(dead), "--connect-timeout", "0.5")
+    finally:
+        peer.close()
+    err = capfd.readouterr().err
+    assert rc == 3 and res["reason"] == "error", res
+    assert f"--slicer: 3D Slicer (an OpenIGTLinkIF server connector) at 127.0.0.1:{dead}" in res["message"]
+    assert "Traceback" not in err
+    rc = main(["serve-sim", "--igtl", "0", "--phantom-size", "small", "--image-size", "32x32", "--quiet",
+               "--slicer", f"127.0.0.1:{dead}", "--client-timeout", "1"])
+    err = capfd.readouterr().err
+    assert rc == 3 and f"3D Slicer (an OpenIGTLinkIF server connector) at 127.0.0.1:{dead}" in err, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert main(["serve-sim", "--slicer", "nowhere", "--imaging", "none"]) == 2
+    assert "--slicer: expected HOST:PORT" in capfd.readouterr().err
+    assert main(["serve-sim", "--imaging", "gain:bogus=1"]) == 2
+    assert "--imaging" in capfd.readouterr().err

@@ -97,12 +97,7 @@ def register(sub):
                    help="the target: the server's desired view of this connection (IMAGE DesiredImage), "
                         "the first image received, or a full frame [v, u] (default: %(default)s)")
     C.add_odometry_option(g, "run")
-    g.add_argument("--igtl-version", type=int, default=1, choices=[1, 2],
-                   help="OpenIGTLink header version of the messages run sends: 1 (every release) or 2 "
-                        "(OpenIGTLink 3) (default: %(default)s)")
-    g.add_argument("--slicer", default=None, metavar="HOST:PORT",
-                   help="publish each frame in place, the probe and the desired pose to a 3D Slicer "
-                        "OpenIGTLinkIF server connector (a bare PORT means 127.0.0.1; docs/SLICER.md)")
+    add_wire_options(g, "the messages run sends (commands, the scene)", "each processed frame at its measured pose")
     g = p.add_argument_group("robot")
     g.add_argument("--robot", default="igtl", choices=["sim", "igtl", "ur", "franka", "ros2"],
                    help="robot adapter (default: %(default)s)")
@@ -166,16 +161,25 @@ def register(sub):
     p.set_defaults(func=run)
 
 
-def _robust_options(p):
-    from sonoservo.servo.robust import INTENSITY_MODELS, WEIGHTS
+def add_wire_options(g, sent: str, published: str) -> None:
+    """--igtl-version (of ``sent``) and --slicer (publishing ``published``), for run and serve-sim."""
+    g.add_argument("--igtl-version", type=int, default=1, choices=[1, 2],
+                   help=f"OpenIGTLink header version of {sent}: 1 (every OpenIGTLink release, PLUS-era "
+                        "peers) or 2 (OpenIGTLink 3, with the message id) (default: %(default)s)")
+    g.add_argument("--slicer", default=None, metavar="HOST:PORT",
+                   help=f"publish the scene to a 3D Slicer OpenIGTLinkIF server connector: {published} "
+                        "(IMAGE in place), the probe and the desired pose (a bare PORT means 127.0.0.1; "
+                        "docs/SLICER.md)")
 
+
+def _robust_options(p):
+    """--weights and --intensity-model as positioning's (their definitions in cli._common)."""
+    tmp = argparse.ArgumentParser(add_help=False)
+    C.add_imaging_options(tmp)
     g = p.add_argument_group("robust law (docs/MODEL.md §11)")
-    g.add_argument("--weights", default="none", metavar="{" + ",".join(WEIGHTS) + "}[+confidence]",
-                   help="per-pixel weights in the law: an M-estimator on a MAD scale (huber, tukey), the "
-                        "ultrasound confidence map (confidence), or both (tukey+confidence) (default: none)")
-    g.add_argument("--intensity-model", default="constant", choices=list(INTENSITY_MODELS),
-                   help="intensity change estimated with the motion: gain (an offset: a gain change in dB), "
-                        "affine (offset and contrast), affine+depth (and TGC) (default: constant, the paper)")
+    for action in tmp._actions:
+        if action.dest in ("weights", "intensity_model"):
+            g._add_action(action)
 
 
 def parse_address(text: str, option: str = "--igtl") -> tuple[str, int]:

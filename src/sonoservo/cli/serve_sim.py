@@ -81,12 +81,10 @@ def register(sub):
     g.add_argument("--client-timeout", type=float, default=None, metavar="S",
                    help="give up if no client connects within S seconds (default: wait forever)")
     g.add_argument("--once", action="store_true", help="end when the client disconnects")
-    g.add_argument("--igtl-version", type=int, default=1, choices=[1, 2],
-                   help="OpenIGTLink header version sent: 1 (every release, PLUS-era peers) or 2 "
-                        "(OpenIGTLink 3, message id = frame counter) (default: %(default)s)")
-    g.add_argument("--slicer", default=None, metavar="HOST:PORT",
-                   help="also publish the scene (image in place, probe and desired pose) to a 3D Slicer "
-                        "OpenIGTLinkIF server connector (a bare PORT means 127.0.0.1; docs/SLICER.md)")
+    from sonoservo.cli.run import add_wire_options
+
+    add_wire_options(g, "the messages sent (the IMAGE's message id = the frame counter with 2)",
+                     "each frame sent at the probe's true pose")
     C.add_volume_options(p)
     g = p.add_argument_group("probe and images")
     g.add_argument("--desired-pose", "--pose", dest="pose", default="0,0,0,0,0,0", metavar="X,Y,Z,RX,RY,RZ",
