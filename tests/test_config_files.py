@@ -112,7 +112,8 @@ def test_bad_config_files_are_clear_errors(tmp_path, capsys):
 def test_positioning_repeats_exactly_from_its_result_json(tmp_path, capsys):
     a, b = tmp_path / "a", tmp_path / "b"
     rc = main(["positioning", *SMALL, "--initial-error", "-1,1,1,1,-1,1", "--max-iter", "6", "--intensity-noise", "3",
-               "--pose-noise", "0.1,0.1", "--odometry", "pose", "--seed", "5", "--gain", "1.3", "--out", str(a)])
+               "--pose-noise", "0.1,0.1", "--odometry", "pose", "--seed", "5", "--gain", "1.3", "--out", str(a),
+               "--video", str(a / "run.gif")])
     r = json.loads((a / "result.json").read_text())
     cfg = r["config"]
     assert cfg["command"] == "positioning"
@@ -120,7 +121,8 @@ def test_positioning_repeats_exactly_from_its_result_json(tmp_path, capsys):
     assert opts["initial-error"] == "-1,1,1,1,-1,1" and opts["seed"] == 5 and opts["gain"] == 1.3
     assert opts["probe"] == "2d" and opts["law"] == "gn" and opts["out"] == str(a)   # defaults too: every option
     assert main(["positioning", "--config", str(a / "result.json"), "--out", str(b)]) == rc
-    assert json.loads((b / "result.json").read_text())["config"]["options"] == {**opts, "out": str(b)}
+    assert json.loads((b / "result.json").read_text())["config"]["options"] == {**opts, "out": str(b), "video": None}
+    assert (a / "run.gif").exists() and not list(b.glob("*.gif"))   # its output files are not repeated
     assert _trace(a / "trace.csv") == _trace(b / "trace.csv")
     # the config of one command is not another's
     last = _usage_error(capsys, ["tracking", "--config", str(a / "result.json")])

@@ -181,6 +181,11 @@ def option_actions(parser) -> list:
             and not isinstance(a, (argparse._HelpAction, argparse._VersionAction))]
 
 
+#: options of a result.json's "config" that a repeated run does not take: its own output files
+#: (written again only when named again) and --overwrite
+NOT_REPEATED = ("overwrite", "video", "record")
+
+
 def _load_config_file(path) -> tuple[dict, bool]:
     """The parsed content of ``path`` and whether it is JSON (a result.json)."""
     p = Path(path).expanduser()
@@ -211,7 +216,8 @@ def read_config(path, command: str, commands=()) -> dict:
     A TOML file: top-level keys apply to the command; a table named after a command (``[tracking]``)
     holds keys for that command only (and overrides the top level); tables of other commands are
     ignored. A .json file: a result.json, whose ``"config"`` (``{"command": …, "options": …}``) must be
-    that of ``command``; ``overwrite`` is never taken from it. Raises :class:`ConfigError`."""
+    that of ``command``; the run's own output files and ``overwrite`` (:data:`NOT_REPEATED`) are not
+    taken from it (name them again to write them). Raises :class:`ConfigError`."""
     data, is_json = _load_config_file(path)
     if is_json:
         cfg = data.get("config")
@@ -221,7 +227,7 @@ def read_config(path, command: str, commands=()) -> dict:
         if cfg.get("command") != command:
             raise ConfigError(f"--config {path}: holds the configuration of 'sonoservo {cfg.get('command')}', "
                               f"not of 'sonoservo {command}'")
-        return {k: v for k, v in cfg["options"].items() if k != "overwrite"}
+        return {k: v for k, v in cfg["options"].items() if k not in NOT_REPEATED}
     out, table = {}, {}
     for k, v in data.items():
         if not isinstance(v, dict):
