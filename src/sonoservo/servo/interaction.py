@@ -22,7 +22,7 @@ import numba as nb
 import numpy as np
 
 __all__ = ["interaction_matrix", "interaction_matrix_pixels", "interaction_matrix_voxels",
-           "normal_equations", "normal_equations_mean"]
+           "interaction_row", "normal_equations", "normal_equations_mean"]
 
 
 @nb.njit(parallel=False, fastmath=True, cache=True)
@@ -81,6 +81,24 @@ def interaction_matrix_voxels(gx, gy, gz, x, y, z, out=None) -> np.ndarray:
     return interaction_matrix(gx, gy, gz, x, y, z, out)
 
 
+@nb.njit(fastmath=True, cache=True, inline="always")
+def interaction_row(gx, gy, gz, x, y, z, i):
+    """Row ``i`` of L (eq. 13 / 29) in float64 from the feature arrays (N,): ``(gx, gy, gz,
+    y·gz − z·gy, z·gx − x·gz, x·gy − y·gx)``; inlined into the kernels that accumulate L.
+
+    >>> one = lambda v: np.array([v], np.float32)
+    >>> [float(a) for a in interaction_row(one(1), one(2), one(3), one(0.5), one(0.25), one(0), 0)]
+    [1.0, 2.0, 3.0, 0.75, -1.5, 0.75]
+    """
+    l0 = np.float64(gx[i])
+    l1 = np.float64(gy[i])
+    l2 = np.float64(gz[i])
+    xi = np.float64(x[i])
+    yi = np.float64(y[i])
+    zi = np.float64(z[i])
+    return l0, l1, l2, yi * l2 - zi * l1, zi * l0 - xi * l2, xi * l1 - yi * l0
+
+
 @nb.njit(fastmath=True, cache=True)
 def _normal_eq(gx, gy, gz, x, y, z, e, H, b):
     n = gx.shape[0]
@@ -96,15 +114,7 @@ def _normal_eq(gx, gy, gz, x, y, z, e, H, b):
     h55 = 0.0
     b0 = b1 = b2 = b3 = b4 = b5 = 0.0
     for i in range(n):
-        l0 = np.float64(gx[i])
-        l1 = np.float64(gy[i])
-        l2 = np.float64(gz[i])
-        xi = np.float64(x[i])
-        yi = np.float64(y[i])
-        zi = np.float64(z[i])
-        l3 = yi * l2 - zi * l1
-        l4 = zi * l0 - xi * l2
-        l5 = xi * l1 - yi * l0
+        l0, l1, l2, l3, l4, l5 = interaction_row(gx, gy, gz, x, y, z, i)
         ei = np.float64(e[i])
         h00 += l0 * l0
         h01 += l0 * l1

@@ -48,6 +48,8 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from sonoservo.servo.interaction import interaction_row
+
 __all__ = ["RobustConfig", "WEIGHTS", "INTENSITY_MODELS", "mad_scale", "m_weights", "confidence_map",
            "photometric_columns", "projected_terms", "reduce_normal_equations", "RobustLaw"]
 
@@ -247,13 +249,7 @@ def _projected(gx, gy, gz, x, y, z, P, B):
         for c in range(m):
             B[r, c] = 0.0
     for i in range(n):
-        l0 = np.float64(gx[i])
-        l1 = np.float64(gy[i])
-        l2 = np.float64(gz[i])
-        xi = np.float64(x[i])
-        yi = np.float64(y[i])
-        zi = np.float64(z[i])
-        ls = (l0, l1, l2, yi * l2 - zi * l1, zi * l0 - xi * l2, xi * l1 - yi * l0)
+        ls = interaction_row(gx, gy, gz, x, y, z, i)
         for c in range(m):
             p = np.float64(P[c, i])
             for r in range(6):
