@@ -13,8 +13,8 @@ From the imaging side (a PLUS server, or :class:`IGTLSimServerEndpoint`) to the 
     array is the sender's. The message's ijk→world matrix carries the pixel spacing (column
     norms) and, from :class:`IGTLSimServerEndpoint`, the image's pose in the reference frame
     (PLUS's ``EmbeddedTransformToFrame``), so 3D Slicer shows the slice in place; it is sent
-    as RAS (the frame of TRANSFORM messages), with header version 2 and the frame counter as
-    message id.
+    as RAS (the frame of TRANSFORM messages). OpenIGTLink's matrix: the i, j, k axes scaled by
+    the pixel size and the position of the image's centre pixel ((W−1)/2, (H−1)/2, 0).
 ``TRANSFORM "ProbeToReference"``
     The probe pose T_reference_probe (4×4, mm) with the same timestamp as the IMAGE it
     belongs to. :class:`IGTLImageSource` pairs them by timestamp (exact match first, waiting
@@ -27,6 +27,22 @@ From the imaging side (a PLUS server, or :class:`IGTLSimServerEndpoint`) to the 
     a client's target is always the one its own connection received.
 ``STRING "ProbeWrench"`` (optional)
     JSON ``{"force_N": [fx, fy, fz], "torque_Nm": [tx, ty, tz], "frame": "probe"}``.
+
+Header version, timestamps, CRC
+-------------------------------
+Messages are sent with header version 1 by default (what OpenIGTLink 1.x, PLUS-era peers and
+every later release read); ``header_version=2`` (``--igtl-version 2``) sends OpenIGTLink 3's
+extended header, whose message id carries the IMAGE's frame counter. A received message whose
+body does not match its header's CRC-64 (ECMA-182, :func:`~sonoservo.bridges.igtl_wire.crc64`)
+is dropped with one log line and counted (:attr:`IGTLLink.bad_crc`). A frame whose timestamp is
+0 (the sender gives none, as the official OpenIGTLink example servers) takes its arrival time,
+and the TRANSFORM received just before it as its pose (:attr:`IGTLFrame.timestamp_source`).
+
+3D Slicer scene (:class:`~sonoservo.bridges.igtl_endpoints.ScenePublisher`, ``--slicer``)
+---------------------------------------------------------------------------------------
+A client of a Slicer OpenIGTLinkIF server connector: per frame ``TRANSFORM "ProbeToReference"``,
+``IMAGE "Image"`` placed in the reference frame as above, and ``TRANSFORM "DesiredProbe"``, the
+desired pose (docs/SLICER.md).
 
 Commands, from the servo side to the imaging/robot side (the chosen command channel):
 
