@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 from sonoservo.cli import _common as C
+from sonoservo.cli import add_record_option, check_record
 
 #: the demo on each --phantom-size: (probe image WxH, ROI WxH in pixels of 0.6 mm, pre-filter σ mm,
 #: start error mm/deg). The small phantom (57.6 × 57.6 × 38.4 mm) holds neither the paper's
@@ -30,6 +31,7 @@ def register(sub):
     p.add_argument("--phantom-size", default="default", choices=sorted(DEMOS),
                    help="phantom size (default: %(default)s, the paper's 250×250×335)")
     p.add_argument("--no-video", action="store_true", help="skip the animation")
+    add_record_option(p)
     p.set_defaults(func=run)
 
 
@@ -51,6 +53,7 @@ def run(args) -> int:
     from sonoservo.tasks.positioning import TRACE_COLUMNS, run_positioning
 
     t0 = time.time()
+    record = check_record(args.record, args.overwrite)
     out = C.run_dir(args.out, args.overwrite)
     video = None if args.no_video else check_video(out / "run.mp4", overwrite=True)
     cfg = demo_config(args.phantom_size)
@@ -68,7 +71,8 @@ def run(args) -> int:
     except KeyboardInterrupt:
         C.write_interrupted(out, "demo", t0, TRACE_COLUMNS)
         raise
-    write_outputs(res, sensor, out, video=video, period=cfg.period, volume=volume.source)
+    write_outputs(res, sensor, out, video=video, period=cfg.period, record=record, bounds=volume,
+                  volume=volume.source)
     print_summary(res, out)
     if video:
         print(f"  video: {video}")
