@@ -113,8 +113,10 @@ class TimedDriver:
                 odo = se3.inv(Mp) @ M
                 span = f.t_acq - tp
                 applied = se3.log_pose(se3.inv(Tp) @ T_ee) / span if span > 0 else None
-                if self.compensated and span > 0:
-                    odo = odo @ se3.exp_twist(-span * servo.feedforward)
+                if self.compensated and span > 0:   # less the target's motion over the frames' interval
+                    kf = getattr(servo.predictor, "kalman", None)
+                    v_t = kf.estimate_at(0.5 * (tp + f.t_acq)) if kf is not None else servo.feedforward
+                    odo = odo @ se3.exp_twist(-span * v_t)
             if self.acquisition is not None:
                 self.acquisition(f.t_acq, T_ee)
             cmd = servo.step(self.image_pose(f.t_acq, T_ee), odometry=odo, applied_twist=applied,
