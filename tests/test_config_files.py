@@ -140,3 +140,15 @@ def test_tracking_repeats_exactly_from_its_result_json(tmp_path):
     assert main(["tracking", "--config", str(a / "result.json"), "--out", str(b)]) == rc
     assert _trace(a / "trace.csv") == _trace(b / "trace.csv")
     assert len(_trace(a / "trace.csv")) > 5
+
+
+def test_the_readme_example_parses_for_both_commands(tmp_path):
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    f = tmp_path / "small.toml"
+    f.write_text(re.search(r"```toml\n(.*?)```", readme, re.S).group(1))
+    p = _parse(["positioning", "--config", str(f)])
+    t = _parse(["tracking", "--config", str(f)])
+    assert (p.phantom_size, p.initial_error, t.phantom_size, t.duration) == ("small", "2,-2,2,2,-2,2", "small", 2.0)
