@@ -1,0 +1,176 @@
+"""The global stage (docs/GLOBAL.md): the simulated sweep and its reconstruction, slice-to-volume
+registration (with and without its coarse search), the global-to-local hand-over, the bounded
+search, and the `sweep` / `reconstruct` commands. Small phantom, small probes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sonoservo import se3
+from sonoservo.bridges.plus import Sequence, read_sequence, write_sequence
+from sonoservo.cli import main
+from sonoservo.imaging.phantom import default_phantom
+from sonoservo.imaging.probes import Probe2D
+from sonoservo.imaging.render import render_frames
+from sonoservo.imaging.volume import load_volume
+from sonoservo.servo.registration import RegistrationConfig, SliceRegistration, register_slice
+from sonoservo.sim.sweep import SweepConfig, SweepError, prior_to_volume, simulate_sweep, sweep_prior, volume_ncc
+from sonoservo.tasks.global_stage import GlobalConfig, SearchConfig, bounded_search, global_stage
+
+SWEEP_PROBE = Probe2D(width=90, height=90, roi_size=(40, 40))
+PROBE = Probe2D(width=64, height=64, roi_size=(32, 32))
+#: a start 9 mm / 17° from the pose to find
+TRUE_POSE_MM_DEG = (6.0, -4.0, 5.0, 12.0, -10.0, 8.0)
+
+
+def _reg_config(**kw):
+    return RegistrationConfig(rot_range=np.deg2rad(15), rot_step=np.deg2rad(7.5), z_range=8e-3, xy_range=8e-3,
+                              finest_pixel=0.6e-3, **kw)
+
+
+@pytest.fixture(scope="module")
+def vol():
+    return default_phantom("small")
+
+
+@pytest.fixture(scope="module")
+def prior(vol):
+    """A sweep of the small phantom (pose noise, 0.6 mm steps) reconstructed."""
+    p, _ = sweep_prior(vol, SweepConfig(probe=SWEEP_PROBE, length=0.026, step=0.6e-3))
+    return p
+
+
+def _image(vol, T, probe=PROBE):
+    return render_frames(vol, T, probe.frames(full=True)).images[0].copy()
+
+
+# --- the sweep -------------------------------------------------------------------------------
+
+def test_sweep_reconstructs_a_volume_close_to_the_source(vol, prior):
+    assert volume_ncc(vol, prior) > 0.8
+    # the prior sits where the sweep was: its frame is the volume's, shifted by the grid only
+    T = prior_to_volume(vol, prior)
+    assert np.allclose(T[:3, :3], np.eye(3)) and np.abs(T[:3, 3]).max() < 3e-3
+    # the pose noise is real: a sweep tracked 3 mm / 3° off reconstructs a worse volume
+    noisy, _ = sweep_prior(vol, SweepConfig(probe=SWEEP_PROBE, length=0.026, step=0.6e-3,
+                                            tracker_noise=(3e-3, np.deg2rad(3.0))))
+    assert volume_ncc(vol, noisy) < volume_ncc(vol, prior) - 0.1
+
+
+def test_sweep_of_another_speckle_seed_is_not_the_source(vol):
+    other = default_phantom("small", seed=1)
+    cfg = SweepConfig(probe=SWEEP_PROBE, length=0.01, step=1e-3)
+    same, _ = sweep_prior(vol, cfg)
+    diff, s = sweep_prior(vol, cfg, render_volume=other)
+    assert volume_ncc(vol, diff) < volume_ncc(vol, same) - 0.3
+    assert s.sequence.n_frames == 11 and s.tracked_poses.shape == (11, 4, 4)
+    assert not np.allclose(s.tracked_poses, s.true_poses)
+
+
+def test_a_sweep_outside_the_volume_is_refused(vol):
+    with pytest.raises(SweepError, match="leaves the volume"):
+        simulate_sweep(vol, SweepConfig(probe=SWEEP_PROBE, length=0.2, step=2e-3))
+    with pytest.raises(SweepError, match="2-D probe"):
+        SweepConfig(probe=object())
+
+
+# --- registration ----------------------------------------------------------------------------
+
+def test_registration_recovers_a_known_pose_and_needs_the_coarse_search(vol, prior):
+    T = se3.pose_from_mm_deg(TRUE_POSE_MM_DEG)
+    T_true = se3.inv(prior_to_volume(vol, prior)) @ T       # the pose in the prior's frame
+    img = _image(vol, T)
+    reg = SliceRegistration(prior, _reg_config())
+    r = reg.register(img, PROBE.pixel_size)
+    err = se3.mm_deg_from_pose(se3.inv(T_true) @ r.pose)
+    assert np.abs(err[:3]).max() < 0.5 and np.abs(err[3:]).max() < 0.5, err
+    assert r.candidates.shape[1:] == (4, 4) and r.evaluations > 1000 and r.score > 0.8
+    # the coarse search switched off: the refinement alone, from the search centre, does not get there
+    local = register_slice(img, PROBE.pixel_size, prior, _reg_config(coarse=False))
+    err = se3.mm_deg_from_pose(se3.inv(T_true) @ local.pose)
+    assert np.abs(err[:3]).max() > 1.0 or np.abs(err[3:]).max() > 1.0, err
+    assert local.score < r.score
+
+
+def test_registration_refuses_bad_inputs(prior):
+    with pytest.raises(ValueError, match="2-D array"):
+        register_slice(np.zeros(10), (1e-3, 1e-3), prior)
+    with pytest.raises(ValueError, match="rot_range"):
+        RegistrationConfig(rot_range=4.0)
+
+
+# --- the global-to-local stage ---------------------------------------------------------------
+
+def test_global_stage_moves_into_the_basin_and_the_intensity_law_finishes(vol, prior):
+    from sonoservo.features.sensor import FeatureConfig
+    from sonoservo.tasks.global_stage import positioning_from
+    from sonoservo.tasks.positioning import PositioningConfig, run_positioning
+
+    T_des = np.eye(4)
+    T0 = se3.pose_from_mm_deg(TRUE_POSE_MM_DEG)
+    reg = SliceRegistration(prior, _reg_config())
+    # desired given as an image: registered in the prior too
+    g = global_stage(vol, reg, T0, _image(vol, T_des), PROBE, GlobalConfig())
+    err = se3.mm_deg_from_pose(se3.inv(T_des) @ g.pose)
+    assert g.reached and g.desired is not None and len(g.path) > 10
+    assert np.abs(err[:3]).max() < 1.0 and np.abs(err[3:]).max() < 1.0, err
+    base = PositioningConfig(features=FeatureConfig(gradient="filters", smoothing=(2e-3,)),
+                             probe_model=Probe2D(width=64, height=64, roi_size=(40, 40)))
+    r = run_positioning(vol, positioning_from(g.pose, T_des, base))
+    assert r.reason.value == "converged" and np.abs(r.final_pose_error).max() < 0.1
+
+
+def test_global_stage_refuses_a_desired_of_the_wrong_shape(vol, prior):
+    with pytest.raises(ValueError, match="desired must be"):
+        global_stage(vol, SliceRegistration(prior, _reg_config()), np.eye(4), np.zeros((3, 3)), PROBE)
+
+
+def test_bounded_search_finds_the_elevation_and_tilt(vol):
+    want = _image(vol, np.eye(4))
+    start = se3.pose_from_mm_deg([0, 0, 6, 4, -4, 0])
+    r = bounded_search(vol, start, want, PROBE, SearchConfig(z_range=10e-3, tilt_range=np.deg2rad(8)))
+    before = se3.mm_deg_from_pose(start)
+    after = se3.mm_deg_from_pose(r.pose)
+    assert abs(after[2]) < 1.0 < abs(before[2])
+    assert np.abs(after[3:5]).max() < 1.5 and r.motion_time > 0 and len(r.scores) == len(r.poses)
+
+
+# --- the commands ----------------------------------------------------------------------------
+
+SMALL = ["--phantom-size", "small", "--image-size", "80x80", "--roi-size", "40x40"]
+
+
+def test_sweep_and_reconstruct_commands_write_their_outputs(tmp_path, capsys):
+    out, seq = tmp_path / "prior.mha", tmp_path / "sweep.igs.mha"
+    assert main(["sweep", *SMALL, "--length", "12", "--step", "1", "--out", str(out), "--sequence", str(seq)]) == 0
+    prior = load_volume(out)
+    s = read_sequence(seq)
+    assert s.n_frames == 13 and "ProbeToReference" in s.transforms and prior.data.max() > 0
+    out2 = tmp_path / "again.nrrd"
+    assert main(["reconstruct", str(seq), "--out", str(out2)]) == 0
+    again = load_volume(out2)
+    assert again.data.shape == prior.data.shape
+    assert np.allclose(again.origin, prior.origin, atol=1e-6)
+    assert "wrote" in capsys.readouterr().out
+
+
+def _fails(capsys, argv, *words):
+    rc = main([str(a) for a in argv])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "Traceback" not in err
+    for w in words:
+        assert w in err, (w, err)
+
+
+def test_the_commands_refuse_bad_inputs_with_exit_2(tmp_path, capsys):
+    _fails(capsys, ["reconstruct", tmp_path / "none.igs.mha", "--out", tmp_path / "p.mha"], "no such file")
+    bare = write_sequence(tmp_path / "bare.igs.mha", Sequence(np.zeros((3, 8, 8), np.uint8)))
+    _fails(capsys, ["reconstruct", bare, "--out", tmp_path / "p.mha"], "no transform")
+    _fails(capsys, ["sweep", *SMALL, "--length", "200", "--out", tmp_path / "p.mha"], "leaves the volume")
+    _fails(capsys, ["sweep", *SMALL, "--out", tmp_path / "p.txt"], "--out", "unsupported file type")
+    _fails(capsys, ["sweep", "--volume", tmp_path / "none.mha", "--phantom-seed", "2", "--out", tmp_path / "p.mha"],
+           "--phantom-seed")
+    _fails(capsys, ["sweep", *SMALL, "--step", "0", "--out", tmp_path / "p.mha"], "--step")
+    assert not (tmp_path / "p.mha").exists()
