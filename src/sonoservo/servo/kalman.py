@@ -180,14 +180,7 @@ class TargetVelocityKalman:
             raise ValueError(f"r (measurement variance): must be > 0 on every axis, got {self.r.tolist()}")
         self.order = int(order)
         self.predict_ahead = predict_ahead
-        n = self.order
-        if n == 2:
-            self.F = np.array([[1.0, dt], [0.0, 1.0]])
-            Q1 = np.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]])
-        else:
-            self.F = np.array([[1.0]])
-            Q1 = np.array([[dt]])
-        self.Q = self.q[:, None, None] * Q1[None]  # (6, n, n)
+        self.F, self.Q = self._transition(dt)   # Q: (6, n, n)
         self.p0_acceleration = (
             2.0 * self.r / dt**2 if p0_acceleration is None else _per_axis(p0_acceleration, "p0_acceleration")
         )
@@ -240,23 +233,32 @@ class TargetVelocityKalman:
         z = np.asarray(v_meas, dtype=float).reshape(-1)
         if z.shape != (6,):
             raise ValueError(f"v_meas: expected a twist of shape (6,), got {np.shape(v_meas)}")
+        if self.initialized and self.t is not None and t < self.t - 1e-9:
+            raise ValueError(f"update_at: measurement time {t} s is before the state's {self.t} s")
+        if self._measure(z, t - self.t if self.t is not None else 0.0):
+            self.t = t
+
+    def _measure(self, z: np.ndarray, dt: float | None) -> bool:
+        """Initialise from z, or predict (by one period, or by ``dt`` s) and correct the finite
+        axes; False when nothing was done (not initialised and z incomplete)."""
         mask = np.isfinite(z)
         if not self.initialized:
             if not mask.all():
-                return
+                return False
             self.x[:, 0] = z
             self.P[:, 0, 0] = self.r
             if self.order == 2:
                 self.P[:, 1, 1] = self.p0_acceleration
             self.initialized = True
         else:
-            if self.t is not None and t < self.t - 1e-9:
-                raise ValueError(f"update_at: measurement time {t} s is before the state's {self.t} s")
-            self.predict_by(t - self.t if self.t is not None else 0.0)
+            if dt is None:
+                self.predict()
+            else:
+                self.predict_by(dt)
             if mask.any():
                 self._correct(np.where(mask, z, 0.0), mask)
-        self.t = t
         self.n_updates += 1
+        return True
 
     def estimate_at(self, t: float) -> np.ndarray:
         """Target twist (6,) predicted at time ``t`` (s) from the last :meth:`update_at`
@@ -293,20 +295,7 @@ class TargetVelocityKalman:
             z = np.asarray(v_meas, dtype=float).reshape(-1)
             if z.shape != (6,):
                 raise ValueError(f"v_meas: expected a twist of shape (6,), got {np.shape(v_meas)}")
-        mask = np.isfinite(z)
-        if not self.initialized:
-            if not mask.all():
-                return self.estimate()
-            self.x[:, 0] = z
-            self.P[:, 0, 0] = self.r
-            if self.order == 2:
-                self.P[:, 1, 1] = self.p0_acceleration
-            self.initialized = True
-        else:
-            self.predict()
-            if mask.any():
-                self._correct(np.where(mask, z, 0.0), mask)
-        self.n_updates += 1
+        self._measure(z, None)
         return self.estimate()
 
     def estimate(self, ahead: float | None = None) -> np.ndarray:
