@@ -13,9 +13,11 @@ A *stage* is a named piece of work with a setup and an optional speed target::
 :func:`run_bench` builds one :class:`BenchContext` (the volume: the embedded phantom
 when :mod:`sonoservo.imaging.phantom` is importable, else a synthetic speckle volume; a fixed
 oblique pose), runs every stage's ``ours`` and ``reference`` callables after a
-warm-up, and reports the median, p10 and p90 of the wall-clock times (ms). BLAS is
-limited to one thread (threadpoolctl) while it runs; numba keeps its thread count
-(reported). ``sonoservo bench`` prints the table and writes the JSON.
+warm-up, and reports the median, p10, p90 and p99 of the wall-clock times (ms). BLAS is
+limited to one thread (threadpoolctl) while it runs; numba's threads are chosen per call
+by the thread policy (:mod:`sonoservo.threads`, reported). With ``load=True`` every stage
+runs again beside a CPU-bound process on another core (:mod:`sonoservo.bench.load`).
+``sonoservo bench`` prints the table and writes the JSON.
 
 The reference for the rendering stages is ``scipy.ndimage.map_coordinates(order=3,
 prefilter=False)`` on B-spline coefficients prefiltered once (the prefilter is not
@@ -300,24 +302,103 @@ register_stage("render ROI 3 slices + exact gradient", _render_setup(_roi3, grad
 # --------------------------------------------------------------------------------------
 
 def _stats(ts: np.ndarray) -> dict:
-    p10, med, p90 = np.percentile(ts, [10, 50, 90])
-    return {"median": float(med), "p10": float(p10), "p90": float(p90)}
+    p10, med, p90, p99 = np.percentile(ts, [10, 50, 90, 99])
+    return {"median": float(med), "p10": float(p10), "p90": float(p90), "p99": float(p99)}
+
+
+def _time_ours(run: StageRun, repeat: int, warm: int, nthreads: int) -> tuple[dict, dict | None]:
+    """Stats (ms) of ``run.ours`` with numba's threads (chosen per call by the thread
+    policy) and, when numba has more than one, with one thread."""
+    import numba
+
+    ours = _stats(time_ms(run.ours, repeat, warmup=warm))
+    if nthreads <= 1:
+        return ours, None
+    numba.set_num_threads(1)
+    try:
+        one = _stats(time_ms(run.ours, repeat, warmup=warm))
+    finally:
+        numba.set_num_threads(nthreads)
+    return ours, one
+
+
+def _quiet_row(st: Stage, run: StageRun, ours: dict, one: dict | None, ref: dict | None, nthreads: int,
+               repeat: int, ref_repeat: int) -> dict:
+    one = one or ours
+    return {
+        "name": st.name,
+        "description": st.description,
+        "samples": run.samples,
+        "ours_ms": ours["median"], "ours_p10_ms": ours["p10"], "ours_p90_ms": ours["p90"],
+        "ours_p99_ms": ours["p99"],
+        "threads": nthreads,
+        "ours_1thread_ms": one["median"], "ours_1thread_p10_ms": one["p10"],
+        "ours_1thread_p90_ms": one["p90"], "ours_1thread_p99_ms": one["p99"],
+        "loaded_ms": None, "loaded_p99_ms": None, "loaded_1thread_ms": None, "loaded_1thread_p99_ms": None,
+        "reference": run.reference_name if ref else None,
+        "scipy_ms": ref["median"] if ref else None,
+        "scipy_p10_ms": ref["p10"] if ref else None,
+        "scipy_p90_ms": ref["p90"] if ref else None,
+        "scipy_p99_ms": ref["p99"] if ref else None,
+        "speedup": (ref["median"] / ours["median"]) if ref and ours["median"] > 0 else None,
+        "target_ms": st.target_ms,
+        "meets_target": None if st.target_ms is None else bool(ours["median"] <= st.target_ms),
+        "repeat": repeat,
+        "reference_repeat": ref_repeat if ref else 0,
+    }
+
+
+def _loaded_pass(stages, runs, rows, repeat, warm, nthreads, progress) -> dict:
+    """Each stage again with a CPU-bound process on another core (:class:`CPULoad`,
+    stopped on any exit); fills the ``loaded_*`` fields of ``rows``; returns the load's
+    description and the thread policy's view of it."""
+    from sonoservo.bench.load import CPULoad
+    from sonoservo.threads import get_thread_policy
+
+    policy = get_thread_policy()
+    with CPULoad(settle_s=0.6) as load:
+        policy.refresh()                 # the policy sees the load now, not at its next refresh
+        seen = policy.describe()
+        for st, run, row in zip(stages, runs, rows):
+            ours, one = _time_ours(run, repeat, warm, nthreads)
+            one = one or ours
+            row.update(loaded_ms=ours["median"], loaded_p10_ms=ours["p10"], loaded_p90_ms=ours["p90"],
+                       loaded_p99_ms=ours["p99"], loaded_1thread_ms=one["median"],
+                       loaded_1thread_p99_ms=one["p99"])
+            if progress is not None:
+                progress(_format_row(row))
+        desc = load.describe()
+    time.sleep(0.6)
+    policy.refresh()
+    desc["load_average_after"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    desc["policy_under_load"] = seen
+    return desc
 
 
 def run_bench(repeat: int | None = None, quick: bool = False, stages: list[Stage] | None = None,
-              volume: Volume | None = None, progress: Callable[[str], None] | None = None) -> dict:
+              volume: Volume | None = None, progress: Callable[[str], None] | None = None,
+              load: bool = False, threads: str | int | None = None) -> dict:
     """Run the stages and return the report (a JSON-ready dict).
 
     repeat : timed runs of ``ours`` per stage (default 200, 5 with ``quick``), with the
-        configured numba threads and again with one thread (``ours_1thread_ms``: robust
-        when other processes load the machine); the reference runs ``max(3, repeat // 10)``
-        times (it is 10–50× slower; once in quick mode).
+        thread policy (:mod:`sonoservo.threads`: threads per call by size and free cores)
+        and again with one thread (``ours_1thread_ms``); the reference runs
+        ``max(3, repeat // 10)`` times (it is 10–50× slower; once in quick mode). Each
+        figure is the median, p10, p90 and p99 (ms).
     quick : small synthetic volume and few runs — a smoke test, timings not meaningful.
     stages : subset to run (default :data:`STAGES`); volume : override the volume.
     progress : called with a line of text per stage (e.g. ``print``).
+    load : after the quiet pass, run every stage again (``ours``, both thread settings)
+        with a CPU-bound process pinned to another core (:class:`sonoservo.bench.load.CPULoad`,
+        started and stopped here, also on errors): ``loaded_ms``, ``loaded_p99_ms``,
+        ``loaded_1thread_ms``, ``loaded_1thread_p99_ms``; ``report["load"]`` says how.
+    threads : thread policy for this run (``"auto"`` or a count, as ``SONOSERVO_THREADS``;
+        default: the process's policy); restored afterwards.
     """
     import numba
     from threadpoolctl import threadpool_limits
+
+    from sonoservo.threads import get_thread_policy, set_thread_policy
 
     if repeat is None:
         repeat = 5 if quick else 200
@@ -325,53 +406,36 @@ def run_bench(repeat: int | None = None, quick: bool = False, stages: list[Stage
         raise ValueError(f"repeat must be an integer ≥ 1, got {repeat!r}")
     repeat = int(repeat)
     stages = list(STAGES if stages is None else stages)
-    if volume is None:
-        volume, source = _bench_volume(quick)
-    else:
-        source = volume.source
-    ctx = BenchContext(volume, source, pose_from_mm_deg(list(BENCH_POSE_MM_DEG)), quick)
-    warm = 2 if quick else 10
-    ref_repeat = 1 if quick else max(3, repeat // 10)
-    ref_warm = 0 if quick else 2
-    nthreads = numba.get_num_threads()
-    rows = []
-    with threadpool_limits(limits=1):
-        for st in stages:
-            run = st.setup(ctx)
-            ours = _stats(time_ms(run.ours, repeat, warmup=warm))
-            one = None
-            if nthreads > 1:
-                numba.set_num_threads(1)
-                try:
-                    one = _stats(time_ms(run.ours, repeat, warmup=warm))
-                finally:
-                    numba.set_num_threads(nthreads)
-            ref = None
-            if run.reference is not None:
-                ref = _stats(time_ms(run.reference, ref_repeat, warmup=ref_warm))
-            row = {
-                "name": st.name,
-                "description": st.description,
-                "samples": run.samples,
-                "ours_ms": ours["median"], "ours_p10_ms": ours["p10"], "ours_p90_ms": ours["p90"],
-                "threads": nthreads,
-                "ours_1thread_ms": one["median"] if one else ours["median"],
-                "ours_1thread_p10_ms": one["p10"] if one else ours["p10"],
-                "ours_1thread_p90_ms": one["p90"] if one else ours["p90"],
-                "reference": run.reference_name if ref else None,
-                "scipy_ms": ref["median"] if ref else None,
-                "scipy_p10_ms": ref["p10"] if ref else None,
-                "scipy_p90_ms": ref["p90"] if ref else None,
-                "speedup": (ref["median"] / ours["median"]) if ref and ours["median"] > 0 else None,
-                "target_ms": st.target_ms,
-                "meets_target": None if st.target_ms is None else bool(ours["median"] <= st.target_ms),
-                "repeat": repeat,
-                "reference_repeat": ref_repeat if ref else 0,
-            }
-            rows.append(row)
-            if progress is not None:
-                progress(_format_row(row))
-        info = machine_info()
+    old_policy = set_thread_policy(threads) if threads is not None else None
+    try:
+        if volume is None:
+            volume, source = _bench_volume(quick)
+        else:
+            source = volume.source
+        ctx = BenchContext(volume, source, pose_from_mm_deg(list(BENCH_POSE_MM_DEG)), quick)
+        warm = 2 if quick else 10
+        ref_repeat = 1 if quick else max(3, repeat // 10)
+        ref_warm = 0 if quick else 2
+        nthreads = numba.get_num_threads()
+        rows, runs, load_desc = [], [], None
+        with threadpool_limits(limits=1):
+            for st in stages:
+                run = st.setup(ctx)
+                ours, one = _time_ours(run, repeat, warm, nthreads)
+                ref = None
+                if run.reference is not None:
+                    ref = _stats(time_ms(run.reference, ref_repeat, warmup=ref_warm))
+                rows.append(_quiet_row(st, run, ours, one, ref, nthreads, repeat, ref_repeat))
+                runs.append(run)
+                if progress is not None:
+                    progress(_format_row(rows[-1]))
+            if load:
+                load_desc = _loaded_pass(stages, runs, rows, repeat, warm, nthreads, progress)
+            info = machine_info()
+        info["thread_policy"] = get_thread_policy().describe()
+    finally:
+        if old_policy is not None:
+            set_thread_policy(old_policy)
     return {
         "machine": info,
         "volume": {"source": source, "shape_xyz": list(volume.shape_xyz),
@@ -379,41 +443,54 @@ def run_bench(repeat: int | None = None, quick: bool = False, stages: list[Stage
         "pose_mm_deg": list(BENCH_POSE_MM_DEG),
         "quick": bool(quick),
         "repeat": repeat,
+        "load": load_desc,
         "stages": rows,
     }
 
 
-def _fmt_ms(med, p10, p90) -> str:
+def _fmt_ms(med, p99) -> str:
     if med is None:
         return "—"
-    return f"{med:8.3f} ({p10:.3f}–{p90:.3f})"
+    return f"{med:7.3f} / {p99:.3f}"
 
 
 def _format_row(r: dict) -> str:
-    ours = _fmt_ms(r["ours_ms"], r["ours_p10_ms"], r["ours_p90_ms"])
-    one = _fmt_ms(r["ours_1thread_ms"], r["ours_1thread_p10_ms"], r["ours_1thread_p90_ms"])
-    ref = _fmt_ms(r["scipy_ms"], r["scipy_p10_ms"], r["scipy_p90_ms"])
+    ours = _fmt_ms(r["ours_ms"], r["ours_p99_ms"])
+    one = _fmt_ms(r["ours_1thread_ms"], r["ours_1thread_p99_ms"])
+    lo = _fmt_ms(r.get("loaded_ms"), r.get("loaded_p99_ms"))
+    lo1 = _fmt_ms(r.get("loaded_1thread_ms"), r.get("loaded_1thread_p99_ms"))
+    ref = _fmt_ms(r["scipy_ms"], r.get("scipy_p99_ms"))
     sp = f"{r['speedup']:6.1f}×" if r["speedup"] else "      —"
     tg = f"{r['target_ms']:.2f}" if r["target_ms"] else "—"
     ok = "" if r["meets_target"] is None else ("ok" if r["meets_target"] else "MISSED")
-    return f"{r['name']:<38} {ours:>26} {one:>26} {ref:>28} {sp} {tg:>6} {ok}"
+    return f"{r['name']:<38} {ours:>17} {one:>17} {lo:>17} {lo1:>17} {ref:>17} {sp} {tg:>6} {ok}"
 
 
 def format_report(report: dict) -> str:
-    """The report as a text table: median (p10–p90) in ms per stage, ours and scipy."""
+    """The report as a text table: median / p99 in ms per stage — ours (thread policy), ours
+    with one thread, the same two under load (``--load``), the reference (scipy)."""
     m = report["machine"]
     v = report["volume"]
     spacing = "×".join(f"{s:.3g}" for s in v["spacing_mm"])
     load = ", ".join(f"{x:.2f}" for x in m["load_average"]) if m.get("load_average") else "n/a"
     nx, ny, nz = v["shape_xyz"]
+    pol = m.get("thread_policy") or {}
     lines = [
         f"volume: {v['source']}, {nx}×{ny}×{nz} voxels of {spacing} mm",
         (f"machine: {m['cpu_model']} ({m['logical_cpus']} logical CPUs), numba {m['numba']} with "
          f"{m['numba_threads']} threads ({m['numba_threading_layer']}), BLAS 1 thread, load average {load}"),
-        (f"{'stage':<38} {'ours ms median (p10–p90)':>26} {'ours, 1 thread':>26} "
-         f"{'scipy ms median (p10–p90)':>28} {'speedup':>7} {'target':>6}"),
+        f"thread policy: {pol.get('mode', '?')} (SONOSERVO_THREADS; break-even {pol.get('break_even_samples')})",
     ]
+    ld = report.get("load")
+    if ld:
+        la = ", ".join(f"{x:.2f}" for x in ld["load_average_start"] or [])
+        seen = ld.get("policy_under_load") or {}
+        lines.append(f"load: {ld['method']}; load average at its start {la}; the policy saw "
+                     f"{seen.get('other_load_cores')} busy cores and chose {seen.get('free_threads')} thread(s)")
+    lines.append(f"{'stage':<38} {'ours p50 / p99':>17} {'ours, 1 thread':>17} {'loaded':>17} "
+                 f"{'loaded, 1 thread':>17} {'scipy p50 / p99':>17} {'speedup':>7} {'target':>6}")
     lines += [_format_row(r) for r in report["stages"]]
+    lines.append("(ms: median / p99; 'ours' uses the thread policy, '1 thread' forces one)")
     if report.get("quick"):
         lines.append("(quick mode: small volume and few runs — the timings are a smoke test, not a measurement)")
     return "\n".join(lines)

@@ -9,14 +9,28 @@ def register(sub):
         help="time the rendering kernels (ours vs scipy map_coordinates) and print a table",
         description="Times each registered stage (sonoservo.bench.stages.STAGES: virtual-probe rendering of "
                     "a 2-D ROI with two side slices, a full 250×250 plane and an 80×60×41 block at an "
-                    "oblique pose, …) on a 250×250×335 float32 volume (the embedded phantom, or a "
-                    "synthetic speckle volume), ours and scipy's map_coordinates(order=3) for the same "
-                    "work, and prints the median and p10/p90 of each (ms). BLAS is limited to one "
-                    "thread; numba uses its configured threads (NUMBA_NUM_THREADS).")
+                    "oblique pose, whole servo iterations, …) on a 250×250×335 float32 volume (the embedded "
+                    "phantom, or a synthetic speckle volume), ours and scipy's map_coordinates(order=3) for "
+                    "the same work, and prints the median and p99 of each (ms; JSON: ours_ms, ours_p99_ms, "
+                    "ours_1thread_ms, ours_1thread_p99_ms, also p10/p90). BLAS is limited to one thread. "
+                    "Threads: each parallel numba kernel call picks its threads by the thread policy "
+                    "(SONOSERVO_THREADS=auto|1|2…, default auto: one thread below a measured size break-even "
+                    "or when another process uses the second core, measured from /proc/stat every 0.5 s; "
+                    "docs/METHOD.md §6 'Threads on a loaded machine'); the '1 thread' columns force one. "
+                    "--load runs every stage again with a CPU-bound child process pinned to another core "
+                    "(started and stopped by the bench, also on errors and Ctrl-C) and adds loaded_ms, "
+                    "loaded_p99_ms, loaded_1thread_ms and loaded_1thread_p99_ms beside the quiet figures "
+                    "of the same run; the report says how the load was made and the load average.")
     p.add_argument("--json", metavar="FILE", default=None,
                    help="also write the results (stages, machine info) to FILE as JSON")
     p.add_argument("--repeat", type=int, default=None, metavar="N",
                    help="timed runs per stage (default: 200, or 5 with --quick); scipy runs N/10 times")
+    p.add_argument("--load", action="store_true",
+                   help="run every stage again beside a CPU-bound process on another core (started and "
+                        "stopped by the bench) and report loaded_ms / loaded_p99_ms beside the quiet figures")
+    p.add_argument("--threads", default=None, metavar="auto|N",
+                   help="thread policy for this run (as SONOSERVO_THREADS): auto (default) or a fixed "
+                        "thread count (2 on two cores: always both, the behaviour before the policy)")
     p.add_argument("--quick", action="store_true",
                    help="small synthetic volume and few runs: a smoke test, the timings mean little")
     p.set_defaults(func=run)
@@ -32,8 +46,13 @@ def run(args) -> int:
     from sonoservo.tasks.results import write_json
 
     out = check_output_file(args.json, "--json") if args.json else None   # before the timings
+    from sonoservo.threads import ThreadPolicy, get_thread_policy
+
+    get_thread_policy()              # a bad SONOSERVO_THREADS is refused before the timings
+    if args.threads is not None:
+        ThreadPolicy(args.threads)   # and so is a bad --threads
     print("sonoservo bench: timing stages …", flush=True)
-    report = run_bench(repeat=args.repeat, quick=args.quick)
+    report = run_bench(repeat=args.repeat, quick=args.quick, load=args.load, threads=args.threads)
     print(format_report(report))
     if out is not None:
         write_json(out, report)

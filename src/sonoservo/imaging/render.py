@@ -24,7 +24,8 @@ matrix (docs/MODEL.md §4) and for testing the filter-based estimators.
 The numba kernels (and how they are made fast) are in
 :mod:`sonoservo.imaging.render_kernels`, the LLVM-IR intrinsics they use in
 :mod:`sonoservo.imaging.render_ir`. Outputs go into preallocated buffers (pass
-``out=``); ``sonoservo bench`` prints the timings.
+``out=``); ``sonoservo bench`` prints the timings. The threads of each call are chosen by
+:func:`sonoservo.threads.threads_for` (size and free cores; ``SONOSERVO_THREADS``).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ import numpy as np
 from sonoservo.imaging.probes import Frames
 from sonoservo.imaging.render_kernels import EDGE_TOL, index_frames, render_grad_kernel, render_kernel
 from sonoservo.imaging.volume import Volume
+from sonoservo.threads import threads_for
 
 __all__ = ["Rendered", "render_frames", "bspline_coefficients", "frames_to_index", "INTERPOLATIONS",
            "EDGE_TOL"]
@@ -191,18 +193,28 @@ def render_frames(volume: Volume, T_vol_probe: np.ndarray, frames: Frames, out: 
     else:
         _check_buffer("out", out, shape)
     W, D, q, qd = _KERNEL_CONSTS[kind]
-    if not gradient:
-        n_out = render_kernel(data, T, volume.spacing, origin, du, dv, nu, nv, W, D, q,
-                               nb.get_num_threads(), out)
-        grad_out = None
-    else:
+    if gradient:
         gshape = shape + (3,)
         if grad_out is None:
             grad_out = np.empty(gshape, np.float32)
         else:
             _check_buffer("grad_out", grad_out, gshape)
-        n_out = render_grad_kernel(data, T, volume.spacing, origin, du, dv, nu, nv, W, D, q, qd, out,
-                                    grad_out)
+    # threads of this call: the policy's choice (size, free cores), at most the caller's
+    # numba threads; numba's setting is restored after the call
+    cur = nb.get_num_threads()
+    n = min(threads_for(out.size, "render_grad" if gradient else "render"), cur)
+    if n < cur:
+        nb.set_num_threads(n)
+    try:
+        if not gradient:
+            n_out = render_kernel(data, T, volume.spacing, origin, du, dv, nu, nv, W, D, q, n, out)
+            grad_out = None
+        else:
+            n_out = render_grad_kernel(data, T, volume.spacing, origin, du, dv, nu, nv, W, D, q, qd, out,
+                                        grad_out)
+    finally:
+        if n < cur:
+            nb.set_num_threads(cur)
     if n_out < 0:
         raise ValueError("T_vol_probe or frames (origin, du, dv) have non-finite entries (NaN or inf)")
     return Rendered(out, n_out / out.size, grad_out)
