@@ -381,3 +381,22 @@ def test_view_shows_the_imaging_effects(tmp_path):
     cols = (plain - shadow).mean(axis=0)
     assert cols.max() > 20 and np.sort(cols)[len(cols) // 2] < 1.0   # some columns darkened, most not
     assert (gain - plain).mean() > 10 and np.allclose(early, np.clip(plain, 0, 255), atol=1e-3)
+
+
+def test_compression_rows_above_the_window_do_not_count_as_outside():
+    """Compression renders rows above the window (the tissue it pushes down); the fraction
+    outside the volume is that of the window itself, as without the effect."""
+    from sonoservo.features.sensor import FeatureConfig, make_sensor
+    from sonoservo.imaging.effects_spec import parse_imaging
+    from sonoservo.imaging.phantom import default_phantom
+    from sonoservo.imaging.probes import Probe2D
+
+    vol = default_phantom("small")
+    fc = FeatureConfig(gradient="filters", smoothing=(0.0,))
+    probe = Probe2D(width=90, height=90, roi_size=(60, 80))
+    plain = make_sensor(vol, "2d", fc, probe=probe)
+    comp = make_sensor(vol, "2d", fc, probe=probe, effects=parse_imaging("compression:stiffness=1000N/m"))
+    comp.set_acquisition(0.0, 2.0, 0.0)
+    T = np.eye(4)
+    assert plain.observe(T, gradient=False).outside == 0.0
+    assert comp.observe(T, gradient=False).outside == 0.0

@@ -379,7 +379,12 @@ class Sensor:
             G = render_frames(self.volume, T, self.frames, out=self._buf, gradient=True,
                               grad_out=self._gbuf).gradient
         r = render_frames(self.volume, T, self._eff.frames, out=self._ebuf)
-        return self._eff.apply(r.images, T, self._buf), r.outside, G
+        outside = r.outside
+        e = self._eff.extra
+        if e and outside > 0:   # the rows above the window (for compression) are not the window's
+            win = r.images[:, e:, :]
+            outside = float(np.count_nonzero(win == 0.0)) / win.size   # outside samples read 0 (no echo)
+        return self._eff.apply(r.images, T, self._buf), outside, G
 
     def _image_frames(self, image):
         """The external image's window as a (1, nv, nu) stack, and the "no echo" fraction."""

@@ -107,7 +107,13 @@ def effects(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pr
     rows, runs, panels = [], {}, []
     for name in CASES:
         label, spec, kind, task, robust = CASES[name]
-        res = _run_case(volume, pool, setup, name, log)
+        try:
+            res = _run_case(volume, pool, setup, name, log)
+        except ValueError as exc:   # e.g. a probe too small for the case (force control shifts its ROI)
+            runs[name] = {"error": f"{type(exc).__name__}: {exc}"}
+            rows.append(_row("beyond", label, "–", "–", "failed", f"{type(exc).__name__}: {exc}"))
+            log(f"  beyond {name}: failed: {exc}")
+            continue
         runs[name] = {v: {"ok": ok, "summary": s, "figures": fig} for v, (ok, s, fig, _) in res.items()}
         best = res.get("robust", res["plain"])
         goal = "tracked, max ‖t‖ ≤ 0.5 mm" if kind == "tracking" else "< 0.1 mm / 0.1°"
