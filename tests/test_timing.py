@@ -240,3 +240,24 @@ def test_options_reach_result_json(tmp_path):
         assert key in t
     assert main(["tracking", "--phantom-size", "small", "--latency", "abc", "--out", str(tmp_path / "b")]) == 2
     assert main(["positioning", "--phantom-size", "small", "--drop", "1.5", "--out", str(tmp_path / "c")]) == 2
+
+
+@pytest.mark.slow
+def test_long_delayed_tracking_keeps_a_flat_memory(phantom):
+    """A 10-minute simulated delayed tracking run (15 000 iterations, small phantom): the resident
+    memory sampled along the run does not grow (no per-iteration allocation that is kept)."""
+    import os
+
+    page = os.sysconf("SC_PAGE_SIZE")
+    rss = []
+
+    def sample(k, C):
+        if k % 500 == 0:
+            rss.append(int(open("/proc/self/statm").read().split()[1]) * page / 2**20)
+
+    cfg = TrackingConfig(motion="sin:ty=2mm,tz=3mm,period=5s,phase=-90deg", duration=600.0,
+                         features=_features(), probe_model=_probe(), timing=TimingConfig(latency=0.1),
+                         predict="kalman")
+    r = run_tracking(phantom, cfg, progress=sample)
+    assert not r.lost and r.iterations == 15001
+    assert len(rss) > 20 and max(rss[5:]) - rss[5] < 5.0     # MiB, after the warm-up
