@@ -11,14 +11,16 @@ Search, coarse to fine over a pyramid of the image (block means of ``f × f`` pi
    the elevation ``t_z`` of the prior's frame (``z_range``, ``z_step``) × θu = (rx, ry, rz)
    each in ``±rot_range`` by ``rot_step``; for each, one plane larger than the image
    (``xy_range`` on each side) is rendered and the in-plane translations (x_p, y_p) are
-   scored at every whole coarse pixel at once (NCC by FFT with running sums), so the grid
+   scored at every whole coarse pixel at once (the masked NCC's sums as FFT correlations), so the grid
    covers the 6 dof in one vectorised render. The ``n_starts`` best candidates, at least
    ``rot_step`` or ``2 z_step`` apart, go on.
-2. **refinement** (every other level, down to ``finest_pixel``): a compass search on the 6 dof
-   of ``T · exp(δ)`` (the 12 neighbours ±step along each of (t, θu) scored in one render,
-   move to the best, halve the steps when none improves), from each start at the first
-   refinement level, then from the best one; the last level runs until the steps fall below
-   ``tol``.
+2. **refinement** (every level, the coarse one included, down to ``finest_pixel``): a compass
+   search on the 6 dof of ``T · exp(δ)`` (the 12 neighbours ±step along each of (t, θu) scored
+   in one render, move to the best, halve the steps when none improves), from each start at the
+   coarse level, then from the best one; the last level runs until the steps fall below ``tol``.
+
+The score is the masked NCC over the pixels valid in both images (a grey level ≤ 0 is outside
+a volume) times √(overlap fraction), 0 below half the image (:func:`batch_ncc`).
 
 :class:`SliceRegistration` keeps the prior's pyramid between calls (build it once per prior).
 
@@ -289,15 +291,14 @@ class SliceRegistration:
         self._n_eval = 0
         if cfg.coarse:
             starts, scores = self._coarse(img, px, facs[0])
-            refine = facs
         else:
             starts = np.asarray(cfg.center if T_init is None else T_init, float).reshape(1, 4, 4)
-            scores, refine = np.full(1, np.nan), facs
+            scores = np.full(1, np.nan)
         timings["coarse"] = time.perf_counter() - t0
         cur, score = starts, float("nan")
-        for li, f in enumerate(refine):
+        for li, f in enumerate(facs):
             t1 = time.perf_counter()
-            res = [self._compass(img, px, f, T, li == len(refine) - 1) for T in cur]
+            res = [self._compass(img, px, f, T, li == len(facs) - 1) for T in cur]
             best = int(np.argmax([s for _, s in res]))
             cur, score = np.asarray([res[best][0]]), float(res[best][1])
             timings[f"refine_{f * max(px) * 1e3:.3g}mm"] = time.perf_counter() - t1

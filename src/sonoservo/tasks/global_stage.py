@@ -229,7 +229,7 @@ def bounded_search(volume: Volume, T_start, desired_image, probe: Probe2D | None
     >>> probe = Probe2D(width=64, height=64, roi_size=(32, 32))
     >>> want = _image(vol, np.eye(4), probe)
     >>> r = bounded_search(vol, se3.pose_from_mm_deg([0, 0, 6, 4, 0, 0]), want, probe)
-    >>> bool(abs(se3.mm_deg_from_pose(r.pose)[2]) < 1.5), r.score > 0.8
+    >>> bool(abs(se3.mm_deg_from_pose(r.pose)[2]) < 1.5), r.score > 0.5
     (True, True)
     """
     cfg = config or SearchConfig()
