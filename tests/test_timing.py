@@ -163,6 +163,18 @@ def test_kalman_timestamped_irregular_sampling():
         kf.update_at(t - 1.0, np.zeros(6))
 
 
+def test_kalman_order_3_extrapolates_a_quadratic_velocity():
+    # v(t) = 0.01 + 0.02 t − 0.05 t²: order 3 predicts it 0.3 s ahead, order 2 overshoots
+    est = {}
+    for order in (2, 3):
+        kf = TargetVelocityKalman(0.04, q=1e-1, r=1e-10, order=order)
+        for i in range(100):
+            t = i * 0.04
+            kf.update_at(t, np.full(6, 0.01 + 0.02 * t - 0.05 * t * t))
+        est[order] = kf.estimate_at(t + 0.3)[0] - (0.01 + 0.02 * (t + 0.3) - 0.05 * (t + 0.3) ** 2)
+    assert abs(est[3]) < 1e-4 < abs(est[2])
+
+
 def test_delay_predictor_terms():
     p = DelayPredictor(None, 0.04)
     ff, corr = p.terms(1.0, 1.12, np.array([0.002, 0, 0, 0, 0, 0]), gain=1.5)

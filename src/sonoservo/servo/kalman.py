@@ -153,9 +153,12 @@ class TargetVelocityKalman:
     predict_ahead : int or float
         Periods ahead of the last measurement at which :meth:`update` returns the
         estimate (1: the period the next command acts over; 0: the filtered value).
-    order : {1, 2}
+    order : {1, 2, 3}
         2: state (v, a), ``v̇ = a``, ``ȧ`` white (default; tracks sinusoids with little lag);
-        1: state v, ``v̇`` white (random walk; the estimate lags a varying velocity).
+        1: state v, ``v̇`` white (random walk; the estimate lags a varying velocity);
+        3: state (v, a, j), ``ȧ = j``, ``j̇`` white (q: of the white snap): the quadratic term
+        keeps a long prediction horizon (a delayed loop, docs/MODEL.md §12) from overshooting
+        a sinusoid's velocity by h²ω²/2.
     p0_acceleration : float or (6,) array, optional
         Initial variance of the acceleration (order 2); default ``2 r / dt²``, the
         variance of a two-measurement difference.
@@ -168,8 +171,9 @@ class TargetVelocityKalman:
         dt = float(dt)
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt: control period must be > 0 s, got {dt}")
-        if order not in (1, 2):
-            raise ValueError(f"order: expected 1 (velocity random walk) or 2 (velocity + acceleration), got {order}")
+        if order not in (1, 2, 3):
+            raise ValueError(f"order: expected 1 (velocity random walk), 2 (velocity + acceleration) or 3 "
+                             f"(+ jerk), got {order}")
         predict_ahead = float(predict_ahead)
         if not (math.isfinite(predict_ahead) and predict_ahead >= 0):
             raise ValueError(f"predict_ahead: must be ≥ 0 periods, got {predict_ahead}")
@@ -204,7 +208,11 @@ class TargetVelocityKalman:
 
     def _transition(self, dt: float):
         """(F, Q) of a time update by ``dt`` seconds (the model of the class docstring)."""
-        if self.order == 2:
+        if self.order == 3:
+            F = np.array([[1.0, dt, dt**2 / 2.0], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+            Q1 = np.array([[dt**5 / 20.0, dt**4 / 8.0, dt**3 / 6.0], [dt**4 / 8.0, dt**3 / 3.0, dt**2 / 2.0],
+                           [dt**3 / 6.0, dt**2 / 2.0, dt]])
+        elif self.order == 2:
             F = np.array([[1.0, dt], [0.0, 1.0]])
             Q1 = np.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]])
         else:
@@ -247,8 +255,10 @@ class TargetVelocityKalman:
                 return False
             self.x[:, 0] = z
             self.P[:, 0, 0] = self.r
-            if self.order == 2:
+            if self.order >= 2:
                 self.P[:, 1, 1] = self.p0_acceleration
+            if self.order == 3:   # a three-measurement second difference
+                self.P[:, 2, 2] = 3.0 * self.p0_acceleration / self.dt**2
             self.initialized = True
         else:
             if dt is None:
@@ -265,9 +275,15 @@ class TargetVelocityKalman:
         (zeros before any measurement)."""
         if not self.initialized:
             return np.zeros(6)
+        return self._extrapolate(float(t) - self.t if self.t is not None else 0.0)
+
+    def _extrapolate(self, h: float) -> np.ndarray:
+        """The model's velocity h seconds after the state: v + h a (+ h²/2 j)."""
         v = self.x[:, 0].copy()
-        if self.order == 2 and self.t is not None:
-            v += (float(t) - self.t) * self.x[:, 1]
+        if self.order >= 2:
+            v += h * self.x[:, 1]
+        if self.order == 3:
+            v += 0.5 * h * h * self.x[:, 2]
         return v
 
     def _correct(self, z: np.ndarray, mask: np.ndarray) -> None:
@@ -303,10 +319,7 @@ class TargetVelocityKalman:
         if not self.initialized:
             return np.zeros(6)
         ahead = self.predict_ahead if ahead is None else float(ahead)
-        v = self.x[:, 0].copy()
-        if self.order == 2:
-            v += ahead * self.dt * self.x[:, 1]
-        return v
+        return self._extrapolate(ahead * self.dt)
 
     @property
     def velocity(self) -> np.ndarray:
@@ -316,7 +329,7 @@ class TargetVelocityKalman:
     @property
     def acceleration(self) -> np.ndarray:
         """Filtered rate of the target twist (6,) (zeros for order 1)."""
-        return self.x[:, 1].copy() if self.order == 2 else np.zeros(6)
+        return self.x[:, 1].copy() if self.order >= 2 else np.zeros(6)
 
     @property
     def velocity_variance(self) -> np.ndarray:

@@ -128,7 +128,7 @@ class TrackingConfig(SetupConfig):
     kalman_q : process-noise densities (translation (m/s³)²·s, rotation (rad/s³)²·s) of
         the white jerk (order 2) or acceleration (order 1); kalman_r : measurement
         variances ((m/s)², (rad/s)²); only q/r matters without noise (default 10⁴ s⁻³,
-        chosen on the Fig. 9 motion); kalman_order : 1 or 2; kalman_ahead : periods of
+        chosen on the Fig. 9 motion); kalman_order : 1, 2 or 3 (§12); kalman_ahead : periods of
         prediction (1: the period the command acts over).
     odometry : what the on-line gz estimator is told about the motion since the last
         image: 'auto' (default: 'compensated' with the Kalman predictor, else 'probe'),
@@ -206,8 +206,8 @@ class TrackingConfig(SetupConfig):
         self.kalman_r = pair_of(self.kalman_r, "kalman_r")
         if min(self.kalman_r) <= 0:
             raise ValueError(f"kalman_r: measurement variances must be > 0, got {self.kalman_r}")
-        if self.kalman_order not in (1, 2):
-            raise ValueError(f"kalman_order must be 1 or 2, got {self.kalman_order}")
+        if self.kalman_order not in (1, 2, 3):
+            raise ValueError(f"kalman_order must be 1, 2 or 3, got {self.kalman_order}")
         if not (np.isfinite(self.kalman_ahead) and self.kalman_ahead >= 0):
             raise ValueError(f"kalman_ahead must be ≥ 0 periods, got {self.kalman_ahead}")
         if self.odometry == "auto":
