@@ -158,10 +158,13 @@ def test_policy_one_thread_under_load(monkeypatch):
     monkeypatch.setattr(threads, "_others_between", lambda a, b, n: float(ncpu) - 1.0)
     p.refresh()
     p.refresh()                       # a window: the fake says all but one core are busy
-    assert p.threads_for(10**7) == 1
+    mid = p.break_even["render"] * 2
+    assert mid < p.loaded_break_even["render"]
+    assert p.threads_for(mid) == 1
+    assert p.threads_for(p.loaded_break_even["render"]) == p._cap   # large calls: all threads
     monkeypatch.setattr(threads, "_others_between", lambda a, b, n: 0.0)
     p.refresh()
-    assert p.threads_for(10**7) == min(ncpu, numba.config.NUMBA_NUM_THREADS)
+    assert p.threads_for(mid) == min(ncpu, numba.config.NUMBA_NUM_THREADS)
     assert p.describe()["free_threads"] >= 1
 
 
@@ -174,7 +177,7 @@ def test_policy_sees_a_real_load_process():
         time.sleep(0.5)
         others = p.refresh()
     assert others > 0.5               # the busy child is one whole core (and the machine may be busier)
-    assert p.threads_for(10**7) == 1 or len(p._cpus) > 2
+    assert p.threads_for(p.break_even["render"]) == 1 or len(p._cpus) > 2
 
 
 def test_policy_override_and_env(monkeypatch, policy):

@@ -5,6 +5,8 @@ ask :func:`threads_for` before every call. With the default policy, ``"auto"``:
 
 - below a measured size break-even (:data:`BREAK_EVEN_SAMPLES`, output samples per call)
   one thread: starting and joining the second thread costs more than it saves;
+- from :data:`LOADED_BREAK_EVEN_SAMPLES` on, all threads (large calls gain from a second
+  thread even beside other processes, once idle OpenMP threads sleep, see below);
 - otherwise as many threads as there are *free* cores, a core counting as free when the
   other processes leave at least ``1 - busy_fraction`` of it (default 75 %). A parallel
   region waits for its slowest thread: with another process on the second core, the
@@ -39,13 +41,17 @@ import time
 from dataclasses import dataclass, field
 
 __all__ = ["ThreadPolicy", "threads_for", "set_thread_policy", "get_thread_policy", "other_load",
-           "BREAK_EVEN_SAMPLES", "ENV_VAR"]
+           "BREAK_EVEN_SAMPLES", "LOADED_BREAK_EVEN_SAMPLES", "ENV_VAR"]
 
 ENV_VAR = "SONOSERVO_THREADS"
 
 #: output samples per call below which one thread is faster (measured, docs/METHOD.md §6);
 #: per kernel: "render" (values), "render_grad" (values and gradient)
 BREAK_EVEN_SAMPLES = {"render": 5000, "render_grad": 2000}
+#: output samples per call from which all threads are used even when the other cores are
+#: busy (with passive OpenMP waits, measured: the 80×60×41 block, 196 800 samples, was faster
+#: with two threads under load; the 250×250 plane, 62 500, was not)
+LOADED_BREAK_EVEN_SAMPLES = {"render": 150000, "render_grad": 150000}
 
 
 def _max_threads() -> int:
@@ -63,12 +69,15 @@ class ThreadPolicy:
     """The thread policy: ``mode`` = ``"auto"`` or a fixed count (int ≥ 1).
 
     break_even : output samples per call below which ``auto`` uses one thread, per kernel.
+    loaded_break_even : output samples per call from which ``auto`` uses all threads whatever
+        the load, per kernel.
     busy_fraction : a core counts as busy when other processes use more than this fraction of it.
     refresh_s : the other processes' load is measured at most this often (s).
     """
 
     mode: str | int = "auto"
     break_even: dict = field(default_factory=lambda: dict(BREAK_EVEN_SAMPLES))
+    loaded_break_even: dict = field(default_factory=lambda: dict(LOADED_BREAK_EVEN_SAMPLES))
     busy_fraction: float = 0.25
     refresh_s: float = 0.5
     # measurement state
@@ -95,6 +104,8 @@ class ThreadPolicy:
             return self._fixed
         if n_samples < self.break_even.get(kernel, 0) or self._cap == 1:
             return 1
+        if n_samples >= self.loaded_break_even.get(kernel, 1 << 62):
+            return self._cap
         now = time.monotonic()
         if now - self._t >= self.refresh_s:
             self.refresh(now)
@@ -120,6 +131,7 @@ class ThreadPolicy:
     def describe(self) -> dict:
         """The policy and its last measurement (JSON-ready)."""
         return {"mode": self.mode, "break_even_samples": dict(self.break_even),
+                "loaded_break_even_samples": dict(self.loaded_break_even),
                 "busy_fraction": self.busy_fraction, "refresh_s": self.refresh_s, "max_threads": self._cap,
                 "other_load_cores": round(self._others, 3), "free_threads": self._free,
                 "omp_wait_policy": OMP_WAIT}

@@ -356,8 +356,10 @@ def _loaded_pass(stages, runs, rows, repeat, warm, nthreads, progress) -> dict:
     from sonoservo.threads import get_thread_policy
 
     policy = get_thread_policy()
-    with CPULoad(settle_s=0.6) as load:
-        policy.refresh()                 # the policy sees the load now, not at its next refresh
+    with CPULoad(settle_s=0.3) as load:
+        policy.refresh()                 # a fresh 0.3 s window: the policy sees the load now,
+        time.sleep(0.3)                  # not at its next refresh
+        policy.refresh()
         seen = policy.describe()
         for st, run, row in zip(stages, runs, rows):
             ours, one = _time_ours(run, repeat, warm, nthreads)
