@@ -167,7 +167,7 @@ def test_kalman_order_3_extrapolates_a_quadratic_velocity():
     # v(t) = 0.01 + 0.02 t − 0.05 t²: order 3 predicts it 0.3 s ahead, order 2 overshoots
     est = {}
     for order in (2, 3):
-        kf = TargetVelocityKalman(0.04, q=1e-1, r=1e-10, order=order)
+        kf = TargetVelocityKalman(0.04, q=1e-1, r=1e-10, jerk=order == 3)
         for i in range(100):
             t = i * 0.04
             kf.update_at(t, np.full(6, 0.01 + 0.02 * t - 0.05 * t * t))

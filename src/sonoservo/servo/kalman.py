@@ -153,12 +153,12 @@ class TargetVelocityKalman:
     predict_ahead : int or float
         Periods ahead of the last measurement at which :meth:`update` returns the
         estimate (1: the period the next command acts over; 0: the filtered value).
-    order : {1, 2, 3}
+    order : {1, 2}
         2: state (v, a), ``v̇ = a``, ``ȧ`` white (default; tracks sinusoids with little lag);
-        1: state v, ``v̇`` white (random walk; the estimate lags a varying velocity);
-        3: state (v, a, j), ``ȧ = j``, ``j̇`` white (q: of the white snap): the quadratic term
-        keeps a long prediction horizon (a delayed loop, docs/MODEL.md §12) from overshooting
-        a sinusoid's velocity by h²ω²/2.
+        1: state v, ``v̇`` white (random walk; the estimate lags a varying velocity).
+    jerk : with order 2, add the jerk: state (v, a, j), ``ȧ = j``, ``j̇`` white (q: of the
+        white snap; ``order`` then reads 3): the quadratic term keeps a long prediction horizon
+        (a delayed loop, docs/MODEL.md §12) from overshooting a sinusoid's velocity by h²ω²/2.
     p0_acceleration : float or (6,) array, optional
         Initial variance of the acceleration (order 2); default ``2 r / dt²``, the
         variance of a two-measurement difference.
@@ -167,13 +167,15 @@ class TargetVelocityKalman:
     acceleration with zero steady-state error.
     """
 
-    def __init__(self, dt: float, q, r, predict_ahead: float = 1, order: int = 2, p0_acceleration=None):
+    def __init__(self, dt: float, q, r, predict_ahead: float = 1, order: int = 2, p0_acceleration=None,
+                 jerk: bool = False):
         dt = float(dt)
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt: control period must be > 0 s, got {dt}")
-        if order not in (1, 2, 3):
-            raise ValueError(f"order: expected 1 (velocity random walk), 2 (velocity + acceleration) or 3 "
-                             f"(+ jerk), got {order}")
+        if order not in (1, 2):
+            raise ValueError(f"order: expected 1 (velocity random walk) or 2 (velocity + acceleration), got {order}")
+        if jerk and order != 2:
+            raise ValueError(f"jerk: the jerk state extends the order-2 model, got order {order}")
         predict_ahead = float(predict_ahead)
         if not (math.isfinite(predict_ahead) and predict_ahead >= 0):
             raise ValueError(f"predict_ahead: must be ≥ 0 periods, got {predict_ahead}")
@@ -182,7 +184,7 @@ class TargetVelocityKalman:
         self.r = _per_axis(r, "r (measurement variance)")
         if np.any(self.r <= 0):
             raise ValueError(f"r (measurement variance): must be > 0 on every axis, got {self.r.tolist()}")
-        self.order = int(order)
+        self.order = 3 if jerk else int(order)   # 3: (v, a, j)
         self.predict_ahead = predict_ahead
         self.F, self.Q = self._transition(dt)   # Q: (6, n, n)
         self.p0_acceleration = (

@@ -286,7 +286,8 @@ def _setup(volume, cfg: TrackingConfig, sensor) -> _Run:
     pose_noise = cfg.noise_models(sensor, rng)
     dt = cfg.period
     kf = (TargetVelocityKalman(dt, q=np.repeat(cfg.kalman_q, 3), r=np.repeat(cfg.kalman_r, 3),
-                               predict_ahead=cfg.kalman_ahead, order=cfg.kalman_order)
+                               predict_ahead=cfg.kalman_ahead, order=min(cfg.kalman_order, 2),
+                               jerk=cfg.kalman_order == 3)
           if cfg.kalman else None)
     calib = CalibrationError(tuple(cfg.calibration_error))        # true image = ee · ΔT
     T_des = se3.pose_from_vector(np.asarray(cfg.desired_pose, float))    # desired image in F_v
