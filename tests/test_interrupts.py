@@ -114,3 +114,21 @@ def test_demo_interrupted_while_starting_keeps_a_record(tmp_path):
     assert "Traceback" not in text
     r = _check_interrupted(out, 0)
     assert r["iterations"] == 0 or "after" in r["message"]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_an_interrupted_reproduce_keeps_its_report(tmp_path, vol, sig):
+    """SIGINT/SIGTERM while an experiment runs: exit 130, results.json and report.md written,
+    the unfinished experiments marked as interrupted."""
+    out = tmp_path / "r"
+    proc, master, _ = _start(["reproduce", "--quick", "--workers", "0", "--only", "fig6ef,fig8",
+                              "--volume", vol, "--out", str(out)], b"[1/2] fig6ef")
+    time.sleep(random.uniform(0.2, 1.0))
+    proc.send_signal(sig)
+    text = _finish(proc, master)
+    assert proc.returncode == 130, text
+    assert "Traceback" not in text
+    res = json.loads((out / "results.json").read_text())
+    assert res["interrupted"] is True and res["order"] == ["fig6ef", "fig8"]
+    assert "fig8" in res["failed"] and "interrupted" in res["experiments"]["fig8"]["error"]
+    assert (out / "report.md").is_file()

@@ -372,10 +372,22 @@ def run_reproduce(volume: Volume, setup: Setup, only=None, echo=print) -> dict:
     results: dict[str, dict] = {}
     progress = _Progress(len(names), echo)
     echo(f"reproduce ({'quick' if setup.quick else 'full'}): {', '.join(names)} → {out}")
-    if setup.workers == 0 and setup.scheduler is None:
-        n_workers = _run_in_process(names, volume, setup, results, progress, echo)
-    else:
-        n_workers = _run_on_cluster(names, volume, setup, results, progress, echo)
+    n_workers = setup.workers or 0
+    try:
+        if setup.workers == 0 and setup.scheduler is None:
+            n_workers = _run_in_process(names, volume, setup, results, progress, echo)
+        else:
+            n_workers = _run_on_cluster(names, volume, setup, results, progress, echo)
+    except KeyboardInterrupt:
+        # SIGINT / SIGTERM: the report keeps the experiments that finished, the others say so
+        for n in names:
+            if n not in results:
+                results[n] = _failed_task(n, KeyboardInterrupt("interrupted (SIGINT/SIGTERM) before it finished"))
+        res = _results(names, results, volume, setup, machine, n_workers, time.perf_counter() - t0)
+        res["interrupted"] = True
+        R.write_results_json(out / "results.json", res)
+        R.write_report(out, res)
+        raise
     res = _results(names, results, volume, setup, machine, n_workers, time.perf_counter() - t0)
     R.write_results_json(out / "results.json", res)
     R.write_report(out, res)
