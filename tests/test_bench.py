@@ -180,7 +180,9 @@ def test_policy_sees_a_real_load_process():
     assert p.threads_for(p.break_even["render"]) == 1 or len(p._cpus) > 2
 
 
-def test_policy_override_and_env(monkeypatch, policy):
+def test_policy_override_and_env(monkeypatch):
+    monkeypatch.setattr(threads, "_POLICY", threads._POLICY)   # restored at the end, whatever is set
+    monkeypatch.delenv("SONOSERVO_THREADS", raising=False)
     set_thread_policy(1)
     assert threads_for(10**7) == 1
     if threads._max_threads() >= 2:
@@ -196,13 +198,13 @@ def test_policy_override_and_env(monkeypatch, policy):
 
 @pytest.mark.parametrize("bad", ["abc", "0", "-1", "1.5", str(threads._max_threads() + 1)])
 def test_policy_bad_settings_are_refused(bad, monkeypatch):
+    monkeypatch.setattr(threads, "_POLICY", threads._POLICY)
     with pytest.raises(ValueError, match="SONOSERVO_THREADS"):
         ThreadPolicy(bad)
     monkeypatch.setattr(threads, "_POLICY", None)
     monkeypatch.setenv("SONOSERVO_THREADS", bad)
     with pytest.raises(ValueError, match="SONOSERVO_THREADS"):
         threads_for(10)
-    monkeypatch.setattr(threads, "_POLICY", None)
 
 
 def test_render_is_the_same_with_any_thread_count(smooth_volume, policy):
