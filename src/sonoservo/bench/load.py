@@ -72,17 +72,17 @@ class CPULoad:
             raise RuntimeError("CPULoad already started")
         self.proc = subprocess.Popen([sys.executable, "-c", BUSY_LOOP], stdin=subprocess.DEVNULL,
                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        try:
-            os.sched_setaffinity(self.proc.pid, {self.cpu})
-            self.pinned = True
-        except (AttributeError, OSError):  # pragma: no cover - not Linux, or not allowed
-            self.pinned = False
-        try:
+        try:   # from here on, whatever interrupts (Ctrl-C included) stops the child
+            try:
+                os.sched_setaffinity(self.proc.pid, {self.cpu})
+                self.pinned = True
+            except (AttributeError, OSError):  # pragma: no cover - not Linux, or not allowed
+                self.pinned = False
             time.sleep(self.settle_s)
+            self.load_average_start = _loadavg()
         except BaseException:
             self.stop()
             raise
-        self.load_average_start = _loadavg()
         return self
 
     def stop(self) -> None:
