@@ -67,10 +67,15 @@ from sonoservo.servo.kalman import target_velocity_from_normal_equations
 from sonoservo.servo.laws import ControlConfig, control_velocity, saturate, scaled_solve, spectrum, visual_error
 from sonoservo.servo.robust import RobustConfig, RobustLaw
 from sonoservo.servo.schedule import CoarseToFine
+from sonoservo.servo.history import HISTORY_COLUMNS, Command, ServoHistory  # noqa: F401 (re-exported)
 from sonoservo.servo.stops import StopConfig, StopMonitor, StopReason
 
-__all__ = ["ServoConfig", "Command", "ServoHistory", "IntensityServo", "open_loop_init_twist",
+__all__ = ["ServoConfig", "Command", "ServoHistory", "IntensityServo", "NoTextureError", "open_loop_init_twist",
            "HISTORY_COLUMNS"]
+
+class NoTextureError(ValueError):
+    """The desired image has no texture to servo on (its contrast is below ``min_contrast``)."""
+
 
 _OPEN_LOOP_REPEATS = 4   # open-loop starts tried before closing the loop without a gz sample
 
@@ -90,6 +95,9 @@ class ServoConfig:
         the finest σ of the schedule).
     noise_aware_stop : widen the convergence tolerances by the noise floor measured at the
         desired frame (two looks at it, and the twist that noise alone commands).
+    min_contrast : the smallest standard deviation (grey levels) of the desired ROI: below it
+        the image has no texture to servo on (a constant volume, voxels much larger than the
+        pixels) and :meth:`IntensityServo.set_desired` refuses it.
     robust : per-pixel weights (M-estimator, confidence map) and the intensity model of the
         law (:class:`~sonoservo.servo.robust.RobustConfig`, docs/MODEL.md §11); the default
         is the paper's law.
@@ -103,6 +111,7 @@ class ServoConfig:
     period: float = 0.04
     task: str = "positioning"
     noise_aware_stop: bool = True
+    min_contrast: float = 1.0
     robust: RobustConfig = field(default_factory=RobustConfig)
 
     def __post_init__(self):
@@ -110,111 +119,8 @@ class ServoConfig:
             raise ValueError(f"period must be > 0 s, got {self.period!r}")
         if self.task not in ("positioning", "tracking"):
             raise ValueError(f"task must be 'positioning' or 'tracking', got {self.task!r}")
-
-
-@dataclass(slots=True)
-class Command:
-    """What one :meth:`IntensityServo.step` returns.
-
-    twist : (6,) probe-frame twist (v m/s, ω rad/s) to apply for one period (zero on a stop).
-    reason : the :class:`~sonoservo.servo.stops.StopReason` when the run must end, else None;
-        ``message`` says why. ``stop`` is ``reason is not None``.
-    visual_error : C (grey levels); correlation : ρ(s, s*) ∈ [−1, 1] (tracking, or with a
-        loss test; NaN otherwise); condition : cond(L̂ᵀL̂)
-        (NaN during the open-loop start); sigma : the pre-filter σ of this step (m);
-        outside : fraction of the ROI outside the volume (or "no echo"); open_loop : this
-        step is the estimator's open-loop start; saturated : the twist was scaled down;
-        feedforward : (6,) predicted target twist added to this twist (zeros without a
-            predictor, during the open-loop start and on a stop);
-        iteration : step index (0-based); switched : the coarse-to-fine schedule moved to
-        the next σ after this step.
-    compensated_error : the visual error the stop tests use: C itself, or with a robust law
-        the weighted RMS of e less its photometric fit (grey levels); usable : the mean
-        weight of the ROI (1 without weights); photometric : θ of the intensity model
-        (offset grey levels, contrast, depth slope per mm; empty for ``constant``).
-    """
-
-    twist: np.ndarray
-    reason: StopReason | None
-    message: str
-    visual_error: float
-    correlation: float
-    condition: float
-    sigma: float
-    outside: float
-    open_loop: bool
-    saturated: bool
-    feedforward: np.ndarray
-    iteration: int
-    switched: bool = False
-    compensated_error: float = float("nan")
-    usable: float = 1.0
-    photometric: tuple = ()
-
-    @property
-    def stop(self) -> bool:
-        return self.reason is not None
-
-
-#: columns of :class:`ServoHistory` (CSV units: mm, deg, s, grey levels)
-HISTORY_COLUMNS = ("iteration", "visual_error", "correlation", "condition", "sigma_mm", "outside",
-                   "open_loop", "saturated", "vx_mm_s", "vy_mm_s", "vz_mm_s", "wx_deg_s", "wy_deg_s",
-                   "wz_deg_s", "ffx_mm_s", "ffy_mm_s", "ffz_mm_s", "ffwx_deg_s", "ffwy_deg_s", "ffwz_deg_s",
-                   "compensated_error", "usable")
-_HC = {c: i for i, c in enumerate(HISTORY_COLUMNS)}
-_MMDEG = np.array([1e3, 1e3, 1e3, 180 / np.pi, 180 / np.pi, 180 / np.pi])
-#: from the SI values a step stores to the columns' units (σ m → mm, twists → mm/s, deg/s)
-_TO_UNITS = np.concatenate([[1.0, 1.0, 1.0, 1.0, 1e3, 1.0, 1.0, 1.0], _MMDEG, _MMDEG, [1.0, 1.0]])
-
-
-class ServoHistory:
-    """Every step of a servo, as named columns (:data:`HISTORY_COLUMNS`, mm/deg units).
-
-    Rows are stored in SI in one growing array (amortised O(1) per step) and converted to the
-    columns' units when read: ``history["visual_error"]`` is a column, ``len(history)`` the
-    number of steps, :meth:`to_csv` writes them.
-
-    >>> h = ServoHistory()
-    >>> len(h), h.columns[:3]
-    (0, ('iteration', 'visual_error', 'correlation'))
-    """
-
-    columns = HISTORY_COLUMNS
-
-    def __init__(self, capacity: int = 1024):
-        self._a = np.zeros((max(int(capacity), 1), len(HISTORY_COLUMNS)))
-        self._n = 0
-
-    def __len__(self) -> int:
-        return self._n
-
-    def clear(self) -> None:
-        self._n = 0
-
-    def append(self, cmd: Command) -> None:
-        if self._n == len(self._a):
-            self._a = np.concatenate([self._a, np.zeros_like(self._a)])
-        r = self._a[self._n]
-        r[:8] = (cmd.iteration, cmd.visual_error, cmd.correlation, cmd.condition, cmd.sigma, cmd.outside,
-                 cmd.open_loop, cmd.saturated)
-        r[8:14] = cmd.twist
-        r[14:20] = cmd.feedforward
-        r[20] = cmd.compensated_error
-        r[21] = cmd.usable
-        self._n += 1
-
-    @property
-    def array(self) -> np.ndarray:
-        """(steps, len(columns)) the rows in the columns' units (a copy)."""
-        return self._a[: self._n] * _TO_UNITS
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        i = _HC[name]
-        return self._a[: self._n, i] * _TO_UNITS[i]
-
-    def to_csv(self, path) -> None:
-        """Write the rows with a header line (comma separated)."""
-        np.savetxt(path, self.array, delimiter=",", header=",".join(self.columns), comments="", fmt="%.9g")
+        if not (math.isfinite(self.min_contrast) and self.min_contrast >= 0):
+            raise ValueError(f"min_contrast must be ≥ 0 grey levels, got {self.min_contrast!r}")
 
 
 def open_loop_init_twist(k: int, fc) -> np.ndarray:
@@ -297,6 +203,11 @@ class IntensityServo:
         msg = sensor.desired_error(ob.outside)
         if msg:
             raise ValueError(msg)
+        contrast = float(np.std(ob.s, dtype=np.float64))
+        if not contrast >= self.cfg.min_contrast:
+            raise NoTextureError(f"the desired ROI has no texture to servo on: its grey levels vary by {contrast:.2f} "
+                             f"(standard deviation) < min_contrast {self.cfg.min_contrast:g} grey levels — a "
+                             "constant volume, or voxels much larger than the pixels (check the volume's spacing)")
         self.s_star = ob.s.astype(np.float32, copy=True)
         self.desired_image = ob.image.copy()
         n = self.s_star.size

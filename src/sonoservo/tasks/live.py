@@ -250,6 +250,7 @@ def run_live(source, robot, config: LiveConfig | None = None, supervisor: Safety
     """
     from sonoservo.bridges.igtl import IGTLError
     from sonoservo.bridges.robots import RobotError
+    from sonoservo.servo.servo import NoTextureError
 
     cfg = config or LiveConfig()
     run = _Live(source, robot, cfg, supervisor or SafetySupervisor(SafetyConfig(period=cfg.period)), progress)
@@ -262,7 +263,10 @@ def run_live(source, robot, config: LiveConfig | None = None, supervisor: Safety
         except TimeoutError as exc:
             return run.finish(StopReason.STALE_IMAGE, f"no first image: {exc}")
         first = isinstance(desired, str) and desired == "first"
-        run.start(frame, None if first else desired)
+        try:
+            run.start(frame, None if first else desired)
+        except NoTextureError as exc:   # a blank desired image: nothing to servo on
+            return run.finish(StopReason.SINGULAR, str(exc))
         with threadpool_limits(1):
             # the newest frame once warmed up: the first one may be old by now (with a given target
             # it only gave the geometry), and catching up on old frames would bunch the commands
