@@ -696,20 +696,21 @@ def test_real_sensor_coarse_to_fine_remeasures_s_star(smooth_volume):
     assert not np.allclose(s1, want, atol=0.1)
 
 
-@pytest.mark.parametrize("spacing", [1e-3, 10.0])
-def test_a_desired_roi_without_texture_is_refused(spacing):
-    """A constant volume, or voxels of 10 m under 0.6 mm pixels: the desired ROI has no texture,
-    set_desired refuses it with the measured contrast (it used to run, even to 'converged')."""
+def test_a_desired_roi_without_texture_is_refused():
+    """A constant volume: the desired ROI has no texture, set_desired refuses it with the measured
+    contrast (it ran to the iteration limit without a word); voxels of 10 m under 0.6 mm pixels
+    (it ran to a false 'converged' 0.84 mm off): the sensor refuses the volume's scale."""
     from sonoservo.imaging.volume import Volume
 
-    rng = np.random.default_rng(0)
-    data = np.full((40, 40, 40), 100.0, np.float32) if spacing < 1 else rng.uniform(0, 255, (20, 20, 20)).astype(np.float32)
-    vol = Volume(data, (spacing,) * 3)
     probe = Probe2D(width=41, height=41, pixel_size=(0.6e-3, 0.6e-3), roi_size=(24, 30))
-    sensor = make_sensor(vol, "2d", FeatureConfig(gradient="filters", smoothing=(0.0,)), probe=probe)
-    servo = IntensityServo(sensor, ServoConfig())
+    fc = FeatureConfig(gradient="filters", smoothing=(0.0,))
+    sensor = make_sensor(Volume(np.full((40, 40, 40), 100.0, np.float32), (1e-3,) * 3), "2d", fc, probe=probe)
     with pytest.raises(ValueError, match="no texture.*standard deviation"):
-        servo.set_desired(np.eye(4))
+        IntensityServo(sensor, ServoConfig()).set_desired(np.eye(4))
     IntensityServo(sensor, ServoConfig(min_contrast=0.0)).set_desired(np.eye(4))   # the check can be lowered
     with pytest.raises(ValueError, match="min_contrast"):
         ServoConfig(min_contrast=-1.0)
+    rng = np.random.default_rng(0)
+    huge = Volume(rng.uniform(0, 255, (20, 20, 20)).astype(np.float32), (10.0,) * 3)
+    with pytest.raises(ValueError, match=r"voxels \(10000 mm\).*pixels \(0.6 mm\)"):
+        make_sensor(huge, "2d", fc, probe=probe)

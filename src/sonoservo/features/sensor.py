@@ -162,6 +162,8 @@ class Sensor:
             raise ValueError(
                 f"gradient {config.gradient!r} is not available for the {kind} probe; "
                 f"choose one of {GRADIENTS[kind]}")
+        if volume is not None:
+            _check_scale(volume, probe)
         self.volume_raw = volume
         self.probe = probe
         self.cfg = config
@@ -521,6 +523,22 @@ class Sensor:
         if mask is not None:
             img = img * mask
         return img
+
+
+#: largest ratio of the volume's voxel size to the probe's pixel size: beyond it a pixel samples
+#: a small part of one voxel's interpolant and the image shows no structure
+MAX_VOXEL_TO_PIXEL = 20.0
+
+
+def _check_scale(volume, probe) -> None:
+    """Refuse a volume whose voxels dwarf the probe's pixels (e.g. a spacing given in m where mm
+    were meant): the ValueError names both sizes."""
+    ps = probe.voxel_size if probe.kind == "matrix" else probe.pixel_size
+    vs = min(float(s) for s in volume.spacing)
+    if vs > MAX_VOXEL_TO_PIXEL * max(float(s) for s in ps):
+        raise ValueError(f"the volume's voxels ({vs * 1e3:g} mm) are {vs / max(ps):.0f}× the probe's pixels "
+                         f"({max(ps) * 1e3:g} mm), more than {MAX_VOXEL_TO_PIXEL:g}×: the image cannot show "
+                         "structure (check the volume's spacing, or the probe's --pixel-size)")
 
 
 class FrameError(ValueError):

@@ -111,7 +111,7 @@ class ServoConfig:
     period: float = 0.04
     task: str = "positioning"
     noise_aware_stop: bool = True
-    min_contrast: float = 1.0
+    min_contrast: float = 0.05
     robust: RobustConfig = field(default_factory=RobustConfig)
 
     def __post_init__(self):
