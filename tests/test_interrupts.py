@@ -117,12 +117,13 @@ def test_demo_interrupted_while_starting_keeps_a_record(tmp_path):
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_an_interrupted_reproduce_keeps_its_report(tmp_path, vol, sig):
-    """SIGINT/SIGTERM while an experiment runs: exit 130, results.json and report.md written,
-    the unfinished experiments marked as interrupted."""
+def test_an_interrupted_reproduce_keeps_its_report(tmp_path, sig):
+    """SIGINT/SIGTERM while an experiment runs (the embedded phantom: the paper's probes fit):
+    exit 130, results.json and report.md written, the unfinished experiments marked as interrupted."""
+    default_phantom()   # generated (and cached) here, not inside the child's time
     out = tmp_path / "r"
     proc, master, _ = _start(["reproduce", "--quick", "--workers", "0", "--only", "fig6ef,fig8",
-                              "--volume", vol, "--out", str(out)], b"[1/2] fig6ef")
+                              "--out", str(out)], b"[1/2] fig6ef")
     time.sleep(random.uniform(0.2, 1.0))
     proc.send_signal(sig)
     text = _finish(proc, master)
