@@ -179,18 +179,18 @@ def test_one_set_of_odometry_names():
     assert _config("positioning", "--odometry", "pose").odometry == "pose"
     assert _config("positioning").odometry == "encoders"
     assert _config("domain", "--odometry", "pose").base.odometry == "pose"
-    # the task configs may still take the older names (C.odometry_config maps to them)
+    # the task configs take the same names (their older names are still accepted: see below)
     for name in ("encoders", "probe"):
         assert _args("tracking", "--odometry", name).odometry == "encoders"
-        assert _config("tracking", "--odometry", name).odometry in ("encoders", "probe")
-    assert _config("tracking").odometry in ("encoders", "probe")                # auto, no Kalman
+        assert _config("tracking", "--odometry", name).odometry == "encoders"
+    assert _config("tracking").odometry == "encoders"                           # auto, no Kalman
     assert _config("tracking", "--kalman").odometry == "compensated"            # auto with it
     assert _config("tracking", "--odometry", "tissue").odometry == "tissue"
     assert _config("tracking", "--odometry", "pose").odometry == "pose"
     for name, new, old in (("encoders", "encoders", "robot"), ("robot", "encoders", "robot"),
                            ("pose", "pose", "image"), ("image", "pose", "image"), ("auto", "auto", "auto")):
         assert _args("run", "--igtl", "1", "--odometry", name).odometry == new
-        assert _config("run", "--igtl", "1", "--odometry", name)[0].odometry in (new, old)
+        assert _config("run", "--igtl", "1", "--odometry", name)[0].odometry == new
 
 
 @pytest.mark.parametrize("command, names", [
@@ -232,3 +232,15 @@ def test_size_metavars_in_the_help(capsys):
         text = capsys.readouterr().out
         for w in words:
             assert w in text, (command, w)
+
+
+def test_task_configs_take_the_cli_odometry_names_and_their_older_ones():
+    from sonoservo.tasks.live import LiveConfig
+    from sonoservo.tasks.tracking import TrackingConfig
+
+    assert TrackingConfig(odometry="probe").odometry == "encoders"
+    assert TrackingConfig(odometry="encoders").odometry == "encoders"
+    assert LiveConfig(odometry="image").odometry == "pose" and LiveConfig(odometry="robot").odometry == "encoders"
+    for bad in (lambda: TrackingConfig(odometry="wheel"), lambda: LiveConfig(odometry="wheel")):
+        with pytest.raises(ValueError, match="--odometry names"):
+            bad()

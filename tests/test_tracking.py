@@ -93,7 +93,7 @@ def test_compensated_odometry_keeps_the_online_gz_with_the_kalman_filter(phantom
     kw = dict(matrix="current", motion="sin:ty=2mm,tz=4mm,period=5s", duration=3.0, kalman=True)
     bad = _run(phantom, probe, odometry="probe", **kw)
     comp = _run(phantom, probe, **kw)                # auto → compensated with the Kalman filter
-    assert comp.extra["odometry"] == "compensated" and bad.extra["odometry"] == "probe"
+    assert comp.extra["odometry"] == "compensated" and bad.extra["odometry"] == "encoders"   # "probe" is its older name
     assert not comp.lost, comp.message
     assert comp.column("gz_ratio")[-1] > 0.7
     assert comp.extra["steady_max_translation_error_mm"] < 0.3 * bad.extra["steady_max_translation_error_mm"]

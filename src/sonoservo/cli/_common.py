@@ -358,9 +358,6 @@ _ODOMETRY_IN = {  # the meaning of a name where a command makes it precise
 # The names the task configs take today, where they differ (tasks/tracking.py TrackingConfig and
 # tasks/live.py LiveConfig still say probe / robot / image): remove an entry once its config takes
 # the new name.
-_CONFIG_ODOMETRY = {"tracking": {"encoders": "probe"}, "run": {"encoders": "robot", "pose": "image"}}
-
-
 def add_odometry_option(p, command: str = "positioning"):
     """--odometry with the one vocabulary (ODOMETRY); older names of the command map to the new."""
     names, default, aliases, auto = ODOMETRY_COMMANDS[command]
@@ -380,7 +377,7 @@ def add_odometry_option(p, command: str = "positioning"):
 
 def odometry_config(args, command: str) -> str:
     """The --odometry name as the task config of ``command`` takes it."""
-    return _CONFIG_ODOMETRY.get(command, {}).get(args.odometry, args.odometry)
+    return args.odometry   # the task configs take the --odometry names themselves
 
 
 class OutputPathError(ValueError):

@@ -14,8 +14,8 @@ supervisor:
 3. features s = the ROI pixels; visual error C = RMS(s − s*) (grey levels);
 4. ∇I by the on-line estimator (:class:`~sonoservo.features.online.OnlineGradientEstimator`, keyframe
    reference by default), with the odometry T_k⁻¹·T_{k+1} of the measured poses: the
-   TRANSFORM paired with each frame (``odometry="image"``), the robot's ``pose()``
-   (``"robot"``), or the first available (``"auto"``);
+   TRANSFORM paired with each frame (``odometry="pose"``), the robot's ``pose()``
+   (``"encoders"``), or the first available (``"auto"``);
 5. the first frames command the open-loop elevation motion that initialises the estimator
    (:func:`~sonoservo.servo.servo.open_loop_init_twist`, as :func:`~sonoservo.tasks.positioning.run_positioning`:
    ``n_init`` frames out, and as many back with ``init_return``; repeated, at most 4 times, until
@@ -118,7 +118,8 @@ class LiveConfig:
     max_duration : s of servoing (None: unbounded); ends with ITERATION_LIMIT.
     black_level : grey level at or below which an ROI pixel counts as "no echo" (outside the
         volume, lost contact); their fraction is the supervisor's ``roi_outside``.
-    odometry : ``"auto"``, ``"image"`` (frame TRANSFORMs) or ``"robot"`` (``robot.pose()``).
+    odometry : ``"auto"``, ``"pose"`` (the frames' TRANSFORMs) or ``"encoders"`` (``robot.pose()``);
+        the older names ``"image"`` and ``"robot"`` are accepted.
     error_name : TRANSFORM name of the true pose error published by the peer (None: ignore).
     weights, intensity_model : the robust law (:class:`~sonoservo.servo.robust.RobustConfig`,
         docs/MODEL.md §11): per-pixel weights ``"none"``, ``"huber"``, ``"tukey"``,
@@ -163,8 +164,10 @@ class LiveConfig:
                 raise ValueError(f"{nm} must be > 0 s (or None), got {x!r}")
         if not math.isfinite(self.black_level):
             raise ValueError(f"black_level must be a finite grey level, got {self.black_level!r}")
-        if self.odometry not in ("auto", "image", "robot"):
-            raise ValueError(f"odometry must be 'auto', 'image' or 'robot', got {self.odometry!r}")
+        self.odometry = {"image": "pose", "robot": "encoders"}.get(self.odometry, self.odometry)   # older names
+        if self.odometry not in ("auto", "pose", "encoders"):
+            raise ValueError(f"odometry must be 'auto', 'pose' (the frames' TRANSFORMs) or 'encoders' (the "
+                             f"robot's pose()) — the --odometry names — got {self.odometry!r}")
         self.robust  # ValueError naming a bad weights or intensity model
 
     @property
@@ -420,7 +423,7 @@ class _Live:
 
     def measured_pose(self, frame, Tr):
         o = self.cfg.odometry
-        M = frame.pose if o == "image" else Tr if o == "robot" else (frame.pose if frame.pose is not None else Tr)
+        M = frame.pose if o == "pose" else Tr if o == "encoders" else (frame.pose if frame.pose is not None else Tr)
         return None if M is None else np.asarray(M, float)
 
     def iteration(self, frame):

@@ -211,9 +211,11 @@ class TrackingConfig(SetupConfig):
         if not (np.isfinite(self.kalman_ahead) and self.kalman_ahead >= 0):
             raise ValueError(f"kalman_ahead must be ≥ 0 periods, got {self.kalman_ahead}")
         if self.odometry == "auto":
-            self.odometry = "compensated" if self.kalman else "probe"
-        if self.odometry not in ("probe", "pose", "tissue", "compensated"):
-            raise ValueError(f"odometry must be 'probe', 'pose', 'tissue' or 'compensated', got {self.odometry!r}")
+            self.odometry = "compensated" if self.kalman else "encoders"
+        self.odometry = {"probe": "encoders"}.get(self.odometry, self.odometry)   # the older name
+        if self.odometry not in ("encoders", "pose", "tissue", "compensated"):
+            raise ValueError(f"odometry must be 'encoders', 'pose', 'tissue' or 'compensated' (the --odometry "
+                             f"names), got {self.odometry!r}")
         if self.odometry == "compensated" and not self.kalman:
             raise ValueError("odometry 'compensated' subtracts the Kalman estimate of the target twist: "
                              "it needs kalman=True")
