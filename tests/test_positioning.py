@@ -186,3 +186,17 @@ def test_probe_model_in_the_config():
     assert isinstance(SetupConfig(probe="matrix").make_probe(), MatrixProbe)
     with pytest.raises(ValueError, match="probe_model"):
         PositioningConfig(probe="2d", probe_model=mp)
+
+
+def test_task_result_columns_by_name():
+    """The trace is read by column name (TRACE_COLUMNS, TRACE_GROUPS), never by index."""
+    from sonoservo.tasks.results import TRACE_COLUMNS, TRACE_GROUPS, TaskResult
+    from sonoservo.servo.stops import StopReason
+
+    tr = np.arange(3 * len(TRACE_COLUMNS), dtype=float).reshape(3, len(TRACE_COLUMNS))
+    r = TaskResult(True, StopReason.CONVERGED, "", 3, np.zeros(6), 0.0, 1.0, tr, np.zeros((4, 4, 4)),
+                   np.eye(4), np.zeros((2, 2)), np.zeros((2, 2)), np.zeros((2, 2)))
+    assert np.array_equal(r.time_s, tr[:, TRACE_COLUMNS.index("time_s")])
+    assert np.array_equal(r.visual_errors, tr[:, TRACE_COLUMNS.index("visual_error")])
+    assert np.array_equal(r.pose_errors, tr[:, [TRACE_COLUMNS.index(c) for c in TRACE_GROUPS["pose_error"]]])
+    assert np.array_equal(r.column("sigma_mm"), tr[:, TRACE_COLUMNS.index("sigma_mm")])

@@ -134,14 +134,14 @@ def write_outputs(res, sensor, out: Path, video=None, period=0.04, t0=None, reco
         C.write_result(out, res, t0, outputs=_outputs(out, video, record), **fields)
     if not len(res.trace):
         return
-    t = res.trace[:, 1]
-    sig = res.trace[:, 3]
+    t = res.time_s
+    sig = res.column("sigma_mm")
     online = res.extra.get("probe") == "2d" and res.extra.get("gradient") == "online"
     marks = [(t[k], f"σ {sig[k - 1]:g} → {sig[k]:g} mm" + (", gz re-initialised" if online else ""))
              for k in np.flatnonzero(np.diff(sig)) + 1]
-    plots.plot_visual_error(t, res.trace[:, 2], out / "visual_error.png",
+    plots.plot_visual_error(t, res.visual_errors, out / "visual_error.png",
                             title=f"Visual error ({res.reason.value})", marks=marks)
-    plots.plot_pose_error(t, res.trace[:, 4:10], out / "pose_error.png",
+    plots.plot_pose_error(t, res.pose_errors, out / "pose_error.png",
                           title="Pose error (current relative to desired)", marks=marks)
     plots.save_difference(difference_image(res.initial_roi, res.desired_roi), out / "difference_initial.png",
                           "initial difference image")

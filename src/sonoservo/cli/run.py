@@ -437,10 +437,10 @@ def write_plots(res, out: Path):
     from sonoservo.tasks import plots
     from sonoservo.servo.laws import difference_image
 
-    t = res.trace[:, 1]
-    plots.plot_visual_error(t, res.trace[:, 2], out / "visual_error.png", title=f"Visual error ({res.reason.value})")
-    if np.any(np.isfinite(res.trace[:, 4:10])):
-        plots.plot_pose_error(t, res.trace[:, 4:10], out / "pose_error.png",
+    t = res.time_s
+    plots.plot_visual_error(t, res.visual_errors, out / "visual_error.png", title=f"Visual error ({res.reason.value})")
+    if np.any(np.isfinite(res.pose_errors)):
+        plots.plot_pose_error(t, res.pose_errors, out / "pose_error.png",
                               title=f"Pose error ({res.extra.get('pose_error_source')})")
     if res.desired_roi is not None and res.initial_roi is not None:
         plots.save_difference(difference_image(res.initial_roi, res.desired_roi), out / "difference_initial.png",

@@ -66,8 +66,8 @@ def _positioning_case(volume, pool, setup, spec, task, robust):
     r = _positioning(volume, cfg, sensor)
     d = _run_dict(r, cfg.period)
     ok = r.converged and max(d["final_translation_mm"], d["final_rotation_deg"]) < 0.1
-    e = r.trace[:, 4:10]
-    return ok, f"{r.reason.value}, {_v6(r.final_pose_error, 3)}", d, (r.trace[:, 1], e)
+    e = r.pose_errors
+    return ok, f"{r.reason.value}, {_v6(r.final_pose_error, 3)}", d, (r.time_s, e)
 
 
 def _tracking_case(volume, pool, setup, spec, robust):
@@ -83,7 +83,7 @@ def _tracking_case(volume, pool, setup, spec, robust):
     tr = r.tracking
     e = tr[:, _TC["tx_mm"]:_TC["tx_mm"] + 6] if len(tr) else np.zeros((1, 6))
     return ok, (f"{r.reason.value}, max ‖t‖ {d['max_translation_error_mm']:.2f} mm, "
-                f"max ‖θu‖ {d['max_rotation_error_deg']:.2f}°"), d, (tr[:, 1] if len(tr) else np.zeros(1), e)
+                f"max ‖θu‖ {d['max_rotation_error_deg']:.2f}°"), d, (tr[:, _TC["time_s"]] if len(tr) else np.zeros(1), e)
 
 
 def _run_case(volume, pool, setup, name, log):

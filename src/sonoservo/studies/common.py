@@ -257,12 +257,12 @@ def _positioning(volume, cfg, sensor) -> TaskResult:
 
 def _run_dict(res: TaskResult, period: float) -> dict:
     e = np.asarray(res.final_pose_error, float)
-    k = settle_iteration(res.trace[:, 4:10], e)
+    k = settle_iteration(res.pose_errors, e)
     return {"converged": bool(res.converged), "reason": res.reason.value, "iterations": int(res.iterations),
             "servo_time_s": res.iterations * period, "final_pose_error": [float(x) for x in e],
             "final_translation_mm": float(np.linalg.norm(e[:3])), "final_rotation_deg": float(np.linalg.norm(e[3:])),
             "final_visual_error": float(res.final_visual_error),
-            "initial_visual_error": float(res.trace[0, 2]) if len(res.trace) else None,
+            "initial_visual_error": float(res.visual_errors[0]) if len(res.trace) else None,
             "settle_1mm_1deg_iteration": k, "settle_1mm_1deg_s": None if k is None else k * period,
             "mean_iteration_ms": float(res.mean_iteration_ms)}
 

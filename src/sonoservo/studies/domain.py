@@ -340,7 +340,7 @@ def run_one(spec: RunSpec, settings: DomainSettings, volume: Volume, volume_id: 
     ef = np.asarray(res.final_pose_error, float)
     cm, cd = settings.converged_mm, settings.converged_deg
     outcome = classify(res.reason, e0, ef, cm, cd)
-    ttc = (time_to_converge(res.trace[:, 1], res.trace[:, 4:10], ef, cm, cd)
+    ttc = (time_to_converge(res.time_s, res.pose_errors, ef, cm, cd)
            if outcome == "converged" else float("nan"))
     row = {"key": spec.key, "t_mm": spec.t_mm, "r_deg": spec.r_deg, "trial": spec.trial,
            "signs": _sign_str(spec.signs), "calib_signs": _sign_str(spec.calib_signs)}

@@ -49,11 +49,11 @@ def fig6ef(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pri
         log(f"  fig6ef σ = {_sig(sig)} mm: {r.reason.value} after {r.iterations} iterations, final {_v6(r.final_pose_error, 3)}")
     rd, rr = res["default"], res["raw"]
     panels = [{"title": "visual error C", "ylabel": "grey levels", "logy": True,
-               "series": [{"t": rd.trace[:, 1], "y": np.maximum(rd.trace[:, 2], 1e-3),
+               "series": [{"t": rd.time_s, "y": np.maximum(rd.visual_errors, 1e-3),
                            "label": f"σ = {_sig(sig_default)} mm"},
-                          {"t": rr.trace[:, 1], "y": np.maximum(rr.trace[:, 2], 1e-3), "label": "σ = 0 (raw)"}]}]
-    panels += _pose_panels([(f"σ={_sig(sig_default)}", rd.trace[:, 1], rd.trace[:, 4:10])])
-    panels += _pose_panels([("σ=0", rr.trace[:, 1], rr.trace[:, 4:10])],
+                          {"t": rr.time_s, "y": np.maximum(rr.visual_errors, 1e-3), "label": "σ = 0 (raw)"}]}]
+    panels += _pose_panels([(f"σ={_sig(sig_default)}", rd.time_s, rd.pose_errors)])
+    panels += _pose_panels([("σ=0", rr.time_s, rr.pose_errors)],
                            title_t="translation error, σ = 0 (mm)", title_r="rotation error, σ = 0 (deg)")
     p1 = R.plot_panels(d / "fig6ef_errors.png", panels[:3], title="Fig. 6 e–f: 2-D probe, on-line gradient, λ = 1")
     p2 = R.plot_panels(d / "fig6ef_raw_pose_error.png", panels[3:], title="the same with raw intensities (σ = 0)")
@@ -116,7 +116,7 @@ def fig6gj(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pri
                                             stop=StopConfig(max_iter=setup.iters(2000, 1000)), period=period)
         r = _positioning(volume, cfg, sensor=pool.get(probe, fc))
         res[g] = r
-        dt_, dr_ = directness(r.trace[:, 4:10], r.final_pose_error)
+        dt_, dr_ = directness(r.pose_errors, r.final_pose_error)
         runs[g] = {**_run_dict(r, period), "directness_translation": dt_, "directness_rotation": dr_}
         log(f"  fig6gj {g}: {r.reason.value} after {r.iterations} iterations, within 1 mm/1° from "
             f"{_fmt_time(runs[g]['settle_1mm_1deg_iteration'], period)}")
@@ -136,7 +136,7 @@ def fig6gj(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pri
                                                 control=ControlConfig(gain=1.0),
                                                 stop=StopConfig(max_iter=setup.iters(2000, 1000)), period=period)
             r = _positioning(volume, cfg, sensor=pool.get(probe, fc))
-            k = settle_iteration(r.trace[:, 4:10], r.final_pose_error)
+            k = settle_iteration(r.pose_errors, r.final_pose_error)
             settle[g].append(np.nan if k is None else float(k))
     kws, kus = np.array(settle["weighted"]), np.array(settle["unweighted"])
     ok_both = np.isfinite(kws) & np.isfinite(kus)
@@ -153,11 +153,11 @@ def fig6gj(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pri
         f"(weighted) vs {f1(signs_stats['unweighted_mean'])} (non-weighted) iterations on average; weighted "
         f"faster in {signs_stats['weighted_faster_in']}/{int(ok_both.sum())}")
     panels = [{"title": "visual error C", "ylabel": "grey levels", "logy": True,
-               "series": [{"t": rw.trace[:, 1], "y": np.maximum(rw.trace[:, 2], 1e-3), "label": "weighted"},
-                          {"t": ru.trace[:, 1], "y": np.maximum(ru.trace[:, 2], 1e-3), "label": "non-weighted",
+               "series": [{"t": rw.time_s, "y": np.maximum(rw.visual_errors, 1e-3), "label": "weighted"},
+                          {"t": ru.time_s, "y": np.maximum(ru.visual_errors, 1e-3), "label": "non-weighted",
                            "style": "--"}]}]
-    panels += _pose_panels([("weighted", rw.trace[:, 1], rw.trace[:, 4:10]),
-                            ("non-weighted", ru.trace[:, 1], ru.trace[:, 4:10])])
+    panels += _pose_panels([("weighted", rw.time_s, rw.pose_errors),
+                            ("non-weighted", ru.time_s, ru.pose_errors)])
     p1 = R.plot_panels(d / "fig6gj_combined.png", panels,
                        title="Fig. 6 g–j: motorized probe (α = 1.4°, 5 frames), weighted (solid) vs "
                              "non-weighted (dashed)")

@@ -32,16 +32,16 @@ def fig8(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=print
         runs[label] = _run_dict(r, period)
         log(f"  fig8 {label}: {r.reason.value} after {r.iterations} iterations, final {_v6(r.final_pose_error, 2)}")
     panels = [{"title": "visual error C", "ylabel": "grey levels", "logy": True,
-               "series": [{"t": r.trace[:, 1], "y": np.maximum(r.trace[:, 2], 1e-3), "label": lab}
+               "series": [{"t": r.time_s, "y": np.maximum(r.visual_errors, 1e-3), "label": lab}
                           for lab, r in res.items()]},
               {"title": "‖translation error‖ (mm)", "ylabel": "mm",
-               "series": [{"t": r.trace[:, 1], "y": np.linalg.norm(r.trace[:, 4:7], axis=1), "label": lab}
+               "series": [{"t": r.time_s, "y": np.linalg.norm(r.pose_errors[:, :3], axis=1), "label": lab}
                           for lab, r in res.items()]},
               {"title": "‖rotation error θu‖ (deg)", "ylabel": "deg",
-               "series": [{"t": r.trace[:, 1], "y": np.linalg.norm(r.trace[:, 7:10], axis=1), "label": lab}
+               "series": [{"t": r.time_s, "y": np.linalg.norm(r.pose_errors[:, 3:], axis=1), "label": lab}
                           for lab, r in res.items()]}]
     rm = res["matrix"]
-    panels += _pose_panels([("matrix", rm.trace[:, 1], rm.trace[:, 4:10])],
+    panels += _pose_panels([("matrix", rm.time_s, rm.pose_errors)],
                            title_t="matrix probe: translation error (mm)", title_r="matrix probe: rotation error (deg)")
     p1 = R.plot_panels(d / "fig8_errors.png", panels, ncols=3,
                        title="Fig. 8: matrix probe 80×60×41 vs single-plane methods, from the Fig. 8 start")

@@ -73,12 +73,12 @@ def robot3d(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pr
     e15v, howv = error_at_time(rv, 15.0, period)
     okv = bool(np.all(np.abs(e15v) <= np.abs(paper) + 0.05))
     log(f"  robot3d (vision only, free probe): {rv.reason.value}; error at 15 s {_v6(e15v, 2)} ({howv})")
-    t = r.trace[:, 1]
+    t = r.time_s
     panels = [{"title": "visual error C", "ylabel": "grey levels", "logy": True,
-               "series": [{"t": t, "y": np.maximum(r.trace[:, 2], 1e-3), "label": "force/vision, arm"},
-                          {"t": rv.trace[:, 1], "y": np.maximum(rv.trace[:, 2], 1e-3), "label": "vision only, free",
+               "series": [{"t": t, "y": np.maximum(r.visual_errors, 1e-3), "label": "force/vision, arm"},
+                          {"t": rv.time_s, "y": np.maximum(rv.visual_errors, 1e-3), "label": "vision only, free",
                            "style": "--"}], "vlines": [15.0]}]
-    panels += _pose_panels([("force/vision", t, r.trace[:, 4:10]), ("vision only", rv.trace[:, 1], rv.trace[:, 4:10])],
+    panels += _pose_panels([("force/vision", t, r.pose_errors), ("vision only", rv.time_s, rv.pose_errors)],
                            vlines=[15.0])
     p1 = R.plot_panels(d / "robot3d_errors.png", panels,
                        title="§VI-B: force/vision positioning, motorized probe on the Viper arm (1 N, λ = 0.4, 12 Hz); "
@@ -86,7 +86,7 @@ def robot3d(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=pr
     fin = r.extra.get("final_force_n")
 
     def ended(rr, hw):
-        k = settle_iteration(rr.trace[:, 4:10], rr.final_pose_error)
+        k = settle_iteration(rr.pose_errors, rr.final_pose_error)
         s1 = f"; within 1 mm/1° from t = {k * period:.1f} s" if k is not None else "; never within 1 mm/1°"
         return ("" if hw == "trace" else f" ({hw} pose, the run ended at {rr.iterations * period:.1f} s)") + s1
 

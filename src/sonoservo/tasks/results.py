@@ -118,6 +118,27 @@ class TaskResult:
     final_roi: np.ndarray
     extra: dict = field(default_factory=dict)
 
+    def column(self, name: str) -> np.ndarray:
+        """One trace column by its name in :data:`TRACE_COLUMNS` (iterations,), e.g. ``"sigma_mm"``."""
+        return self.trace[:, TRACE_COLUMNS.index(name)]
+
+    @property
+    def time_s(self) -> np.ndarray:
+        """(iterations,) the time of each iteration, s."""
+        return self.column("time_s")
+
+    @property
+    def visual_errors(self) -> np.ndarray:
+        """(iterations,) the visual error C of each iteration, grey levels."""
+        return self.column("visual_error")
+
+    @property
+    def pose_errors(self) -> np.ndarray:
+        """(iterations, 6) the pose error of each iteration (mm, deg): the "pose_error" group."""
+        cols = TRACE_GROUPS["pose_error"]
+        i = TRACE_COLUMNS.index(cols[0])
+        return self.trace[:, i:i + len(cols)]
+
     def summary(self) -> dict:
         """A JSON-ready dict (result.json)."""
         e = self.final_pose_error
