@@ -55,6 +55,15 @@ def _suffix_ok(path: str) -> bool:
     return any(name.endswith(s) for s in SUPPORTED_SUFFIXES)
 
 
+#: the number options that override a PhantomConfig field: (option, field, scale to SI, metavar, help)
+_SCALARS = (
+    ("--frequency", "center_frequency", 1e6, "MHZ", "centre frequency in MHz, sets the attenuation (default: 3.5)"),
+    ("--dynamic-range", "dynamic_range_db", 1.0, "DB", "log-compression dynamic range in dB shown over 0-255 "
+                                                       "(default: 60)"),
+    ("--gain", "gain_db", 1.0, "DB", "display gain in dB: soft tissue's rms echo shows at 255*gain/DR (default: 30)"),
+)
+
+
 def build_config(args):
     """PhantomConfig from the parsed options (SI units)."""
     from sonoservo.imaging.phantom import PhantomConfig
@@ -70,12 +79,10 @@ def build_config(args):
     if args.psf is not None:
         ax, lat, el = _parse_mm3(args.psf, "--psf")
         kw.update(psf_axial=ax, psf_lateral=lat, psf_elevation=el)
-    if args.frequency is not None:
-        kw["center_frequency"] = float(args.frequency) * 1e6
-    if args.dynamic_range is not None:
-        kw["dynamic_range_db"] = float(args.dynamic_range)
-    if args.gain is not None:
-        kw["gain_db"] = float(args.gain)
+    for option, field, scale, _, _ in _SCALARS:
+        value = getattr(args, option[2:].replace("-", "_"))
+        if value is not None:
+            kw[field] = float(value) * scale
     if args.no_tgc:
         kw["tgc"] = False
     if args.no_attenuation:
@@ -140,12 +147,8 @@ def register(subparsers) -> None:
                    help="voxel size along x, y, z in mm (default: 0.6,0.6,0.3; small: 0.6,0.6,0.6)")
     p.add_argument("--psf", default=None, metavar="AX,LAT,ELEV",
                    help="PSF resolution, FWHM in mm along depth, lateral, elevation (default: 0.9,1.8,2.5)")
-    p.add_argument("--frequency", type=float, default=None, metavar="MHZ",
-                   help="centre frequency in MHz, sets the attenuation (default: 3.5)")
-    p.add_argument("--dynamic-range", type=float, default=None, metavar="DB",
-                   help="log-compression dynamic range in dB shown over 0-255 (default: 60)")
-    p.add_argument("--gain", type=float, default=None, metavar="DB",
-                   help="display gain in dB: soft tissue's rms echo shows at 255*gain/DR (default: 30)")
+    for option, _, _, metavar, text in _SCALARS:
+        p.add_argument(option, type=float, default=None, metavar=metavar, help=text)
     p.add_argument("--no-tgc", action="store_true", help="no time-gain compensation")
     p.add_argument("--no-attenuation", action="store_true", help="no depth attenuation")
     p.add_argument("--labels", default=None, metavar="FILE",

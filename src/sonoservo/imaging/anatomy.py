@@ -108,22 +108,31 @@ class Tissue:
 
 
 def default_tissues() -> tuple[Tissue, ...]:
-    """The default tissue table (index = label value); soft tissue first (reference)."""
-    return (
-        Tissue("soft_tissue", density=20.0, amplitude=1.00, attenuation=0.55, impedance=1.63),
-        Tissue("skin", density=30.0, amplitude=1.60, attenuation=1.00, impedance=1.70),
-        Tissue("fat", density=8.0, amplitude=0.50, attenuation=0.60, impedance=1.38),
-        Tissue("fat_septum", density=30.0, amplitude=1.30, attenuation=0.80, impedance=1.50),
-        Tissue("muscle", density=15.0, amplitude=0.55, attenuation=0.90, impedance=1.70),
-        Tissue("perimysium", density=30.0, amplitude=1.60, attenuation=0.90, impedance=1.72),
-        Tissue("perirenal_fat", density=25.0, amplitude=1.15, attenuation=0.60, impedance=1.45),
-        Tissue("capsule", density=30.0, amplitude=1.70, attenuation=1.00, impedance=1.68),
-        Tissue("cortex", density=20.0, amplitude=0.80, attenuation=0.80, impedance=1.62),
-        Tissue("medulla", density=12.0, amplitude=0.36, attenuation=0.80, impedance=1.61),
-        Tissue("sinus", density=40.0, amplitude=1.80, attenuation=0.70, impedance=1.50),
-        Tissue("blood", density=20.0, amplitude=0.015, attenuation=0.18, impedance=1.61),
-        Tissue("vessel_wall", density=30.0, amplitude=1.60, attenuation=1.00, impedance=1.70),
-    )
+    """The default tissue table (index = label value; soft tissue first, the reference), read
+    from the package's ``imaging/tissues.csv`` (name, density, amplitude, attenuation dB/cm/MHz,
+    impedance MRayl).
+
+    >>> t = default_tissues()
+    >>> t[0].name, len(t) > 5
+    ('soft_tissue', True)
+    """
+    return _TISSUES
+
+
+def _read_tissues() -> tuple[Tissue, ...]:
+    from importlib.resources import files
+
+    text = files("sonoservo.imaging").joinpath("tissues.csv").read_text(encoding="utf-8")
+    rows = [ln for ln in text.splitlines() if ln.strip() and not ln.startswith("#")]
+    head = rows[0].split(",")
+    out = []
+    for ln in rows[1:]:
+        vals = dict(zip(head, ln.split(","), strict=True))
+        out.append(Tissue(vals.pop("name"), **{k: float(v) for k, v in vals.items()}))
+    return tuple(out)
+
+
+_TISSUES = _read_tissues()
 
 
 # ----------------------------------------------------------------------------------------
