@@ -20,4 +20,10 @@ from .servo import *  # noqa: F401,F403
 from .safety import *  # noqa: F401,F403
 from .schedule import *  # noqa: F401,F403
 
-__all__ = [*stops.__all__, *laws.__all__, *interaction.__all__, *kalman.__all__, *force.__all__, *servo.__all__, *safety.__all__, *schedule.__all__]
+from . import history
+from .history import *  # noqa: F401,F403
+from . import robust
+from .robust import *  # noqa: F401,F403
+from . import registration
+from .registration import *  # noqa: F401,F403
+__all__ = [*stops.__all__, *laws.__all__, *interaction.__all__, *kalman.__all__, *force.__all__, *servo.__all__, *safety.__all__, *schedule.__all__, *history.__all__, *robust.__all__, *registration.__all__]

@@ -70,8 +70,7 @@ from sonoservo.servo.schedule import CoarseToFine
 from sonoservo.servo.history import HISTORY_COLUMNS, Command, ServoHistory  # noqa: F401 (re-exported)
 from sonoservo.servo.stops import StopConfig, StopMonitor, StopReason
 
-__all__ = ["ServoConfig", "Command", "ServoHistory", "IntensityServo", "NoTextureError", "open_loop_init_twist",
-           "HISTORY_COLUMNS"]
+__all__ = ["ServoConfig", "IntensityServo", "NoTextureError", "open_loop_init_twist"]   # Command, ServoHistory: .history
 
 class NoTextureError(ValueError):
     """The desired image has no texture to servo on (its contrast is below ``min_contrast``)."""

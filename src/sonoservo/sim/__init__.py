@@ -17,4 +17,8 @@ from .arm import *  # noqa: F401,F403
 from .carriers import *  # noqa: F401,F403
 from .contact import *  # noqa: F401,F403
 
-__all__ = [*motion.__all__, *motion_spec.__all__, *noise.__all__, *calibration.__all__, *arm.__all__, *carriers.__all__, *contact.__all__]
+from . import timing
+from .timing import *  # noqa: F401,F403
+from . import sweep
+from .sweep import *  # noqa: F401,F403
+__all__ = [*motion.__all__, *motion_spec.__all__, *noise.__all__, *calibration.__all__, *arm.__all__, *carriers.__all__, *contact.__all__, *timing.__all__, *sweep.__all__]

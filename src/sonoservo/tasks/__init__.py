@@ -11,4 +11,12 @@ from .results import *  # noqa: F401,F403
 from .tracking import *  # noqa: F401,F403
 from .live import *  # noqa: F401,F403
 
-__all__ = [*positioning.__all__, *results.__all__, *tracking.__all__, *live.__all__]
+from . import timed
+from .timed import *  # noqa: F401,F403
+from . import replay
+from .replay import *  # noqa: F401,F403
+from . import global_stage as _global_stage_module
+from .global_stage import *  # noqa: F401,F403
+from . import record
+from .record import *  # noqa: F401,F403
+__all__ = [*positioning.__all__, *results.__all__, *tracking.__all__, *live.__all__, *timed.__all__, *replay.__all__, *_global_stage_module.__all__, *record.__all__]
