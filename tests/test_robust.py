@@ -290,3 +290,24 @@ def test_confidence_weights_are_eroded_by_the_prefilter_reach():
     assert w0[:, :10].max() < 0.1 and w0[:, 12:].min() > 0.9
     assert w1[:, 10:14].max() < 0.1 and w1[:, 15:].min() > 0.9
     assert law.usable == pytest.approx(0.75, abs=0.02)   # the part with signal (before the erosion): 30 of 40 columns
+
+
+def test_lost_scan_lines_get_no_weight_at_all():
+    """The noise of lost scan lines leaves a trace of 'echo' (a few grey levels above the noise
+    floor); below confidence_cut it counts as none: weight exactly 0 (a small weight on their
+    huge noise gradients threw off the Kalman feed-forward's lateral measurement)."""
+    from scipy import ndimage
+    from sonoservo.servo.robust import RobustLaw
+
+    rng = np.random.default_rng(4)
+    img = (110 + 25 * rng.standard_normal((60, 50))).astype(np.float32)
+    img[:, :12] = 8.0 * np.abs(rng.standard_normal((60, 12)))          # contact lost: |N(0, 8)|
+    img = ndimage.gaussian_filter(img, 2.0).astype(np.float32)          # the pre-filter
+    s = img.reshape(-1)
+    y = np.repeat(np.arange(60) * 0.5e-3, 50).astype(np.float32)
+    law = RobustLaw(RobustConfig(weights="confidence"), s.size, (60, 50), 0.5e-3)
+    w = law.prepare(s, np.zeros_like(s), s, y, sigma=1e-3).reshape(60, 50)
+    assert np.all(w[:, :10] == 0.0) and w[:, 20:].min() > 0.9
+    soft = RobustLaw(RobustConfig(weights="confidence", confidence_cut=0.0), s.size, (60, 50), 0.5e-3)
+    ws = soft.prepare(s, np.zeros_like(s), s, y, sigma=1e-3).reshape(60, 50)
+    assert ws[:, :10].max() > 0.0                                        # the trace the cut removes

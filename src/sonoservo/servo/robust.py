@@ -73,7 +73,9 @@ class RobustConfig:
         confidence_reflector : echo (× the tissue's median echo) above which a reflector attenuates;
         confidence_erosion : the map is eroded (a minimum filter) over this many pre-filter σ, so
         that the pixels the pre-filter mixed with a shadow or a lost scan line are not trusted
-        either (0: no erosion).
+        either (0: no erosion); confidence_cut : confidences below it count as 0 (the noise of a
+        lost scan line leaves a trace of "echo": its gradients, e.g. gz between two noisy
+        images, are large and must not enter the law even with a small weight).
     min_usable : the run stops (``UNUSABLE_IMAGE``) when the usable part of the ROI falls
         below this fraction (0 disables): with ``confidence``, the mean confidence before its
         erosion (the part that carries signal); else the mean M-estimator weight (the part
@@ -93,6 +95,7 @@ class RobustConfig:
     confidence_smooth: float = 1.5e-3
     confidence_reflector: float = 1.5
     confidence_erosion: float = 1.0
+    confidence_cut: float = 0.25
     min_usable: float = 0.25
 
     def __post_init__(self):
@@ -110,6 +113,8 @@ class RobustConfig:
                 raise ValueError(f"RobustConfig.{name} must be > 0, got {v!r}")
         if not (math.isfinite(self.confidence_erosion) and self.confidence_erosion >= 0):
             raise ValueError(f"RobustConfig.confidence_erosion must be ≥ 0 (pre-filter σ), got {self.confidence_erosion!r}")
+        if not (0.0 <= self.confidence_cut < 1.0):
+            raise ValueError(f"RobustConfig.confidence_cut must be in [0, 1), got {self.confidence_cut!r}")
         if not (0.0 <= self.min_usable < 1.0):
             raise ValueError(f"RobustConfig.min_usable must be in [0, 1), got {self.min_usable!r}")
 
@@ -350,6 +355,7 @@ class RobustLaw:
                 conf[...] = minimum_filter(conf, size=size, mode="nearest")
             w = self.w
             w[:] = conf.reshape(-1)
+            w[w < cfg.confidence_cut] = 0.0   # a trace of echo in noise is not signal
         if cfg.estimator is not None:
             r = self._photometric_residual(e, w)
             self.scale = mad_scale(r if w is None else r[w > 0.5] if np.count_nonzero(w > 0.5) > 10 else r,
