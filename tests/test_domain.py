@@ -306,3 +306,19 @@ def test_cli_bad_input(tmp_path, capsys):
     assert "--converged-within" in capsys.readouterr().err
     assert cli.main(["domain", "--probe", "matrix", "--gradient", "online", "--out", str(tmp_path)]) == 2
     assert "not available" in capsys.readouterr().err
+
+
+def test_domain_runs_with_the_imaging_effects_and_the_robust_law():
+    """--imaging, --weights and --intensity-model reach the study's base config, its settings
+    (domain.json) and the workers' sensors (which then carry the effects)."""
+    from sonoservo.cli.domain import build_settings
+
+    args = cli.build_parser().parse_args(["domain", "--imaging", "shadow:rib", "--weights", "tukey+confidence",
+                                          "--intensity-model", "gain", "--workers", "0"])
+    s = build_settings(args)
+    assert (s.base.imaging, s.base.weights, s.base.intensity_model) == ("shadow:rib", "tukey+confidence", "gain")
+    assert s.study_dict()["base"]["imaging"] == "shadow:rib"
+    rng = np.random.default_rng(0)
+    vol = Volume(ndimage.gaussian_filter(rng.uniform(0, 255, (60, 80, 80)), 2).astype(np.float32), (1e-3,) * 3)
+    sensor = D._sensor_for(vol, "v", D.run_config(s, D.plan(s)[0]))
+    assert sensor.effects is not None and sensor.effects.spec() == "shadow:rib"
