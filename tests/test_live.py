@@ -6,6 +6,7 @@ of the server, and the loop's other stops on an in-process source."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import queue
@@ -196,11 +197,13 @@ def test_cli_run_against_a_serve_sim_process(small_phantom, tmp_path, capsys):
                 port = int(line.rsplit(":", 1)[1])
         assert port, "serve-sim did not print its port"
         out = tmp_path / "run"
+        has_rerun = importlib.util.find_spec("rerun") is not None   # the extra sonoservo[rerun]
+        record = ["--record", str(out / "run.rrd")] if has_rerun else []
         rc = main(["run", "--igtl", f"127.0.0.1:{port}", "--robot", "igtl", "--max-iter", "20",
                    "--roi-size", "60,60", "--smoothing", "2", "--d0", "1.2", "--init-speed", "10",
                    "--first-frame-timeout", "30", "--stale-periods", "25", "--out", str(out),
                    "--no-plots", "--quiet", "--weights", "huber", "--intensity-model", "gain",
-                   "--slicer", str(slicer_run.port)])
+                   "--slicer", str(slicer_run.port), *record])
         printed = capsys.readouterr().out
         assert rc == 0, printed
         res = json.loads((out / "result.json").read_text())
@@ -210,6 +213,8 @@ def test_cli_run_against_a_serve_sim_process(small_phantom, tmp_path, capsys):
         assert res["weights"] == "huber" and res["intensity_model"] == "gain"
         assert res["igtl_version"] == 1 and res["bad_crc"] == 0 and res["frame_timestamps"] == "sender"
         assert res["slicer"]["published"] == 20 and not res["slicer"]["lost"]
+        if has_rerun:   # the Rerun recording of the live run, among its outputs
+            assert (out / "run.rrd").stat().st_size > 0 and "run.rrd" in res["outputs"]
         header = (out / "trace.csv").read_text().splitlines()[0]
         assert header.split(",") == LIVE_TRACE_COLUMNS
         trace = np.loadtxt(out / "trace.csv", delimiter=",", skiprows=1)

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from sonoservo.cli import _common as C
+from sonoservo.cli import add_record_option, check_record, output_name
 
 DESCRIPTION = """\
 Closes the intensity-based servo loop on the images of an OpenIGTLink server (PLUS, 3D
@@ -157,6 +158,7 @@ def register(sub):
     g = p.add_argument_group("output")
     C.add_output_options(g, "out/run")
     g.add_argument("--no-plots", action="store_true", help="write result.json and trace.csv only")
+    add_record_option(g)
     g.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=run)
 
@@ -406,6 +408,7 @@ def run(args) -> int:
         parse_address(args.slicer, "--slicer")
     desired = load_desired(args.desired)
     out = C.run_dir(args.out, args.overwrite)
+    record = check_record(args.record, args.overwrite)
     t0 = time.time()
     how = None
     with _Signals() as sig:
@@ -416,9 +419,12 @@ def run(args) -> int:
                                f"(server {host}:{port}), 0 frames kept", live)
         sig.armed = False
         C.write_trace(out / "trace.csv", LIVE_TRACE_COLUMNS, res.trace)
-        s = C.write_result(out, res, t0, igtl=f"{host}:{port}", desired_source=how)
+        extra = {"outputs": ["result.json", "trace.csv", output_name(out, record)]} if record else {}
+        s = C.write_result(out, res, t0, igtl=f"{host}:{port}", desired_source=how, **extra)
         if not args.no_plots and len(res.trace):
             write_plots(res, out)
+        if record:
+            _record(record, res, live.period)
     rc = exit_code(res.reason, "live")
     print(f"{'' if rc == 0 else 'sonoservo run: '}{res.reason.value}: {res.message}",
           file=sys.stdout if rc == 0 else sys.stderr)
@@ -431,6 +437,22 @@ def run(args) -> int:
           f"{res.final_visual_error:.3f} grey levels, pose error {pe}, {res.mean_iteration_ms:.2f} ms/frame")
     print(f"  wrote {out}/result.json, trace.csv" + ("" if args.no_plots or not len(res.trace) else ", plots"))
     return rc
+
+
+def _record(path, res, period: float) -> None:
+    """The Rerun recording of a live run: the series of its trace and the ROI images it kept (the
+    first and the last; a live run does not keep every image)."""
+    from sonoservo.tasks.live import LIVE_TRACE_COLUMNS
+    from sonoservo.tasks.record import record_run
+
+    n = len(res.trace)
+    images = {}
+    if n and res.initial_roi is not None:
+        images[0] = res.initial_roi
+    if n and res.final_roi is not None:
+        images[n - 1] = res.final_roi
+    T_des = res.desired_pose if res.desired_pose is not None else np.eye(4)
+    record_run(path, res, None, period=period, columns=LIVE_TRACE_COLUMNS, desired_pose=T_des, images=images)
 
 
 def write_plots(res, out: Path):
