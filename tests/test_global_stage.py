@@ -4,6 +4,8 @@ search, and the `sweep` / `reconstruct` commands. Small phantom, small probes.""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -174,3 +176,26 @@ def test_the_commands_refuse_bad_inputs_with_exit_2(tmp_path, capsys):
            "--phantom-seed")
     _fails(capsys, ["sweep", *SMALL, "--step", "0", "--out", tmp_path / "p.mha"], "--step")
     assert not (tmp_path / "p.mha").exists()
+
+
+def test_positioning_cli_with_a_prior_volume_or_a_search(tmp_path, prior, capsys):
+    """`positioning --prior-volume FILE` and `--search`: the global stage before the intensity law,
+    recorded in result.json; both at once, or with another probe, are refused (exit 2)."""
+    from sonoservo.cli import main
+    from sonoservo.imaging.volume import save_volume
+
+    pv = save_volume(prior, tmp_path / "prior.nrrd")
+    small = ["--phantom-size", "small", "--image-size", "64x64", "--roi-size", "32x32", "--gradient", "filters",
+             "--smoothing", "2", "--quiet"]
+    assert main(["positioning", *small, "--initial-error", "6,-4,5,12,-10,8", "--prior-volume", str(pv),
+                 "--out", str(tmp_path / "p")]) == 0, capsys.readouterr()
+    r = json.loads((tmp_path / "p" / "result.json").read_text())
+    assert r["global_stage"]["stage"] == "prior volume" and r["reason"] == "converged"
+    assert max(abs(x) for x in r["global_stage"]["handover_error_mm_deg"]) < 3.0
+    assert main(["positioning", *small, "--initial-error", "0,0,6,4,0,0", "--search",
+                 "--out", str(tmp_path / "s")]) == 0
+    assert json.loads((tmp_path / "s" / "result.json").read_text())["global_stage"]["stage"] == "search"
+    capsys.readouterr()
+    assert main(["positioning", *small, "--search", "--prior-volume", str(pv), "--out", str(tmp_path / "b")]) == 2
+    assert main(["positioning", "--probe", "matrix", "--search", "--out", str(tmp_path / "m")]) == 2
+    assert "Traceback" not in capsys.readouterr().err

@@ -47,6 +47,13 @@ def register(sub):
                         "image (checked before the run; an existing file needs --overwrite)")
     add_record_option(g)
     g.add_argument("--quiet", action="store_true", help="no progress line")
+    g = p.add_argument_group("far starts: the global stage (docs/GLOBAL.md; 2d probe, free carrier)")
+    g.add_argument("--prior-volume", default=None, metavar="FILE",
+                   help="a prior volume of the region (e.g. from `sonoservo sweep` or `sonoservo reconstruct`): "
+                        "register the start image in it, move there under pose control, then the intensity law")
+    g.add_argument("--search", action="store_true",
+                   help="without a prior volume: a bounded search (elevation sweep ±20 mm, tilts ±20°) for the "
+                        "image that best matches the desired one, then the intensity law")
     p.set_defaults(func=run)
 
 
@@ -87,12 +94,29 @@ def run(args) -> int:
     from sonoservo.tasks.positioning import TRACE_COLUMNS, run_positioning
 
     cfg = build_config(args)
+    if args.prior_volume is not None and args.search:
+        raise ValueError("--prior-volume and --search: choose one global stage")
+    if (args.prior_volume is not None or args.search) and (cfg.probe != "2d" or cfg.robot != "free"):
+        raise ValueError("--prior-volume / --search need --probe 2d and --robot free (the pose servo moves a free probe)")
+    prior = None
+    if args.prior_volume is not None:
+        from sonoservo.imaging.volume import load_volume
+
+        prior = load_volume(args.prior_volume)   # a bad file is refused before any work
     video = check_video(args.video, args.overwrite)
     record = check_record(args.record, args.overwrite)
     out = C.run_dir(args.out, args.overwrite)
     t0 = time.time()
     try:
         volume = C.load_volume_arg(args)
+        stage = None
+        if prior is not None or args.search:
+            from sonoservo.tasks.global_stage import global_start
+
+            cfg, stage = global_start(volume, cfg, prior=prior, search=args.search)
+            if not args.quiet:
+                print(f"global stage ({stage['stage']}): start error {stage['start_error_mm_deg']} → hand-over "
+                      f"{stage['handover_error_mm_deg']} (mm, deg)")
         sensor = _sensor(volume, cfg)
         prog = C.Progress(cfg.stop.max_iter, "positioning", enabled=None if not args.quiet else False)
         res = run_positioning(volume, cfg, sensor=sensor, progress=prog)
@@ -101,7 +125,7 @@ def run(args) -> int:
         C.write_interrupted(out, "positioning", t0, TRACE_COLUMNS)
         raise
     write_outputs(res, sensor, out, video=video, period=cfg.period, t0=t0, record=record, bounds=volume,
-                  volume=volume.source)
+                  volume=volume.source, **({"global_stage": stage} if stage is not None else {}))
     print_summary(res, out)
     return exit_code(res.reason, "positioning")
 

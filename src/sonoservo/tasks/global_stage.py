@@ -41,7 +41,7 @@ from sonoservo.servo.registration import RegistrationConfig, RegistrationResult,
 from sonoservo.sim.carriers import FreeProbe
 
 __all__ = ["GlobalConfig", "GlobalResult", "global_stage", "pose_servo", "SearchConfig", "SearchResult",
-           "bounded_search", "positioning_from", "RegistrationConfig"]
+           "bounded_search", "positioning_from", "global_start", "RegistrationConfig"]
 
 
 @dataclass
@@ -262,3 +262,42 @@ def bounded_search(volume: Volume, T_start, desired_image, probe: Probe2D | None
     # path: the two sweeps (out and back) and the raster of tilts
     t = 2 * (2 * cfg.z_range) / vt + 2 * (2 * cfg.z_range / 4) / vt + (len(a) + 1) * (2 * cfg.tilt_range) / vr
     return SearchResult(P[k], float(S[k]), P, S, t)
+
+
+def global_start(volume: Volume, config, prior: Volume | None = None, search: bool = False):
+    """The far-start front end of a positioning task: from the start of ``config`` (a
+    :class:`~sonoservo.tasks.positioning.PositioningConfig`: its desired pose and initial
+    error), the global stage with ``prior`` (a prior Volume of the region) or the
+    :func:`bounded_search` (``search``), then the config whose initial error is the pose
+    reached — the intensity law takes over from there. Returns (config, summary dict in mm,
+    deg, s). The desired image is the one the probe sees at the desired pose; the stage needs the
+    2-D probe and the free-flying carrier (its pose servo moves a free probe).
+
+    >>> from sonoservo.imaging.phantom import default_phantom
+    >>> from sonoservo.tasks.positioning import PositioningConfig
+    >>> probe = Probe2D(width=64, height=64, roi_size=(32, 32))
+    >>> cfg = PositioningConfig.from_mm_deg(initial_error=(0, 0, 6, 4, 0, 0), probe_model=probe)
+    >>> new, info = global_start(default_phantom("small"), cfg, search=True)
+    >>> info["stage"], bool(abs(np.asarray(new.initial_error)[2]) < 1.5e-3)
+    ('search', True)
+    """
+    if (prior is None) == (not search):
+        raise ValueError("global_start needs a prior volume or search=True (not both, not neither)")
+    if config.probe != "2d" or config.robot != "free":
+        raise ValueError(f"the global stage needs the 2d probe and the free carrier, got probe {config.probe!r} "
+                         f"and robot {config.robot!r}")
+    probe = config.make_probe()
+    T_des = se3.pose_from_vector(np.asarray(config.desired_pose, float))
+    T_start = T_des @ se3.pose_from_vector(np.asarray(config.initial_error, float))
+    want = _image(volume, T_des, probe)
+    if prior is not None:
+        r = global_stage(volume, prior, T_start, want, probe)
+        pose, info = r.pose, {"stage": "prior volume", **r.summary()}
+    else:
+        s = bounded_search(volume, T_start, want, probe)
+        pose, info = s.pose, {"stage": "search", "pose_mm_deg": [round(float(x), 4) for x in se3.mm_deg_from_pose(s.pose)],
+                              "score": round(s.score, 4), "images": int(len(s.scores)),
+                              "motion_time_s": round(s.motion_time, 3)}
+    info["start_error_mm_deg"] = [round(float(x), 4) for x in se3.mm_deg_from_pose(se3.inv(T_des) @ T_start)]
+    info["handover_error_mm_deg"] = [round(float(x), 4) for x in se3.mm_deg_from_pose(se3.inv(T_des) @ pose)]
+    return positioning_from(pose, T_des, config), info
