@@ -196,6 +196,15 @@ def test_positioning_cli_with_a_prior_volume_or_a_search(tmp_path, prior, capsys
                  "--out", str(tmp_path / "s")]) == 0
     assert json.loads((tmp_path / "s" / "result.json").read_text())["global_stage"]["stage"] == "search"
     capsys.readouterr()
+    # a hand-over that matches the desired image worse than the start (a wrong registration) is
+    # discarded: here a prior of unrelated speckle
+    rng = np.random.default_rng(5)
+    junk = save_volume(type(prior)(rng.uniform(1, 255, prior.data.shape).astype(np.float32), prior.spacing),
+                       tmp_path / "junk.nrrd")
+    main(["positioning", *small, "--initial-error", "1,-1,1,1,-1,1", "--prior-volume", str(junk),
+          "--out", str(tmp_path / "j")])
+    j = json.loads((tmp_path / "j" / "result.json").read_text())["global_stage"]
+    assert j["kept"] is False and j["handover_error_mm_deg"] == j["start_error_mm_deg"]
     assert main(["positioning", *small, "--search", "--prior-volume", str(pv), "--out", str(tmp_path / "b")]) == 2
     assert main(["positioning", "--probe", "matrix", "--search", "--out", str(tmp_path / "m")]) == 2
     assert "Traceback" not in capsys.readouterr().err

@@ -72,7 +72,7 @@ def run(args) -> int:
     cal = _calibration(args, seq)
     vol = reconstruct_prior(seq, spacing=args.spacing * 1e-3, fill_holes=int(args.fill_holes),
                             image_to_probe=cal, transform_name=args.transform, interpolation=args.interpolation)
-    save_volume(vol, out, dtype=np.uint8)
+    save_volume(vol, out, dtype=np.float32)   # as reconstructed (interpolation may overshoot 0–255 by rounding)
     nx, ny, nz = vol.shape_xyz
     print(f"wrote {out}: {nx} x {ny} x {nz} voxels of {args.spacing:.3g} mm from {seq.n_frames} frames of "
           f"{args.sequence}; {time.perf_counter() - t0:.1f} s")

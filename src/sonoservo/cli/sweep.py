@@ -111,7 +111,7 @@ def run(args) -> int:
         seed = 1 if args.phantom_seed is None else int(args.phantom_seed)
         render = default_phantom(size=args.phantom_size, seed=seed) if seed != 0 else None
     prior, sweep = sweep_prior(vol, cfg, render_volume=render)
-    save_volume(prior, out, dtype=np.uint8)
+    save_volume(prior, out, dtype=np.float32)   # as reconstructed (interpolation may overshoot 0–255 by rounding)
     if seq_path is not None:
         write_sequence(seq_path, sweep.sequence)
     nx, ny, nz = prior.shape_xyz

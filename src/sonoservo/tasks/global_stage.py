@@ -264,13 +264,15 @@ def bounded_search(volume: Volume, T_start, desired_image, probe: Probe2D | None
     return SearchResult(P[k], float(S[k]), P, S, t)
 
 
-def global_start(volume: Volume, config, prior: Volume | None = None, search: bool = False):
+def global_start(volume: Volume, config, prior: Volume | None = None, search: bool = False, min_ncc: float = 0.2):
     """The far-start front end of a positioning task: from the start of ``config`` (a
     :class:`~sonoservo.tasks.positioning.PositioningConfig`: its desired pose and initial
     error), the global stage with ``prior`` (a prior Volume of the region) or the
     :func:`bounded_search` (``search``), then the config whose initial error is the pose
-    reached — the intensity law takes over from there. Returns (config, summary dict in mm,
-    deg, s). The desired image is the one the probe sees at the desired pose; the stage needs the
+    reached — the intensity law takes over from there. The image reached is checked against the
+    desired one: when it matches worse than the start image did, or below ``min_ncc`` (masked
+    NCC; a wrong registration), the stage's move is discarded and the law starts from the start
+    pose (``kept`` False). Returns (config, summary dict in mm, deg, s). The desired image is the one the probe sees at the desired pose; the stage needs the
     2-D probe and the free-flying carrier (its pose servo moves a free probe).
 
     >>> from sonoservo.imaging.phantom import default_phantom
@@ -298,6 +300,13 @@ def global_start(volume: Volume, config, prior: Volume | None = None, search: bo
         pose, info = s.pose, {"stage": "search", "pose_mm_deg": [round(float(x), 4) for x in se3.mm_deg_from_pose(s.pose)],
                               "score": round(s.score, 4), "images": int(len(s.scores)),
                               "motion_time_s": round(s.motion_time, 3)}
+    # the check the stage cannot do itself: does the image reached look more like the desired one
+    # than the start image did (masked NCC)? If not (a wrong registration), stay at the start
+    scores = batch_ncc(np.stack([_image(volume, T_start, probe), _image(volume, pose, probe)]), want, want > 0)
+    info["ncc_start"], info["ncc_reached"] = round(float(scores[0]), 4), round(float(scores[1]), 4)
+    info["kept"] = bool(scores[1] > max(scores[0], min_ncc))
+    if not info["kept"]:
+        pose = T_start   # the intensity law starts where the probe was (it is moved back there)
     info["start_error_mm_deg"] = [round(float(x), 4) for x in se3.mm_deg_from_pose(se3.inv(T_des) @ T_start)]
     info["handover_error_mm_deg"] = [round(float(x), 4) for x in se3.mm_deg_from_pose(se3.inv(T_des) @ pose)]
     return positioning_from(pose, T_des, config), info
