@@ -55,6 +55,7 @@ __all__ = ["RobustConfig", "WEIGHTS", "INTENSITY_MODELS", "mad_scale", "m_weight
 
 WEIGHTS = ("none", "huber", "tukey", "confidence")
 INTENSITY_MODELS = ("constant", "gain", "affine", "affine+depth")
+_N_COLUMNS = dict(zip(INTENSITY_MODELS, range(4)))   # photometric columns of each model: [], [1], [1, s], [1, s, y]
 _MAD = 1.4826   # MAD → σ for Gaussian residuals
 
 
@@ -235,7 +236,7 @@ def photometric_columns(model: str, s: np.ndarray, y: np.ndarray, out: np.ndarra
     >>> photometric_columns("affine", np.array([10.0, 20.0]), np.array([0.01, 0.02])).tolist()
     [[1.0, 1.0], [10.0, 20.0]]
     """
-    m = {"constant": 0, "gain": 1, "affine": 2, "affine+depth": 3}[model]
+    m = _N_COLUMNS[model]
     n = s.size
     P = np.empty((m, n), np.float32) if out is None else out
     if m >= 1:
@@ -303,7 +304,7 @@ class RobustLaw:
         self.n = n
         self.shape = feature_shape
         self.pixel_size = float(pixel_size)
-        m = {"constant": 0, "gain": 1, "affine": 2, "affine+depth": 3}[config.intensity]
+        m = _N_COLUMNS[config.intensity]
         self.m = m
         self.w = np.ones(n, np.float32)
         self._sw = np.ones(n, np.float32)
@@ -358,8 +359,10 @@ class RobustLaw:
             w[w < cfg.confidence_cut] = 0.0   # a trace of echo in noise is not signal
         if cfg.estimator is not None:
             r = self._photometric_residual(e, w)
-            self.scale = mad_scale(r if w is None else r[w > 0.5] if np.count_nonzero(w > 0.5) > 10 else r,
-                                   cfg.scale_floor)
+            sample = r   # the scale of the residuals where the image carries signal
+            if w is not None and np.count_nonzero(w > 0.5) > 10:
+                sample = r[w > 0.5]
+            self.scale = mad_scale(sample, cfg.scale_floor)
             k = cfg.tukey_c if cfg.estimator == "tukey" else cfg.huber_k
             mw = m_weights(r, self.scale, cfg.estimator, self._mw, k)
             if w is None:
