@@ -169,11 +169,15 @@ def test_summary_table_and_heat_map(tmp_path):
     assert cells[(11.0, 22.0)]["n"] == 1
     assert (sm["runs"], sm["expected_runs"], sm["converged"], sm["diverged"]) == (7, 8, 3, 2)
     acc = sm["acceptance"]
-    assert acc["up_to_10mm_14deg"] == {"cells": 1, "n": 2, "converged": 2, "fraction": 1.0}
+    assert acc["up_to_10mm_14deg"] == {"cells": 1, "n": 2, "converged": 2, "fraction": 1.0, "worst_cell_rate": 1.0}
     assert acc["up_to_5mm_8deg"]["fraction"] == 1.0
+    # up to 20 mm / 30°: all four cells, the worst at 0 %
+    assert acc["up_to_20mm_30deg"]["cells"] == 4 and acc["up_to_20mm_30deg"]["worst_cell_rate"] == 0.0
+    assert sm["time_to_converge_s"] == {"median": 4.0, "p90": pytest.approx(5.6), "max": 6.0}
     s2 = settings(translations_mm=(5.0, 11.0), rotations_deg=(8.0, 14.0, 22.0), trials=2)
     rows2 = rows + [_row(5, 14, 0, "converged", 1.0), _row(5, 14, 1, "diverged", math.nan)]
-    assert D.summarize(rows2, s2)["acceptance"]["up_to_10mm_14deg"]["fraction"] == pytest.approx(3 / 4)
+    acc2 = D.summarize(rows2, s2)["acceptance"]["up_to_10mm_14deg"]
+    assert acc2["fraction"] == pytest.approx(3 / 4) and acc2["worst_cell_rate"] == 0.5
     table = D.format_table(sm)
     assert "100% (3.0)" in table and "0% (-)" in table and "50% (6.0)" in table
     png = D.plot_domain(sm, tmp_path / "d.png")
@@ -322,3 +326,70 @@ def test_domain_runs_with_the_imaging_effects_and_the_robust_law():
     vol = Volume(ndimage.gaussian_filter(rng.uniform(0, 255, (60, 80, 80)), 2).astype(np.float32), (1e-3,) * 3)
     sensor = D._sensor_for(vol, "v", D.run_config(s, D.plan(s)[0]))
     assert sensor.effects is not None and sensor.effects.spec() == "shadow:rib"
+
+
+def test_domain_timing_options_reach_the_runs(volume, tmp_path):
+    """--latency / --image-rate / --drop give every run of the study the delayed loop (its
+    settings are part of the study: a resume with other timing is refused)."""
+    from sonoservo.cli.domain import build_settings
+
+    args = cli.build_parser().parse_args(["domain", "--latency", "100", "--image-rate", "12", "--drop", "0.2",
+                                          "--predict", "smith", "--workers", "0"])
+    s = build_settings(args)
+    assert s.base.timing.latency == pytest.approx(0.1) and s.base.timing.drop == pytest.approx(0.2)
+    assert s.base.predict == "smith" and s.study_dict()["base"]["timing"]["image_rate"] == 12.0
+    plain = settings(translations_mm=(1.0,), rotations_deg=(2.0,))
+    timed = settings(translations_mm=(1.0,), rotations_deg=(2.0,),
+                     base=dataclasses.replace(plain.base, timing=s.base.timing, predict="smith"))
+    r0 = D.run_one(D.plan(plain)[0], plain, volume, "synthetic")
+    r1 = D.run_one(D.plan(timed)[0], timed, volume, "synthetic")
+    assert r0["outcome"] == r1["outcome"] == "converged"
+    assert r1["iterations"] != r0["iterations"]   # the delayed loop is another run
+    D.run_domain(plain, volume, tmp_path / "d", volume_id="synthetic", workers=0, progress=False, echo=None,
+                 plot=False)
+    with pytest.raises(D.SettingsMismatch, match="timing"):
+        D.run_domain(timed, volume, tmp_path / "d", volume_id="synthetic", workers=0, progress=False, echo=None)
+
+
+def test_domain_global_to_local_with_the_search(tmp_path):
+    """global_stage 'search': every run starts with the bounded search; the rows carry the
+    stage's motion time (in the time to converge), its compute time and hand-over error, and
+    the summary the stage's figures. The stage moves the probe (hand-over ≠ start)."""
+    from sonoservo.imaging.phantom import default_phantom
+    from sonoservo.imaging.probes import Probe2D
+
+    vol = default_phantom("small")
+    base = PositioningConfig(features=FeatureConfig(gradient="filters", smoothing=(2e-3,)),
+                             stop=StopConfig(max_iter=200), probe_model=Probe2D(width=64, height=64, roi_size=(32, 32)))
+    with pytest.raises(ValueError, match="global_stage"):
+        D.DomainSettings(base=base, global_stage="prior")   # no prior_id
+    with pytest.raises(ValueError, match="2d probe"):
+        D.DomainSettings(base=PositioningConfig(probe="matrix", features=FeatureConfig(gradient="filters")),
+                         global_stage="search")
+    s = D.DomainSettings(base=base, translations_mm=(0.5,), rotations_deg=(5.0,), trials=1, global_stage="search")
+    sm = D.run_domain(s, vol, tmp_path / "g", volume_id="small", workers=0, progress=False, echo=None, plot=False)
+    [row] = read_csv(tmp_path / "g" / "domain.csv")
+    assert row["stage_kept"] in ("yes", "no")
+    assert float(row["stage_time_s"]) > 0 and float(row["stage_compute_s"]) > 0
+    e0 = np.array([float(row[f"e0_{a}"]) for a in D._AX])
+    hand = np.array([float(row["handover_mm"]), float(row["handover_deg"])])
+    assert not np.allclose(hand, [np.linalg.norm(e0[:3]), np.linalg.norm(e0[3:])], atol=1e-3)
+    if row["outcome"] == "converged":
+        assert float(row["time_to_converge_s"]) > float(row["stage_time_s"])
+    g = sm["global_stage"]
+    assert g["stage"] == "search" and g["runs"] == 1 and g["motion_time_s"]["median"] > 0
+    # the law alone: empty stage fields, no stage summary
+    s0 = D.DomainSettings(base=base, translations_mm=(0.5,), rotations_deg=(5.0,), trials=1)
+    sm0 = D.run_domain(s0, vol, tmp_path / "l", volume_id="small", workers=0, progress=False, echo=None, plot=False)
+    [row0] = read_csv(tmp_path / "l" / "domain.csv")
+    assert row0["stage_kept"] == "" and row0["stage_time_s"] == "" and sm0["global_stage"] is None
+
+
+def test_domain_cli_global_stage_options(tmp_path, capsys):
+    assert cli.main(["domain", "--search", "--prior-volume", "x.mha", "--out", str(tmp_path / "a")]) == 2
+    assert "choose one" in capsys.readouterr().err
+    assert cli.main(["domain", "--search", "--probe", "matrix", "--gradient", "filters",
+                     "--out", str(tmp_path / "b")]) == 2
+    assert "--probe 2d" in capsys.readouterr().err
+    assert cli.main(["domain", "--prior-volume", str(tmp_path / "missing.mha"), "--out", str(tmp_path / "c")]) == 2
+    assert "missing.mha" in capsys.readouterr().err

@@ -287,3 +287,46 @@ def test_beyond_the_paper_effects(small, tmp_path):
         if robust:
             assert runs[name]["plain"]["figures"] != runs[name]["robust"]["figures"], name
     assert (tmp_path / "o" / ex["plots"]["error norms"]).is_file()
+
+
+def test_beyond_the_paper_timing_and_far(small, tmp_path):
+    """The "timing" experiment runs each case without and with the prediction (which changes
+    the run) and reports the measured latency; "far" draws starts inside the volume, runs the
+    law alone and the global-to-local pipeline from each (the stage hands over elsewhere than
+    the start) and reports both. Plumbing at tiny sizes, not the acceptance figures."""
+    from sonoservo.studies.latency import cases
+
+    s = tiny_setup(tmp_path / "o", max_iter=40, duration=0.6, far=(3.0, 3.0))
+    res = RP.run_reproduce(small, s, only="timing,far", echo=lambda *a: None)
+    ex = res["experiments"]["timing"]
+    assert "error" not in ex, ex.get("error")
+    names = [c[0] for c in cases(None)]
+    assert [r["experiment"] for r in ex["rows"]] == ["timing"] * len(names)
+    runs = ex["figures"]["runs"]
+    for name, _, kind, _, modes, _ in cases(None):
+        assert set(runs[name]) == set(modes), name
+        a, b = (runs[name][m]["figures"] for m in modes)
+        assert a != b, name
+    lat = runs["tracking_latency"]["kalman"]["figures"]["timing"]
+    assert lat["latency_ms"] == 100.0 and lat["frames_used"] > 0
+    assert (tmp_path / "o" / ex["plots"]["error norms"]).is_file()
+    fx = res["experiments"]["far"]
+    assert "error" not in fx, fx.get("error")
+    assert [r["experiment"] for r in fx["rows"]] == ["far", "far"]
+    fr = fx["figures"]["runs"]
+    assert len(fr) == 3 and all(np.max(np.abs(x["start_mm_deg"])) <= 3.0 for x in fr)
+    for x in fr:
+        assert set(x) >= {"local", "global"} and "handover_mm_deg" in x["global"]
+        assert x["global"]["handover_mm_deg"] != x["start_mm_deg"]
+    assert fx["figures"]["prior"].startswith("sweep of the small phantom")
+    # a user timing condition replaces the default cases
+    from sonoservo.sim.timing import TimingConfig
+
+    assert [c[0] for c in cases(TimingConfig(latency=0.05))] == ["tracking_user", "positioning_user"]
+
+
+def test_cli_reproduce_far_and_timing_options_are_checked(tmp_path, capsys):
+    assert cli.main(["reproduce", "--only", "far", "--far", "0,30", "--out", str(tmp_path / "a")]) == 2
+    assert "--far" in capsys.readouterr().err
+    assert cli.main(["reproduce", "--only", "timing", "--drop", "1.5", "--out", str(tmp_path / "b")]) == 2
+    assert "--drop" in capsys.readouterr().err

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from sonoservo.se3 import parse_pose
 from sonoservo.cli import _common as C
+from sonoservo.cli._timing import add_timing_options, timing_kwargs
 
 DEFAULT_SCHEDULER_TIMEOUT = 10.0  # s, the studies' own (sonoservo.studies.common) without importing Dask here
 
@@ -20,7 +21,9 @@ def register(sub):
                     "time to converge. Writes DIR/domain.csv (one row per run, appended as runs finish: "
                     "rerun the same command to resume), DIR/domain.json (the settings), DIR/summary.json "
                     "and the heat map DIR/domain.png. The paper's Fig. 7 conditions: --intensity-noise 3 "
-                    "--pose-noise 3,1 --calibration-error 5,5. Runs on a local Dask cluster (one "
+                    "--pose-noise 3,1 --calibration-error 5,5. Far starts: --translations 5,10,20,30 "
+                    "--rotations 5,10,20,30, and --prior-volume FILE or --search to run the global stage "
+                    "first in every run (docs/GLOBAL.md). Runs on a local Dask cluster (one "
                     "single-threaded worker per core) or on --scheduler ADDRESS.")
     C.add_volume_options(p)
     C.add_feature_options(p)
@@ -29,6 +32,14 @@ def register(sub):
     C.add_disturbance_options(p)
     C.add_imaging_options(p)
     C.add_odometry_option(p, "domain")
+    add_timing_options(p, "positioning")
+    g = p.add_argument_group("far starts: the global-to-local pipeline (docs/GLOBAL.md; 2d probe, free carrier)")
+    g.add_argument("--prior-volume", default=None, metavar="FILE",
+                   help="every run first registers its start image in this prior volume of the region (e.g. "
+                        "from `sonoservo sweep`), moves there under pose control, then runs the intensity law")
+    g.add_argument("--search", action="store_true",
+                   help="every run first makes the bounded search (elevation sweep ±20 mm, tilts ±20°) for the "
+                        "image that best matches the desired one, then the intensity law")
     g = p.add_argument_group("study")
     g.add_argument("--translations", default="1,3,5,7,9,11", metavar="MM,…",
                    help="translation error magnitudes per axis, mm (default: %(default)s)")
@@ -56,8 +67,8 @@ def register(sub):
     p.set_defaults(func=run)
 
 
-def build_settings(args):
-    """The DomainSettings of the parsed options."""
+def build_settings(args, prior=None):
+    """The DomainSettings of the parsed options (``prior``: the loaded --prior-volume)."""
     from sonoservo.studies.domain import DomainSettings
     from sonoservo.tasks.positioning import PositioningConfig
 
@@ -76,15 +87,33 @@ def build_settings(args):
         probe=args.probe, features=fc, control=C.control_config(args), stop=C.stop_config(args),
         period=args.period, desired_pose=tuple(C.mm_deg_to_si(parse_pose(args.desired_pose, "--desired-pose"))),
         n_frames=args.frames, seed=0, odometry=C.odometry_config(args, "domain"),
-        probe_model=C.probe_from_args(args, args.probe, args.frames), **dist, **C.imaging_kwargs(args))
+        probe_model=C.probe_from_args(args, args.probe, args.frames), **dist, **C.imaging_kwargs(args),
+        **timing_kwargs(args))
+    stage = _global_stage(args, base, prior)
     try:
         return DomainSettings(base=base, translations_mm=C.parse_floats(args.translations, "--translations"),
                               rotations_deg=C.parse_floats(args.rotations, "--rotations"), trials=args.trials,
                               seed=args.seed, calibration_signs=args.calibration_signs,
-                              converged_mm=cw[0], converged_deg=cw[1])
+                              converged_mm=cw[0], converged_deg=cw[1], **stage)
     except ValueError as exc:
         raise ValueError(str(exc).replace("translations_mm", "--translations")
                          .replace("rotations_deg", "--rotations")) from None
+
+
+def _global_stage(args, base, prior) -> dict:
+    """global_stage / prior_id of the options; refused with another probe or carrier, or both."""
+    search, given = bool(getattr(args, "search", False)), getattr(args, "prior_volume", None) is not None
+    if search and given:
+        raise ValueError("--prior-volume and --search: choose one global stage")
+    if (search or given) and (base.probe != "2d" or base.robot != "free"):
+        raise ValueError("--prior-volume / --search need --probe 2d (the global stage's pose servo moves a free probe)")
+    if given:
+        if prior is None:
+            raise ValueError("--prior-volume: the volume was not loaded")
+        from sonoservo.studies.domain import volume_fingerprint
+
+        return {"global_stage": "prior", "prior_id": volume_fingerprint(prior)}
+    return {"global_stage": "search"} if search else {}
 
 
 def volume_id(args) -> str:
@@ -99,7 +128,12 @@ def run(args) -> int:
     from sonoservo.studies.common import check_scheduler_timeout, connect_scheduler
     from sonoservo.studies.domain import run_domain
 
-    settings = build_settings(args)
+    prior = None
+    if getattr(args, "prior_volume", None) is not None and not getattr(args, "search", False):
+        from sonoservo.imaging.volume import load_volume
+
+        prior = load_volume(args.prior_volume)   # a bad file is refused before any work
+    settings = build_settings(args, prior)
     timeout = check_scheduler_timeout(args.scheduler_timeout)
     if args.scheduler is not None:
         connect_scheduler(args.scheduler, timeout).close()  # before the volume is made or read
@@ -108,7 +142,7 @@ def run(args) -> int:
     out = C.out_dir(args.out)
     try:
         s = run_domain(settings, volume, out, volume_id=volume_id(args), scheduler=args.scheduler,
-                       workers=args.workers, progress=not args.quiet, scheduler_timeout=timeout)
+                       workers=args.workers, progress=not args.quiet, scheduler_timeout=timeout, prior=prior)
     except BaseException:
         if not existed and out.is_dir() and not any(out.iterdir()):
             out.rmdir()

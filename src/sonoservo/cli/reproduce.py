@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from sonoservo.cli import _common as C
+from sonoservo.cli._timing import add_timing_options, timing_kwargs
 
 
 def register(sub):
@@ -37,6 +38,14 @@ def register(sub):
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="an existing Dask scheduler to run on instead of a local cluster")
     p.add_argument("--quiet", action="store_true", help="no Fig. 7 progress bar")
+    p.add_argument("--far", default="30,30", metavar="MM,DEG",
+                   help="far experiment: per-axis bound of the random starts, mm and degrees "
+                        "(default: %(default)s)")
+    add_timing_options(p, "tracking")
+    g = p._action_groups[-1]
+    g.description = ("timing experiment: given, these replace its default conditions (100 ms latency; "
+                     "10 Hz images with 20 % dropped) by one; --predict is not used (each case runs "
+                     "without and with the prediction)")
     p.set_defaults(func=run)
 
 
@@ -62,8 +71,12 @@ def run(args) -> int:
 
         volume = default_phantom(size="default", seed=0)
         vid = "phantom:default"
+    far = C.parse_floats(args.far, "--far", 2)
+    if not (far[0] > 0 and 0 < far[1] < 90):
+        raise ValueError(f"--far: expected MM > 0 and DEG in (0, 90), got {args.far!r}")
+    timing = timing_kwargs(args)["timing"]
     setup = Setup(out=out, quick=args.quick, workers=args.workers, scheduler=args.scheduler, volume_id=vid,
-                  progress=(not args.quiet) and sys.stderr.isatty())
+                  progress=(not args.quiet) and sys.stderr.isatty(), timing=timing, far=tuple(far))
     res = run_reproduce(volume, setup, only=names)
     rows = [r for n in res["order"] for r in res["experiments"][n].get("rows", [])]
     print()

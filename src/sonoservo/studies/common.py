@@ -122,6 +122,9 @@ class Setup:
     scheduler_timeout : how long (s) to wait for ``scheduler`` to answer.
     volume_id : the volume's name in the Fig. 7 study (its path, or ``phantom:default``).
     progress : show the Fig. 7 progress bar.
+    timing : a :class:`~sonoservo.sim.timing.TimingConfig` replacing the conditions of the
+        ``timing`` experiment (None: its default cases, :mod:`.latency`).
+    far : (mm, deg) per-axis bound of the random starts of the ``far`` experiment (:mod:`.far`).
     """
 
     out: Path = Path("out/reproduce")
@@ -135,9 +138,15 @@ class Setup:
     scheduler_timeout: float = DEFAULT_SCHEDULER_TIMEOUT
     volume_id: str = "phantom:default"
     progress: bool = False
+    timing: object = None
+    far: tuple = (30.0, 30.0)
 
     def __post_init__(self):
         self.out = Path(self.out)
+        far = np.asarray(self.far, float)
+        if far.shape != (2,) or not np.all(np.isfinite(far)) or np.any(far <= 0) or far[1] >= 90:
+            raise ValueError(f"far must be (mm > 0, deg in (0, 90)), got {self.far!r}")
+        self.far = (float(far[0]), float(far[1]))
         for k in self.probes:
             if k not in ("2d", "motorized", "matrix"):
                 raise ValueError(f"probes: unknown probe kind {k!r} (expected 2d, motorized, matrix)")

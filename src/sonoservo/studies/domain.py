@@ -65,13 +65,19 @@ CSV columns
     time_to_converge_s (empty unless converged); ef_* (final error, mm / deg); wall_s
     (elapsed time of the run in its worker, the first run of a worker includes building
     its sensor); cpu_s (CPU time of the worker thread: the cost of the run on a machine
-    shared with other work).
+    shared with other work); stage_time_s, stage_compute_s, handover_mm, handover_deg,
+    stage_kept (the global stage of :mod:`.domain_global`, empty without one).
+
+Global-to-local
+    ``global_stage="search"`` or ``"prior"`` (with the prior volume given to :func:`run_domain`)
+    runs the far-start front end before the law in every run (docs/GLOBAL.md §3); the stage's
+    simulated motion time is part of the time to converge.
 
 Modules
     this one (settings, plan, classification, one run, execution, summary),
     :mod:`.domain_store` (the files in DIR, resume, settings check),
-    :mod:`.domain_plot` (the text table and the heat maps) and :mod:`.common` (the Dask
-    cluster); their names are re-exported here.
+    :mod:`.domain_plot` (the text table and the heat maps), :mod:`.domain_global` (the
+    global stage) and :mod:`.common` (the Dask cluster); their names are re-exported here.
 """
 
 from __future__ import annotations
@@ -99,7 +105,8 @@ from sonoservo.studies.common import (  # noqa: F401 (re-exported)
     default_workers,
     local_cluster,
 )
-from sonoservo.studies.domain_plot import format_table, plot_domain  # noqa: F401 (re-exported)
+from sonoservo.studies.domain_global import GLOBAL_STAGES, check_global_stage, run_stage
+from sonoservo.studies.domain_plot import ACCEPTANCE_REGIONS, format_table, plot_domain, summarize  # noqa: F401
 from sonoservo.studies.domain_store import (  # noqa: F401 (re-exported)
     _AX,
     CSV_COLUMNS,
@@ -120,9 +127,6 @@ __all__ = ["ACCEPTANCE_REGIONS", "CSV_COLUMNS", "DEFAULT_SCHEDULER_TIMEOUT", "FA
 
 #: stop reasons that make a run "diverged" whatever its final error
 FAILURE_REASONS = frozenset({StopReason.DIVERGED, StopReason.ROI_OUT_OF_VOLUME, StopReason.SINGULAR})
-
-#: cells (t ≤ mm, r ≤ deg) whose converged fraction the acceptance criteria name (docs/MODEL.md §7 Fig. 7)
-ACCEPTANCE_REGIONS = ((10.0, 14.0), (5.0, 8.0))
 
 # ----------------------------------------------------------------------------------------
 # settings and planning
@@ -151,6 +155,10 @@ class DomainSettings:
     trials : runs per cell (≥ 1). seed : seed of all the per-run draws.
     converged_mm, converged_deg : thresholds on ‖t‖ (mm) and ‖θu‖ (deg) of the final
         pose error that make a run converged.
+    global_stage : "none" (the intensity law alone), "search" (the bounded search first) or
+        "prior" (registration in a prior volume first; :mod:`.domain_global`): the
+        global-to-local pipeline. prior_id : the prior volume's content fingerprint (stage
+        "prior"; a resume checks it).
     """
 
     base: PositioningConfig = field(default_factory=PositioningConfig)
@@ -161,6 +169,8 @@ class DomainSettings:
     calibration_signs: str = "random"
     converged_mm: float = 1.0
     converged_deg: float = 1.0
+    global_stage: str = "none"
+    prior_id: str = ""
 
     def __post_init__(self):
         if not isinstance(self.base, PositioningConfig):
@@ -178,6 +188,13 @@ class DomainSettings:
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be > 0, got {v}")
         self.seed = int(self.seed)
+        if self.global_stage not in GLOBAL_STAGES:
+            raise ValueError(f"global_stage must be one of {', '.join(GLOBAL_STAGES)}, got {self.global_stage!r}")
+        if (self.global_stage == "prior") != bool(self.prior_id):
+            raise ValueError("prior_id (the prior volume's fingerprint) is needed with global_stage 'prior' only")
+        if self.global_stage != "none" and (self.base.probe != "2d" or self.base.robot != "free"):
+            raise ValueError(f"global_stage {self.global_stage!r} needs the 2d probe and the free carrier, got "
+                             f"probe {self.base.probe!r} and robot {self.base.robot!r}")
 
     def study_dict(self) -> dict:
         """The settings that must match to add runs to an existing study (JSON-ready)."""
@@ -186,6 +203,8 @@ class DomainSettings:
         base.pop("seed")
         d = {"base": base, "seed": self.seed, "calibration_signs": self.calibration_signs,
              "converged_mm": self.converged_mm, "converged_deg": self.converged_deg}
+        if self.global_stage != "none":   # (absent for the law alone: older studies resume)
+            d["global_stage"], d["prior_id"] = self.global_stage, self.prior_id
         return json.loads(json.dumps(d, default=json_default))
 
     def to_dict(self) -> dict:
@@ -324,17 +343,20 @@ def _limit_threads():
         numba.set_num_threads(1)
 
 
-def run_one(spec: RunSpec, settings: DomainSettings, volume: Volume, volume_id: str) -> dict:
+def run_one(spec: RunSpec, settings: DomainSettings, volume: Volume, volume_id: str, prior: Volume | None = None) -> dict:
     """Run one spec; returns its CSV row (dict over :data:`CSV_COLUMNS`).
 
     Reuses the calling thread's cached sensor for (volume_id, probe, features): give
     the same ``volume_id`` (e.g. :func:`volume_fingerprint`) only for the same content.
+    ``prior``: the prior volume of ``settings.global_stage`` "prior" (:mod:`.domain_global`);
+    the stage's motion time is part of the time to converge.
     """
     _limit_threads()
     t0 = time.perf_counter()
     c0 = time.thread_time()
     cfg = run_config(settings, spec)
     sensor = _sensor_for(volume, volume_id, cfg)
+    cfg, stage = run_stage(volume, cfg, settings.global_stage, prior, settings.prior_id)
     res: TaskResult = run_positioning(volume, cfg, sensor=sensor)
     e0 = spec.initial_error_mm_deg
     ef = np.asarray(res.final_pose_error, float)
@@ -342,12 +364,15 @@ def run_one(spec: RunSpec, settings: DomainSettings, volume: Volume, volume_id: 
     outcome = classify(res.reason, e0, ef, cm, cd)
     ttc = (time_to_converge(res.time_s, res.pose_errors, ef, cm, cd)
            if outcome == "converged" else float("nan"))
+    if settings.global_stage != "none" and np.isfinite(ttc):
+        ttc += stage["stage_time_s"]
     row = {"key": spec.key, "t_mm": spec.t_mm, "r_deg": spec.r_deg, "trial": spec.trial,
            "signs": _sign_str(spec.signs), "calib_signs": _sign_str(spec.calib_signs)}
     row.update({f"e0_{a}": float(x) for a, x in zip(_AX, e0)})
     row.update({"outcome": outcome, "reason": res.reason.value, "iterations": int(res.iterations),
                 "time_to_converge_s": ttc})
     row.update({f"ef_{a}": float(x) for a, x in zip(_AX, ef)})
+    row.update(stage)
     row["wall_s"] = time.perf_counter() - t0
     row["cpu_s"] = time.thread_time() - c0
     return row
@@ -360,18 +385,19 @@ def _sign_str(signs) -> str:
 # ----------------------------------------------------------------------------------------
 # execution
 # ----------------------------------------------------------------------------------------
-def _run_inprocess(todo, settings, volume, volume_id, on_row):
+def _run_inprocess(todo, settings, volume, volume_id, on_row, prior=None):
     for spec in todo:
-        on_row(run_one(spec, settings, volume, volume_id))
+        on_row(run_one(spec, settings, volume, volume_id, prior))
 
 
-def _run_dask(todo, settings, volume, volume_id, client, on_row):
+def _run_dask(todo, settings, volume, volume_id, client, on_row, prior=None):
     from distributed import as_completed
 
     [vfut] = client.scatter([volume], broadcast=True)
     [sfut] = client.scatter([settings], broadcast=True)
+    [pfut] = client.scatter([prior], broadcast=True) if prior is not None else [None]
     tag = uuid.uuid4().hex[:8]
-    futs = [client.submit(run_one, spec, sfut, vfut, volume_id, key=f"domain-{spec.key}-{tag}", pure=False)
+    futs = [client.submit(run_one, spec, sfut, vfut, volume_id, pfut, key=f"domain-{spec.key}-{tag}", pure=False)
             for spec in todo]
     try:
         for fut in as_completed(futs):
@@ -382,7 +408,7 @@ def _run_dask(todo, settings, volume, volume_id, client, on_row):
         client.cancel(futs)
         raise
     finally:
-        client.cancel([vfut, sfut])
+        client.cancel([f for f in (vfut, sfut, pfut) if f is not None])
 
 
 def check_desired_roi(settings: DomainSettings, volume: Volume, volume_id: str) -> None:
@@ -421,7 +447,8 @@ def _forget_if_empty(store: DomainStore, had_json: bool, had_csv: bool) -> None:
 
 def run_domain(settings: DomainSettings, volume: Volume, out, volume_id: str | None = None,
                scheduler: str | None = None, workers: int | None = None, progress: bool = True,
-               plot: bool = True, echo=print, scheduler_timeout: float = DEFAULT_SCHEDULER_TIMEOUT) -> dict:
+               plot: bool = True, echo=print, scheduler_timeout: float = DEFAULT_SCHEDULER_TIMEOUT,
+               prior: Volume | None = None) -> dict:
     """Run (or resume) a study in ``out``; returns the summary (also DIR/summary.json).
 
     volume_id : a name for the volume in domain.json (its path, or ``phantom:default``);
@@ -440,13 +467,15 @@ def run_domain(settings: DomainSettings, volume: Volume, out, volume_id: str | N
         client, cluster, n_workers = _start(scheduler, workers, scheduler_timeout)
     try:
         check_desired_roi(settings, volume, fp)
-        return _run_study(settings, volume, Path(out), fp, vid, client, scheduler, workers, progress, plot, echo)
+        return _run_study(settings, volume, Path(out), fp, vid, client, scheduler, workers, progress, plot, echo,
+                          prior)
     finally:
         if client is not None:
             client.close()
 
 
-def _run_study(settings, volume, out: Path, fp, vid, client, scheduler, workers, progress, plot, echo) -> dict:
+def _run_study(settings, volume, out: Path, fp, vid, client, scheduler, workers, progress, plot, echo,
+               prior=None) -> dict:
     from tqdm import tqdm
 
     store = DomainStore(out)
@@ -482,11 +511,11 @@ def _run_study(settings, volume, out: Path, fp, vid, client, scheduler, workers,
     try:
         if todo and client is None and workers == 0:
             n_workers = 0
-            _run_inprocess(todo, settings, volume, fp, on_row)
+            _run_inprocess(todo, settings, volume, fp, on_row, prior)
         elif todo:
             own, cluster, n_workers = (client, None, len(client.nthreads())) if client else _start(None, workers, 0)
             try:
-                _run_dask(todo, settings, volume, fp, own, on_row)
+                _run_dask(todo, settings, volume, fp, own, on_row, prior)
             finally:
                 if client is None:
                     own.close()
@@ -513,55 +542,3 @@ def _run_study(settings, volume, out: Path, fp, vid, client, scheduler, workers,
     if echo is not None:
         echo(format_table(summary))
     return summary
-
-
-# ----------------------------------------------------------------------------------------
-# summary
-# ----------------------------------------------------------------------------------------
-def summarize(rows: list[dict], settings: DomainSettings) -> dict:
-    """Per-cell counts and times, the acceptance fractions and the overall figures."""
-    cells = []
-    by = {}
-    for r in rows:
-        by.setdefault((round(r["t_mm"] * 1000), round(r["r_deg"] * 1000)), []).append(r)
-    for t in settings.translations_mm:
-        for rd in settings.rotations_deg:
-            rs = by.get((round(t * 1000), round(rd * 1000)), [])
-            c = {o: sum(1 for r in rs if r["outcome"] == o) for o in OUTCOMES}
-            tt = [r["time_to_converge_s"] for r in rs
-                  if r["outcome"] == "converged" and np.isfinite(r["time_to_converge_s"])]
-            cells.append({"t_mm": t, "r_deg": rd, "n": len(rs), **c,
-                          "rate": c["converged"] / len(rs) if rs else None,
-                          "mean_time_s": float(np.mean(tt)) if tt else None,
-                          "max_time_s": float(np.max(tt)) if tt else None,
-                          "mean_wall_s": float(np.mean([r["wall_s"] for r in rs])) if rs else None})
-    acc = {}
-    for tm, rm in ACCEPTANCE_REGIONS:
-        sel = [c for c in cells if c["t_mm"] <= tm + 1e-9 and c["r_deg"] <= rm + 1e-9]
-        n = sum(c["n"] for c in sel)
-        k = sum(c["converged"] for c in sel)
-        acc[f"up_to_{tm:g}mm_{rm:g}deg"] = {"cells": len(sel), "n": n, "converged": k,
-                                              "fraction": k / n if n else None}
-    n = sum(c["n"] for c in cells)
-    walls = [r["wall_s"] for r in rows]
-    b = settings.base
-    return {
-        "probe": b.probe, "gradient": b.features.gradient,
-        "smoothing_mm": [s * 1e3 for s in b.features.smoothing],
-        "intensity_noise_variance": b.intensity_noise,
-        "pose_noise_mm_deg": [b.pose_noise[0] * 1e3, float(np.rad2deg(b.pose_noise[1]))],
-        "calibration_error_mm_deg": [float(x) for x in np.concatenate(
-            [np.asarray(b.calibration_error[:3]) * 1e3, np.rad2deg(b.calibration_error[3:])])],
-        "calibration_signs": settings.calibration_signs,
-        "converged_within_mm_deg": [settings.converged_mm, settings.converged_deg],
-        "max_iter": b.stop.max_iter, "period_s": b.period,
-        "translations_mm": list(settings.translations_mm), "rotations_deg": list(settings.rotations_deg),
-        "trials": settings.trials, "runs": n, "expected_runs": len(cells) * settings.trials,
-        "converged": sum(c["converged"] for c in cells),
-        "local_minimum": sum(c["local_minimum"] for c in cells),
-        "diverged": sum(c["diverged"] for c in cells),
-        "mean_wall_s_per_run": float(np.mean(walls)) if walls else None,
-        "mean_cpu_s_per_run": float(np.mean([r["cpu_s"] for r in rows])) if rows else None,
-        "acceptance": acc,
-        "cells": cells,
-    }

@@ -1,11 +1,21 @@
-"""The text table (:func:`format_table`) and the heat maps (:func:`plot_domain`, as the
-paper's Fig. 7) of a convergence-domain summary (:func:`.domain.summarize`)."""
+"""The summary of a convergence-domain study (:func:`summarize`: per-cell counts and times, the
+acceptance fractions), its text table (:func:`format_table`) and its heat maps
+(:func:`plot_domain`, as the paper's Fig. 7)."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+from sonoservo.studies.domain_store import OUTCOMES
+
+#: cells (t ≤ mm, r ≤ deg) whose converged fraction the acceptance criteria name (docs/MODEL.md §7 Fig. 7)
+ACCEPTANCE_REGIONS = ((10.0, 14.0), (5.0, 8.0), (20.0, 30.0), (30.0, 30.0))
+
+if TYPE_CHECKING:
+    from sonoservo.studies.domain import DomainSettings
 
 
 def format_table(summary: dict) -> str:
@@ -101,3 +111,77 @@ def plot_domain(summary: dict, path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def summarize(rows: list[dict], settings: DomainSettings) -> dict:
+    """Per-cell counts and times, the acceptance fractions and the overall figures."""
+    cells = []
+    by = {}
+    for r in rows:
+        by.setdefault((round(r["t_mm"] * 1000), round(r["r_deg"] * 1000)), []).append(r)
+    for t in settings.translations_mm:
+        for rd in settings.rotations_deg:
+            rs = by.get((round(t * 1000), round(rd * 1000)), [])
+            c = {o: sum(1 for r in rs if r["outcome"] == o) for o in OUTCOMES}
+            tt = [r["time_to_converge_s"] for r in rs
+                  if r["outcome"] == "converged" and np.isfinite(r["time_to_converge_s"])]
+            cells.append({"t_mm": t, "r_deg": rd, "n": len(rs), **c,
+                          "rate": c["converged"] / len(rs) if rs else None,
+                          "mean_time_s": float(np.mean(tt)) if tt else None,
+                          "max_time_s": float(np.max(tt)) if tt else None,
+                          "mean_wall_s": float(np.mean([r["wall_s"] for r in rs])) if rs else None})
+    acc = {}
+    for tm, rm in ACCEPTANCE_REGIONS:
+        sel = [c for c in cells if c["t_mm"] <= tm + 1e-9 and c["r_deg"] <= rm + 1e-9]
+        n = sum(c["n"] for c in sel)
+        k = sum(c["converged"] for c in sel)
+        rates = [c["rate"] for c in sel if c["n"]]
+        acc[f"up_to_{tm:g}mm_{rm:g}deg"] = {"cells": len(sel), "n": n, "converged": k,
+                                              "fraction": k / n if n else None,
+                                              "worst_cell_rate": min(rates) if rates else None}
+    n = sum(c["n"] for c in cells)
+    walls = [r["wall_s"] for r in rows]
+    ttc = [r["time_to_converge_s"] for r in rows if r["outcome"] == "converged"
+           and np.isfinite(r["time_to_converge_s"])]
+    b = settings.base
+    return {
+        "probe": b.probe, "gradient": b.features.gradient,
+        "smoothing_mm": [s * 1e3 for s in b.features.smoothing],
+        "intensity_noise_variance": b.intensity_noise,
+        "pose_noise_mm_deg": [b.pose_noise[0] * 1e3, float(np.rad2deg(b.pose_noise[1]))],
+        "calibration_error_mm_deg": [float(x) for x in np.concatenate(
+            [np.asarray(b.calibration_error[:3]) * 1e3, np.rad2deg(b.calibration_error[3:])])],
+        "calibration_signs": settings.calibration_signs,
+        "converged_within_mm_deg": [settings.converged_mm, settings.converged_deg],
+        "max_iter": b.stop.max_iter, "period_s": b.period,
+        "translations_mm": list(settings.translations_mm), "rotations_deg": list(settings.rotations_deg),
+        "trials": settings.trials, "runs": n, "expected_runs": len(cells) * settings.trials,
+        "converged": sum(c["converged"] for c in cells),
+        "local_minimum": sum(c["local_minimum"] for c in cells),
+        "diverged": sum(c["diverged"] for c in cells),
+        "mean_wall_s_per_run": float(np.mean(walls)) if walls else None,
+        "mean_cpu_s_per_run": float(np.mean([r["cpu_s"] for r in rows])) if rows else None,
+        "time_to_converge_s": ({"median": float(np.median(ttc)), "p90": float(np.percentile(ttc, 90)),
+                                "max": float(np.max(ttc))} if ttc else None),
+        "global_stage": _stage_summary(rows, settings),
+        "acceptance": acc,
+        "cells": cells,
+    }
+
+
+def _stage_summary(rows, settings) -> dict | None:
+    """The global stage's figures over the runs (None without a stage)."""
+    if settings.global_stage == "none":
+        return None
+    st = [r for r in rows if r.get("stage_kept") in ("yes", "no")]
+    if not st:
+        return {"stage": settings.global_stage, "runs": 0}
+
+    def q(name):
+        v = np.array([r[name] for r in st], float)
+        v = v[np.isfinite(v)]
+        return {"median": float(np.median(v)), "p90": float(np.percentile(v, 90))} if v.size else None
+
+    return {"stage": settings.global_stage, "runs": len(st), "kept": sum(r["stage_kept"] == "yes" for r in st),
+            "motion_time_s": q("stage_time_s"), "compute_s": q("stage_compute_s"),
+            "handover_mm": q("handover_mm"), "handover_deg": q("handover_deg")}

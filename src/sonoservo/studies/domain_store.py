@@ -27,7 +27,9 @@ CSV_COLUMNS = (["key", "t_mm", "r_deg", "trial", "signs", "calib_signs"]
                + [f"e0_{a}" for a in _AX]
                + ["outcome", "reason", "iterations", "time_to_converge_s"]
                + [f"ef_{a}" for a in _AX]
-               + ["wall_s", "cpu_s"])
+               + ["wall_s", "cpu_s"]
+               # the global stage (studies.domain_global; empty without one)
+               + ["stage_time_s", "stage_compute_s", "handover_mm", "handover_deg", "stage_kept"])
 
 
 #: the classes of a run (the classification is in :mod:`.domain`)
@@ -141,7 +143,7 @@ class _Appender:
         self.fh.close()
 
 
-_TEXT_COLUMNS = ("key", "signs", "calib_signs", "outcome", "reason")
+_TEXT_COLUMNS = ("key", "signs", "calib_signs", "outcome", "reason", "stage_kept")
 _INT_COLUMNS = ("trial", "iterations")
 
 

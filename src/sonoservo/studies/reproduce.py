@@ -18,6 +18,10 @@ robot3d   §VI-B: force/vision positioning with the motorized probe on the Viper
 exvivo    §VI-D: the ex-vivo-like tracking (8 s period), with and without the Kalman filter
 effects   beyond the paper: each acquisition effect (gain drift, gain + TGC, shadow, contact
           loss, compression) with the robust options off and on (:mod:`.beyond`)
+timing    beyond the paper: 100 ms image latency (tracking, positioning), 10 Hz images with
+          20 % dropped (tracking), without and with the prediction (:mod:`.latency`)
+far       beyond the paper: random starts within ±30 mm / ±30° per axis, the law alone and
+          the global-to-local pipeline with a prior volume from a simulated sweep (:mod:`.far`)
 ========  ==================================================================================
 
 The dict an experiment returns: ``name``, ``title``, ``figures`` (JSON-ready numbers),
@@ -36,7 +40,7 @@ Fig. 7 sweep sends its runs to the same cluster, so both cores stay busy.
 
 Modules: :mod:`.common` (Setup, SensorPool, shared measurements and formatting),
 :mod:`.fig6`, :mod:`.fig7`, :mod:`.fig8`, :mod:`.fig9` (one per figure), :mod:`.section6`
-(robot3d, exvivo); this one selects and runs them. Their public names are re-exported here.
+(robot3d, exvivo), :mod:`.beyond`, :mod:`.latency`, :mod:`.far`; this one selects and runs them. Their public names are re-exported here.
 """
 
 from __future__ import annotations
@@ -64,6 +68,8 @@ from sonoservo.studies.common import (  # noqa: F401 (re-exported)
     settle_iteration,
 )
 from sonoservo.studies.beyond import effects  # noqa: F401 (re-exported)
+from sonoservo.studies.far import far  # noqa: F401 (re-exported)
+from sonoservo.studies.latency import timing  # noqa: F401 (re-exported)
 from sonoservo.studies.fig6 import fig6ef, fig6gj  # noqa: F401 (re-exported)
 from sonoservo.studies.fig7 import fig7  # noqa: F401 (re-exported)
 from sonoservo.studies.fig8 import fig8  # noqa: F401 (re-exported)
@@ -105,7 +111,8 @@ __all__ = [
 # ----------------------------------------------------------------------------------------
 #: group names accepted by ``--only`` besides the experiment names
 ALIASES = {"fig6": ("fig6ef", "fig6gj"), "fig10": ("fig9",), "fig9-10": ("fig9",),
-           "robot": ("robot3d", "exvivo"), "sec6": ("robot3d", "exvivo"), "all": None}
+           "robot": ("robot3d", "exvivo"), "sec6": ("robot3d", "exvivo"),
+           "beyond": ("effects", "timing", "far"), "all": None}
 
 
 def select_experiments(only=None) -> list[str]:
@@ -144,6 +151,10 @@ EXPERIMENTS = {
     "exvivo": (exvivo, "§VI-D: ex-vivo-like tracking with and without the Kalman filter"),
     "effects": (effects, "beyond the paper: acquisition effects (gain, TGC, shadow, contact loss, "
                          "compression), the law plain and robust"),
+    "timing": (timing, "beyond the paper: image latency, low frame rate and dropped frames, without and "
+                       "with prediction"),
+    "far": (far, "beyond the paper: far starts (±30 mm / ±30° per axis), the law alone and the "
+                 "global-to-local pipeline"),
 }
 
 
