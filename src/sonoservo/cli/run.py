@@ -1,5 +1,5 @@
-"""``sonoservo run``: close the servo loop on external images (OpenIGTLink) through a safety
-supervisor to a robot."""
+"""``sonoservo run``: close the servo loop on external images (OpenIGTLink, or ROS 2 topics with
+``--source ros2``: :mod:`sonoservo.cli._ros2`) through a safety supervisor to a robot."""
 
 from __future__ import annotations
 
@@ -12,12 +12,14 @@ from pathlib import Path
 import numpy as np
 
 from sonoservo.cli import _common as C
+from sonoservo.cli import _ros2
 from sonoservo.cli import add_record_option, check_record, output_name
 
 DESCRIPTION = """\
 Closes the intensity-based servo loop on the images of an OpenIGTLink server (PLUS, 3D
-Slicer, a scanner bridge, or `sonoservo serve-sim`), with a safety supervisor between the
-controller and the robot. Units: mm, degrees, seconds (SI in result.json where named).
+Slicer, a scanner bridge, or `sonoservo serve-sim`; --source igtl, the default) or of ROS 2
+topics (--source ros2, below), with a safety supervisor between the controller and the
+robot. Units: mm, degrees, seconds (SI in result.json where named).
 
 Images: IMAGE messages (--image-name, any by default); the image size and pixel size come
 from each message (--pixel-size overrides the size). The probe pose paired with each image
@@ -47,10 +49,11 @@ OpenIGTLinkIF server connector, IMAGE "Image" in place at the measured probe pos
 Robust law (docs/MODEL.md §11): --weights (huber, tukey, confidence, tukey+confidence) and
 --intensity-model (gain: a gain change in dB, affine, affine+depth), as positioning's.
 
-Robots (--robot): igtl = velocity commands over the same OpenIGTLink connection (STRING
-"ProbeVelocity", as serve-sim takes them); ur = Universal Robots through ur_rtde (speedL);
-franka = franky; ros2 = geometry_msgs/TwistStamped on --ros2-twist-topic; sim = a local
-free-flying probe (a dry run: the images do not follow it).
+Robots (--robot; default igtl with --source igtl, ros2 with --source ros2): igtl = velocity
+commands over the same OpenIGTLink connection (STRING "ProbeVelocity", as serve-sim takes
+them); ur = Universal Robots through ur_rtde (speedL); franka = franky; ros2 =
+geometry_msgs/TwistStamped on --ros2-twist-topic; sim = a local free-flying probe (a dry run:
+the images do not follow it).
 
 Every run ends with a reason (converged, iteration_limit, stalled, diverged, stale_image,
 velocity/workspace/force limits, roi_out_of_volume, singular_interaction_matrix, error),
@@ -80,16 +83,22 @@ def _seconds(g, name, default, text):
 
 
 def register(sub):
-    p = sub.add_parser("run", help="servo loop on external images (OpenIGTLink) to a robot, with safety",
-                       description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser("run", help="servo loop on external images (OpenIGTLink or ROS 2) to a robot, with safety",
+                       description=DESCRIPTION + "\n" + _ros2.HELP,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--source", default="igtl", choices=["igtl", "ros2"],
+                   help="where the images come from: an OpenIGTLink server (--igtl) or ROS 2 topics "
+                        "(--ros2-image-topic, docs/ROS2.md) (default: %(default)s)")
     g = p.add_argument_group("images (OpenIGTLink)")
-    g.add_argument("--igtl", required=True, metavar="HOST:PORT",
-                   help="the OpenIGTLink server sending the images (a bare PORT means 127.0.0.1)")
+    g.add_argument("--igtl", default=None, metavar="HOST:PORT",
+                   help="the OpenIGTLink server sending the images (a bare PORT means 127.0.0.1); needed with "
+                        "--source igtl")
     g.add_argument("--image-name", default=None, metavar="NAME", help="IMAGE device name (default: any)")
     g.add_argument("--pose-name", default="ProbeToReference", metavar="NAME",
                    help="TRANSFORM with the probe pose (mm); 'none' to ignore poses (default: %(default)s)")
     g.add_argument("--pixel-size", default=None, metavar="MM[,MM]",
-                   help="pixel size su[,sv] in mm overriding the IMAGE's (PLUS sends 1 mm unless configured)")
+                   help="pixel size su[,sv] in mm overriding the IMAGE's (PLUS sends 1 mm unless configured); "
+                        "needed with --source ros2 (a sensor_msgs/Image has none)")
     _seconds(g, "--connect-timeout", 5.0, "s to wait for the server")
     _seconds(g, "--first-frame-timeout", 10.0, "s to wait for the desired view and the first image")
     _seconds(g, "--frame-timeout", None, "s to wait for each next image before a no-image safety check "
@@ -100,13 +109,14 @@ def register(sub):
     C.add_odometry_option(g, "run")
     add_wire_options(g, "the messages run sends (commands, the scene)", "each processed frame at its measured pose")
     g = p.add_argument_group("robot")
-    g.add_argument("--robot", default="igtl", choices=["sim", "igtl", "ur", "franka", "ros2"],
-                   help="robot adapter (default: %(default)s)")
+    g.add_argument("--robot", default=None, choices=["sim", "igtl", "ur", "franka", "ros2"],
+                   help="robot adapter (default: igtl with --source igtl, ros2 with --source ros2)")
     g.add_argument("--robot-host", default=None, metavar="HOST", help="address of the ur / franka robot")
     g.add_argument("--ros2-twist-topic", default="/sonoservo/probe_twist", metavar="TOPIC",
-                   help="ros2: TwistStamped topic (default: %(default)s)")
+                   help="ros2 robot: geometry_msgs/TwistStamped topic of the probe twists (default: %(default)s)")
     g.add_argument("--ros2-pose-topic", default="/sonoservo/probe_pose", metavar="TOPIC",
-                   help="ros2: PoseStamped topic of the probe pose (default: %(default)s)")
+                   help="ros2 robot and --source ros2: geometry_msgs/PoseStamped topic of the probe pose (m); "
+                        "'none' for none (default: %(default)s)")
     g = p.add_argument_group("features and gradient")
     g.add_argument("--roi-size", default="100x150", metavar="WxH",
                    help="ROI size in pixels, width x height, centred in the image, clipped to fit "
@@ -160,6 +170,7 @@ def register(sub):
     g.add_argument("--no-plots", action="store_true", help="write result.json and trace.csv only")
     add_record_option(g)
     g.add_argument("--quiet", action="store_true", help="no progress line")
+    _ros2.add_options(p)
     p.set_defaults(func=run)
 
 
@@ -275,7 +286,7 @@ def _weights(text):
 def make_robot_arg(args, source, period):
     from sonoservo.bridges.robots import make_robot
 
-    name = args.robot
+    name = args.robot or "igtl"
     if name == "igtl":
         return make_robot("igtl", source=source)
     if name == "sim":
@@ -403,24 +414,41 @@ def run(args) -> int:
     from sonoservo.tasks.live import LIVE_TRACE_COLUMNS, live_outcome
 
     live, safety = build_config(args)
-    host, port = parse_address(args.igtl)
+    ros = args.source == "ros2"
+    if ros:
+        _ros2.check(args)
+        if args.slicer is not None:
+            raise ValueError("--slicer is for --source igtl (the scene goes over OpenIGTLink)")
+        where = f"topic {args.ros2_image_topic}"
+    elif args.ros_args is not None:
+        raise ValueError("--ros-args is for --source ros2 (the ROS 2 node's arguments)")
+    elif args.igtl is None:
+        raise ValueError("--igtl HOST:PORT is needed with --source igtl (the OpenIGTLink server of the images); "
+                         "or --source ros2 for ROS 2 topics")
+    else:
+        host, port = parse_address(args.igtl)
+        where = f"server {host}:{port}"
     if args.slicer is not None:
         parse_address(args.slicer, "--slicer")
     desired = load_desired(args.desired)
     out = C.run_dir(args.out, args.overwrite)
     record = check_record(args.record, args.overwrite)
     t0 = time.time()
-    how = None
+    how, facts = None, {}
     with _Signals() as sig:
         try:
-            res, how = _session(args, live, safety, host, port, desired, sig)
+            if ros:
+                res, how, facts = _ros2.session(args, live, safety, desired, sig)
+            else:
+                res, how = _session(args, live, safety, host, port, desired, sig)
         except KeyboardInterrupt as exc:  # outside the loop (connecting, waiting for the target)
             res = live_outcome(StopReason.INTERRUPTED, f"interrupted ({exc or 'SIGINT'}) {sig.phase} "
-                               f"(server {host}:{port}), 0 frames kept", live)
+                               f"({where}), 0 frames kept", live)
         sig.armed = False
         C.write_trace(out / "trace.csv", LIVE_TRACE_COLUMNS, res.trace)
         extra = {"outputs": ["result.json", "trace.csv", output_name(out, record)]} if record else {}
-        s = C.write_result(out, res, t0, igtl=f"{host}:{port}", desired_source=how, **extra)
+        extra.update({"ros2": facts} if ros else {"igtl": f"{host}:{port}"})
+        s = C.write_result(out, res, t0, source=args.source, desired_source=how, **extra)
         if not args.no_plots and len(res.trace):
             write_plots(res, out)
         if record:
