@@ -221,8 +221,11 @@ class _Publisher:
         return se3.vector_from_pose(se3.inv(self.T_des) @ self.probe.T)
 
     def _peers_found(self) -> bool:
+        """The source's image and pose subscriptions, and the robot's twist publisher and pose
+        subscription, matched."""
         robot = not self.robot or self.node.count_publishers(f"{self.ns}/twist") > 0
-        return self.img_pub.get_subscription_count() > 0 and robot
+        poses = self.pose_pub.get_subscription_count() >= (2 if self.robot else 1)
+        return self.img_pub.get_subscription_count() > 0 and poses and robot
 
     def _run(self):
         from rclpy.executors import SingleThreadedExecutor
