@@ -165,7 +165,7 @@ class _Publisher:
     publishes it (mono8, or ``encoding``) with the PoseStamped of the same stamp; the desired
     view once, transient local. It records the twists and the status messages."""
 
-    def __init__(self, volume, ns: str, start, encoding: str = "mono8", desired=True, robot=True):
+    def __init__(self, volume, ns: str, start, encoding: str = "mono8", desired=True, robot=True, zero_stamps=False):
         import rclpy
         from geometry_msgs.msg import PoseStamped, TwistStamped
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -178,7 +178,7 @@ class _Publisher:
         self.scene = SimScene(volume, IMAGE, (0.6e-3, 0.6e-3))
         self.T_des = SimServerConfig().desired_pose
         self.probe = FreeProbe(self.T_des @ se3.pose_from_vector(start))
-        self.encoding, self.ns, self.robot = encoding, ns, robot
+        self.encoding, self.ns, self.robot, self.zero_stamps = encoding, ns, robot, zero_stamps
         self.Image, self.PoseStamped = Image, PoseStamped
         self.twists, self.statuses, self.stamps, self.poses = [], [], [], []
         self.ctx = rclpy.Context()
@@ -240,6 +240,8 @@ class _Publisher:
             ex.spin_once(timeout_sec=0.02)
         while self.running and self.ctx.ok():
             stamp = self._now()
+            if self.zero_stamps:  # a driver that sets no stamp
+                stamp.sec, stamp.nanosec = 0, 0
             T = self.probe.T.copy()
             pose = self.PoseStamped()
             pose.header.stamp, pose.header.frame_id = stamp, "reference"
@@ -346,6 +348,31 @@ def test_source_frames_carry_the_stamp_and_the_pose_of_that_stamp(ros2_loopback,
     assert src.params["probe_frame_id"] == "tip"  # the ROS argument over the default
     assert facts["latency_s"]["frames"] == 3 and facts["images_received"] >= 3
     assert [s["state"] for s in pub.statuses][-1] == "stopped" and pub.statuses[-1]["reason"] == "converged"
+
+
+def test_source_frames_without_stamps_take_their_arrival_time(ros2_loopback, small_phantom):
+    from sonoservo.bridges.ros2_source import ROS2ImageSource
+
+    ns = "/sonoservo_test_nostamp"
+    pub = _Publisher(small_phantom, ns, ERR, robot=False, desired=False, zero_stamps=True)
+    src = ROS2ImageSource(f"{ns}/image", pose_topic=f"{ns}/pose", desired_topic=None, status_topic=None,
+                          pixel_size=(0.6e-3, 0.6e-3), node_name="sonoservo_nostamp_test")
+    try:
+        t0 = time.time()
+        src.wait_frame(10.0)
+        while src.latest_pose() is None and time.time() < t0 + 10.0:  # a frame takes the pose received before it
+            src.wait_frame(10.0)
+        frames = [src.wait_frame(10.0) for _ in range(3)]
+        facts = src.facts()
+    finally:
+        src.close()
+        pub.close()
+    assert src.timestamp_source == "arrival"
+    for f in frames:
+        assert f.timestamp_source == "arrival" and t0 - 1.0 < f.timestamp < time.time()
+        assert f.pose is not None and any(np.allclose(f.pose, T, atol=1e-9) for T in pub.poses)
+    assert frames[0].timestamp < frames[1].timestamp < frames[2].timestamp
+    assert facts["latency_s"] is None  # no stamp, no latency
 
 
 def test_run_source_ros2_refuses_a_colour_stream_and_reports_a_silent_one(ros2_loopback, small_phantom, capsys):
