@@ -34,7 +34,9 @@ def register(sub):
     g = p.add_argument_group("task")
     g.add_argument("--motion", default="sin:ty=7mm,tz=15mm,period=5s",
                    help="motion of the volume: 'none', 'sin:AXIS=VALUE,...,period=Ts[,phase=Ddeg]', "
-                        "'breath:ty=10mm,period=4s', profiles joined by '+', or a trajectory CSV "
+                        "'breath:ty=10mm,period=4s', 'step:AXIS=VALUE,...,at=Ts' (a step of the pose at "
+                        "time at, held after: e.g. '...,period=5s+step:tz=20mm,rx=10deg,at=5s'), "
+                        "profiles joined by '+', or a trajectory CSV "
                         "(t,tx,ty,tz,rx,ry,rz in s, mm, deg) (default: the paper's Fig. 9 %(default)s)")
     g.add_argument("--duration", type=float, default=12.0, help="tracked time in s (default: %(default)s)")
     g.add_argument("--desired-pose", default="0,0,0,0,0,0", metavar="X,Y,Z,RX,RY,RZ",
@@ -73,11 +75,94 @@ def register(sub):
     s.add_argument("--max-outside", type=float, default=0.25, metavar="FRACTION",
                    help="stop when more than this fraction of the ROI samples is outside the volume "
                         "(default: %(default)s)")
+    _add_reacquire_options(p)
     o = p.add_argument_group("output")
     C.add_output_options(o, "out/tracking")
     add_record_option(o)
     o.add_argument("--quiet", action="store_true", help="no progress line")
     p.set_defaults(func=run)
+
+
+def _add_reacquire_options(p):
+    r = p.add_argument_group("re-acquiring a lost target (docs/GLOBAL.md §7; 2d probe, free carrier)")
+    r.add_argument("--reacquire", action="store_true",
+                   help="when the target is lost (the --loss-correlation test) do not stop: run the global stage "
+                        "(--prior-volume FILE, or the bounded --search, the default), move there under pose "
+                        "control while the tissue keeps moving, check the image (masked NCC) and resume tracking "
+                        "with a fresh servo; result.json lists the lost_intervals [start_s, end_s]. A failed "
+                        "re-acquisition stops the run (target_lost), a goal outside --reacquire-box too "
+                        "(workspace_limit)")
+    r.add_argument("--prior-volume", default=None, metavar="FILE",
+                   help="with --reacquire: a prior volume of the region (e.g. from `sonoservo sweep`); the current "
+                        "and the desired images are registered in it, the probe moves by their relative pose")
+    r.add_argument("--search", action="store_true",
+                   help="with --reacquire: the bounded search about the pose at the loss (elevation ± "
+                        "--search-range MM, tilts ± DEG), executed at --reacquire-speed; the default stage")
+    r.add_argument("--search-range", default="20,20", metavar="MM,DEG",
+                   help="the search's elevation and tilt half-ranges (steps 1 mm, 2°) (default: %(default)s)")
+    r.add_argument("--max-reacquisitions", type=int, default=3, metavar="N",
+                   help="re-acquisitions allowed in one run; the next loss stops it (default: %(default)s)")
+    r.add_argument("--reacquire-attempts", type=int, default=4, metavar="N",
+                   help="registrations per re-acquisition with --prior-volume (default: %(default)s)")
+    r.add_argument("--reacquire-latency", default="measured", metavar="S",
+                   help="seconds the probe holds still while a registration runs: a number, or 'measured' "
+                        "(its compute time on this machine) (default: %(default)s)")
+    r.add_argument("--reacquire-speed", default="100,60", metavar="MM_S,DEG_S",
+                   help="speed bounds of the re-acquisition's moves and of the search (default: %(default)s)")
+    r.add_argument("--reacquire-min-ncc", type=float, default=0.2, metavar="NCC",
+                   help="hand-over check: the image reached must match the desired one with a masked NCC above "
+                        "this and above the image's at the loss (default: %(default)s)")
+    r.add_argument("--reacquire-predict", default="velocity", choices=["none", "velocity", "acceleration"],
+                   help="the tissue motion assumed during the re-acquisition, from the twists applied before the "
+                        "loss: none, their last value held, or extrapolated with their last rate of change (1 s); "
+                        "from the second registration on, the twist between the last two registered target poses "
+                        "(default: %(default)s)")
+    r.add_argument("--reacquire-box", default="80,45", metavar="MM,DEG",
+                   help="safety box: the re-acquisition never sends the probe farther than this from its pose at "
+                        "t = 0 (default: %(default)s)")
+
+
+def _reacquire_config(args):
+    """The ReacquireConfig of --reacquire (None without), the prior loaded (a bad file is refused here)."""
+    if not args.reacquire:
+        if args.prior_volume is not None or args.search:
+            raise ValueError("--prior-volume / --search choose the global stage of --reacquire on tracking: "
+                             "add --reacquire (the run starts at the desired image)")
+        return None
+    if args.prior_volume is not None and args.search:
+        raise ValueError("--prior-volume and --search: choose one global stage")
+    if args.probe != "2d" or args.robot != "free":
+        raise ValueError(f"--reacquire needs --probe 2d and --robot free (the pose servo moves a free probe), got "
+                         f"--probe {args.probe} --robot {args.robot}")
+    from sonoservo.tasks.global_stage import SearchConfig
+    from sonoservo.tasks.reacquire import ReacquireConfig
+
+    zr, tr = _mm_deg_pair(args.search_range, "--search-range", 1)
+    speed = _mm_deg_pair(args.reacquire_speed, "--reacquire-speed", 1)
+    box = _mm_deg_pair(args.reacquire_box, "--reacquire-box", 1)
+    for name, pair, text in (("--search-range", (zr, tr), args.search_range),
+                             ("--reacquire-speed", speed, args.reacquire_speed),
+                             ("--reacquire-box", box, args.reacquire_box)):
+        if min(pair) <= 0:
+            raise ValueError(f"{name}: expected two values > 0 (mm, deg), got {text!r}")
+    lat = args.reacquire_latency.strip().lower()
+    try:
+        latency = None if lat == "measured" else float(lat)
+    except ValueError:
+        raise ValueError(f"--reacquire-latency: expected a number of seconds ≥ 0 or 'measured', "
+                         f"got {args.reacquire_latency!r}") from None
+    prior = None
+    if args.prior_volume is not None:
+        from sonoservo.imaging.volume import load_volume
+
+        prior = load_volume(args.prior_volume)
+    for name in ("max_reacquisitions", "reacquire_attempts"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')}: expected an integer ≥ 1, got {getattr(args, name)}")
+    return ReacquireConfig(prior=prior, search=SearchConfig(z_range=zr, tilt_range=tr, speed=speed),
+                           max_reacquisitions=args.max_reacquisitions, attempts=args.reacquire_attempts,
+                           latency=latency, min_ncc=args.reacquire_min_ncc, max_speed=speed, box=box,
+                           predict=args.reacquire_predict, registration_velocity=args.reacquire_predict != "none")
 
 
 def _si_pair_text(name):
@@ -113,6 +198,7 @@ def build_config(args):
     lost = _mm_deg_pair(args.lost_error, "--lost-error", 1)
     if min(lost) <= 0:
         raise ValueError(f"--lost-error: expected two limits > 0 (mm, deg), got {args.lost_error!r}")
+    reacquire = _reacquire_config(args)
     cfg = TrackingConfig(
         probe=args.probe, features=fc, control=C.control_config(args), motion=motion,
         duration=args.duration, period=args.period,
@@ -121,7 +207,7 @@ def build_config(args):
         kalman_ahead=args.kalman_ahead, odometry=C.odometry_config(args, "tracking"),
         loss_correlation=args.loss_correlation, loss_patience=args.loss_patience, lost_error=lost,
         max_outside=args.max_outside, settle_time=args.settle, n_frames=args.frames, seed=args.seed, robot=args.robot,
-        probe_model=C.probe_from_args(args, args.probe, args.frames),
+        probe_model=C.probe_from_args(args, args.probe, args.frames), reacquire=reacquire,
         **C.force_kwargs(args), **C.disturbance_kwargs(args),
         **C.imaging_kwargs(args), **timing_kwargs(args))
     if cfg.n_iterations > args.max_iter:
@@ -166,6 +252,9 @@ def print_summary(res, out):
               f"(λ·period up to about 0.5)")
     print(f"  max pose error ({e[0]:.3f}, {e[1]:.3f}, {e[2]:.3f} mm, {e[3]:.3f}, {e[4]:.3f}, {e[5]:.3f} deg), "
           f"rms ({r[0]:.3f}, {r[1]:.3f}, {r[2]:.3f} mm, {r[3]:.3f}, {r[4]:.3f}, {r[5]:.3f} deg)")
+    for ev in res.extra.get("reacquisitions") or ():
+        print(f"  lost at {ev['start_s']:.2f} s (detected {ev['detected_s']:.2f} s), {ev['stage']}: {ev['outcome']}"
+              + (f" at {ev['end_s']:.2f} s" if ev["end_s"] is not None else ""))
     print(f"  visual error max {res.max_visual_error:.2f}, rms {res.rms_visual_error:.2f} grey levels; "
           f"{res.mean_iteration_ms:.3f} ms/iteration over {res.tracked_time:.2f} s")
     print(f"  wrote {out}/result.json, trace.csv, target_motion.png, visual_error.png, pose_error.png, "

@@ -4,7 +4,9 @@ Units: every amplitude, period, phase and start time carries its unit in the tex
 (``mm|cm|m``, ``deg|rad``, ``s|ms``); the result is in SI (m, rad, s). Frames: the
 amplitudes are those of the pose vector of :mod:`sonoservo.sim.motion` (translation of the
 volume origin in its initial frame, θu rotation about it); ``+`` composes profiles as
-``M = M_1 @ M_2`` (the second in the frame moved by the first).
+``M = M_1 @ M_2`` (the second in the frame moved by the first). ``step:AXIS=VALUE,...,at=Ts`` is a
+sudden step of the pose at ``at``, held after (:class:`~sonoservo.sim.motion_step.StepMotion`):
+``sin:ty=7mm,tz=15mm,period=5s+step:tz=20mm,rx=10deg,at=5s`` is the Fig. 9 motion with a step.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 
 from sonoservo.sim.motion import (AXES, BreathingMotion, ComposedMotion, Motion, SinusoidalMotion, StaticMotion,
                                   TrajectoryMotion)
+from sonoservo.sim.motion_step import StepMotion
 
 __all__ = ["check_motion", "parse_motion"]
 
@@ -27,6 +30,7 @@ _TIME = {"s": 1.0, "ms": 1e-3}
 _MOTION_HELP = (
     "expected 'none', 'sin:AXIS=VALUE,...,period=Ts[,phase=Ddeg][,start=Ts]', "
     "'breath:AXIS=VALUE,...,period=Ts[,n=2][,inhale=0.4][,phase=Ddeg][,start=Ts]', "
+    "'step:AXIS=VALUE,...,at=Ts' (a step of the pose at time at, held after), "
     "several joined by '+', or a trajectory CSV path (optionally 'csv:PATH'); AXIS in "
     "tx,ty,tz (units mm|cm|m) or rx,ry,rz (units deg|rad), e.g. 'sin:ty=7mm,tz=15mm,period=5s'"
 )
@@ -45,6 +49,38 @@ def _quantity(spec: str, key: str, text: str, units: dict, what: str) -> float:
     if not np.isfinite(value * units[unit]):
         raise ValueError(f"motion {spec!r}: {key}={text!r} is not a finite {what}")
     return value * units[unit]
+
+
+def _parse_step(spec: str, body: str) -> StepMotion:
+    """``step:`` keys: the axes (the step, with units) and ``at`` (its time, s|ms; required)."""
+    offset = np.zeros(6)
+    at = None
+    seen: set[str] = set()
+    for item in (x.strip() for x in body.split(",")):
+        if not item:
+            continue
+        if "=" not in item:
+            raise ValueError(f"motion {spec!r}: {item!r} is not KEY=VALUE; {_MOTION_HELP}")
+        key, val = (x.strip() for x in item.split("=", 1))
+        key = key.lower()
+        if key in seen:
+            raise ValueError(f"motion {spec!r}: {key!r} given twice")
+        seen.add(key)
+        if key in AXES:
+            j = AXES.index(key)
+            units, what = (_LENGTH, "a translation") if j < 3 else (_ANGLE, "a rotation")
+            offset[j] = _quantity(spec, key, val, units, what)
+        elif key == "at":
+            at = _quantity(spec, key, val, _TIME, "the time of the step")
+        else:
+            raise ValueError(f"motion {spec!r}: unknown key {key!r} for 'step:' (allowed: {', '.join(AXES)}, at)")
+    if not np.any(offset != 0):
+        raise ValueError(f"motion {spec!r}: the step has no non-zero amplitude on any axis {AXES}")
+    if at is None:
+        raise ValueError(f"motion {spec!r}: missing at=…s (the time of the step)")
+    if at < 0:
+        raise ValueError(f"motion {spec!r}: at={at:g} s must be ≥ 0 (the run starts at t = 0)")
+    return StepMotion(offset, at)
 
 
 def _parse_profile(spec: str, kind: str, body: str) -> Motion:
@@ -128,7 +164,8 @@ def parse_motion(spec: str, period: float | None = None, duration: float | None 
     mm|cm|m for tx/ty/tz, deg|rad for rx/ry/rz; ``period`` in s|ms; optional ``phase=…deg``,
     per-axis ``period_tz=…``/``phase_tz=…``, ``start=…s``); ``"breath:ty=10mm,period=4s"``
     (optional ``n=2``, ``inhale=0.4`` the inhale fraction, ``phase``, ``start``); a path to a
-    trajectory CSV (or ``"csv:PATH"``; see :meth:`TrajectoryMotion.from_csv`); several
+    trajectory CSV (or ``"csv:PATH"``; see :meth:`TrajectoryMotion.from_csv`);
+    ``"step:tz=20mm,rx=10deg,at=5s"`` (a step of the pose at ``at``, held after); several
     profiles joined by ``+`` compose (``M = M_1 @ M_2``). Raises ``ValueError`` with the
     offending part on bad input. With the control ``period`` (s) and the tracked
     ``duration`` (s) the motion is also checked against them (:func:`check_motion`).
@@ -156,10 +193,10 @@ def _parse(spec: str) -> Motion:
     for part in parts:
         kind, sep, body = part.partition(":")
         kind = kind.strip().lower()
-        if not sep or kind not in ("sin", "breath"):
+        if not sep or kind not in ("sin", "breath", "step"):
             raise ValueError(f"motion {spec!r}: cannot read {part!r}; {_MOTION_HELP}")
         try:
-            motions.append(_parse_profile(spec, kind, body))
+            motions.append(_parse_step(spec, body) if kind == "step" else _parse_profile(spec, kind, body))
         except ValueError as exc:
             msg = str(exc)
             raise ValueError(msg if msg.startswith("motion ") else f"motion {spec!r}: {msg}") from None
@@ -187,6 +224,9 @@ def _motion_problem(m: Motion, label: str, period: float, duration: float | None
         msg = _too_fast(label, "breathing cycle", m.period, period)
         if msg:
             return msg
+    if isinstance(m, StepMotion) and duration is not None and m.at > duration:
+        return (f"{label}: the step at={m.at:g}s is after the end of the tracked time ({duration:g} s, "
+                f"--duration): the run would see no step; use at ≤ {duration:g} s")
     if isinstance(m, (SinusoidalMotion, BreathingMotion)) and duration and m.start >= duration:
         return (f"{label}: start={m.start:g}s is at or after the end of the tracked time ({duration:g} s, "
                 f"--duration): the run would see no motion; use start < {duration:g} s")

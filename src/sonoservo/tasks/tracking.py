@@ -61,6 +61,8 @@ tracked: its pose error stayed within ``lost_error`` (translation, rotation norm
 ρ ≥ ``loss_correlation``; else the verdict is ``TARGET_LOST`` (the correlation test can recover, or
 never fire, while the probe looks at other tissue). SIGINT / SIGTERM end the loop with
 ``INTERRUPTED``, an exception after the first iteration with ``ERROR``: the trace so far is kept.
+With ``reacquire`` a ``TARGET_LOST`` of the correlation test starts a re-acquisition instead
+(:mod:`sonoservo.tasks.reacquire`: the global stage, a fresh servo; ``lost_intervals``).
 
 Speed: every per-iteration buffer (errors, feature copies, the trace) is allocated
 before the loop; BLAS runs single-threaded inside it.
@@ -87,6 +89,7 @@ from sonoservo.sim.calibration import CalibrationError
 from sonoservo.sim.carriers import make_probe_robot
 from sonoservo.sim.contact import Contact, roi_shift
 from sonoservo.tasks.positioning import SetupConfig, ended_by, pair_of
+from sonoservo.tasks.reacquire import ReacquireConfig, Reacquirer, reacquire_tick, result_fields, verdict
 from sonoservo.tasks.results import TRACKING_TRACE_COLUMNS as TRACE_COLUMNS
 from sonoservo.tasks.results import TRACKING_TRACE_GROUPS as TRACE_GROUPS
 from sonoservo.tasks.results import TrackingResult, _AX, _COL, _TW  # noqa: F401
@@ -158,6 +161,8 @@ class TrackingConfig(SetupConfig):
         With ``kalman`` the predicted target twist is fed
         forward on y_p as well (a proportional force law alone lags a skin moving at v by
         F − F* = v·k/λ_f and leaves it when that exceeds F*: ``CONTACT_LOST``).
+    reacquire : a :class:`~sonoservo.tasks.reacquire.ReacquireConfig` to re-acquire a lost target
+        instead of stopping (2-D probe, free carrier, no force, the untimed loop), or None.
     """
 
     features: FeatureConfig = field(default_factory=FeatureConfig)
@@ -179,6 +184,7 @@ class TrackingConfig(SetupConfig):
     settle_time: float = 1.0
     rcond: float = 1e-12
     gz_pixel: tuple | None = None
+    reacquire: ReacquireConfig | None = None
 
     _PREDICT = PREDICT_MODES
 
@@ -225,6 +231,13 @@ class TrackingConfig(SetupConfig):
             raise ValueError(f"lost_error: (translation m, rotation rad) limits must be > 0, got {self.lost_error}")
         if not (np.isfinite(self.settle_time) and self.settle_time >= 0):
             raise ValueError(f"settle_time must be ≥ 0 s, got {self.settle_time}")
+        if self.reacquire is not None and (not isinstance(self.reacquire, ReacquireConfig) or self.probe != "2d"
+                                           or self.robot != "free" or self.force > 0 or self.timed
+                                           or self.loss_correlation <= 0):
+            raise ValueError(f"reacquire needs a ReacquireConfig, the 2d probe, the free carrier, no force, the untimed "
+                             f"loop and loss_correlation > 0; got {type(self.reacquire).__name__}, probe "
+                             f"{self.probe!r}, robot {self.robot!r}, force {self.force:g} N, timed {bool(self.timed)}, "
+                             f"loss_correlation {self.loss_correlation:g}")
 
     def stop_config(self) -> StopConfig:
         """The servo's stop tests for this task: ROI out, singular, non-finite, target lost."""
@@ -273,6 +286,10 @@ class _Run:
     n_sat: int = 0
     rows: int = 0         # trace rows recorded so far
     driver: object = None  # the delayed loop's TimedDriver (docs/MODEL.md §12)
+    reacq: object = None   # the Reacquirer (tasks/reacquire.py), with cfg.reacquire
+    v_prev: np.ndarray = field(default_factory=lambda: np.zeros(6))   # the twist applied last period
+    M_prev: object = None  # the last measured pose (odometry); f_prev: the last contact force (N)
+    f_prev: float = 0.0
 
 
 def _setup(volume, cfg: TrackingConfig, sensor) -> _Run:
@@ -315,10 +332,11 @@ def _setup(volume, cfg: TrackingConfig, sensor) -> _Run:
     if cfg.force > 0:   # the skin moves with the volume: the contact is evaluated in the volume frame
         contact = Contact(sensor.probe, calib.ee_pose(T_des), cfg.force, cfg.contact_stiffness,
                           cfg.force_noise, cfg.force_gain, seed=int(rng.integers(2**31)))
+    reacq = Reacquirer.of_task(cfg, volume, sensor.probe, T_des, T_ee)
     return _Run(cfg=cfg, sensor=sensor, servo=servo, motion=cfg.motion, calib=calib, T_des=T_des,
                 carrier=make_probe_robot(cfg.robot, T_ee), contact=contact, kf=kf, pose_noise=pose_noise,
                 n_pre=n_pre, pix=pix, pflat=pflat, gz_ref=float(gstar[2][pflat]) * 1e-3,
-                gzs_norm2=float(np.dot(gstar[2], gstar[2])) + 1e-30,
+                gzs_norm2=float(np.dot(gstar[2], gstar[2])) + 1e-30, reacq=reacq, f_prev=cfg.force,
                 roi0=tuple(int(x) for x in sensor.probe.roi_offset), geometry=geometry_mm(sensor.probe))
 
 
@@ -376,17 +394,53 @@ def _record(run: _Run, trace: Trace, k, t, phase, Mt, T_vol_ee, T_img, cmd, v, d
         trace[k, "roi_shift_px"] = run.sensor.probe.roi_offset[1] - run.roi0[1]
 
 
+def _servo_tick(run: _Run, t, phase, T_ee, T_vol_ee, T_img):
+    """One intensity-servo period (untimed): (command, twist, reason, message, new T_ee, seconds)."""
+    cfg, servo, motion, dt = run.cfg, run.servo, run.motion, run.cfg.period
+    t0 = time.perf_counter()
+    # odometry: measured probe motion (robot side) or relative to the tissue
+    P = T_vol_ee if cfg.odometry == "tissue" else T_ee
+    Mm = run.pose_noise.perturb(P) if (run.pose_noise is not None and cfg.odometry == "pose") else P
+    odo = se3.inv(run.M_prev) @ Mm if run.M_prev is not None else None
+    if odo is not None and cfg.odometry == "compensated" and phase:
+        # the motion relative to the tissue: the probe's, less the predicted target twist
+        odo = odo @ se3.exp_twist(-dt * servo.feedforward)
+    run.M_prev = Mm
+    tt = Hc = None
+    if run.contact is not None and phase:   # the F/T reading of this image's pose
+        v_rel = run.v_prev - twist_in_frame(motion.twist(t), T_vol_ee)  # relative to the skin
+        Hc = run.contact.measure(T_vol_ee, T_world=T_ee, v_rel=v_rel)
+        if run.kf is not None:
+            # y_p is under force control and the ROI follows the depth: the image no longer
+            # sees the target's y motion, the force does: skin velocity = probe velocity −
+            # d(penetration)/dt
+            tt = np.full(6, np.nan)
+            tt[1] = run.v_prev[1] - (run.contact.last_force - run.f_prev) / (run.contact.k_hat * dt)
+    run.sensor.set_acquisition(max(t, 0.0), *(run.contact.acquisition_state(T_vol_ee)
+                                              if run.contact is not None else (None, None)))
+    cmd = servo.step(T_img, odometry=odo, applied_twist=run.v_prev, target_twist=tt)
+    v, reason, message = cmd.twist, cmd.reason, cmd.message
+    if reason is None and run.contact is not None and phase:
+        v, reason, message = _force_step(run, cmd, Hc)
+        run.f_prev = run.contact.last_force
+    if reason == StopReason.TARGET_LOST and run.reacq is not None:   # re-acquire instead of stopping
+        reason, more = run.reacq.begin(t, T_ee, T_img)
+        message, v = (f"{message}; {more}" if reason is not None else ""), np.zeros(6)
+    T_ee = run.carrier.step(v, dt)
+    run.v_prev = v
+    if run.reacq is not None:   # the twists applied before a loss predict the tissue's motion after
+        run.reacq.note(t, v)
+    return cmd, v, reason, message, T_ee, time.perf_counter() - t0
+
+
 def _loop(run: _Run, progress):
     """The tracking loop; returns (trace, rows, reason, message, t_lost, last image pose)."""
-    cfg, servo, motion, calib = run.cfg, run.servo, run.motion, run.calib
+    cfg, motion, calib = run.cfg, run.motion, run.calib
     dt = cfg.period
     nmax = run.n_pre + cfg.n_iterations
     trace = Trace(TRACE_COLUMNS, nmax, groups=TRACE_GROUPS)
     M0 = motion.pose(0.0)
     T_ee = run.carrier.pose()
-    v_prev = np.zeros(6)
-    M_prev = None
-    f_prev = cfg.force     # the last measured contact force (N); at t = 0 the set point holds
     reason = message = t_lost = T_img = None
     try:
         for k in range(nmax):
@@ -396,38 +450,12 @@ def _loop(run: _Run, progress):
             T_vol_ee = se3.inv(Mt) @ T_ee
             T_img = calib.true_image_pose(T_vol_ee)
             if phase and cfg.timed:   # the delayed loop (docs/MODEL.md §12)
-                cmd, v, T_ee, dt_it = tracking_tick(run, t, T_ee, M_prev, v_prev)
+                cmd, v, T_ee, dt_it = tracking_tick(run, t, T_ee, run.M_prev, run.v_prev)
                 reason, message = cmd.reason, cmd.message
+            elif run.reacq is not None and run.reacq.active:
+                cmd, v, reason, message, T_ee, dt_it = reacquire_tick(run, t, T_ee, T_img)
             else:
-                t0 = time.perf_counter()
-                # odometry: measured probe motion (robot side) or relative to the tissue
-                P = T_vol_ee if cfg.odometry == "tissue" else T_ee
-                Mm = run.pose_noise.perturb(P) if (run.pose_noise is not None and cfg.odometry == "pose") else P
-                odo = se3.inv(M_prev) @ Mm if M_prev is not None else None
-                if odo is not None and cfg.odometry == "compensated" and phase:
-                    # the motion relative to the tissue: the probe's, less the predicted target twist
-                    odo = odo @ se3.exp_twist(-dt * servo.feedforward)
-                M_prev = Mm
-                tt = Hc = None
-                if run.contact is not None and phase:   # the F/T reading of this image's pose
-                    v_rel = v_prev - twist_in_frame(motion.twist(t), T_vol_ee)  # relative to the skin
-                    Hc = run.contact.measure(T_vol_ee, T_world=T_ee, v_rel=v_rel)
-                    if run.kf is not None:
-                        # y_p is under force control and the ROI follows the depth: the image no longer
-                        # sees the target's y motion, the force does: skin velocity = probe velocity −
-                        # d(penetration)/dt
-                        tt = np.full(6, np.nan)
-                        tt[1] = v_prev[1] - (run.contact.last_force - f_prev) / (run.contact.k_hat * dt)
-                run.sensor.set_acquisition(max(t, 0.0), *(run.contact.acquisition_state(T_vol_ee)
-                                                          if run.contact is not None else (None, None)))
-                cmd = servo.step(T_img, odometry=odo, applied_twist=v_prev, target_twist=tt)
-                v, reason, message = cmd.twist, cmd.reason, cmd.message
-                if reason is None and run.contact is not None and phase:
-                    v, reason, message = _force_step(run, cmd, Hc)
-                    f_prev = run.contact.last_force
-                T_ee = run.carrier.step(v, dt)
-                v_prev = v
-                dt_it = time.perf_counter() - t0
+                cmd, v, reason, message, T_ee, dt_it = _servo_tick(run, t, phase, T_ee, T_vol_ee, T_img)
             if phase:
                 run.t_loop += dt_it
                 run.n_loop += 1
@@ -435,7 +463,8 @@ def _loop(run: _Run, progress):
             _record(run, trace, k, t, phase, Mt, T_vol_ee, T_img, cmd, v, dt_it)
             run.rows = k + 1
             if reason is not None:
-                if reason in (StopReason.TARGET_LOST, StopReason.ROI_OUT_OF_VOLUME, StopReason.CONTACT_LOST):
+                if reason in (StopReason.TARGET_LOST, StopReason.ROI_OUT_OF_VOLUME, StopReason.CONTACT_LOST,
+                              StopReason.WORKSPACE):
                     t_lost = t
                 if reason != StopReason.ITERATION_LIMIT:
                     message = f"{message} (t = {t:.2f} s)"
@@ -448,6 +477,8 @@ def _loop(run: _Run, progress):
         reason, message = ended_by(exc, run.rows)
     except KeyboardInterrupt as exc:  # SIGINT / SIGTERM: the run ends into a result
         reason, message = ended_by(exc, run.rows)
+    if reason in (None, StopReason.ITERATION_LIMIT) and run.reacq is not None and run.reacq.active:
+        reason, message, t_lost = StopReason.TARGET_LOST, run.reacq.unfinished(), t
     if reason in (None, StopReason.ITERATION_LIMIT):
         reason = StopReason.ITERATION_LIMIT
         message = f"tracked the whole duration ({cfg.duration:g} s, {cfg.n_iterations} iterations)"
@@ -478,36 +509,9 @@ def run_tracking(volume: Volume, config: TrackingConfig, sensor: Sensor | None =
         trace, nrows, reason, message, t_lost, T_img = _loop(run, progress)
     rows = trace.rows(nrows)
     if reason is StopReason.ITERATION_LIMIT:
-        reason, message, t_lost = _verdict(run.cfg, rows, reason, message, t_lost)
+        reason, message, t_lost = verdict(run.cfg, rows, reason, message, t_lost,
+                                          run.reacq.excluded if run.reacq is not None else ())
     return _result(run, rows, nrows, reason, message, t_lost, T_img)
-
-
-def _verdict(cfg: TrackingConfig, rows, reason, message, t_lost):
-    """A run that lasted its duration tracked only if its pose error stayed within ``lost_error``
-    over the tracking phase and, with the loss test on, the last correlation ρ is ≥
-    ``loss_correlation``; otherwise TARGET_LOST at the first time the error was too large (or the
-    end). Returns (reason, message, t_lost)."""
-    tr = rows[rows[:, _COL["phase"]] == 1]
-    if not len(tr):
-        return reason, message, t_lost
-    i0 = _COL["tx_mm"]
-    et = np.linalg.norm(tr[:, i0:i0 + 3], axis=1)                 # mm
-    er = np.linalg.norm(tr[:, i0 + 3:i0 + 6], axis=1)             # deg
-    lim_t, lim_r = cfg.lost_error[0] * 1e3, float(np.rad2deg(cfg.lost_error[1]))
-    over = np.flatnonzero((et > lim_t) | (er > lim_r))
-    rho = float(tr[-1, _COL["correlation"]])
-    times = tr[:, _COL["time_s"]]
-    if len(over):
-        i = int(over[0])
-        return (StopReason.TARGET_LOST,
-                f"the target was lost: the pose error reached {et[i]:.1f} mm, {er[i]:.1f}° at t = {times[i]:.2f} s "
-                f"(limit {lim_t:g} mm, {lim_r:g}°, --lost-error) and ended at {et[-1]:.1f} mm, {er[-1]:.1f}°",
-                float(times[i]))
-    if cfg.loss_correlation > 0 and rho < cfg.loss_correlation:
-        return (StopReason.TARGET_LOST,
-                f"the target was lost: the duration ran out with the correlation ρ = {rho:.2f} below "
-                f"{cfg.loss_correlation:g} (--loss-correlation)", float(times[-1]))
-    return reason, message, t_lost
 
 
 def _result(run: _Run, trace, nrows, reason, message, t_lost, T_img) -> TrackingResult:
@@ -536,7 +540,7 @@ def _result(run: _Run, trace, nrows, reason, message, t_lost, T_img) -> Tracking
                  else desired_img.copy())
     sensor.reset()
     lost = reason in (StopReason.TARGET_LOST, StopReason.ROI_OUT_OF_VOLUME, StopReason.DIVERGED,
-                      StopReason.SINGULAR, StopReason.CONTACT_LOST, StopReason.UNUSABLE_IMAGE)
+                      StopReason.SINGULAR, StopReason.CONTACT_LOST, StopReason.UNUSABLE_IMAGE, StopReason.WORKSPACE)
     vt = tr[:, c_vt:c_vt + 6] if len(tr) else np.zeros((1, 6))
     extra = {
         "probe": cfg.probe, "probe_geometry": geometry, "gradient": fc.gradient, "matrix": cc.matrix,
@@ -581,6 +585,7 @@ def _result(run: _Run, trace, nrows, reason, message, t_lost, T_img) -> Tracking
         extra["kalman_q"] = list(cfg.kalman_q)
         extra["kalman_r"] = list(cfg.kalman_r)
         extra["kalman_order"] = cfg.kalman_order
+    extra.update(result_fields(run.reacq, trace, cfg.settle_time))   # lost_intervals, the re-acquisitions
     if isinstance(motion, SinusoidalMotion):   # A·ω/√(λ² + ω²) per axis (mm, deg)
         amp = np.abs(motion.amplitude)
         per = motion.period
