@@ -509,7 +509,8 @@ def test_coarse_to_fine_when_the_error_stops_decreasing():
 
 
 def test_coarse_to_fine_restarts_the_online_start_and_ignores_tracking():
-    s = StubSensor(gradient="online", n_init=2, smoothing=(S1, S2), c2f_patience=2)
+    # c2f_online="restart" (the default "carry" keeps the law closed: tests/test_level_switch.py)
+    s = StubSensor(gradient="online", n_init=2, smoothing=(S1, S2), c2f_patience=2, c2f_online="restart")
     servo, _ = _servo(s)
     cmds = [servo.step(Frame(XI0)) for _ in range(12)]
     k1 = [c.iteration for c in cmds if c.switched][0]

@@ -181,6 +181,55 @@ class OnlineGradientEstimator:
         self.n_images = 0
         self._M_acc = np.eye(4)
         self.n_samples = 0
+        self._g_ref = None
+
+    def carried_state(self) -> tuple[np.ndarray, float]:
+        """What a level switch of the pre-filter can carry to the estimator of the new σ:
+        (a copy of the gz map (nv, nu) grey/m, the RMS of the in-plane Sobel gradient
+        (gx, gy) of the last image, grey/m; 0 before any image). See :meth:`adopt`."""
+        if self.n_images == 0:
+            return self._gz.copy(), 0.0
+        g2 = np.mean(self.gx.astype(np.float64) ** 2) + np.mean(self.gy.astype(np.float64) ** 2)
+        return self._gz.copy(), float(math.sqrt(g2 / 2.0))
+
+    def adopt(self, gz, inplane_rms: float = 0.0) -> None:
+        """Start from a carried gz map instead of gz0 (a level switch of the pre-filter,
+        docs/MODEL.md §6.2): every sample and the keyframe are dropped (they belong to the old
+        σ), the gz map becomes ``gz`` (nv, nu) grey/m and, with ``inplane_rms`` > 0 (grey/m,
+        the RMS of the in-plane gradient of the last image at the old σ, from
+        :meth:`carried_state`), the next image rescales it by RMS(gx, gy) of that image / it:
+        smoothing a statistically isotropic texture changes its three derivatives alike, so
+        the in-plane gradients measured at both σ give the elevation one's change.
+
+        >>> import numpy as np
+        >>> x, y = np.meshgrid(np.arange(8) * 5e-4, 0.01 + np.arange(6) * 5e-4)
+        >>> est = OnlineGradientEstimator(x, y, (5e-4, 5e-4))
+        >>> est.adopt(np.full((6, 8), 3e4, np.float32))
+        >>> float(est.gz[0, 0]), est.n_samples
+        (30000.0, 0)
+        """
+        gz = np.asarray(gz, dtype=np.float32)
+        if gz.shape != self.shape or not np.all(np.isfinite(gz)):
+            raise ValueError(f"gz must be a finite array of shape {self.shape} (grey/m), got shape {gz.shape}")
+        inplane_rms = float(inplane_rms)
+        if not (math.isfinite(inplane_rms) and inplane_rms >= 0):
+            raise ValueError(f"inplane_rms must be a finite number ≥ 0 (grey/m), got {inplane_rms!r}")
+        self.reset()
+        self._gz[...] = gz
+        self._g_ref = inplane_rms if inplane_rms > 0 else None
+
+    def rekey(self) -> None:
+        """Make the next image the keyframe (or, reference ``"previous"``, the image the next
+        sample compares with) without a sample; the gz map and the samples are kept."""
+        self._has_prev = False
+
+    def _rescale_adopted(self) -> None:
+        """The first image after :meth:`adopt`: gz × RMS(gx, gy) now / RMS at the old σ."""
+        g2 = np.mean(self.gx.astype(np.float64) ** 2) + np.mean(self.gy.astype(np.float64) ** 2)
+        r = math.sqrt(g2 / 2.0) / self._g_ref
+        self._g_ref = None
+        if math.isfinite(r) and r > 0:
+            self._gz *= np.float32(r)
 
     @property
     def gz(self) -> np.ndarray:
@@ -262,6 +311,8 @@ class OnlineGradientEstimator:
         if self._has_prev:
             self._slot = slot
             self.n_samples += 1
+        elif self._g_ref is not None:
+            self._rescale_adopted()
         self._has_prev = True
         self.n_images += 1
         return self._gx, self._gy, self._gz
@@ -280,6 +331,8 @@ class OnlineGradientEstimator:
             self._key = img.copy()
             self._has_prev = True
             self._M_acc = np.eye(4)
+            if self._g_ref is not None:
+                self._rescale_adopted()
             return self._cgx, self._cgy, self._gz
         self._M_acc = self._M_acc @ M
         Ma = self._M_acc

@@ -87,6 +87,20 @@ class FeatureConfig:
         or ``"previous"`` (the paper read literally: consecutive images); see
         :class:`~sonoservo.features.online.OnlineGradientEstimator`.
     c2f_patience : iterations without progress before the schedule moves to the next σ.
+    c2f_online : what the on-line estimator does at a level switch of the schedule:
+        ``"carry"`` (default) keeps its gz map, rescaled by the ratio of the in-plane gradient
+        RMS at the new and the old σ, drops the samples of the old σ and keeps the law
+        closed-loop (no elevation motion: the switch does not leave the basin);
+        ``"restart"`` starts it again from gz0 with the open-loop elevation motion (n_init
+        periods out and back, 4 mm by default: the pose error grows by that much).
+    c2f_excursion : with ``c2f_online="carry"``, the amplitude a (m) of the elevation
+        excursion added to the law's twist over the three periods after a switch that comes
+        before the coarse level converged (−a, +2a, −a:
+        :func:`~sonoservo.servo.schedule.switch_excursion`), which gives the estimator one
+        sample of 2a at the new σ; None → 0.6·d0 (2a = 1.2 d0, just above the sample
+        threshold; 0.36 mm with 0.6 mm pixels), 0 → none (the carried map alone). A switch
+        after a converged coarse level makes none (the pose is already within the stop
+        tolerances: the excursion would only add a to the error to take back).
     unweighted_step : the constant elevation step (m) of the motorized probe's non-weighted
         filters; None → the distance at the ROI's centre row, ρ_c·tan α (the most favourable
         constant: unbiased at the centre, ±(ρ − ρ_c)/ρ_c off elsewhere).
@@ -104,6 +118,8 @@ class FeatureConfig:
     init_return: bool = True
     init_speed: float = 0.02
     c2f_patience: int = 20
+    c2f_online: str = "carry"
+    c2f_excursion: float | None = None
     online_reference: str = "keyframe"
     unweighted_step: float | None = None
 
@@ -118,6 +134,10 @@ class FeatureConfig:
             raise ValueError(f"prefilter must be 'volume' or 'image', got {self.prefilter!r}")
         if self.n_parallel not in (3, 5):
             raise ValueError(f"n_parallel must be 3 or 5, got {self.n_parallel}")
+        if self.c2f_online not in ("carry", "restart"):
+            raise ValueError(f"c2f_online must be 'carry' or 'restart', got {self.c2f_online!r}")
+        if self.c2f_excursion is not None and not (np.isfinite(self.c2f_excursion) and self.c2f_excursion >= 0):
+            raise ValueError(f"c2f_excursion must be ≥ 0 m (or None: 0.6·d0), got {self.c2f_excursion!r}")
         if self.online_reference not in ("keyframe", "previous"):
             raise ValueError(f"online_reference must be 'keyframe' or 'previous', got {self.online_reference!r}")
         if self.unweighted_step is not None and not (np.isfinite(self.unweighted_step) and self.unweighted_step > 0):

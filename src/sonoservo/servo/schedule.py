@@ -13,7 +13,10 @@ import math
 
 import numpy as np
 
-__all__ = ["CoarseToFine"]
+__all__ = ["CoarseToFine", "switch_excursion", "EXCURSION_STEPS"]
+
+#: periods of the elevation excursion after a level switch (:func:`switch_excursion`)
+EXCURSION_STEPS = 3
 
 
 class CoarseToFine:
@@ -84,3 +87,26 @@ class CoarseToFine:
         self._best = math.inf
         self._stall = 0
         return True
+
+
+def switch_excursion(j: int, amplitude: float, period: float) -> float:
+    """The elevation speed (m/s, along z_p) added to the law's twist at step ``j`` ≥ 0 after a
+    level switch that carried the on-line gz estimate: −a, +2a, −a over three periods
+    (a = ``amplitude`` m, each period ``period`` s), then 0. The probe goes to −a, crosses to
+    +a and comes back: the estimator, re-keyed at −a, gets one sample of 2a elevation at the
+    new σ (a sample needs 2a ≥ d0) while the probe never moves more than a from where the
+    law takes it (the restart's open-loop start moves n_init·init_speed·dt, 4 mm by default).
+
+    >>> [round(switch_excursion(j, 0.3e-3, 0.04) * 1e3, 2) for j in range(4)]
+    [-7.5, 15.0, -7.5, 0.0]
+    """
+    if int(j) != j or j < 0:
+        raise ValueError(f"j (steps since the switch) must be an integer ≥ 0, got {j!r}")
+    amplitude, period = float(amplitude), float(period)
+    if not (math.isfinite(amplitude) and amplitude >= 0):
+        raise ValueError(f"amplitude must be a finite elevation ≥ 0 (m), got {amplitude!r}")
+    if not (math.isfinite(period) and period > 0):
+        raise ValueError(f"period must be > 0 s, got {period!r}")
+    if j >= EXCURSION_STEPS:
+        return 0.0
+    return (-1.0, 2.0, -1.0)[j] * amplitude / period

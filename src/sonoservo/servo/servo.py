@@ -20,7 +20,9 @@ One step (docs/MODEL.md §5–§7):
    iteration limit; tracking on losing the target (ρ below ``loss_correlation``);
 6. the coarse-to-fine schedule of the pre-filter (positioning): at a level switch the
    sensor changes σ, s* (and L_s*) are re-measured at the desired frame, the stop tests
-   start again and the on-line estimator restarts with its open-loop motion.
+   start again and the on-line estimator carries its gz map to the new σ (rescaled; the law
+   stays closed-loop: ``FeatureConfig.c2f_online="carry"``) or, with ``"restart"``, starts
+   again with its open-loop motion.
 
 The servo never moves anything: it returns a :class:`Command` whose twist the caller applies
 for one period (a carrier's ``step(v, dt)``, a robot's ``send_twist``), and it records every
@@ -66,7 +68,7 @@ from sonoservo.servo.interaction import normal_equations
 from sonoservo.servo.kalman import target_velocity_from_normal_equations
 from sonoservo.servo.laws import ControlConfig, control_velocity, saturate, scaled_solve, spectrum, visual_error
 from sonoservo.servo.robust import RobustConfig, RobustLaw
-from sonoservo.servo.schedule import CoarseToFine
+from sonoservo.servo.schedule import EXCURSION_STEPS, CoarseToFine, switch_excursion
 from sonoservo.servo.history import HISTORY_COLUMNS, Command, ServoHistory  # noqa: F401 (re-exported)
 from sonoservo.servo.stops import StopConfig, StopMonitor, StopReason
 
@@ -287,6 +289,7 @@ class IntensityServo:
         self._fresh = True
         self._has_prev = False
         self._n_low = 0
+        self._carried = False   # True after a level switch that carried the gz estimate
 
     def warm_up(self, frame) -> None:
         """Run every kernel of a step once at ``frame``: numba loads (or compiles) a kernel at its
@@ -345,6 +348,8 @@ class IntensityServo:
             raise RuntimeError("set_desired() must be called before step()")
         sensor = self.sensor
         k = self.k
+        if self._carried and k - self._k_open == 1 and self._excursion > 0:
+            sensor.estimator.rekey()   # at −a: the sample of the excursion spans 2a
         ob = sensor.observe(frame, odometry=None if self._fresh else odometry, gradient=self.need_gradient)
         self.observation = ob
         self._fresh = False
@@ -354,7 +359,7 @@ class IntensityServo:
         C = float(np.sqrt(np.dot(e, e) / e.size))
         rho = self._correlation(s) if self._want_rho else float("nan")
         j = k - self._k_open
-        open_loop = self.online and j < _OPEN_LOOP_REPEATS * self.n_open and (
+        open_loop = self.online and not self._carried and j < _OPEN_LOOP_REPEATS * self.n_open and (
             j < self.n_open or sensor.estimator.n_samples == 0)
         v, cond, sat = None, float("nan"), False
         if applied_twist is not None and self._has_prev:
@@ -367,6 +372,8 @@ class IntensityServo:
             v = open_loop_init_twist(j % self.n_open, sensor.cfg)
         elif reason is None:
             v, reason, message, cond, sat = self._law(ob, e, target_twist)
+            if self._carried and v is not None and j < EXCURSION_STEPS and self._excursion > 0:
+                v = v + np.array([0.0, 0.0, switch_excursion(j, self._excursion, self.cfg.period), 0, 0, 0])
         rl = self._robust
         Cs = rl.compensated_error(e, rl.last) if (rl is not None and v is not None and not open_loop) else C
         if reason is None and not open_loop:
@@ -544,17 +551,29 @@ class IntensityServo:
         return reason, (self.monitor.message if reason is not None else "")
 
     def _schedule(self, C, reason) -> bool:
-        """Advance the coarse-to-fine schedule; on a switch re-measure the desired image."""
+        """Advance the coarse-to-fine schedule; on a switch re-measure the desired image and carry
+        the on-line gz across (``FeatureConfig.c2f_online``): the excursion that gives it a sample
+        at the new σ only when the coarse level had not converged (docs/METHOD.md §1c: from a
+        converged level it only adds a to the error to take back)."""
         sch = self.schedule
         switched = sch.update(C)
         if not switched and reason in (StopReason.CONVERGED, StopReason.STALLED):
             switched = sch.advance()   # the coarse task ended: go on at the next σ
         if switched:
+            est = self.sensor.estimator if self.online else None
+            carry = (est.carried_state() if est is not None and self.sensor.cfg.c2f_online == "carry"
+                     else None)
             k = self.k
             self.sensor.set_sigma(sch.sigma)
             self.k = k + 1             # the estimator's restart counts from the next step
             self.set_desired(self._frame_star)
             self.k = k
+            if carry is not None:      # the gz learnt at the old σ, rescaled; the law stays closed
+                est = self.sensor.estimator
+                est.adopt(*carry)
+                a = self.sensor.cfg.c2f_excursion
+                a = 0.0 if reason == StopReason.CONVERGED else (0.6 * est.d0 if a is None else a)
+                self._carried, self._excursion = True, a
         return switched
 
 
