@@ -225,3 +225,38 @@ def test_render_restores_numba_threads(smooth_volume, policy):
     set_thread_policy(1)
     render_frames(smooth_volume, np.eye(4), Probe2D(width=9, height=9, roi_size=(3, 3)).frames())
     assert numba.get_num_threads() == n0
+
+
+def test_bench_soak_writes_its_samples(tmp_path, capsys):
+    """``sonoservo bench --soak``: a short run (2000 iterations, small phantom) writes the RSS and
+    time samples and the summary fields (no timing assertion: the figures are for a person)."""
+    from sonoservo.cli import main
+
+    out = tmp_path / "soak.json"
+    assert main(["bench", "--soak", "80", "--soak-every", "100", "--quick", "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["kind"] == "soak" and rep["iterations"] == 2011 and rep["sample_every"] == 100
+    s = rep["samples"]
+    n = len(s["iteration"])
+    assert n >= 20 and all(len(s[k]) == n for k in ("rss_mib", "wall_s", "loop_ms", "cpu_ms"))
+    assert s["iteration"] == sorted(s["iteration"]) and s["iteration"][0] == 0
+    assert all(np.isfinite(x) and x > 0 for x in s["rss_mib"])        # VmRSS was read
+    assert set(rep["rss_mib"]) == {"first", "last", "max", "growth", "growth_after_first_10pct"}
+    assert rep["rss_mib"]["max"] >= max(rep["rss_mib"]["first"], rep["rss_mib"]["last"])
+    for key in ("iteration_ms", "cpu_ms", "loop_ms"):
+        assert {"first_10pct_median", "last_10pct_median", "slope_per_10000_iterations"} <= set(rep[key])
+    assert rep["iteration_ms"]["n"] == 2001
+    st = rep["stores"]
+    assert st["trace_rows"] == 2011 and st["history_max_rows"] == 16384
+    assert rep["tracking"]["lost"] is False
+    text = capsys.readouterr().out
+    assert "RSS (VmRSS)" in text and "last 10 %" in text
+
+
+def test_bench_soak_bad_options(capsys):
+    from sonoservo.cli import main
+
+    assert main(["bench", "--soak", "0.5"]) == 2
+    assert main(["bench", "--soak", "60", "--soak-every", "30"]) == 2
+    assert main(["bench", "--soak", "60", "--load"]) == 2
+    assert "--soak" in capsys.readouterr().err

@@ -182,3 +182,15 @@ def test_feed_forward_reduces_tracking_error_of_first_order_plant():
     assert ff_clean < no_ff / 50, (no_ff, ff_clean)
     assert ff_noisy < no_ff / 3, (no_ff, ff_noisy)
 
+
+
+def test_velocity_std_at_is_infinite_before_a_measurement_and_grows_ahead():
+    kf = TargetVelocityKalman(DT, q=1e-2, r=1e-6)
+    assert np.all(np.isinf(kf.velocity_std_at(0.0)))
+    for i in range(10):
+        kf.update_at(i * 0.1, np.zeros(6))
+    t = 0.9
+    s0, s1, s2 = (kf.velocity_std_at(t + h) for h in (0.0, 0.1, 0.3))
+    np.testing.assert_allclose(s0, np.sqrt(kf.velocity_variance))     # at the state: the filtered σ
+    assert np.all(s0 < s1) and np.all(s1 < s2)
+    np.testing.assert_allclose(kf.velocity_std_at(t - 0.5), s0)        # before the state: not less

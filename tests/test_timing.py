@@ -273,3 +273,90 @@ def test_long_delayed_tracking_keeps_a_flat_memory(phantom):
     r = run_tracking(phantom, cfg, progress=sample)
     assert not r.lost and r.iterations == 15001
     assert len(rss) > 20 and max(rss[5:]) - rss[5] < 5.0     # MiB, after the warm-up
+
+
+# -- low image rates: the hand-over and the compensated odometry's trust (docs/MODEL.md §12.3) ----
+def test_hand_over_time_only_fills_a_missing_frame_time():
+    from sonoservo.tasks.timed import hand_over_time
+
+    class S:
+        _has_prev, _t_prev = True, None
+    s = S()
+    assert hand_over_time(s, -0.04) and s._t_prev == -0.04
+    assert not hand_over_time(s, 1.0) and s._t_prev == -0.04        # a frame time is kept
+    s2 = S()
+    s2._has_prev = False
+    assert not hand_over_time(s2, 0.0) and s2._t_prev is None       # no previous frame: none given
+
+
+def test_first_timed_frame_measures_the_target_against_the_open_loop_image(phantom):
+    # the on-line estimator's untimed open-loop start hands its last image over: every frame used,
+    # the first included, gives the filter a measurement (as in the untimed loop)
+    feats = FeatureConfig(gradient="online", smoothing=(2e-3,))
+    cfg = TrackingConfig(motion="sin:ty=2mm,tz=3mm,period=5s,phase=-90deg", duration=0.6, features=feats,
+                         probe_model=_probe(), timing=TimingConfig(image_rate=10.0), predict="kalman")
+    t = run_tracking(phantom, cfg).extra["timing"]
+    assert t["frames_used"] == 7 and t["prediction"]["measurements"] == t["frames_used"]
+
+
+class _Estimator:
+    """A stand-in on-line estimator without ``rekey``: its sample count, threshold d0 and gz map;
+    adopt() recorded."""
+
+    def __init__(self):
+        self.n_samples, self.d0, self.gz, self.adopted = 4, 6e-4, np.full((2, 2), 3e4), []
+
+    def adopt(self, gz):
+        self.adopted.append(gz.copy())
+        self.n_samples = 0          # as the real one: its samples dropped
+
+
+class _RekeyEstimator(_Estimator):
+    """One with ``rekey`` (the next image is the keyframe, samples kept): recorded as a None."""
+
+    def rekey(self):
+        self.adopted.append(None)
+
+
+def _gated_driver(tolerance, make_estimator=_Estimator):
+    servo = _RecordingServo()
+
+    class Sensor:
+        x, y, estimator = np.full((2, 2), 0.01), np.full((2, 2), 0.04), make_estimator()
+    servo.sensor = Sensor()
+    tm = TimingConfig(image_rate=10.0, odometry_tolerance=tolerance)
+    return TimedDriver(servo, FreeProbe(np.eye(4)), tm, 0.04, 0.0, seed=0, image_pose=lambda ta, T: T,
+                       measured=lambda ta, T: T, compensated=True), Sensor.estimator
+
+
+def test_odometry_gate_restarts_the_keyframe_when_the_target_motion_is_not_known():
+    drv, est = _gated_driver(0.25)
+    drv._gate_odometry(None, 0.0, 0.1)                 # no filter: the target's motion is unknown
+    assert drv.odometry_restarts == 1 and len(est.adopted) == 1
+    assert est.n_samples == 4                            # the count the servo's open-loop test reads
+    kf = TargetVelocityKalman(0.04, q=1e-8, r=1e-14)     # a well-known, slowly varying target twist
+    for i in range(20):
+        kf.update_at(i * 0.04, np.full(6, 0.01))
+    drv._gate_odometry(kf, 0.76, 0.80)
+    assert drv.odometry_restarts == 1                    # trusted: the estimator keeps its keyframe
+    loose = TargetVelocityKalman(0.04, q=1e-2, r=1e-6)   # σ ≈ 1 mm/s: 0.04 mm of elevation a period
+    loose.update_at(0.0, np.zeros(6))
+    calls = 0
+    while drv.odometry_restarts == 1 and calls < 20:     # the uncertainty adds up until a restart
+        drv._gate_odometry(loose, 0.0, 0.04)
+        calls += 1
+    assert 2 <= calls < 20 and drv.odometry_restarts == 2 and np.array_equal(est.adopted[-1], est.gz)
+    drv, est = _gated_driver(0.25, _RekeyEstimator)
+    drv._gate_odometry(None, 0.0, 0.1)
+    assert drv.odometry_restarts == 1 and est.adopted == [None] and est.n_samples == 4   # rekey()
+
+
+def test_odometry_gate_off_with_an_infinite_tolerance():
+    import math
+
+    drv, est = _gated_driver(math.inf)
+    drv._gate_odometry(None, 0.0, 0.4)
+    assert drv.odometry_restarts == 0 and not est.adopted
+    with pytest.raises(ValueError, match="odometry_tolerance"):
+        TimingConfig(odometry_tolerance=-1.0)
+    assert not TimingConfig(odometry_tolerance=0.5).active       # a method parameter, not a set-up one

@@ -1,5 +1,6 @@
 """The timing options of the simulated tasks (docs/MODEL.md §12): ``--latency MS[,JITTER_MS]``,
-``--image-rate HZ``, ``--drop FRACTION``, ``--command-latency MS`` and ``--predict``.
+``--image-rate HZ``, ``--drop FRACTION``, ``--command-latency MS``, ``--predict`` and (tracking)
+``--odometry-tolerance FRACTION``.
 
 Without any of them the loop is the ideal one (an immediate image every control period) and the
 results are those of the untimed loop, bit for bit.
@@ -8,7 +9,7 @@ results are those of the untimed loop, bit for bit.
 >>> p = argparse.ArgumentParser()
 >>> add_timing_options(p, "tracking")
 >>> timing_kwargs(p.parse_args(["--latency", "100,20", "--image-rate", "12", "--drop", "0.2"]))["timing"]
-TimingConfig(latency=0.1, jitter=0.02, image_rate=12.0, drop=0.2, command_latency=0.0)
+TimingConfig(latency=0.1, jitter=0.02, image_rate=12.0, drop=0.2, command_latency=0.0, odometry_tolerance=0.25)
 >>> timing_kwargs(p.parse_args([]))
 {'timing': None, 'predict': 'none'}
 """
@@ -43,6 +44,14 @@ def add_timing_options(p, command: str = "tracking"):
                  "acts; implies --kalman; --kalman with smith is kalman)")
     g.add_argument("--predict", default="none", choices=list(modes),
                    help=f"prediction of the delayed loop: {what} (default: %(default)s)")
+    if command == "tracking":
+        g.add_argument("--odometry-tolerance", type=float, default=None, metavar="FRACTION",
+                       help="delayed loop with the on-line gz estimator and the compensated odometry: the "
+                            "largest uncertainty of the predicted target motion in elevation (from the Kalman "
+                            "covariance, added up since the estimator's last sample), as a fraction of the "
+                            "estimator's threshold distance d0, beyond which its keyframe restarts at the "
+                            "frame (the gz map kept: no sample from motion it was not told correctly; "
+                            "docs/MODEL.md §12.3); 'inf' never restarts (default: 0.25)")
 
 
 def _ms(text, name, lo=0.0, hi=10_000.0) -> float:
@@ -78,5 +87,10 @@ def timing_kwargs(args) -> dict:
         kw["drop"] = float(args.drop)
     if args.command_latency is not None:
         kw["command_latency"] = _ms(args.command_latency, "--command-latency")
+    tol = getattr(args, "odometry_tolerance", None)
+    if tol is not None:
+        if math.isnan(tol) or tol < 0:
+            raise ValueError(f"--odometry-tolerance: expected a fraction of d0 ≥ 0 (inf: never restart), got {tol!r}")
+        kw["odometry_tolerance"] = float(tol)
     timing = TimingConfig(**kw) if kw else None
     return {"timing": timing if timing is not None and timing.active else None, "predict": args.predict}

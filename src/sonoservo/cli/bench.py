@@ -1,4 +1,5 @@
-"""``sonoservo bench``: time the hot paths (rendering, …) against scipy; table and JSON."""
+"""``sonoservo bench``: time the hot paths (rendering, …) against scipy; table and JSON; ``--soak``:
+a long simulated tracking run, its memory and iteration time."""
 
 from __future__ import annotations
 
@@ -20,7 +21,13 @@ def register(sub):
                     "--load runs every stage again with a CPU-bound child process pinned to another core "
                     "(started and stopped by the bench, also on errors and Ctrl-C) and adds loaded_ms, "
                     "loaded_p99_ms, loaded_1thread_ms and loaded_1thread_p99_ms beside the quiet figures "
-                    "of the same run; the report says how the load was made and the load average.")
+                    "of the same run; the report says how the load was made and the load average. "
+                    "--soak SECONDS runs instead a long simulated tracking run (the Fig. 9 motion from rest, "
+                    "25 Hz, Kalman feed-forward, on-line gz; e.g. 3600 = 90 000 iterations) and samples the "
+                    "resident memory (VmRSS of /proc/self/status) and the wall clock every --soak-every "
+                    "iterations; it prints the RSS first/last/max and growth, the median step time of the "
+                    "first and the last 10 %% of the run and its slope (ms per 10 000 iterations), and what "
+                    "the task keeps per iteration; --json writes the samples (docs/METHOD.md §8).")
     p.add_argument("--json", metavar="FILE", default=None,
                    help="also write the results (stages, machine info) to FILE as JSON")
     p.add_argument("--repeat", type=int, default=None, metavar="N",
@@ -32,7 +39,14 @@ def register(sub):
                    help="thread policy for this run (as SONOSERVO_THREADS): auto (default) or a fixed "
                         "thread count (2 on two cores: always both, the behaviour before the policy)")
     p.add_argument("--quick", action="store_true",
-                   help="small synthetic volume and few runs: a smoke test, the timings mean little")
+                   help="small synthetic volume and few runs: a smoke test, the timings mean little "
+                        "(with --soak: the small phantom and a 90×90 probe)")
+    p.add_argument("--soak", type=float, default=None, metavar="SECONDS",
+                   help="instead of the stages, a tracking run of SECONDS of simulated time (1 to 86400; "
+                        "3600: one hour, 90 000 iterations at 25 Hz, several minutes of wall time) that "
+                        "samples RSS and the iteration time (a benchmark: nothing is asserted)")
+    p.add_argument("--soak-every", type=int, default=1000, metavar="N",
+                   help="with --soak: iterations between two samples, a multiple of 25 (default: %(default)s)")
     p.set_defaults(func=run)
 
 
@@ -51,10 +65,32 @@ def run(args) -> int:
     get_thread_policy()              # a bad SONOSERVO_THREADS is refused before the timings
     if args.threads is not None:
         ThreadPolicy(args.threads)   # and so is a bad --threads
+    if args.soak is not None:
+        return _soak(args, out)
     print("sonoservo bench: timing stages …", flush=True)
     report = run_bench(repeat=args.repeat, quick=args.quick, load=args.load, threads=args.threads)
     print(format_report(report))
     if out is not None:
         write_json(out, report)
+        print(f"wrote {out}")
+    return 0
+
+
+def _soak(args, out) -> int:
+    """``--soak SECONDS``: the long tracking run (sonoservo.bench.soak), its summary and JSON."""
+    from sonoservo.bench.soak import _check, format_soak, run_soak
+    from sonoservo.tasks.results import write_json
+
+    if args.load or args.repeat is not None:
+        raise ValueError("--soak is a run of its own: without --load or --repeat")
+    try:
+        _check(args.soak, args.soak_every)
+    except ValueError as exc:
+        raise ValueError(f"--soak {args.soak:g} --soak-every {args.soak_every}: {exc}") from None
+    print(f"sonoservo bench --soak: {args.soak:g} s of simulated tracking …", flush=True)
+    rep = run_soak(args.soak, every=args.soak_every, quick=args.quick, echo=lambda s: print(s, flush=True))
+    print(format_soak(rep))
+    if out is not None:
+        write_json(out, rep)
         print(f"wrote {out}")
     return 0

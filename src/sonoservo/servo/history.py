@@ -1,6 +1,6 @@
 """What one servo iteration returns and what the servo records (docs/MODEL.md §5):
 :class:`Command` (the twist to apply, the stop reason and the step's diagnostics) and
-:class:`ServoHistory` (every step as named columns, written as CSV).
+:class:`ServoHistory` (the last steps as named columns, bounded memory, written as CSV).
 
 >>> h = ServoHistory()
 >>> len(h), "visual_error" in HISTORY_COLUMNS
@@ -15,7 +15,7 @@ import numpy as np
 
 from sonoservo.servo.stops import StopReason
 
-__all__ = ["Command", "ServoHistory", "HISTORY_COLUMNS"]
+__all__ = ["Command", "ServoHistory", "HISTORY_COLUMNS", "MAX_HISTORY_ROWS"]
 
 
 @dataclass(slots=True)
@@ -73,33 +73,69 @@ _MMDEG = np.array([1e3, 1e3, 1e3, 180 / np.pi, 180 / np.pi, 180 / np.pi])
 _TO_UNITS = np.concatenate([[1.0, 1.0, 1.0, 1.0, 1e3, 1.0, 1.0, 1.0], _MMDEG, _MMDEG, [1.0, 1.0]])
 
 
-class ServoHistory:
-    """Every step of a servo, as named columns (:data:`HISTORY_COLUMNS`, mm/deg units).
+#: rows a :class:`ServoHistory` keeps by default: the last 16 384 steps (2.9 MB; 11 min at 25 Hz)
+MAX_HISTORY_ROWS = 1 << 14
 
-    Rows are stored in SI in one growing array (amortised O(1) per step) and converted to the
-    columns' units when read: ``history["visual_error"]`` is a column, ``len(history)`` the
-    number of steps, :meth:`to_csv` writes them.
+
+class ServoHistory:
+    """The last steps of a servo, as named columns (:data:`HISTORY_COLUMNS`, mm/deg units).
+
+    Rows are stored in SI in one array (amortised O(1) per step) and converted to the columns'
+    units when read: ``history["visual_error"]`` is a column, ``len(history)`` the number of rows
+    kept, :meth:`to_csv` writes them. The memory is bounded: at most ``max_rows`` rows are kept
+    (default :data:`MAX_HISTORY_ROWS`, 176 bytes a row); when full, the older half is discarded
+    (``dropped`` counts the discarded rows, ``total`` every step appended), so that a servo that
+    runs for hours (tracking, the live loop) keeps a flat memory. ``max_rows=None``: unbounded.
 
     >>> h = ServoHistory()
     >>> len(h), h.columns[:3]
     (0, ('iteration', 'visual_error', 'correlation'))
+    >>> h = ServoHistory(capacity=2, max_rows=4)
+    >>> cmd = Command(np.zeros(6), None, "", 1.0, 1.0, 1.0, 0.0, 0.0, False, False, np.zeros(6), 0)
+    >>> for k in range(7):
+    ...     cmd.iteration = k; h.append(cmd)
+    >>> h["iteration"].tolist(), h.dropped, h.total
+    ([4.0, 5.0, 6.0], 4, 7)
     """
 
     columns = HISTORY_COLUMNS
 
-    def __init__(self, capacity: int = 1024):
-        self._a = np.zeros((max(int(capacity), 1), len(HISTORY_COLUMNS)))
+    def __init__(self, capacity: int = 1024, max_rows: int | None = MAX_HISTORY_ROWS):
+        if max_rows is not None and not (isinstance(max_rows, (int, np.integer)) and max_rows >= 2):
+            raise ValueError(f"max_rows must be an integer ≥ 2 (or None: unbounded), got {max_rows!r}")
+        self.max_rows = None if max_rows is None else int(max_rows)
+        cap = max(int(capacity), 1)
+        self._a = np.zeros((cap if self.max_rows is None else min(cap, self.max_rows), len(HISTORY_COLUMNS)))
         self._n = 0
+        self.dropped = 0
 
     def __len__(self) -> int:
         return self._n
 
+    @property
+    def total(self) -> int:
+        """Steps appended since the last :meth:`clear` (kept + dropped)."""
+        return self._n + self.dropped
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the row storage (allocated, kept or not)."""
+        return int(self._a.nbytes)
+
     def clear(self) -> None:
         self._n = 0
+        self.dropped = 0
 
     def append(self, cmd: Command) -> None:
         if self._n == len(self._a):
-            self._a = np.concatenate([self._a, np.zeros_like(self._a)])
+            if self.max_rows is not None and self._n >= self.max_rows:   # full: keep the newer half
+                half = self._n // 2
+                self._a[: self._n - half] = self._a[half: self._n]
+                self._n -= half
+                self.dropped += half
+            else:
+                grow = len(self._a) if self.max_rows is None else min(len(self._a), self.max_rows - len(self._a))
+                self._a = np.concatenate([self._a, np.zeros((grow, self._a.shape[1]))])
         r = self._a[self._n]
         r[:8] = (cmd.iteration, cmd.visual_error, cmd.correlation, cmd.condition, cmd.sigma, cmd.outside,
                  cmd.open_loop, cmd.saturated)

@@ -279,6 +279,30 @@ class TargetVelocityKalman:
             return np.zeros(6)
         return self._extrapolate(float(t) - self.t if self.t is not None else 0.0)
 
+    def velocity_std_at(self, t: float) -> np.ndarray:
+        """Standard deviation (6,) of the model's velocity predicted at time ``t`` (s) from the
+        last :meth:`update_at` (m/s, rad/s): √[F(h) P F(h)ᵀ + Q(h)]₀₀ with h = t − t_state
+        (h < 0: the filtered variance); ``inf`` before any measurement. It measures how well the
+        target's motion is known where no frame has been seen yet (docs/MODEL.md §12: the
+        compensated odometry of the on-line estimator is trusted only when this is small).
+
+        >>> kf = TargetVelocityKalman(0.04, q=1e-2, r=1e-6)
+        >>> bool(np.isinf(kf.velocity_std_at(0.0)).all())
+        True
+        >>> kf.update_at(0.0, np.zeros(6)); kf.update_at(0.1, np.zeros(6))
+        >>> s1, s2 = kf.velocity_std_at(0.15)[0], kf.velocity_std_at(0.4)[0]
+        >>> bool(0 < s1 < s2)                          # the further ahead, the less known
+        True
+        """
+        if not self.initialized:
+            return np.full(6, np.inf)
+        h = float(t) - (self.t if self.t is not None else float(t))
+        if h <= 0:
+            return np.sqrt(np.maximum(self.P[:, 0, 0], 0.0))
+        F, Q = self._transition(h)
+        P = F @ self.P @ F.T + Q
+        return np.sqrt(np.maximum(P[:, 0, 0], 0.0))
+
     def _extrapolate(self, h: float) -> np.ndarray:
         """The model's velocity h seconds after the state: v + h a (+ h²/2 j)."""
         v = self.x[:, 0].copy()
@@ -391,6 +415,7 @@ class DelayPredictor:
         if self.kalman is not None:
             self.kalman.reset()
         self.n = 0
+        self.n_measured = 0      # measurements the filter took (measure)
         self.delay_sum = 0.0
         self.delay_max = 0.0
 
@@ -401,7 +426,9 @@ class DelayPredictor:
     def measure(self, t_prev: float, t_img: float, v_meas) -> None:
         """A target-twist measurement averaged over [t_prev, t_img] (two frames' times)."""
         if self.kalman is not None and t_img > t_prev:
+            n = self.kalman.n_updates
             self.kalman.update_at(0.5 * (t_prev + t_img), v_meas)
+            self.n_measured += self.kalman.n_updates > n
 
     def terms(self, t_img: float, t_act: float, probe_motion, gain: float):
         """(v̂_target at the time the command acts, the delay correction −λ(Δp − τ v̂_mid)), (6,) each."""
@@ -420,7 +447,8 @@ class DelayPredictor:
         return ff, -float(gain) * (dp - tau * v_mid)
 
     def report(self) -> dict:
-        """result.json's record: the prediction horizon t_act − t_img it measured (ms)."""
-        return {"predicted": self.n, "compensate": self.compensate,
+        """result.json's record: the commands predicted, the filter's measurements and the prediction
+        horizon t_act − t_img it measured (ms)."""
+        return {"predicted": self.n, "measurements": self.n_measured, "compensate": self.compensate,
                 "mean_horizon_ms": round(self.delay_sum / max(self.n, 1) * 1e3, 4),
                 "max_horizon_ms": round(self.delay_max * 1e3, 4)}

@@ -51,6 +51,12 @@ class TimingConfig:
     image_rate : frames per second of the scanner (Hz, > 0); None: one frame per control tick.
     drop : fraction of the frames that never arrive, in [0, 1).
     command_latency : delay (s) from a command sent to the robot to the time it acts, ≥ 0.
+    odometry_tolerance : a parameter of the method, not of the set-up (it does not make the
+        timing ``active``): with the compensated odometry of the on-line gz estimator
+        (docs/MODEL.md §12.3), the largest uncertainty of the predicted target motion in
+        elevation, accumulated since the estimator's keyframe, as a fraction of its threshold
+        distance d0, ≥ 0 (default 0.25: a sample's gz wrong by at most about 25 %); beyond it the
+        keyframe restarts at the frame, keeping the gz map. ``math.inf``: never restart.
 
     >>> TimingConfig().active, TimingConfig(latency=0.1).active
     (False, True)
@@ -65,6 +71,7 @@ class TimingConfig:
     image_rate: float | None = None
     drop: float = 0.0
     command_latency: float = 0.0
+    odometry_tolerance: float = 0.25
 
     def __post_init__(self):
         for name in ("latency", "jitter", "command_latency"):
@@ -76,6 +83,9 @@ class TimingConfig:
             raise ValueError(f"image_rate must be in [0.01, 10000] Hz (or None: one frame per control tick), got {r!r}")
         if not (isinstance(self.drop, (int, float)) and 0 <= self.drop < 1):
             raise ValueError(f"drop must be a fraction in [0, 1), got {self.drop!r}")
+        tol = self.odometry_tolerance
+        if not (isinstance(tol, (int, float)) and not math.isnan(tol) and tol >= 0):
+            raise ValueError(f"odometry_tolerance must be a fraction of d0 ≥ 0 (inf: never restart), got {tol!r}")
 
     @property
     def active(self) -> bool:
@@ -87,7 +97,8 @@ class TimingConfig:
         """result.json's record of the settings (ms, Hz)."""
         return {"latency_ms": self.latency * 1e3, "jitter_ms": self.jitter * 1e3,
                 "image_rate_hz": self.image_rate, "drop": self.drop,
-                "command_latency_ms": self.command_latency * 1e3}
+                "command_latency_ms": self.command_latency * 1e3,
+                "odometry_tolerance": self.odometry_tolerance if math.isfinite(self.odometry_tolerance) else None}
 
 
 @dataclass(frozen=True, slots=True)

@@ -14,6 +14,7 @@ a snapshot of the probe at each acquisition time.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -22,7 +23,7 @@ from sonoservo.servo.kalman import DelayPredictor
 from sonoservo.servo.servo import Command
 from sonoservo.sim.timing import PREDICT_MODES, CommandQueue, ImageTimeline, TimingConfig
 
-__all__ = ["TimedDriver", "make_predictor", "check_timing", "timing_report", "overshoot", "tracking_tick"]
+__all__ = ["TimedDriver", "make_predictor", "hand_over_time", "check_timing", "timing_report", "overshoot", "tracking_tick"]
 
 
 def check_timing(timing, predict: str, force: float, modes=PREDICT_MODES):
@@ -69,6 +70,8 @@ class TimedDriver:
         self.v = np.zeros(6)
         self.cmd = None
         self.frame = None
+        self.odometry_restarts = 0   # keyframe restarts of the on-line estimator (_gate_odometry)
+        self._odo_sigma, self._n_samples, self._xy_rms = 0.0, -1, None
         self._advance(t0)
 
     def _advance(self, t1: float) -> None:
@@ -87,6 +90,35 @@ class TimedDriver:
                 return
             for f in tl.acquire_until(ta):
                 self._snap[f.index] = self.carrier.pose().copy()
+
+    def _gate_odometry(self, kf, t0: float, t1: float) -> None:
+        """The compensated odometry's trust (docs/MODEL.md §12.3): the uncertainty of the predicted
+        target motion over [t0, t1] in elevation, σ_z' = Δ·√(σ_vz² + (y_rms σ_ωx)² + (x_rms σ_ωy)²)
+        (m; x_rms, y_rms the RMS ROI coordinates), is added up since the on-line estimator's last
+        sample (systematic: linearly); beyond ``odometry_tolerance``·d0 the estimator's keyframe
+        restarts at this frame (its gz map kept, no sample from motion it was not told
+        correctly) and ``odometry_restarts`` counts it."""
+        est = getattr(self.servo.sensor, "estimator", None)
+        if est is None or not hasattr(est, "adopt") or not math.isfinite(self.timing.odometry_tolerance):
+            return
+        if self._xy_rms is None:
+            sx, sy = self.servo.sensor.x, self.servo.sensor.y
+            self._xy_rms = (float(np.sqrt(np.mean(np.square(sx, dtype=float)))),
+                            float(np.sqrt(np.mean(np.square(sy, dtype=float)))))
+        if est.n_samples != self._n_samples:      # a sample was taken: the keyframe moved there
+            self._odo_sigma, self._n_samples = 0.0, est.n_samples
+        sd = kf.velocity_std_at(0.5 * (t0 + t1)) if kf is not None else np.full(6, np.inf)
+        xr, yr = self._xy_rms
+        self._odo_sigma += (t1 - t0) * math.sqrt(sd[2] ** 2 + (yr * sd[3]) ** 2 + (xr * sd[4]) ** 2)
+        if self._odo_sigma > self.timing.odometry_tolerance * est.d0:
+            if hasattr(est, "rekey"):    # the next image is the keyframe; gz and the samples kept
+                est.rekey()
+            else:                        # an estimator without rekey: samples and keyframe dropped
+                n = est.n_samples
+                est.adopt(est.gz.copy())
+                est.n_samples = n        # (samples taken so far: the servo's open-loop test reads it)
+            self._odo_sigma = 0.0
+            self.odometry_restarts += 1
 
     def probe_motion(self, T_img_ee, t: float, t_act: float) -> np.ndarray:
         """(6,) probe motion from the image's pose to its predicted pose at t_act (image frame):
@@ -117,6 +149,7 @@ class TimedDriver:
                     kf = getattr(servo.predictor, "kalman", None)
                     v_t = kf.estimate_at(0.5 * (tp + f.t_acq)) if kf is not None else servo.feedforward
                     odo = odo @ se3.exp_twist(-span * v_t)
+                    self._gate_odometry(kf, tp, f.t_acq)
             if self.acquisition is not None:
                 self.acquisition(f.t_acq, T_ee)
             cmd = servo.step(self.image_pose(f.t_acq, T_ee), odometry=odo, applied_twist=applied,
@@ -140,6 +173,19 @@ class TimedDriver:
             return Command(self.v.copy(), None, "", nan, nan, nan, self.servo.sensor.sigma, 0.0, False, False,
                            np.zeros(6), k)
         return dataclasses.replace(self.cmd, twist=self.v.copy(), feedforward=self.servo.feedforward.copy())
+
+
+def hand_over_time(servo, t_prev: float) -> bool:
+    """Give the servo the acquisition time ``t_prev`` (s) of the last untimed image (the on-line
+    estimator's open-loop start) so that its first timed step measures the target twist over
+    [t_prev, t_img], as the untimed loop does at its first closed-loop step: the filter then starts
+    from two measurements (the tissue at rest during the start, then the first interval) instead
+    of one, and knows the target's acceleration one frame earlier (docs/MODEL.md §12.3). Returns
+    whether it was given (False: the servo already has a frame time, or keeps none)."""
+    if getattr(servo, "_has_prev", False) and getattr(servo, "_t_prev", 0.0) is None:
+        servo._t_prev = float(t_prev)   # the servo's own record of its previous frame's time
+        return True
+    return False
 
 
 def tracking_tick(run, t: float, T_ee, M_prev, v_prev):
@@ -168,6 +214,7 @@ def tracking_tick(run, t: float, T_ee, M_prev, v_prev):
                                  acquisition=lambda ta, Te: run.sensor.set_acquisition(max(ta, 0.0), None, None))
         if M_prev is not None:   # the last image of the open-loop start, one period before
             run.driver.prev = (t - cfg.period, T_ee @ se3.exp_twist(-cfg.period * np.asarray(v_prev)), M_prev)
+            hand_over_time(run.servo, t - cfg.period)
     drv = run.driver
     k = run.servo.k
     drv.tick(t)
@@ -182,6 +229,8 @@ def timing_report(driver: TimedDriver | None, timing, predict: str) -> dict:
     rep = {**timing.to_dict(), "predict": predict}
     if driver is not None:
         rep.update(driver.timeline.report())
+        if driver.compensated:
+            rep["odometry_restarts"] = driver.odometry_restarts
         pr = driver.servo.predictor
         if isinstance(pr, DelayPredictor):
             rep["prediction"] = pr.report()
