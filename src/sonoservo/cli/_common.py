@@ -544,12 +544,13 @@ def write_interrupted(out, command: str, t0=None, columns=None, **fields) -> dic
 
 
 def write_trace(path, columns, rows):
-    """trace.csv: a header line of ``columns``, then one line per row (``%.6g``), written atomically
-    (a temporary file in the same folder, then ``os.replace``)."""
+    """trace.csv: a header line of ``columns``, then one line per row (``%.15g``: an epoch timestamp
+    of a live run, ~1.7e9 s, keeps its microseconds), written atomically (a temporary file in
+    the same folder, then ``os.replace``)."""
     header = ",".join(columns)
     a = np.asarray(rows, dtype=float).reshape(-1, len(columns))
     with atomic_open(path) as f:
-        np.savetxt(f, a, delimiter=",", header=header, comments="", fmt="%.6g")
+        np.savetxt(f, a, delimiter=",", header=header, comments="", fmt="%.15g")
 
 
 class Progress:
