@@ -1,5 +1,5 @@
 """The soak benchmark: a long simulated tracking run that checks memory and iteration time
-(``sonoservo bench --soak SECONDS``; docs/METHOD.md §8).
+(``sonoservo bench --soak SECONDS``; docs/METHOD.md §8.2).
 
 :func:`run_soak` runs the tracking task of the paper's Fig. 9 (the sinusoidal motion, 25 Hz, the
 Kalman feed-forward, the on-line gz estimator) for ``seconds`` of *simulated* time, e.g. 3600 s

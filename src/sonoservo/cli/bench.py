@@ -27,7 +27,7 @@ def register(sub):
                     "resident memory (VmRSS of /proc/self/status) and the wall clock every --soak-every "
                     "iterations; it prints the RSS first/last/max and growth, the median step time of the "
                     "first and the last 10 %% of the run and its slope (ms per 10 000 iterations), and what "
-                    "the task keeps per iteration; --json writes the samples (docs/METHOD.md §8).")
+                    "the task keeps per iteration; --json writes the samples (docs/METHOD.md §8.2).")
     p.add_argument("--json", metavar="FILE", default=None,
                    help="also write the results (stages, machine info) to FILE as JSON")
     p.add_argument("--repeat", type=int, default=None, metavar="N",
