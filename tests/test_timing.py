@@ -360,3 +360,20 @@ def test_odometry_gate_off_with_an_infinite_tolerance():
     with pytest.raises(ValueError, match="odometry_tolerance"):
         TimingConfig(odometry_tolerance=-1.0)
     assert not TimingConfig(odometry_tolerance=0.5).active       # a method parameter, not a set-up one
+
+
+def test_odometry_tolerance_option():
+    import argparse
+
+    from sonoservo.cli._timing import add_timing_options, timing_kwargs
+
+    p = argparse.ArgumentParser()
+    add_timing_options(p, "tracking")
+    tm = timing_kwargs(p.parse_args(["--image-rate", "10", "--odometry-tolerance", "inf"]))["timing"]
+    assert tm.odometry_tolerance == float("inf") and tm.to_dict()["odometry_tolerance"] is None
+    assert timing_kwargs(p.parse_args(["--image-rate", "10"]))["timing"].odometry_tolerance == 0.25
+    with pytest.raises(ValueError, match="--odometry-tolerance"):
+        timing_kwargs(p.parse_args(["--image-rate", "10", "--odometry-tolerance", "-0.1"]))
+    q = argparse.ArgumentParser()
+    add_timing_options(q, "positioning")                  # positioning has no on-line tracking odometry
+    assert "odometry_tolerance" not in vars(q.parse_args([]))
