@@ -259,4 +259,18 @@ def test_bench_soak_bad_options(capsys):
     assert main(["bench", "--soak", "0.5"]) == 2
     assert main(["bench", "--soak", "60", "--soak-every", "30"]) == 2
     assert main(["bench", "--soak", "60", "--load"]) == 2
+    assert main(["bench", "--quick", "--drop", "0.2"]) == 2          # timing options: with --soak only
     assert "--soak" in capsys.readouterr().err
+
+
+def test_bench_soak_runs_the_delayed_loop(tmp_path):
+    from sonoservo.cli import main
+
+    out = tmp_path / "dsoak.json"
+    assert main(["bench", "--soak", "8", "--soak-every", "25", "--quick", "--image-rate", "10", "--drop", "0.2",
+                 "--predict", "kalman", "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    t = rep["timing"]
+    assert rep["predict"] == "kalman" and t["image_rate_hz"] == 10.0 and t["drop"] == 0.2
+    assert t["frames_dropped"] > 0 and t["frames_used"] < rep["iterations"]
+    assert len(rep["samples"]["rss_mib"]) >= 8

@@ -77,11 +77,12 @@ def _check(seconds, every):
 
 
 def run_soak(seconds: float = 3600.0, every: int = 1000, quick: bool = False, volume=None,
-             config=None, echo=None) -> dict:
+             config=None, echo=None, timing=None, predict: str = "none") -> dict:
     """Run the soak (module docstring) for ``seconds`` of simulated time (s, 1 to 86 400) with a
     sample every ``every`` iterations (a multiple of 25: the task's progress calls). ``quick``: the
-    small phantom and a 90×90 probe (a smoke test); ``volume``/``config`` (a TrackingConfig whose
-    duration is replaced) override the defaults; ``echo(text)`` prints the progress. Returns the
+    small phantom and a 90×90 probe (a smoke test); ``timing`` (a TimingConfig) and ``predict``:
+    the delayed loop (docs/MODEL.md §12); ``volume``/``config`` (a TrackingConfig whose duration is
+    replaced) override the defaults; ``echo(text)`` prints the progress. Returns the
     JSON-ready report: ``samples`` (iteration, rss_mib, wall_s, loop_ms, cpu_ms), ``rss_mib``
     (first, last, max, growth), ``iteration_ms`` (the trace's step time), ``loop_ms`` (wall clock
     per iteration between samples) and ``cpu_ms`` (CPU time per iteration between samples): first
@@ -101,7 +102,7 @@ def run_soak(seconds: float = 3600.0, every: int = 1000, quick: bool = False, vo
     _check(seconds, every)
     seconds = float(seconds)
     if config is None:
-        config = TrackingConfig(motion=SOAK_MOTION, kalman=True,
+        config = TrackingConfig(motion=SOAK_MOTION, kalman=True, timing=timing, predict=predict,
                                 **({"probe_model": Probe2D(width=90, height=90, roi_size=(60, 80))}
                                    if quick else {}))
     cfg = dataclasses.replace(config, duration=seconds)
@@ -145,6 +146,7 @@ def run_soak(seconds: float = 3600.0, every: int = 1000, quick: bool = False, vo
         "kind": "soak", "simulated_s": seconds, "period_s": cfg.period, "iterations": int(r.iterations),
         "sample_every": every, "quick": bool(quick), "wall_s": round(wall, 3),
         "motion": repr(cfg.motion), "gradient": cfg.features.gradient, "kalman": bool(cfg.kalman),
+        "timing": r.extra.get("timing"), "predict": cfg.predict,
         "samples": samples,
         "rss_mib": {"first": float(rss[0]), "last": float(rss[-1]), "max": float(rss.max()),
                     "growth": round(float(rss[-1] - rss[0]), 3),
@@ -169,7 +171,11 @@ def format_soak(rep: dict) -> str:
     rs, it, lp = rep["rss_mib"] or {}, rep["iteration_ms"], rep["loop_ms"]
     st, tk = rep["stores"], rep["tracking"]
     key = "slope_per_10000_iterations" if "slope_per_10000_iterations" in it else None
-    lines = [f"soak: {rep['simulated_s']:g} s simulated, {rep['iterations']} iterations at "
+    tm = rep.get("timing")
+    delayed = "" if not tm else (f" (delayed loop: {tm['latency_ms']:g} ms latency, image rate "
+                                 f"{tm['image_rate_hz'] or 1 / rep['period_s']:g} Hz, drop {tm['drop']:g}, "
+                                 f"predict {rep['predict']})")
+    lines = [f"soak{delayed}: {rep['simulated_s']:g} s simulated, {rep['iterations']} iterations at "
              f"{1 / rep['period_s']:g} Hz in {rep['wall_s']:.0f} s of wall time ({len(rep['samples']['iteration'])} samples, "
              f"every {rep['sample_every']} iterations)"]
     if rs:

@@ -27,7 +27,8 @@ def register(sub):
                     "resident memory (VmRSS of /proc/self/status) and the wall clock every --soak-every "
                     "iterations; it prints the RSS first/last/max and growth, the median step time of the "
                     "first and the last 10 %% of the run and its slope (ms per 10 000 iterations), and what "
-                    "the task keeps per iteration; --json writes the samples (docs/METHOD.md §8.2).")
+                    "the task keeps per iteration; --json writes the samples; the timing options run the "
+                    "delayed loop instead (e.g. --image-rate 10 --drop 0.2 --predict kalman; docs/METHOD.md §8.2).")
     p.add_argument("--json", metavar="FILE", default=None,
                    help="also write the results (stages, machine info) to FILE as JSON")
     p.add_argument("--repeat", type=int, default=None, metavar="N",
@@ -47,6 +48,9 @@ def register(sub):
                         "samples RSS and the iteration time (a benchmark: nothing is asserted)")
     p.add_argument("--soak-every", type=int, default=1000, metavar="N",
                    help="with --soak: iterations between two samples, a multiple of 25 (default: %(default)s)")
+    from sonoservo.cli._timing import add_timing_options
+
+    add_timing_options(p, "tracking")   # with --soak: the delayed loop (e.g. --image-rate 10 --drop 0.2)
     p.set_defaults(func=run)
 
 
@@ -65,8 +69,14 @@ def run(args) -> int:
     get_thread_policy()              # a bad SONOSERVO_THREADS is refused before the timings
     if args.threads is not None:
         ThreadPolicy(args.threads)   # and so is a bad --threads
+    from sonoservo.cli._timing import timing_kwargs
+
+    tkw = timing_kwargs(args)
     if args.soak is not None:
-        return _soak(args, out)
+        return _soak(args, out, tkw)
+    if tkw["timing"] is not None or tkw["predict"] != "none":
+        raise ValueError("the timing options (--latency, --image-rate, --drop, --command-latency, --predict) "
+                         "apply to --soak only")
     print("sonoservo bench: timing stages …", flush=True)
     report = run_bench(repeat=args.repeat, quick=args.quick, load=args.load, threads=args.threads)
     print(format_report(report))
@@ -76,8 +86,9 @@ def run(args) -> int:
     return 0
 
 
-def _soak(args, out) -> int:
-    """``--soak SECONDS``: the long tracking run (sonoservo.bench.soak), its summary and JSON."""
+def _soak(args, out, timing: dict) -> int:
+    """``--soak SECONDS``: the long tracking run (sonoservo.bench.soak), its summary and JSON;
+    ``timing``: the delayed loop's TimingConfig and predict mode (cli._timing.timing_kwargs)."""
     from sonoservo.bench.soak import _check, format_soak, run_soak
     from sonoservo.tasks.results import write_json
 
@@ -88,7 +99,8 @@ def _soak(args, out) -> int:
     except ValueError as exc:
         raise ValueError(f"--soak {args.soak:g} --soak-every {args.soak_every}: {exc}") from None
     print(f"sonoservo bench --soak: {args.soak:g} s of simulated tracking …", flush=True)
-    rep = run_soak(args.soak, every=args.soak_every, quick=args.quick, echo=lambda s: print(s, flush=True))
+    rep = run_soak(args.soak, every=args.soak_every, quick=args.quick, echo=lambda s: print(s, flush=True),
+                   **timing)
     print(format_soak(rep))
     if out is not None:
         write_json(out, rep)
