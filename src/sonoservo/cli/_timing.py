@@ -23,9 +23,10 @@ __all__ = ["add_timing_options", "timing_kwargs"]
 _PREDICT = {"positioning": ("none", "smith"), "tracking": ("none", "smith", "kalman")}
 
 
-def add_timing_options(p, command: str = "tracking"):
-    """The timing option group of ``command`` ('positioning' or 'tracking')."""
-    g = p.add_argument_group("timing of the set-up (docs/MODEL.md §12)")
+def add_timing_options(p, command: str = "tracking", predict: bool = True, description: str | None = None):
+    """The timing option group of ``command`` ('positioning' or 'tracking'); without ``predict``
+    the conditions only (no --predict: a command that compares the prediction modes itself)."""
+    g = p.add_argument_group("timing of the set-up (docs/MODEL.md §12)", description)
     g.add_argument("--latency", default=None, metavar="MS[,JITTER_MS]",
                    help="image latency from acquisition to the controller, ms, with an optional random "
                         "extra uniform in [0, JITTER_MS) (e.g. 100 or 100,20; default: none)")
@@ -36,6 +37,8 @@ def add_timing_options(p, command: str = "tracking"):
                    help="fraction of the frames that never arrive, in [0, 1) (seeded by --seed; default: 0)")
     g.add_argument("--command-latency", type=float, default=None, metavar="MS",
                    help="delay from a command sent to the robot to the time it acts, ms (default: 0)")
+    if not predict:
+        return
     modes = _PREDICT[command]
     what = ("none (the image is taken as current; the last command is held without a new frame), "
             "smith (the error propagated by the probe's own motion since the image)")
@@ -93,4 +96,5 @@ def timing_kwargs(args) -> dict:
             raise ValueError(f"--odometry-tolerance: expected a fraction of d0 ≥ 0 (inf: never restart), got {tol!r}")
         kw["odometry_tolerance"] = float(tol)
     timing = TimingConfig(**kw) if kw else None
-    return {"timing": timing if timing is not None and timing.active else None, "predict": args.predict}
+    return {"timing": timing if timing is not None and timing.active else None,
+            "predict": getattr(args, "predict", "none")}

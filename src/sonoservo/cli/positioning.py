@@ -161,7 +161,8 @@ def write_outputs(res, sensor, out: Path, video=None, period=0.04, t0=None, reco
     t = res.time_s
     sig = res.column("sigma_mm")
     online = res.extra.get("probe") == "2d" and res.extra.get("gradient") == "online"
-    marks = [(t[k], f"σ {sig[k - 1]:g} → {sig[k]:g} mm" + (", gz re-initialised" if online else ""))
+    gz = ", gz re-initialised" if res.extra.get("c2f_online") == "restart" else ", gz carried"
+    marks = [(t[k], f"σ {sig[k - 1]:g} → {sig[k]:g} mm" + (gz if online else ""))
              for k in np.flatnonzero(np.diff(sig)) + 1]
     plots.plot_visual_error(t, res.visual_errors, out / "visual_error.png",
                             title=f"Visual error ({res.reason.value})", marks=marks)

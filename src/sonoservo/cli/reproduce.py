@@ -41,11 +41,10 @@ def register(sub):
     p.add_argument("--far", default="30,30", metavar="MM,DEG",
                    help="far experiment: per-axis bound of the random starts, mm and degrees "
                         "(default: %(default)s)")
-    add_timing_options(p, "tracking")
-    g = p._action_groups[-1]
-    g.description = ("timing experiment: given, these replace its default conditions (100 ms latency; "
-                     "10 Hz images with 20 % dropped) by one; --predict is not used (each case runs "
-                     "without and with the prediction)")
+    add_timing_options(p, "tracking", predict=False,
+                       description="timing experiment: given, these replace its default conditions (100 ms "
+                                   "latency; 10 Hz images with 20 % dropped) by one; each case runs without "
+                                   "and with the prediction")
     p.set_defaults(func=run)
 
 

@@ -428,7 +428,7 @@ class _Loop:
 def _extra(cfg, geometry, floors, contact, T_des, pose0, loop=None) -> dict:
     """result.json's fields of a positioning run beside the outcome: its settings and floors."""
     fc = cfg.features
-    return {"probe": cfg.probe, "probe_geometry": geometry, "gradient": fc.gradient,
+    return {"probe": cfg.probe, "probe_geometry": geometry, "gradient": fc.gradient, "c2f_online": fc.c2f_online,
             "matrix": cfg.control.matrix, "law": cfg.control.law,
             "gain": cfg.control.gain, "period_s": cfg.period, "smoothing_mm": [s * 1e3 for s in fc.smoothing],
             "prefilter": fc.prefilter, "noise_floor": floors[0], "robot": cfg.robot, "odometry": cfg.odometry,
