@@ -277,10 +277,12 @@ def test_long_delayed_tracking_keeps_a_flat_memory(phantom):
 
 # -- low image rates: the hand-over and the compensated odometry's trust (docs/MODEL.md §12.3) ----
 def test_hand_over_time_only_fills_a_missing_frame_time():
+    from sonoservo.servo.servo import IntensityServo
     from sonoservo.tasks.timed import hand_over_time
 
-    class S:
+    class S:   # the servo's state that IntensityServo.hand_over reads
         _has_prev, _t_prev = True, None
+        hand_over = IntensityServo.hand_over
     s = S()
     assert hand_over_time(s, -0.04) and s._t_prev == -0.04
     assert not hand_over_time(s, 1.0) and s._t_prev == -0.04        # a frame time is kept

@@ -532,6 +532,16 @@ class IntensityServo:
         return saturate(self._v_fb + self._timed_terms(act_time, probe_motion), cc.max_linear_speed,
                         cc.max_angular_speed)
 
+    def hand_over(self, image_time: float) -> bool:
+        """Give the first timed step the acquisition time (s) of the last untimed frame (the
+        on-line estimator's open-loop start), so that it measures the target twist over the
+        interval since that frame (docs/MODEL.md §12.3). Returns whether it was taken (False:
+        the servo already has a frame time, or has no previous frame)."""
+        if self._has_prev and getattr(self, "_t_prev", None) is None:
+            self._t_prev = float(image_time)
+            return True
+        return False
+
     def _closed_loop_stops(self, k, C, rho, v) -> tuple[StopReason | None, str]:
         """The task's stop tests after a closed-loop step: (reason or None, message)."""
         st = self.cfg.stop

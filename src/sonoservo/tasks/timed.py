@@ -182,12 +182,7 @@ def hand_over_time(servo, t_prev: float) -> bool:
     from two measurements (the tissue at rest during the start, then the first interval) instead
     of one, and knows the target's acceleration one frame earlier (docs/MODEL.md §12.3). Returns
     whether it was given (False: the servo already has a frame time, or keeps none)."""
-    if callable(getattr(servo, "hand_over", None)):   # a servo with the public call
-        return bool(servo.hand_over(float(t_prev)))
-    if getattr(servo, "_has_prev", False) and getattr(servo, "_t_prev", 0.0) is None:
-        servo._t_prev = float(t_prev)   # the servo's own record of its previous frame's time
-        return True
-    return False
+    return bool(servo.hand_over(float(t_prev)))
 
 
 def tracking_tick(run, t: float, T_ee, M_prev, v_prev):
