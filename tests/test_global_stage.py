@@ -208,3 +208,56 @@ def test_positioning_cli_with_a_prior_volume_or_a_search(tmp_path, prior, capsys
     assert main(["positioning", *small, "--search", "--prior-volume", str(pv), "--out", str(tmp_path / "b")]) == 2
     assert main(["positioning", "--probe", "matrix", "--search", "--out", str(tmp_path / "m")]) == 2
     assert "Traceback" not in capsys.readouterr().err
+
+
+class _WrongFirst(SliceRegistration):
+    """A registration whose best pose is wrong (one of its coarse candidates is right): the prior
+    is the rendering volume itself, so the true pose of an image is its pose in F_v."""
+
+    def __init__(self, truth, wrong):
+        self.truth, self.wrong, self.calls = truth, wrong, []
+
+    def register(self, image, pixel_size, T_init=None, coarse=None):
+        from sonoservo.servo.registration import RegistrationResult
+
+        self.calls.append(coarse)
+        if coarse is False:              # refinement from a candidate: that candidate
+            pose = np.asarray(T_init, float)
+        elif np.allclose(image, _image(self.vol, np.eye(4))):
+            pose = np.eye(4)             # the desired image, at the volume's centre
+        else:
+            pose = self.wrong
+        cands = np.stack([self.wrong, self.wrong @ se3.pose_from_mm_deg([0.5, 0, 0, 0, 0, 0]), self.truth])
+        return RegistrationResult(pose, 0.5, cands, np.full(3, 0.5), 1, (1e-3,), {})
+
+
+def test_a_discarded_registration_tries_the_other_candidates(vol):
+    """The best registration is 15 mm / 20° wrong: the check discards its move, the other coarse
+    candidates are refined and tried in turn (one refining to the pose already tried is skipped),
+    and the right one is kept; every move made, there and back, is in the motion time. Without
+    the cascade (a single candidate) the probe stays at the start."""
+    from sonoservo.tasks.global_stage import global_start
+    from sonoservo.tasks.positioning import PositioningConfig
+
+    e0 = (4.0, -3.0, 5.0, 6.0, -5.0, 4.0)
+    cfg = PositioningConfig.from_mm_deg(e0, probe_model=PROBE)
+    T0 = se3.pose_from_mm_deg(e0)
+    reg = _WrongFirst(truth=T0, wrong=se3.pose_from_mm_deg([-15, 10, -8, 20, -15, 10]))
+    reg.vol = vol
+    new, info = global_start(vol, cfg, prior=reg)
+    assert info["kept"] and len(info["alternatives"]) == 1        # the near-duplicate was skipped
+    assert np.abs(np.asarray(new.initial_error)).max() < 3e-4        # at the desired pose (the servo's tol)
+    assert info["motion_time_s"] > 2 * 3.0                            # the wrong move, back, then the right one
+    assert reg.calls.count(False) == 3
+
+    class _One(_WrongFirst):
+        def register(self, image, pixel_size, T_init=None, coarse=None):
+            r = super().register(image, pixel_size, T_init, coarse)
+            r.candidates = r.candidates[:1]
+            return r
+
+    one = _One(truth=T0, wrong=reg.wrong)
+    one.vol = vol
+    new1, info1 = global_start(vol, cfg, prior=one)
+    assert not info1["kept"] and info1["alternatives"] == []
+    assert np.allclose(np.asarray(new1.initial_error), np.asarray(cfg.initial_error))

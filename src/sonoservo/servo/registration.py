@@ -276,9 +276,10 @@ class SliceRegistration:
             out.append(max(finest, out[-1] // 2))
         return out
 
-    def register(self, image, pixel_size, T_init=None) -> RegistrationResult:
+    def register(self, image, pixel_size, T_init=None, coarse: bool | None = None) -> RegistrationResult:
         """The pose of ``image`` (H, W) grey levels, pixels of ``pixel_size`` (s_x, s_y) m, in the
-        prior's F_v; ``T_init`` (4×4) starts the refinement when the coarse search is off."""
+        prior's F_v; ``T_init`` (4×4) starts the refinement when the coarse search is off
+        (``coarse``: None = the config's ``coarse``, False = refine from ``T_init`` only)."""
         img = np.asarray(image, np.float64)
         if img.ndim != 2 or min(img.shape) < 4 or not np.all(np.isfinite(img)):
             raise ValueError(f"image must be a finite 2-D array of at least 4×4 pixels, got shape {img.shape}")
@@ -289,7 +290,7 @@ class SliceRegistration:
         facs = self.factors(img.shape, px)
         pix = tuple(f * max(px) for f in facs)
         self._n_eval = 0
-        if cfg.coarse:
+        if cfg.coarse if coarse is None else coarse:
             starts, scores = self._coarse(img, px, facs[0])
         else:
             starts = np.asarray(cfg.center if T_init is None else T_init, float).reshape(1, 4, 4)

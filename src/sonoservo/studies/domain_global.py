@@ -6,7 +6,7 @@ runs the far-start front end :func:`~sonoservo.tasks.global_stage.global_start` 
 §3): registration of the start image, pose move, NCC check, hand-over; the intensity law then
 starts from the pose reached. The run's row records the stage (:data:`STAGE_COLUMNS`): the
 simulated motion time of the stage (added to the time to converge; a prior-volume move that
-the check discards counts twice, there and back), its computing time
+the check discards counts twice, there and back, as global_start reports it), its computing time
 (registration or search images, wall clock), the hand-over error (‖t‖ mm, ‖θu‖ deg) and whether the move was kept.
 
 >>> from sonoservo.tasks.positioning import PositioningConfig
@@ -83,9 +83,7 @@ def run_stage(volume, cfg, stage: str, prior=None, prior_id: str = ""):
     new, info = global_start(volume, cfg, prior=reg, search=stage == "search")
     wall = time.perf_counter() - t0
     h = np.asarray(info["handover_error_mm_deg"], float)
-    t_move = float(info.get("motion_time_s", 0.0))
-    if stage == "prior" and not info["kept"]:
-        t_move *= 2.0   # the move was made, checked, and undone
+    t_move = float(info.get("motion_time_s", 0.0))   # every move made, discarded ones there and back
     row = {"stage_time_s": t_move, "stage_compute_s": wall,
            "handover_mm": float(np.linalg.norm(h[:3])), "handover_deg": float(np.linalg.norm(h[3:])),
            "stage_kept": "yes" if info["kept"] else "no"}

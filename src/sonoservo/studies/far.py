@@ -89,9 +89,10 @@ def _one(volume, pool, setup, e, reg, log):
     t0 = time.perf_counter()
     cfg2, info = global_start(volume, cfg, prior=reg)
     wall = time.perf_counter() - t0
-    t_move = float(info.get("motion_time_s", 0.0)) * (1.0 if info["kept"] else 2.0)
+    t_move = float(info.get("motion_time_s", 0.0))   # every move made, discarded ones there and back
     r2 = _positioning(volume, cfg2, sensor)
     out["global"] = {**_summ(r2, cfg.period, t_move), "stage_wall_s": round(wall, 3), "kept": info["kept"],
+                     "alternatives_tried": len(info.get("alternatives", [])),
                      "handover_mm_deg": info["handover_error_mm_deg"]}
     log(f"  far start {out['start_mm_deg']}: law alone {out['local']['outcome']}, "
         f"global {out['global']['outcome']} (hand-over {info['handover_error_mm_deg']})")

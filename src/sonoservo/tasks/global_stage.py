@@ -264,15 +264,53 @@ def bounded_search(volume: Volume, T_start, desired_image, probe: Probe2D | None
     return SearchResult(P[k], float(S[k]), P, S, t)
 
 
-def global_start(volume: Volume, config, prior: Volume | None = None, search: bool = False, min_ncc: float = 0.2):
+def _other_candidates(volume, reg, r: GlobalResult, T_start, img0, want, probe, threshold, floor) -> dict:
+    """After a discarded move: refine from each other coarse candidate of the current image's
+    registration (skipping those that refine to the pose already tried, within 2 mm / 2°), move
+    there under pose control and check the image reached (masked NCC above ``threshold``); the
+    first that passes is kept. When none does, the best one is kept if its NCC is above
+    ``floor`` (the start's NCC plus a margin: clearly nearer the desired view than the start),
+    after a move back to it. Returns {pose (or None), ncc, motion_time (s, moves made including
+    the returns of the discarded ones), tried (per candidate: hand-over pose, NCC)}."""
+    T_prior_des = r.desired.pose if r.desired is not None else None
+    tried, t, seen, best = [], 0.0, [r.current.pose], (-np.inf, None, 0.0)
+    for c in r.current.candidates:
+        alt = reg.register(img0, probe.pixel_size, T_init=c, coarse=False)
+        if any(_close(alt.pose, q) for q in seen) or T_prior_des is None:
+            continue
+        seen.append(alt.pose)
+        path, t_move, _ = pose_servo(T_start, T_start @ se3.inv(alt.pose) @ T_prior_des)
+        ncc = float(batch_ncc(_image(volume, path[-1], probe)[None], want, want > 0)[0])
+        tried.append({"pose_mm_deg": [round(float(x), 3) for x in se3.mm_deg_from_pose(path[-1])],
+                      "ncc": round(ncc, 4), "score": round(alt.score, 4)})
+        if ncc > threshold:
+            return {"pose": path[-1], "ncc": ncc, "motion_time": t + t_move, "tried": tried}
+        t += 2.0 * t_move
+        if ncc > best[0]:
+            best = (ncc, path[-1], t_move)
+    if best[1] is not None and best[0] > floor:
+        return {"pose": best[1], "ncc": best[0], "motion_time": t + best[2], "tried": tried}
+    return {"pose": None, "ncc": float("nan"), "motion_time": t, "tried": tried}
+
+
+def _close(A, B, mm: float = 2.0, deg: float = 2.0) -> bool:
+    e = se3.mm_deg_from_pose(se3.inv(A) @ B)
+    return bool(np.linalg.norm(e[:3]) < mm and np.linalg.norm(e[3:]) < deg)
+
+
+def global_start(volume: Volume, config, prior: Volume | None = None, search: bool = False, min_ncc: float = 0.2,
+                 min_gain: float = 0.1):
     """The far-start front end of a positioning task: from the start of ``config`` (a
     :class:`~sonoservo.tasks.positioning.PositioningConfig`: its desired pose and initial
     error), the global stage with ``prior`` (a prior Volume of the region) or the
     :func:`bounded_search` (``search``), then the config whose initial error is the pose
     reached — the intensity law takes over from there. The image reached is checked against the
     desired one: when it matches worse than the start image did, or below ``min_ncc`` (masked
-    NCC; a wrong registration), the stage's move is discarded and the law starts from the start
-    pose (``kept`` False). Returns (config, summary dict in mm, deg, s). The desired image is the one the probe sees at the desired pose; the stage needs the
+    NCC; a wrong registration), the stage's move is undone and, with a prior, the registration's
+    other coarse candidates are refined and tried in turn, each checked the same way
+    (``alternatives``); when none passes, the best of them is kept if its NCC exceeds the start's
+    by ``min_gain``, else the law starts from the start pose (``kept`` False).
+    ``motion_time_s`` counts every move made, the returns of discarded ones included. Returns (config, summary dict in mm, deg, s). The desired image is the one the probe sees at the desired pose; the stage needs the
     2-D probe and the free-flying carrier (its pose servo moves a free probe).
 
     >>> from sonoservo.imaging.phantom import default_phantom
@@ -292,8 +330,11 @@ def global_start(volume: Volume, config, prior: Volume | None = None, search: bo
     T_des = se3.pose_from_vector(np.asarray(config.desired_pose, float))
     T_start = T_des @ se3.pose_from_vector(np.asarray(config.initial_error, float))
     want = _image(volume, T_des, probe)
+    img0 = _image(volume, T_start, probe)
+    ncc0 = float(batch_ncc(img0[None], want, want > 0)[0])
     if prior is not None:
-        r = global_stage(volume, prior, T_start, want, probe)
+        reg = prior if isinstance(prior, SliceRegistration) else SliceRegistration(prior, GlobalConfig().registration)
+        r = global_stage(volume, reg, T_start, want, probe)
         pose, info = r.pose, {"stage": "prior volume", **r.summary()}
     else:
         s = bounded_search(volume, T_start, want, probe)
@@ -301,10 +342,20 @@ def global_start(volume: Volume, config, prior: Volume | None = None, search: bo
                               "score": round(s.score, 4), "images": int(len(s.scores)),
                               "motion_time_s": round(s.motion_time, 3)}
     # the check the stage cannot do itself: does the image reached look more like the desired one
-    # than the start image did (masked NCC)? If not (a wrong registration), stay at the start
-    scores = batch_ncc(np.stack([_image(volume, T_start, probe), _image(volume, pose, probe)]), want, want > 0)
-    info["ncc_start"], info["ncc_reached"] = round(float(scores[0]), 4), round(float(scores[1]), 4)
-    info["kept"] = bool(scores[1] > max(scores[0], min_ncc))
+    # than the start image did (masked NCC)? If not (a wrong registration), back to the start
+    ncc = float(batch_ncc(_image(volume, pose, probe)[None], want, want > 0)[0])
+    info["ncc_start"], info["ncc_reached"] = round(ncc0, 4), round(ncc, 4)
+    info["kept"] = bool(ncc > max(ncc0, min_ncc))
+    if prior is not None and not info["kept"]:
+        # the move is undone (there and back), then the other coarse candidates of the registration
+        # are tried in turn, each refined and checked the same way (docs/GLOBAL.md §3)
+        t_moved = 2.0 * r.motion_time
+        alt = _other_candidates(volume, reg, r, T_start, img0, want, probe, max(ncc0, min_ncc), ncc0 + min_gain)
+        info["alternatives"] = alt["tried"]
+        t_moved += alt["motion_time"]
+        if alt["pose"] is not None:
+            pose, info["kept"], info["ncc_reached"] = alt["pose"], True, round(alt["ncc"], 4)
+        info["motion_time_s"] = round(t_moved, 3)
     if not info["kept"]:
         pose = T_start   # the intensity law starts where the probe was (it is moved back there)
     info["start_error_mm_deg"] = [round(float(x), 4) for x in se3.mm_deg_from_pose(se3.inv(T_des) @ T_start)]
