@@ -263,7 +263,7 @@ def test_trajectory_any_bytes_is_a_trajectory_or_names_the_file(tmp_path, body):
 # ---------------------------------------------------------------------------------------
 # domain.csv rows
 # ---------------------------------------------------------------------------------------
-_NUMERIC = [c for c in DS.CSV_COLUMNS if c not in ("key", "signs", "calib_signs", "outcome", "reason")]
+_NUMERIC = [c for c in DS.CSV_COLUMNS if c not in ("key", "signs", "calib_signs", "outcome", "reason", "stage_kept")]
 
 
 @st.composite
@@ -272,7 +272,8 @@ def domain_rows(draw):
     row.update(trial=draw(st.integers(0, 99)), iterations=draw(st.integers(0, 10_000)),
                outcome=draw(st.sampled_from(DS.OUTCOMES)),
                reason=draw(st.sampled_from(["converged", "iteration_limit", "stalled", "diverged"])),
-               signs=draw(st.text("+-", min_size=6, max_size=6)), calib_signs="+-+-+-")
+               signs=draw(st.text("+-", min_size=6, max_size=6)), calib_signs="+-+-+-",
+               stage_kept=draw(st.sampled_from(["", "yes", "no"])))
     row["key"] = f"t1-r2-{row['trial']}"
     if draw(st.booleans()):
         row["time_to_converge_s"] = float("nan")
@@ -308,7 +309,7 @@ def test_domain_row_bad_value_names_file_line_and_field(tmp_path, field, value):
 
     good = {c: "0" for c in DS.CSV_COLUMNS}
     good.update(key="t1-r2-0", t_mm="1", r_deg="2", outcome="converged", reason="converged", signs="++++++",
-                calib_signs="++++++")
+                calib_signs="++++++", stage_kept="")
     bad = dict(good, **{field: value})
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")

@@ -191,6 +191,8 @@ def _parse_row(d: dict, path: Path | str = "domain.csv", lineno: int | None = No
     if d["outcome"] not in OUTCOMES:
         raise RowError(f"{where}, field 'outcome': {d['outcome']!r} is not one of {', '.join(OUTCOMES)}; "
                        f"{_RECOVER}")
+    if d["stage_kept"] not in ("", "yes", "no"):
+        raise RowError(f"{where}, field 'stage_kept': {d['stage_kept']!r} is not yes, no or empty; {_RECOVER}")
     try:
         StopReason(d["reason"])
     except ValueError:
