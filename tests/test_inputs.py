@@ -167,7 +167,8 @@ def _domain_row(**kw):
 
     row = {c: "0" for c in CSV_COLUMNS}
     row.update(key="t1-r2-0", t_mm="1", r_deg="2", trial="0", signs="++++++", calib_signs="++++++",
-               outcome="converged", reason="converged", iterations="10", time_to_converge_s="0.4")
+               outcome="converged", reason="converged", iterations="10", time_to_converge_s="0.4",
+               stage_kept="")
     row.update(kw)
     return ",".join(row[c] for c in CSV_COLUMNS)
 
