@@ -274,3 +274,18 @@ def test_bench_soak_runs_the_delayed_loop(tmp_path):
     assert rep["predict"] == "kalman" and t["image_rate_hz"] == 10.0 and t["drop"] == 0.2
     assert t["frames_dropped"] > 0 and t["frames_used"] < rep["iterations"]
     assert len(rep["samples"]["rss_mib"]) >= 8
+
+
+def test_bench_global_stage_times_the_registration(tmp_path, capsys):
+    """``bench --global-stage N`` times N registrations and N far-start front ends (a prior made
+    from a simulated sweep) and writes them; refused with other modes."""
+    from sonoservo import cli
+
+    out = tmp_path / "g.json"
+    assert cli.main(["bench", "--global-stage", "1", "--quick", "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["calls"] == 1 and rep["register_s"]["median"] > 0
+    assert rep["global_start_s"]["median"] >= rep["register_s"]["median"] > 0 and rep["pyramid_s"] >= 0
+    assert "registration of one image" in capsys.readouterr().out
+    assert cli.main(["bench", "--global-stage", "1", "--load"]) == 2
+    assert "run of its own" in capsys.readouterr().err

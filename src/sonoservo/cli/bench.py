@@ -46,6 +46,10 @@ def register(sub):
                    help="instead of the stages, a tracking run of SECONDS of simulated time (1 to 86400; "
                         "3600: one hour, 90 000 iterations at 25 Hz, several minutes of wall time) that "
                         "samples RSS and the iteration time (a benchmark: nothing is asserted)")
+    p.add_argument("--global-stage", type=int, default=None, metavar="N",
+                   help="instead of the stages, time N calls of the global stage on the default phantom: the "
+                        "slice-to-volume registration of one image and the whole far-start front end "
+                        "(docs/GLOBAL.md §3), with a prior from a simulated sweep; median, p90, max in s")
     p.add_argument("--soak-every", type=int, default=1000, metavar="N",
                    help="with --soak: iterations between two samples, a multiple of 25 (default: %(default)s)")
     from sonoservo.cli._timing import add_timing_options
@@ -72,6 +76,8 @@ def run(args) -> int:
     from sonoservo.cli._timing import timing_kwargs
 
     tkw = timing_kwargs(args)
+    if args.global_stage is not None:
+        return _global(args, out, tkw)
     if args.soak is not None:
         return _soak(args, out, tkw)
     if tkw["timing"] is not None or tkw["predict"] != "none":
@@ -82,6 +88,24 @@ def run(args) -> int:
     print(format_report(report))
     if out is not None:
         write_json(out, report)
+        print(f"wrote {out}")
+    return 0
+
+
+def _global(args, out, timing: dict) -> int:
+    """``--global-stage N``: the time per call of the global stage (sonoservo.bench.global_stage)."""
+    from sonoservo.bench.global_stage import format_global_bench, run_global_bench
+    from sonoservo.tasks.results import write_json
+
+    if args.load or args.repeat is not None or args.soak is not None or timing["timing"] is not None:
+        raise ValueError("--global-stage is a run of its own: without --load, --repeat, --soak or timing options")
+    if args.global_stage < 1:
+        raise ValueError(f"--global-stage: the number of calls must be ≥ 1, got {args.global_stage}")
+    print(f"sonoservo bench --global-stage: {args.global_stage} call(s) …", flush=True)
+    rep = run_global_bench(args.global_stage, quick=args.quick)
+    print(format_global_bench(rep))
+    if out is not None:
+        write_json(out, rep)
         print(f"wrote {out}")
     return 0
 
