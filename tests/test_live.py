@@ -213,6 +213,12 @@ def test_cli_run_against_a_serve_sim_process(small_phantom, tmp_path, capsys):
         assert res["weights"] == "huber" and res["intensity_model"] == "gain"
         assert res["igtl_version"] == 1 and res["bad_crc"] == 0 and res["frame_timestamps"] == "sender"
         assert res["slicer"]["published"] == 20 and not res["slicer"]["lost"]
+        # frame received → twist sent and the image latency, from the frames' arrival and timestamps:
+        # one measurement per twist sent (the open-loop start's frames command too)
+        lt, la = res["frame_to_twist_ms"], res["image_latency_ms"]
+        assert 0 < lt["n"] <= 20 and 0 <= lt["p50"] <= lt["p99"] <= lt["max"] < 1e4
+        assert la["n"] == lt["n"] and la["p50"] >= lt["p50"] - 1.0 and res["latency_warnings"] == []
+        assert "frame received → twist sent: p50" in printed
         if has_rerun:   # the Rerun recording of the live run, among its outputs
             assert (out / "run.rrd").stat().st_size > 0 and "run.rrd" in res["outputs"]
         header = (out / "trace.csv").read_text().splitlines()[0]
@@ -450,3 +456,26 @@ def test_live_loop_with_a_gain_step_converges_with_the_gain_model(small_phantom)
     assert t0_mm > 10 * t_mm and r0_deg > 10 * r_deg, (t0_mm, r0_deg)
     with pytest.raises(ValueError, match="weights"):
         live_config(10, weights="bogus")
+
+
+def test_latency_monitor_warns_when_the_image_latency_grows(caplog):
+    """A flat latency gives no warning; one growing by 1 ms a frame (a grabber falling behind) is
+    warned about once its windowed median has grown by more than 50 ms, and again only once the
+    growth has doubled."""
+    from sonoservo.tasks.live_latency import LatencyMonitor
+
+    flat, grow = LatencyMonitor(window=50), LatencyMonitor(window=50)
+    rng = np.random.default_rng(0)
+    for i in range(600):
+        t = 1000.0 + i / 60
+        flat.add(t, t + 0.002, t - 0.03 - 0.01 * rng.random())
+        with caplog.at_level("WARNING", logger="sonoservo.live"):
+            grow.add(t, t + 0.002, t - 0.03 - 0.001 * i)
+    assert flat.report()["latency_warnings"] == [] and abs(flat.report()["image_latency_ms"]["growth_ms"]) < 5
+    w = grow.report()["latency_warnings"]
+    assert len(w) == 4 and 50 < w[0]["growth_ms"] < 60 and w[1]["growth_ms"] > 2 * w[0]["growth_ms"]
+    assert "image latency grows" in caplog.text
+    r = grow.report()
+    assert r["frame_to_twist_ms"]["p50"] == pytest.approx(2.0) and r["image_latency_ms"]["growth_ms"] > 500
+    with pytest.raises(ValueError, match="window"):
+        LatencyMonitor(window=1)

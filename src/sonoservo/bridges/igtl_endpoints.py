@@ -99,6 +99,9 @@ class IGTLFrame:
     image_to_reference : (4, 4) m per pixel — the IMAGE's ijk→world matrix (RAS), pixel
         (u, v, 0, 1) → reference frame.
     device_name : str.
+    timestamp_source : ``"sender"`` or ``"arrival"``.
+    arrival : s, ``time.time()`` when the message arrived (None: not known, e.g. a simulated
+        frame); the live loop measures frame received → twist sent from it.
     """
 
     image: np.ndarray
@@ -111,6 +114,7 @@ class IGTLFrame:
     image_to_reference: np.ndarray
     device_name: str
     timestamp_source: str = "sender"
+    arrival: float | None = None
 
     @property
     def pose_matched(self) -> bool:
@@ -211,7 +215,7 @@ class IGTLImageSource(LinkPeer):
         mid = int(message.message_id) if getattr(message, "header_version", 1) >= 2 else None
         return IGTLFrame(np.ascontiguousarray(img2, dtype=np.float32), spacing, ts, index, mid,
                          pose, pose_ts, image_to_ref, message.device_name,
-                         "arrival" if float(message.timestamp) == 0.0 else "sender")
+                         "arrival" if float(message.timestamp) == 0.0 else "sender", wall)
 
     def _no_timestamp(self, message) -> None:
         if self.timestamp_source != "arrival":

@@ -393,7 +393,7 @@ class ROS2ImageSource:
         H, W = img.shape
         P = centred_image_to_probe(W, H, *self.pixel_spacing)
         return IGTLFrame(img, self.pixel_spacing.copy(), ts, index, None, T, pts,
-                         P if T is None else T @ P, topic, "sender" if sender else "arrival")
+                         P if T is None else T @ P, topic, "sender" if sender else "arrival", arrival)
 
     def wait_frame(self, timeout: float = 1.0, newest: bool = True) -> IGTLFrame:
         """The newest frame not yet returned (``newest=False``: the next one in order while the

@@ -463,6 +463,11 @@ def run(args) -> int:
     C0 = s.get("initial_visual_error")
     print(f"  {res.iterations} frames, visual error {float('nan') if C0 is None else C0:.3f} → "
           f"{res.final_visual_error:.3f} grey levels, pose error {pe}, {res.mean_iteration_ms:.2f} ms/frame")
+    lt, la = res.extra.get("frame_to_twist_ms", {}), res.extra.get("image_latency_ms", {})
+    if lt.get("n"):
+        print(f"  frame received → twist sent: p50 {lt['p50']:.2f} ms, p99 {lt['p99']:.2f} ms, max {lt['max']:.2f} ms; "
+              f"image latency p50 {la['p50']:.1f} ms, p99 {la['p99']:.1f} ms"
+              + (f", growth {la['growth_ms']:+.1f} ms (first → last {la['window']} frames)" if "growth_ms" in la else ""))
     print(f"  wrote {out}/result.json, trace.csv" + ("" if args.no_plots or not len(res.trace) else ", plots"))
     return rc
 

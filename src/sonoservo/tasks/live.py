@@ -68,6 +68,7 @@ from sonoservo.servo.robust import RobustConfig
 from sonoservo.servo.safety import SafetyConfig, SafetySupervisor
 from sonoservo.servo.servo import IntensityServo, ServoConfig
 from sonoservo.servo.stops import StopConfig, StopReason
+from sonoservo.tasks.live_latency import LatencyMonitor
 from sonoservo.tasks.positioning import TRACE_COLUMNS, TRACE_GROUPS, TaskResult
 from sonoservo.tasks.trace import Trace
 
@@ -125,6 +126,8 @@ class LiveConfig:
         docs/MODEL.md §11): per-pixel weights ``"none"``, ``"huber"``, ``"tukey"``,
         ``"confidence"`` (or an M-estimator ``+confidence``), and the intensity change estimated
         with the motion ``"constant"`` (the paper), ``"gain"``, ``"affine"``, ``"affine+depth"``.
+    latency_warn_growth : s of growth of the image latency (windowed median, last 100 frames
+        against the first 100) that logs a warning (:mod:`sonoservo.tasks.live_latency`).
     """
 
     features: FeatureConfig = field(default_factory=FeatureConfig)
@@ -141,8 +144,11 @@ class LiveConfig:
     error_name: str | None = ERROR_NAME
     weights: str = "none"
     intensity_model: str = "constant"
+    latency_warn_growth: float = 0.05
 
     def __post_init__(self):
+        if not (math.isfinite(self.latency_warn_growth) and self.latency_warn_growth > 0):
+            raise ValueError(f"latency_warn_growth must be > 0 s, got {self.latency_warn_growth!r}")
         if not (math.isfinite(self.period) and self.period > 0):
             raise ValueError(f"period must be > 0 s, got {self.period!r}")
         if len(self.features.smoothing) != 1:  # no coarse-to-fine on external images: the finest σ
@@ -325,6 +331,7 @@ class _Live:
         self.n_old = 0
         self.key_prev = self.M_prev = self.t_prev = None
         self.scene = None
+        self.latency = LatencyMonitor(window=100, warn_growth=cfg.latency_warn_growth)
 
     # -- set-up -------------------------------------------------------------------------
     def first_frame(self):
@@ -452,6 +459,7 @@ class _Live:
             if d.ok and reason is None:
                 self.robot.send_twist(d.v, "probe", dt=cfg.period)
                 sent, sat = d.v, len(d.saturated)
+                self.latency.add(frame.arrival, time.time(), frame.timestamp)
             elif not d.ok:
                 reason, message = d.reason, d.message
         dt_it = time.perf_counter() - t0
@@ -516,6 +524,7 @@ class _Live:
               "wall_time_s": round(time.monotonic() - self.t_start, 3), "missed_frames": self.n_missed,
               "old_frames": self.n_old, "weights": cfg.weights, "intensity_model": cfg.intensity_model}
         ex.update(_link_facts(self.source, self.scene))
+        ex.update(self.latency.report())
         desired_img = None
         if self.sensor is not None:
             p = self.sensor.probe
