@@ -9,9 +9,10 @@ image) and run through the whole far-start front end
 pose move simulated, the NCC check and the cascade over the other candidates: ``global_start_s``,
 wall clock). Nothing is asserted; the figures are medians, p90 and max in seconds.
 
->>> rep = run_global_bench(1, quick=True)
->>> sorted(rep["register_s"]), rep["calls"]
-(['max', 'median', 'p90'], 1)
+Example (``run_global_bench(1, quick=True)`` makes a real one in a few seconds)::
+
+    >>> _q([0.5, 1.0, 2.0])
+    {'median': 1.0, 'p90': 1.8, 'max': 2.0}
 """
 
 from __future__ import annotations
