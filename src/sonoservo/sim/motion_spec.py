@@ -51,10 +51,9 @@ def _quantity(spec: str, key: str, text: str, units: dict, what: str) -> float:
     return value * units[unit]
 
 
-def _parse_step(spec: str, body: str) -> StepMotion:
-    """``step:`` keys: the axes (the step, with units) and ``at`` (its time, s|ms; required)."""
-    offset = np.zeros(6)
-    at = None
+def _items(spec: str, body: str):
+    """The ``KEY=VALUE`` items of a profile's body, keys lower-cased: (key, value text); an item
+    without ``=`` or a key given twice is a ValueError naming it."""
     seen: set[str] = set()
     for item in (x.strip() for x in body.split(",")):
         if not item:
@@ -66,10 +65,23 @@ def _parse_step(spec: str, body: str) -> StepMotion:
         if key in seen:
             raise ValueError(f"motion {spec!r}: {key!r} given twice")
         seen.add(key)
+        yield key, val
+
+
+def _axis_quantity(spec: str, key: str, val: str) -> float:
+    """The value of an axis key (tx…tz: a length, rx…rz: an angle), in m or rad."""
+    if AXES.index(key) < 3:
+        return _quantity(spec, key, val, _LENGTH, "a translation")
+    return _quantity(spec, key, val, _ANGLE, "a rotation")
+
+
+def _parse_step(spec: str, body: str) -> StepMotion:
+    """``step:`` keys: the axes (the step, with units) and ``at`` (its time, s|ms; required)."""
+    offset = np.zeros(6)
+    at = None
+    for key, val in _items(spec, body):
         if key in AXES:
-            j = AXES.index(key)
-            units, what = (_LENGTH, "a translation") if j < 3 else (_ANGLE, "a rotation")
-            offset[j] = _quantity(spec, key, val, units, what)
+            offset[AXES.index(key)] = _axis_quantity(spec, key, val)
         elif key == "at":
             at = _quantity(spec, key, val, _TIME, "the time of the step")
         else:
@@ -88,25 +100,12 @@ def _parse_profile(spec: str, kind: str, body: str) -> Motion:
     period = np.full(6, np.nan)
     phase = np.zeros(6)
     opts: dict[str, float] = {}
-    seen: set[str] = set()
     axis_phase: set[int] = set()
     if not body.strip():
         raise ValueError(f"motion {spec!r}: no parameters after '{kind}:'; {_MOTION_HELP}")
-    for item in body.split(","):
-        item = item.strip()
-        if not item:
-            continue
-        if "=" not in item:
-            raise ValueError(f"motion {spec!r}: {item!r} is not KEY=VALUE; {_MOTION_HELP}")
-        key, val = (x.strip() for x in item.split("=", 1))
-        key = key.lower()
-        if key in seen:
-            raise ValueError(f"motion {spec!r}: {key!r} given twice")
-        seen.add(key)
+    for key, val in _items(spec, body):
         if key in AXES:
-            j = AXES.index(key)
-            units, what = (_LENGTH, "a translation") if j < 3 else (_ANGLE, "a rotation")
-            amplitude[j] = _quantity(spec, key, val, units, what)
+            amplitude[AXES.index(key)] = _axis_quantity(spec, key, val)
         elif key == "period" or (kind == "sin" and key.startswith("period_") and key[7:] in AXES):
             p = _quantity(spec, key, val, _TIME, "a period")
             if not p > 0:
