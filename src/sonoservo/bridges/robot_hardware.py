@@ -269,8 +269,9 @@ class ROS2Robot(RobotInterface):
                  max_linear: float | None = None, max_angular: float | None = None):
         try:
             import rclpy
-            from rclpy.executors import SingleThreadedExecutor
             from geometry_msgs.msg import PoseStamped, TwistStamped, WrenchStamped
+
+            from sonoservo.bridges.ros2_node import spin_in_thread
         except ImportError as exc:
             raise RobotError(f"the ROS 2 adapter needs rclpy and geometry_msgs (pip install ros-rclpy "
                              f"ros-geometry-msgs ros-rmw-fastrtps-cpp, or a ROS 2 install): {exc}") from None
@@ -288,10 +289,7 @@ class ROS2Robot(RobotInterface):
                 self.node.create_subscription(PoseStamped, pose_topic, self._on_pose, qos_depth)
             if wrench_topic:
                 self.node.create_subscription(WrenchStamped, wrench_topic, self._on_wrench, qos_depth)
-            self.executor = SingleThreadedExecutor(context=self.context)
-            self.executor.add_node(self.node)
-            self._thread = threading.Thread(target=self._spin, name=f"{node_name}-spin", daemon=True)
-            self._thread.start()
+            self.executor, self._thread = spin_in_thread(self.context, self.node, node_name)
         except Exception:
             rclpy.shutdown(context=self.context)
             raise
@@ -300,13 +298,6 @@ class ROS2Robot(RobotInterface):
         self.pose_timeout = float(pose_timeout)
         self.max_linear, self.max_angular = _limits(max_linear, max_angular)
         self._closed = False
-
-    def _spin(self):
-        try:
-            while self.context.ok():
-                self.executor.spin_once(timeout_sec=0.05)
-        except Exception as exc:  # the context was shut down under us
-            log.debug("ROS2Robot spin ended: %s", exc)
 
     def _on_pose(self, msg):
         with self._lock:
@@ -345,12 +336,6 @@ class ROS2Robot(RobotInterface):
             self.send_twist(np.zeros(6), "probe")
 
     def _release(self) -> None:
-        import rclpy
+        from sonoservo.bridges.ros2_node import shutdown_node
 
-        try:
-            rclpy.shutdown(context=self.context)
-        except Exception as exc:
-            log.debug("ROS2Robot shutdown: %s", exc)
-        self._thread.join(timeout=2.0)
-        self.executor.shutdown(timeout_sec=1.0)
-        self.node.destroy_node()
+        shutdown_node(self.context, self.node, self.executor, self._thread, "ROS2Robot")

@@ -231,7 +231,8 @@ class ROS2ImageSource:
                  node_name: str = "sonoservo_run", ros_args=None, pose_wait: float = 0.05, qos_depth: int = 10):
         require_ros2()
         import rclpy
-        from rclpy.executors import SingleThreadedExecutor
+
+        from sonoservo.bridges.ros2_node import spin_in_thread
 
         if not (math.isfinite(pose_wait) and pose_wait >= 0):
             raise ValueError(f"pose_wait must be ≥ 0 s, got {pose_wait!r}")
@@ -263,10 +264,7 @@ class ROS2ImageSource:
                                              twist_topic=twist_topic, probe_frame_id=probe_frame_id),
                                         pixel_size)
             self._subscribe()
-            self.executor = SingleThreadedExecutor(context=self.context)
-            self.executor.add_node(self.node)
-            self._thread = threading.Thread(target=self._spin, name=f"{node_name}-spin", daemon=True)
-            self._thread.start()
+            self.executor, self._thread = spin_in_thread(self.context, self.node, node_name)
         except BaseException:
             rclpy.shutdown(context=self.context)
             raise
@@ -317,13 +315,6 @@ class ROS2ImageSource:
         self._status = (n.create_publisher(String, p["status_topic"], _qos(True, 10, latched=True))
                         if p["status_topic"] else None)
         self._String = String
-
-    def _spin(self) -> None:
-        try:
-            while self.context.ok():
-                self.executor.spin_once(timeout_sec=0.05)
-        except Exception as exc:  # the context was shut down under us
-            log.debug("ROS2ImageSource spin ended: %s", exc)
 
     # -- callbacks (the spinning thread) --------------------------------------------------
     def _on_image(self, msg) -> None:
@@ -475,8 +466,9 @@ class ROS2ImageSource:
         """Let the last status reach its readers (≤ 1 s), then shut the node down."""
         if self._closed:
             return
-        import rclpy
         from rclpy.duration import Duration
+
+        from sonoservo.bridges.ros2_node import shutdown_node
 
         if self._status is not None:
             try:
@@ -484,13 +476,7 @@ class ROS2ImageSource:
             except Exception as exc:
                 log.debug("status not acknowledged: %s", exc)
         self._closed = True
-        try:
-            rclpy.shutdown(context=self.context)
-        except Exception as exc:
-            log.debug("ROS2ImageSource shutdown: %s", exc)
-        self._thread.join(timeout=2.0)
-        self.executor.shutdown(timeout_sec=1.0)
-        self.node.destroy_node()
+        shutdown_node(self.context, self.node, self.executor, self._thread, "ROS2ImageSource")
 
     def __enter__(self):
         return self
