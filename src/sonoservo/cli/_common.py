@@ -543,6 +543,16 @@ def write_interrupted(out, command: str, t0=None, columns=None, **fields) -> dic
     return s
 
 
+def wait_desired(source, timeout: float):
+    """The desired view a live source sends (its ``desired_frame``), waiting ``timeout`` s; when
+    none comes, a ValueError that says how to choose the target on the command line."""
+    try:
+        return source.desired_frame(timeout)
+    except TimeoutError as exc:
+        raise ValueError(f"{exc}: choose the target with --desired FILE.npy, or --desired first "
+                         f"(the first image received)") from None
+
+
 def write_trace(path, columns, rows):
     """trace.csv: a header line of ``columns``, then one line per row (``%.15g``: an epoch timestamp
     of a live run, ~1.7e9 s, keeps its microseconds), written atomically (a temporary file in

@@ -156,10 +156,7 @@ def session(args, live, safety, desired, sig):
         sig.phase = "while waiting for the desired view"
         if desired is None:
             try:
-                desired = source.desired_frame(live.first_frame_timeout)
-            except TimeoutError as exc:
-                raise ValueError(f"{exc}: choose the target with --desired FILE.npy, or --desired first "
-                                 f"(the first image received)") from None
+                desired = C.wait_desired(source, live.first_frame_timeout)
             except ImageEncodingError as exc:
                 res = live_outcome(StopReason.ERROR, str(exc), live)
                 return res, how, source.facts()

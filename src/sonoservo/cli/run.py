@@ -369,10 +369,7 @@ def _session(args, live, safety, host, port, desired, sig):
         sig.phase = "while waiting for the desired view"
         if desired is None:
             try:
-                desired = source.desired_frame(live.first_frame_timeout)
-            except TimeoutError as exc:
-                raise ValueError(f"{exc}: choose the target with --desired FILE.npy, or --desired first "
-                                 f"(the first image received)") from None
+                desired = C.wait_desired(source, live.first_frame_timeout)
             except IGTLError as exc:
                 return live_outcome(StopReason.ERROR, str(exc), live), how
             how = f"server: IMAGE {desired.device_name!r} of this connection, timestamp {desired.timestamp:.6f}"
