@@ -543,6 +543,25 @@ def write_interrupted(out, command: str, t0=None, columns=None, **fields) -> dic
     return s
 
 
+def global_stage_prior(args, probe: str, robot: str = "free"):
+    """The ``--prior-volume FILE`` / ``--search`` of a command (positioning, domain): refused both
+    at once, or with another probe than 2d or carrier than the free one (the global stage's pose
+    servo moves a free probe); returns the prior Volume, loaded (a bad file refused before any
+    work), or None (``--search``, or neither)."""
+    search, given = bool(args.search), args.prior_volume is not None
+    if search and given:
+        raise ValueError("--prior-volume and --search: choose one global stage")
+    if (search or given) and (probe != "2d" or robot != "free"):
+        raise ValueError("--prior-volume / --search need --probe 2d" + (" and --robot free" if hasattr(args, "robot")
+                                                                         else "")
+                         + " (the global stage's pose servo moves a free probe)")
+    if not given:
+        return None
+    from sonoservo.imaging.volume import load_volume
+
+    return load_volume(args.prior_volume)
+
+
 def wait_desired(source, timeout: float):
     """The desired view a live source sends (its ``desired_frame``), waiting ``timeout`` s; when
     none comes, a ValueError that says how to choose the target on the command line."""

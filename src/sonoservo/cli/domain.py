@@ -89,7 +89,7 @@ def build_settings(args, prior=None):
         n_frames=args.frames, seed=0, odometry=C.odometry_config(args, "domain"),
         probe_model=C.probe_from_args(args, args.probe, args.frames), **dist, **C.imaging_kwargs(args),
         **timing_kwargs(args))
-    stage = _global_stage(args, base, prior)
+    stage = _global_stage(args, prior)
     try:
         return DomainSettings(base=base, translations_mm=C.parse_floats(args.translations, "--translations"),
                               rotations_deg=C.parse_floats(args.rotations, "--rotations"), trials=args.trials,
@@ -100,20 +100,15 @@ def build_settings(args, prior=None):
                          .replace("rotations_deg", "--rotations")) from None
 
 
-def _global_stage(args, base, prior) -> dict:
-    """global_stage / prior_id of the options; refused with another probe or carrier, or both."""
-    search, given = bool(getattr(args, "search", False)), getattr(args, "prior_volume", None) is not None
-    if search and given:
-        raise ValueError("--prior-volume and --search: choose one global stage")
-    if (search or given) and (base.probe != "2d" or base.robot != "free"):
-        raise ValueError("--prior-volume / --search need --probe 2d (the global stage's pose servo moves a free probe)")
-    if given:
-        if prior is None:
-            raise ValueError("--prior-volume: the volume was not loaded")
+def _global_stage(args, prior) -> dict:
+    """global_stage / prior_id of the options (checked by :func:`~sonoservo.cli._common.global_stage_prior`)."""
+    if prior is not None:
         from sonoservo.studies.domain import volume_fingerprint
 
         return {"global_stage": "prior", "prior_id": volume_fingerprint(prior)}
-    return {"global_stage": "search"} if search else {}
+    if getattr(args, "prior_volume", None) is not None:
+        raise ValueError("--prior-volume: the volume was not loaded (give build_settings the prior)")
+    return {"global_stage": "search"} if getattr(args, "search", False) else {}
 
 
 def volume_id(args) -> str:
@@ -128,11 +123,7 @@ def run(args) -> int:
     from sonoservo.studies.common import check_scheduler_timeout, connect_scheduler
     from sonoservo.studies.domain import run_domain
 
-    prior = None
-    if getattr(args, "prior_volume", None) is not None and not getattr(args, "search", False):
-        from sonoservo.imaging.volume import load_volume
-
-        prior = load_volume(args.prior_volume)   # a bad file is refused before any work
+    prior = C.global_stage_prior(args, args.probe)   # a bad file is refused before any work
     settings = build_settings(args, prior)
     timeout = check_scheduler_timeout(args.scheduler_timeout)
     if args.scheduler is not None:

@@ -94,15 +94,7 @@ def run(args) -> int:
     from sonoservo.tasks.positioning import TRACE_COLUMNS, run_positioning
 
     cfg = build_config(args)
-    if args.prior_volume is not None and args.search:
-        raise ValueError("--prior-volume and --search: choose one global stage")
-    if (args.prior_volume is not None or args.search) and (cfg.probe != "2d" or cfg.robot != "free"):
-        raise ValueError("--prior-volume / --search need --probe 2d and --robot free (the pose servo moves a free probe)")
-    prior = None
-    if args.prior_volume is not None:
-        from sonoservo.imaging.volume import load_volume
-
-        prior = load_volume(args.prior_volume)   # a bad file is refused before any work
+    prior = C.global_stage_prior(args, cfg.probe, cfg.robot)
     video = check_video(args.video, args.overwrite)
     record = check_record(args.record, args.overwrite)
     out = C.run_dir(args.out, args.overwrite)
