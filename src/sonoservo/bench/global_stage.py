@@ -36,8 +36,7 @@ def run_global_bench(n: int = 5, quick: bool = False) -> dict:
     from sonoservo.imaging.phantom import default_phantom
     from sonoservo.imaging.probes import Probe2D
     from sonoservo.servo.registration import SliceRegistration
-    from sonoservo.sim.sweep import SweepConfig, sweep_prior
-    from sonoservo.studies.far import draw_starts
+    from sonoservo.studies.far import draw_starts, far_prior
     from sonoservo.tasks.global_stage import GlobalConfig, _image, global_start
     from sonoservo.tasks.positioning import PositioningConfig
 
@@ -46,9 +45,8 @@ def run_global_bench(n: int = 5, quick: bool = False) -> dict:
     size = "small" if quick else "default"
     probe = Probe2D(width=90, height=90, roi_size=(60, 80)) if quick else Probe2D()
     vol = default_phantom(size)
-    length = min(SweepConfig().length, 0.8 * float(vol.extent[2]))
     t0 = time.perf_counter()
-    prior, _ = sweep_prior(vol, SweepConfig(probe=probe, length=length), render_volume=default_phantom(size, seed=1))
+    prior, _ = far_prior(vol, probe, f"phantom:{size}")
     t_sweep = time.perf_counter() - t0
     t0 = time.perf_counter()
     reg = SliceRegistration(prior, GlobalConfig().registration)

@@ -31,7 +31,7 @@ from sonoservo.servo.stops import StopConfig
 from sonoservo.studies.common import SensorPool, Setup, _positioning, _row, _run_dict
 from sonoservo.tasks.positioning import PositioningConfig
 
-__all__ = ["MAX_OUTSIDE", "draw_starts", "far"]
+__all__ = ["MAX_OUTSIDE", "draw_starts", "far", "far_prior"]
 
 #: a start is inside the volume when at most this fraction of its ROI samples lies outside
 MAX_OUTSIDE = 0.05
@@ -56,15 +56,17 @@ def _inside_starts(sensor, n: int, bound, T_des, max_draws: int = 200) -> list[n
     return out
 
 
-def _prior(volume: Volume, setup: Setup):
-    """The prior volume (a reconstructed simulated sweep along the desired frame's z_p = the
-    volume's z, 80 mm or 80 % of the volume's z extent) and how it was made."""
+def far_prior(volume: Volume, probe, volume_id: str):
+    """The prior volume of the far starts (a reconstructed simulated sweep along the desired
+    frame's z_p = the volume's z, 80 mm or 80 % of the volume's z extent, imaged by ``probe``)
+    and how it was made: for the embedded phantom (``volume_id`` "phantom:…") the phantom of
+    speckle seed 1 is swept, else ``volume`` itself."""
     from sonoservo.sim.sweep import SweepConfig, sweep_prior
 
     # an elevation sweep about the desired pose (the volume's centre) that stays in the volume
     length = min(SweepConfig().length, 0.8 * float(volume.extent[2]))
-    cfg = SweepConfig(probe=setup.probe("2d"), length=length)
-    if setup.volume_id.startswith("phantom:"):
+    cfg = SweepConfig(probe=probe, length=length)
+    if volume_id.startswith("phantom:"):
         from sonoservo.imaging.phantom import default_phantom
 
         for size in ("default", "small"):   # the embedded phantom's grid: its other speckle seed
@@ -138,7 +140,7 @@ def far(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=print)
         raise ValueError(f"no start within ±{setup.far[0]:g} mm / ±{setup.far[1]:g}° keeps the ROI inside "
                          f"the volume (≤ {MAX_OUTSIDE:.0%} of its samples outside)")
     t0 = time.perf_counter()
-    prior, how = _prior(volume, setup)
+    prior, how = far_prior(volume, setup.probe("2d"), setup.volume_id)
     reg = SliceRegistration(prior, GlobalConfig().registration)
     prior_s = time.perf_counter() - t0
     runs = [_one(volume, pool, setup, e, reg, log) for e in starts]
