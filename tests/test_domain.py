@@ -393,3 +393,40 @@ def test_domain_cli_global_stage_options(tmp_path, capsys):
     assert "--probe 2d" in capsys.readouterr().err
     assert cli.main(["domain", "--prior-volume", str(tmp_path / "missing.mha"), "--out", str(tmp_path / "c")]) == 2
     assert "missing.mha" in capsys.readouterr().err
+
+
+def _compile_after_pool_launch():
+    """In a worker: launch numba's pool, then compile a new function (no cache), as the
+    first study of a fresh install does; returns numba's thread count."""
+    import numba
+
+    numba.get_num_threads()   # launches the pool (the tasks' limit_numba_threads does so)
+
+    @numba.njit
+    def fresh(x):
+        return x + 1
+
+    assert fresh(1) == 2
+    return numba.get_num_threads()
+
+
+def test_local_cluster_worker_compiles_after_its_pool_started():
+    """The worker environment set after spawn used to hold NUMBA_NUM_THREADS=1: the first
+    compile after the pool started then raised "Cannot set NUMBA_NUM_THREADS ... once the
+    threads have been launched" (every `sonoservo domain` of a fresh install)."""
+    from distributed import Client
+
+    cluster = D.local_cluster(1)
+    try:
+        with Client(cluster) as client:
+            client.submit(_compile_after_pool_launch, pure=False).result(timeout=120)
+            assert client.submit(_limit_and_count, pure=False).result(timeout=60) == 1
+    finally:
+        cluster.close()
+
+
+def _limit_and_count():
+    import numba
+
+    D.limit_numba_threads()
+    return numba.get_num_threads()

@@ -28,9 +28,21 @@ _AXN = ("tx", "ty", "tz", "rx", "ry", "rz")
 #: how long (s) to wait for an existing Dask scheduler (``--scheduler``) to answer
 DEFAULT_SCHEDULER_TIMEOUT = 10.0
 
-#: environment of the local worker processes (one thread each)
-WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
-              "MKL_NUM_THREADS": "1"}
+#: environment of the local worker processes (BLAS on one thread). Not NUMBA_NUM_THREADS:
+#: the Nanny sets this environment inside the worker after the spawned process has imported
+#: numba, so numba's next compile would see the variable change under a launched thread pool
+#: and refuse ("Cannot set NUMBA_NUM_THREADS ... once the threads have been launched"): the
+#: first study in a fresh install, with no compiled cache, failed so. Each task limits numba
+#: with ``numba.set_num_threads(1)`` instead (:func:`limit_numba_threads`).
+WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def limit_numba_threads() -> None:
+    """One numba thread for the calling thread (a study's task in a worker)."""
+    import numba
+
+    if numba.get_num_threads() != 1:
+        numba.set_num_threads(1)
 
 
 # ----------------------------------------------------------------------------------------

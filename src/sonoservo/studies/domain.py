@@ -100,6 +100,7 @@ from sonoservo.sim.calibration import CalibrationError
 from sonoservo.studies.common import (  # noqa: F401 (re-exported)
     DEFAULT_SCHEDULER_TIMEOUT,
     WORKER_ENV,
+    limit_numba_threads,
     SchedulerError,
     connect_scheduler,
     default_workers,
@@ -336,13 +337,6 @@ def _sensor_for(volume: Volume, volume_id: str, cfg: PositioningConfig):
     return s
 
 
-def _limit_threads():
-    import numba
-
-    if numba.get_num_threads() != 1:
-        numba.set_num_threads(1)
-
-
 def run_one(spec: RunSpec, settings: DomainSettings, volume: Volume, volume_id: str, prior: Volume | None = None) -> dict:
     """Run one spec; returns its CSV row (dict over :data:`CSV_COLUMNS`).
 
@@ -351,7 +345,7 @@ def run_one(spec: RunSpec, settings: DomainSettings, volume: Volume, volume_id: 
     ``prior``: the prior volume of ``settings.global_stage`` "prior" (:mod:`.domain_global`);
     the stage's motion time is part of the time to converge.
     """
-    _limit_threads()
+    limit_numba_threads()
     t0 = time.perf_counter()
     c0 = time.thread_time()
     cfg = run_config(settings, spec)

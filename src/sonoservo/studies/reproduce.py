@@ -65,6 +65,7 @@ from sonoservo.studies.common import (  # noqa: F401 (re-exported)
     _row,
     directness,
     error_at_time,
+    limit_numba_threads,
     settle_iteration,
 )
 from sonoservo.studies.beyond import effects  # noqa: F401 (re-exported)
@@ -194,10 +195,7 @@ def _pool_for(volume: Volume, key: str) -> SensorPool:
 
 def _worker_task(name: str, volume: Volume, setup: Setup, volume_key: str) -> dict:
     """A Dask task: one experiment in a worker (single-threaded numba, a per-worker pool)."""
-    import numba
-
-    if numba.get_num_threads() != 1:
-        numba.set_num_threads(1)
+    limit_numba_threads()
 
     def log(msg):
         print(msg, flush=True)
