@@ -67,6 +67,10 @@ def add_feature_options(p, probe_default="2d", with_probe=True):
     g.add_argument("--smoothing", default="8,4", metavar="MM[,MM...]",
                    help=SMOOTHING_HELP + " (tracking, which starts at the goal, uses the finest) "
                         "(default: %(default)s)")
+    g.add_argument("--coarse-roi", default=None, metavar="WxH",
+                   help="ROI size (pixels) at the levels of --smoothing coarser than the finest, never below "
+                        "--roi-size, clipped to the image; the finest level keeps --roi-size (docs/METHOD.md "
+                        "§1d) (default: --roi-size at every level)")
     g.add_argument("--prefilter", default="volume", choices=["volume", "image"],
                    help="smooth the volume once (fast) or each rendered image in-plane (default: %(default)s)")
     g.add_argument("--elevation-step", type=float, default=None, metavar="MM",
@@ -94,6 +98,12 @@ def add_control_options(p, gain=1.0, max_iter=2000, period=0.04, matrix_choices=
     g.add_argument("--law", default="gn", choices=["gn", "lm"],
                    help="Gauss-Newton (the paper's) or Levenberg-Marquardt (default: %(default)s)")
     g.add_argument("--mu", type=float, default=0.01, help="LM damping μ (default: %(default)s)")
+    g.add_argument("--trust", default="none", choices=["none", "damping", "step"],
+                   help="trust region: adapt the LM damping (damping) or scale the step (step) by the ratio of "
+                        "the actual to the predicted decrease of the visual error (docs/METHOD.md §1d) "
+                        "(default: %(default)s)")
+    g.add_argument("--trust-limit", type=float, default=100.0,
+                   help="--trust: largest damping μ, or 1/smallest step scale, ≥ 1 (default: %(default)s)")
     g.add_argument("--gain", type=float, default=gain, help="gain λ in 1/s (default: %(default)s)")
     g.add_argument("--period", type=float, default=period,
                    help="control period in s (default: %(default)s, the paper's 25 Hz)")
@@ -193,10 +203,14 @@ def feature_config(args, kind: str) -> FeatureConfig:
     sig = parse_smoothing(args.smoothing)
     es = None if args.elevation_step is None else args.elevation_step * 1e-3
     us = getattr(args, "unweighted_step", None)
+    cr = getattr(args, "coarse_roi", None)
+    cr = None if cr is None else parse_size(cr, "--coarse-roi", maximum=MAX_IMAGE_SIDE)
+    if cr is not None and kind == "matrix":
+        raise ValueError("--coarse-roi: the matrix probe has no ROI (--probe 2d or motorized)")
     return FeatureConfig(smoothing=tuple(s * 1e-3 for s in sig), prefilter=args.prefilter, gradient=grad,
                          elevation_step=es, unweighted_step=None if us is None else us * 1e-3, n_ls=args.n_ls, beta=args.beta, n_init=args.n_init,
                          init_return=not getattr(args, "no_init_return", False),
-                         online_reference=args.online_reference)
+                         online_reference=args.online_reference, coarse_roi=cr)
 
 
 def control_config(args) -> ControlConfig:
@@ -207,6 +221,7 @@ def control_config(args) -> ControlConfig:
         ("--mu", lambda v: math.isfinite(v) and v >= 0, "a damping μ ≥ 0"),
         ("--period", _finite_pos, "a control period > 0 s"),
         ("--max-iter", lambda v: v >= 1, "an iteration limit ≥ 1"),
+        ("--trust-limit", lambda v: math.isfinite(v) and v >= 1, "a limit ≥ 1 (largest μ, 1/smallest scale)"),
         ("--seed", lambda v: v >= 0, "a seed ≥ 0")])
     if args.law != "lm" and getattr(args, "mu", 0.01) != 0.01:
         raise ValueError(f"--mu {args.mu}: the damping of --law lm only; --law is {args.law}")
@@ -214,7 +229,8 @@ def control_config(args) -> ControlConfig:
     if min(ms) <= 0:
         raise ValueError(f"--max-speed {args.max_speed}: expected two speeds > 0 (mm/s, deg/s)")
     return ControlConfig(gain=args.gain, law=args.law, mu=args.mu, matrix=args.matrix,
-                         max_linear_speed=ms[0] * 1e-3, max_angular_speed=np.deg2rad(ms[1]))
+                         max_linear_speed=ms[0] * 1e-3, max_angular_speed=np.deg2rad(ms[1]),
+                         trust=getattr(args, "trust", "none"), trust_limit=getattr(args, "trust_limit", 100.0))
 
 
 def stop_config(args) -> StopConfig:

@@ -46,6 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sonoservo import features as ft  # the package re-exports prefilter, sobel, online
+from sonoservo.features.multires import check_coarse_roi, level_probe
 from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D
 from sonoservo.imaging.render import render_frames
 from sonoservo.imaging.volume import Volume
@@ -101,6 +102,10 @@ class FeatureConfig:
         threshold; 0.36 mm with 0.6 mm pixels), 0 → none (the carried map alone). A switch
         after a converged coarse level makes none (the pose is already within the stop
         tolerances: the excursion would only add a to the error to take back).
+    coarse_roi : (width, height) pixels of the ROI at every level of the schedule coarser than
+        its finest σ (2d and motorized probes; docs/METHOD.md §1d); never smaller than the
+        probe's ROI, clipped to the image. The finest level keeps the probe's ROI (the final
+        accuracy). None (default): the probe's ROI at every level.
     unweighted_step : the constant elevation step (m) of the motorized probe's non-weighted
         filters; None → the distance at the ROI's centre row, ρ_c·tan α (the most favourable
         constant: unbiased at the centre, ±(ρ − ρ_c)/ρ_c off elsewhere).
@@ -122,8 +127,10 @@ class FeatureConfig:
     c2f_excursion: float | None = None
     online_reference: str = "keyframe"
     unweighted_step: float | None = None
+    coarse_roi: tuple[int, int] | None = None
 
     def __post_init__(self):
+        self.coarse_roi = check_coarse_roi(self.coarse_roi)
         s = np.atleast_1d(np.asarray(self.smoothing, dtype=float))
         if s.size == 0 or np.any(~np.isfinite(s)) or np.any(s < 0):
             raise ValueError(f"smoothing: σ values must be ≥ 0 (m), got {self.smoothing}")
@@ -185,7 +192,9 @@ class Sensor:
         if volume is not None:
             _check_scale(volume, probe)
         self.volume_raw = volume
-        self.probe = probe
+        if config.coarse_roi is not None and kind == "matrix":
+            raise ValueError("coarse_roi: the matrix probe has no ROI to grow (2d and motorized probes only)")
+        self.user_probe = self.probe = probe   # the user's ROI; probe: the ROI of the current σ
         self.cfg = config
         self.noise = noise
         self.kind = kind
@@ -264,6 +273,8 @@ class Sensor:
     def set_sigma(self, sigma: float) -> None:
         """Switch the pre-filter σ (m); rebuilds the buffers of the window it needs."""
         self.sigma = float(sigma)
+        coarse = self.cfg.coarse_roi if self.sigma > self.cfg.smoothing[-1] else None
+        self.probe = level_probe(self.user_probe, coarse)   # the coarse levels' ROI (§1d)
         if self.cfg.prefilter == "volume" and not self.external:
             self._smoothed_volume(self.sigma)
         self._setup()
@@ -279,15 +290,15 @@ class Sensor:
         """Shift the ROI inside the image (pixels), e.g. to follow the force-controlled y."""
         if self.kind == "matrix":
             raise ValueError("the matrix probe has no ROI to shift")
-        if tuple(self.probe.roi_offset) == (int(du), int(dv)):
+        if tuple(self.user_probe.roi_offset) == (int(du), int(dv)):
             return
         import copy
 
-        p = copy.copy(self.probe)
+        p = copy.copy(self.user_probe)
         p.roi_offset = (int(du), int(dv))
         p.__post_init__()
-        self.probe = p
-        self._setup()
+        self.user_probe = p
+        self.set_sigma(self.sigma)
 
     def _filter_margin(self) -> int:
         if self.cfg.gradient == "exact":
@@ -511,7 +522,7 @@ class Sensor:
 
             cfg = copy.copy(self.cfg)
             cfg.gradient, cfg.n_parallel = "filters", 5
-            ref = Sensor(self.volume_raw, self.probe, cfg, noise=self.noise, volumes=self._volumes,
+            ref = Sensor(self.volume_raw, self.user_probe, cfg, noise=self.noise, volumes=self._volumes,
                          effects=self.effects)
             ref.set_sigma(self.sigma)
             ob = ref.observe(T)

@@ -29,6 +29,11 @@ class ControlConfig:
     gain : λ in 1/s. law : ``"gn"`` or ``"lm"``. mu : LM damping μ (dimensionless).
     matrix : ``"current"``, ``"desired"`` or ``"mean"``.
     max_linear_speed : m/s, max_angular_speed : rad/s (saturation of the twist norms).
+    trust : ``"none"`` (default: the fixed law), ``"damping"`` (the LM damping μ adapted by the
+        ratio ρ of the actual to the predicted decrease of the cost, replacing ``law``/``mu``)
+        or ``"step"`` (the law's twist scaled by ρ); :mod:`sonoservo.servo.trust`,
+        docs/METHOD.md §1d. trust_limit : the largest μ (damping) or the inverse of the
+        smallest scale (step), ≥ 1.
     """
 
     gain: float = 1.0
@@ -37,8 +42,15 @@ class ControlConfig:
     matrix: str = "current"
     max_linear_speed: float = 0.05
     max_angular_speed: float = np.deg2rad(30.0)
+    trust: str = "none"
+    trust_limit: float = 100.0
 
     def __post_init__(self):
+        if self.trust not in ("none", "damping", "step"):
+            raise ValueError(f"trust must be 'none', 'damping' or 'step', got {self.trust!r}")
+        if not (np.isfinite(self.trust_limit) and self.trust_limit >= 1):
+            raise ValueError(f"trust_limit must be a finite number ≥ 1 (largest μ, or 1/smallest step scale), "
+                             f"got {self.trust_limit!r}")
         if not (np.isfinite(self.gain) and self.gain > 0):
             raise ValueError(f"gain λ must be > 0 (1/s), got {self.gain}")
         if self.law not in ("gn", "lm"):

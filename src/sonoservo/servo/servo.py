@@ -63,6 +63,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sonoservo import se3
+from sonoservo.features.multires import carry_map
 from sonoservo.features.online import init_motion_twist
 from sonoservo.servo.interaction import normal_equations
 from sonoservo.servo.kalman import target_velocity_from_normal_equations
@@ -71,6 +72,7 @@ from sonoservo.servo.robust import RobustConfig, RobustLaw
 from sonoservo.servo.schedule import EXCURSION_STEPS, CoarseToFine, switch_excursion
 from sonoservo.servo.history import HISTORY_COLUMNS, Command, ServoHistory  # noqa: F401 (re-exported)
 from sonoservo.servo.stops import StopConfig, StopMonitor, StopReason
+from sonoservo.servo.trust import TrustRegion
 
 __all__ = ["ServoConfig", "IntensityServo", "NoTextureError", "open_loop_init_twist"]   # Command, ServoHistory: .history
 
@@ -186,6 +188,8 @@ class IntensityServo:
         self._b = np.empty(6)
         self._H2 = np.empty((6, 6))
         self._b2 = np.empty(6)
+        self._trust = (None if cc.trust == "none" else
+                       TrustRegion(cc.trust, cc.trust_limit, cc.gain, self.cfg.period, cc.law, cc.mu))
 
     def _new_schedule(self) -> CoarseToFine | None:
         """The coarse-to-fine schedule of a positioning task (None: one σ, or tracking)."""
@@ -290,6 +294,8 @@ class IntensityServo:
         self._has_prev = False
         self._n_low = 0
         self._carried = False   # True after a level switch that carried the gz estimate
+        if getattr(self, "_trust", None) is not None:
+            self._trust.reset()
 
     def warm_up(self, frame) -> None:
         """Run every kernel of a step once at ``frame``: numba loads (or compiles) a kernel at its
@@ -444,7 +450,8 @@ class IntensityServo:
             singular, cond = spectrum(H, self.cfg.stop.rcond)
             if singular:
                 return None, StopReason.SINGULAR, "L̂ᵀL̂ is singular (no image gradient in the ROI)", cond, False
-        v = control_velocity(H, b, cc.gain, cc.law, cc.mu)
+        v = (control_velocity(H, b, cc.gain, cc.law, cc.mu) if self._trust is None else   # §1d
+             self._trust.law(H, b, e, sensor.revision, self._v_prev if self._has_prev else None, self.floors[0]))
         if self.predictor is not None:
             v = v + self._predict(gL, H, target_twist, v_fb=v)
         v, sat = saturate(v, cc.max_linear_speed, cc.max_angular_speed)
@@ -573,14 +580,14 @@ class IntensityServo:
             est = self.sensor.estimator if self.online else None
             carry = (est.carried_state() if est is not None and self.sensor.cfg.c2f_online == "carry"
                      else None)
-            k = self.k
+            k, roi = self.k, (self.sensor.probe.roi if carry is not None else None)
             self.sensor.set_sigma(sch.sigma)
             self.k = k + 1             # the estimator's restart counts from the next step
             self.set_desired(self._frame_star)
             self.k = k
-            if carry is not None:      # the gz learnt at the old σ, rescaled; the law stays closed
+            if carry is not None:      # the gz learnt at the old σ (and ROI, §1d), rescaled; the law stays closed
                 est = self.sensor.estimator
-                est.adopt(*carry)
+                est.adopt(carry_map(carry[0], roi, self.sensor.probe.roi), carry[1])
                 a = self.sensor.cfg.c2f_excursion
                 a = 0.0 if reason == StopReason.CONVERGED else (0.6 * est.d0 if a is None else a)
                 self._carried, self._excursion = True, a

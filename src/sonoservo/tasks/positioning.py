@@ -267,7 +267,7 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
     rng = np.random.default_rng(cfg.seed)
     pose_noise = cfg.noise_models(sensor, rng)
     sensor.reset()
-    geometry = geometry_mm(sensor.probe)  # before the force control shifts the ROI
+    geometry = geometry_mm(sensor.user_probe)  # before the force control shifts the ROI
     dt = cfg.period
     calib = CalibrationError(tuple(cfg.calibration_error))   # true image = end effector · ΔT
     T_des = se3.pose_from_vector(np.asarray(cfg.desired_pose))       # desired (true) image pose
@@ -284,7 +284,7 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
     f_des, tilt_des = contact.acquisition_state(T_ee_des) if contact is not None else (None, None)
     sensor.set_acquisition(0.0, cfg.desired_force if cfg.desired_force is not None else f_des, tilt_des)
     servo.set_desired(T_des)
-    roi_v0 = sensor.probe.roi_offset[1] if contact is not None else 0
+    roi_v0 = sensor.user_probe.roi_offset[1] if contact is not None else 0
     nmax = cfg.stop.max_iter
     trace = Trace(TRACE_COLUMNS, nmax, groups=TRACE_GROUPS)
     poses = np.zeros((nmax + 1, 4, 4))
@@ -387,7 +387,7 @@ class _Loop:
             v = self.contact.fuse(T, v)
             # the same anatomy stays in the ROI: shift it by the probe's y displacement
             dy = (se3.inv(self.T_ee_des) @ M)[1, 3]
-            sensor.set_roi_offset(sensor.probe.roi_offset[0], self.roi_v0 + roi_shift(dy, sensor.probe))
+            sensor.set_roi_offset(sensor.user_probe.roi_offset[0], self.roi_v0 + roi_shift(dy, sensor.probe))
         T_next = self.robot.step(v, cfg.period)
         dt_it = time.perf_counter() - t0
         self.t_loop += dt_it
