@@ -6,6 +6,7 @@ of the server, and the loop's other stops on an in-process source."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import os
@@ -479,3 +480,35 @@ def test_latency_monitor_warns_when_the_image_latency_grows(caplog):
     assert r["frame_to_twist_ms"]["p50"] == pytest.approx(2.0) and r["image_latency_ms"]["growth_ms"] > 500
     with pytest.raises(ValueError, match="window"):
         LatencyMonitor(window=1)
+
+
+def test_live_loop_freezes_the_heap_during_the_loop_only(small_phantom):
+    """The loop runs with the pre-loop heap frozen (no collection walks it: docs/METHOD.md §8.4),
+    collections still run on what the loop makes, and the heap is given back afterwards."""
+    import gc
+
+    seen = []
+
+    class _Probe(_JumpSource):
+        def wait_frame(self, timeout=1.0, newest=True):
+            seen.append(gc.get_freeze_count())
+            for _ in range(200):            # cyclic garbage made in the loop
+                a = []
+                a.append(a)
+            return super().wait_frame(timeout, newest)
+
+    scene = SimScene(small_phantom, IMAGE, (0.6e-3, 0.6e-3))
+    robot = SimRobot(pose=np.eye(4), dt=0.04)
+    assert gc.get_freeze_count() == 0
+    res = run_live(_Probe(scene, robot, desired=np.eye(4)), robot, live_config(60), desired="first")
+    assert gc.get_freeze_count() == 0                     # unfrozen on leaving
+    assert seen[0] == 0 and max(seen[1:]) > 1000          # the first frame before, the loop's frozen
+    gp = res.extra["gc_pauses"]
+    assert gp["heap_frozen"] is True and gp["collections"] >= 1   # the loop's cycles were collected
+    assert gp["max_ms"] < 1e3 and set(gp["by_generation"]) == {"0", "1", "2"}
+    # switched off: nothing frozen in the loop
+    seen.clear()
+    robot = SimRobot(pose=np.eye(4), dt=0.04)
+    cfg = dataclasses.replace(live_config(30), freeze_heap=False)
+    res = run_live(_Probe(scene, robot, desired=np.eye(4)), robot, cfg, desired="first")
+    assert max(seen) == 0 and res.extra["gc_pauses"]["heap_frozen"] is False

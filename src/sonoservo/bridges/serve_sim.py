@@ -63,6 +63,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from sonoservo import se3
+from sonoservo.realtime import steady_heap
 from sonoservo.bridges.igtl_endpoints import IGTLSimServerEndpoint, LinkPeer, ScenePublisher
 from sonoservo.bridges.igtl_wire import DEFAULT_PORT
 from sonoservo.bridges.serve_sim_model import LocalSimSource, SimScene, SimServerConfig, _Motion
@@ -255,7 +256,6 @@ class SimServer(LinkPeer):
         """
         cfg = self.config
         st = self.stats
-        period = 1.0 / cfg.rate
         if cfg.command_log:
             self._log = open(cfg.command_log, "a", encoding="utf8")
         try:
@@ -265,38 +265,46 @@ class SimServer(LinkPeer):
                 return self._finish()
             if on_start is not None:
                 on_start(self)
-            t0 = t_next = time.monotonic()
-            while True:
-                st.reason = self._bound(stop, t0)
-                if st.reason:
-                    break
-                if self.endpoint.session != self.session:
-                    self.begin_session()
-                    t_next = time.monotonic()
-                self._pump(t_next, stop)
-                if not self.send_frame():
-                    # the client left
-                    self.motion.stop()
-                    if cfg.once:
-                        st.reason = "client_left"
-                        break
-                    log.info("serve-sim: client gone; waiting for another one")
-                    if not self._wait_client(stop, None):
-                        st.reason = "stopped"
-                        break
-                    continue
-                t_next += period
-                now = time.monotonic()
-                if now > t_next + period:  # fell behind: do not burst
-                    t_next = now
-            st.stream_s = time.monotonic() - t0
-            if cfg.linger > 0 and st.reason != "client_left":
-                self._pump(time.monotonic() + cfg.linger, stop)
-            return self._finish()
+            with steady_heap():   # no collection walks the whole heap between two frames
+                return self._stream(stop)
         finally:
             if self._log is not None:
                 self._log.close()
                 self._log = None
+
+    def _stream(self, stop) -> SimServerStats:
+        """The frame loop of :meth:`serve` (a client is connected)."""
+        cfg = self.config
+        st = self.stats
+        period = 1.0 / cfg.rate
+        t0 = t_next = time.monotonic()
+        while True:
+            st.reason = self._bound(stop, t0)
+            if st.reason:
+                break
+            if self.endpoint.session != self.session:
+                self.begin_session()
+                t_next = time.monotonic()
+            self._pump(t_next, stop)
+            if not self.send_frame():
+                # the client left
+                self.motion.stop()
+                if cfg.once:
+                    st.reason = "client_left"
+                    break
+                log.info("serve-sim: client gone; waiting for another one")
+                if not self._wait_client(stop, None):
+                    st.reason = "stopped"
+                    break
+                continue
+            t_next += period
+            now = time.monotonic()
+            if now > t_next + period:  # fell behind: do not burst
+                t_next = now
+        st.stream_s = time.monotonic() - t0
+        if cfg.linger > 0 and st.reason != "client_left":
+            self._pump(time.monotonic() + cfg.linger, stop)
+        return self._finish()
 
     def close(self) -> None:
         """Close the server and the 3D Slicer connection."""

@@ -147,6 +147,10 @@ def register(sub):
     g.add_argument("--speed-tol", default="0.02,0.02", metavar="MM,DEG",
                    help="... and |v|/λ, |ω|/λ below these (mm, deg) for 5 frames (default: %(default)s)")
     _seconds(g, "--duration", None, "servo at most S seconds")
+    g.add_argument("--no-freeze-heap", action="store_true",
+                   help="leave Python's garbage collector as it is during the loop (default: one full "
+                        "collection before it, then gc.freeze(), so that no collection in the loop walks "
+                        "the whole heap; docs/METHOD.md §8.4)")
     g = p.add_argument_group("safety supervisor")
     g.add_argument("--safety-speed", default="50,30", metavar="MM_S,DEG_S",
                    help="velocity limits, linear mm/s and angular deg/s (default: %(default)s)")
@@ -252,7 +256,7 @@ def build_config(args):
                       first_frame_timeout=args.first_frame_timeout, frame_timeout=args.frame_timeout,
                       max_duration=args.duration, black_level=args.black_level,
                       odometry=C.odometry_config(args, "run"), weights=_weights(args.weights),
-                      intensity_model=args.intensity_model)
+                      intensity_model=args.intensity_model, freeze_heap=not args.no_freeze_heap)
     sv = C.parse_floats(args.safety_speed, "--safety-speed", 2)
     sa = C.parse_floats(args.safety_accel, "--safety-accel", 2)
     dv = C.parse_floats(args.divergence, "--divergence", 2)
@@ -465,6 +469,10 @@ def run(args) -> int:
         print(f"  frame received → twist sent: p50 {lt['p50']:.2f} ms, p99 {lt['p99']:.2f} ms, max {lt['max']:.2f} ms; "
               f"image latency p50 {la['p50']:.1f} ms, p99 {la['p99']:.1f} ms"
               + (f", growth {la['growth_ms']:+.1f} ms (first → last {la['window']} frames)" if "growth_ms" in la else ""))
+    gcp = res.extra.get("gc_pauses")
+    if gcp and gcp["collections"]:
+        print(f"  garbage collections in the loop: {gcp['collections']}, longest {gcp['max_ms']:.2f} ms"
+              + ("" if gcp["heap_frozen"] else " (heap not frozen: --no-freeze-heap)"))
     print(f"  wrote {out}/result.json, trace.csv" + ("" if args.no_plots or not len(res.trace) else ", plots"))
     return rc
 

@@ -68,6 +68,7 @@ from sonoservo.servo.robust import RobustConfig
 from sonoservo.servo.safety import SafetyConfig, SafetySupervisor
 from sonoservo.servo.servo import IntensityServo, ServoConfig
 from sonoservo.servo.stops import StopConfig, StopReason
+from sonoservo.realtime import steady_heap
 from sonoservo.tasks.live_latency import LatencyMonitor
 from sonoservo.tasks.positioning import TRACE_COLUMNS, TRACE_GROUPS, TaskResult
 from sonoservo.tasks.trace import Trace
@@ -128,6 +129,9 @@ class LiveConfig:
         with the motion ``"constant"`` (the paper), ``"gain"``, ``"affine"``, ``"affine+depth"``.
     latency_warn_growth : s of growth of the image latency (windowed median, last 100 frames
         against the first 100) that logs a warning (:mod:`sonoservo.tasks.live_latency`).
+    freeze_heap : a full garbage collection before the loop, then ``gc.freeze()``, so that the
+        collector's passes in the loop only walk what the loop made (:mod:`sonoservo.realtime`;
+        docs/METHOD.md §8.4). The collections seen go into result.json (``gc_pauses``).
     """
 
     features: FeatureConfig = field(default_factory=FeatureConfig)
@@ -145,6 +149,7 @@ class LiveConfig:
     weights: str = "none"
     intensity_model: str = "constant"
     latency_warn_growth: float = 0.05
+    freeze_heap: bool = True
 
     def __post_init__(self):
         if not (math.isfinite(self.latency_warn_growth) and self.latency_warn_growth > 0):
@@ -276,7 +281,7 @@ def run_live(source, robot, config: LiveConfig | None = None, supervisor: Safety
             run.start(frame, None if first else desired)
         except NoTextureError as exc:   # a blank desired image: nothing to servo on
             return run.finish(StopReason.SINGULAR, str(exc))
-        with threadpool_limits(1):
+        with threadpool_limits(1), steady_heap(cfg.freeze_heap) as run.gc_pauses:
             # the newest frame once warmed up: the first one may be old by now (with a given target
             # it only gave the geometry), and catching up on old frames would bunch the commands
             nxt = run.next_frame()
@@ -332,6 +337,7 @@ class _Live:
         self.key_prev = self.M_prev = self.t_prev = None
         self.scene = None
         self.latency = LatencyMonitor(window=100, warn_growth=cfg.latency_warn_growth)
+        self.gc_pauses = None
 
     # -- set-up -------------------------------------------------------------------------
     def first_frame(self):
@@ -525,6 +531,8 @@ class _Live:
               "old_frames": self.n_old, "weights": cfg.weights, "intensity_model": cfg.intensity_model}
         ex.update(_link_facts(self.source, self.scene))
         ex.update(self.latency.report())
+        if self.gc_pauses is not None:   # the collector's pauses in the loop (sonoservo.realtime)
+            ex["gc_pauses"] = {**self.gc_pauses.summary(), "heap_frozen": bool(self.cfg.freeze_heap)}
         desired_img = None
         if self.sensor is not None:
             p = self.sensor.probe
