@@ -308,18 +308,31 @@ def _stats(ts: np.ndarray) -> dict:
 
 def _time_ours(run: StageRun, repeat: int, warm: int, nthreads: int) -> tuple[dict, dict | None]:
     """Stats (ms) of ``run.ours`` with numba's threads (chosen per call by the thread
-    policy) and, when numba has more than one, with one thread."""
+    policy) and, when numba has more than one, with one thread.
+
+    The two settings alternate call by call (``repeat`` calls each), so that both see the
+    same moments of the machine: timed one after the other, a p99 of one setting could be
+    another process's burst that the other setting never met (docs/METHOD.md §8.3)."""
     import numba
 
-    ours = _stats(time_ms(run.ours, repeat, warmup=warm))
     if nthreads <= 1:
-        return ours, None
-    numba.set_num_threads(1)
+        return _stats(time_ms(run.ours, repeat, warmup=warm)), None
+    fn = run.ours
+    clock = time.perf_counter
+    both = np.empty((2, repeat))
     try:
-        one = _stats(time_ms(run.ours, repeat, warmup=warm))
+        for j in range(warm):
+            numba.set_num_threads(1 if j % 2 else nthreads)
+            fn()
+        for i in range(repeat):
+            for j in (0, 1) if i % 2 == 0 else (1, 0):   # which goes first alternates too
+                numba.set_num_threads(1 if j else nthreads)
+                t0 = clock()
+                fn()
+                both[j, i] = clock() - t0
     finally:
         numba.set_num_threads(nthreads)
-    return ours, one
+    return _stats(both[0] * 1e3), _stats(both[1] * 1e3)
 
 
 def _quiet_row(st: Stage, run: StageRun, ours: dict, one: dict | None, ref: dict | None, nthreads: int,
