@@ -68,6 +68,9 @@ def register(sub):
                         "(default: %(default)s)")
     s.add_argument("--loss-patience", type=int, default=10, metavar="N",
                    help="iterations below --loss-correlation before stopping (default: %(default)s)")
+    s.add_argument("--no-loss-hold", action="store_true",
+                   help="keep servoing while ρ is below --loss-correlation (default: the probe holds "
+                        "until ρ recovers or the loss fires, rather than servo on a wrong image)")
     s.add_argument("--lost-error", default="20,20", metavar="MM,DEG",
                    help="a run that lasts its duration tracked only if its pose error (norms of the "
                         "translation and of the rotation) stayed within these; else it is lost "
@@ -205,7 +208,7 @@ def build_config(args):
         desired_pose=tuple(C.mm_deg_to_si(parse_pose(args.desired_pose, "--desired-pose"))),
         kalman=args.kalman, kalman_q=q, kalman_r=r, kalman_order=args.kalman_order,
         kalman_ahead=args.kalman_ahead, odometry=C.odometry_config(args, "tracking"),
-        loss_correlation=args.loss_correlation, loss_patience=args.loss_patience, lost_error=lost,
+        loss_correlation=args.loss_correlation, loss_patience=args.loss_patience, loss_hold=not args.no_loss_hold, lost_error=lost,
         max_outside=args.max_outside, settle_time=args.settle, n_frames=args.frames, seed=args.seed, robot=args.robot,
         probe_model=C.probe_from_args(args, args.probe, args.frames), reacquire=reacquire,
         **C.force_kwargs(args), **C.disturbance_kwargs(args),

@@ -385,6 +385,8 @@ class IntensityServo:
         if reason is None and not open_loop:
             reason, message = self._closed_loop_stops(k, Cs, rho, v)
         if reason is None and open_loop and k + 1 >= self.cfg.stop.max_iter:
+            if reason is None and self._n_low > 0 and self.cfg.stop.loss_hold:
+                v = np.zeros(6)   # ρ below the loss threshold: hold rather than servo on a wrong image
             reason = StopReason.ITERATION_LIMIT
             message = f"iteration limit {self.cfg.stop.max_iter} reached during the open-loop start"
         sigma = sensor.sigma

@@ -87,7 +87,10 @@ class StopConfig:
     iterations. roi_out: more than ``max_outside`` of the samples outside the volume.
     target lost (tracking): the zero-mean normalised cross-correlation ρ(s, s*) below
     ``loss_correlation`` for ``loss_patience`` iterations (0 disables). ρ is 1 at the target
-    and ≈ 0 for an unrelated image of the same tissue, whatever the contrast.
+    and ≈ 0 for an unrelated image of the same tissue, whatever the contrast. ``loss_hold``:
+    while ρ is below ``loss_correlation`` (before the loss fires, or ρ recovers) the twist is
+    zero: the probe holds instead of servoing on an image that does not match the target
+    (docs/GLOBAL.md §7: without it the probe ran 9–14 mm the wrong way before the loss fired).
     rcond : the singularity test of L̂ᵀL̂, relative to its largest eigenvalue.
 
     >>> StopConfig(max_iter=500).visual_tol
@@ -107,6 +110,7 @@ class StopConfig:
     rcond: float = 1e-12
     loss_correlation: float = 0.0
     loss_patience: int = 10
+    loss_hold: bool = True
 
     def __post_init__(self):
         if int(self.max_iter) < 1:

@@ -142,7 +142,8 @@ class TrackingConfig(SetupConfig):
         (the probe odometry less the Kalman prediction of the target twist over the period,
         ``T_odo · exp(−dt·v̂_target)``: an estimate of the motion relative to the tissue that
         a real set-up can compute; needs ``kalman``).
-    loss_correlation, loss_patience : the TARGET_LOST test (module docstring).
+    loss_correlation, loss_patience : the TARGET_LOST test (module docstring); loss_hold: the
+        probe holds while ρ is below loss_correlation (StopConfig.loss_hold).
     lost_error : (translation m, rotation rad) the verdict of a run that lasts its duration: it
         tracked only if the norms of its translation and θu rotation errors stayed within these
         over the tracking phase (and its last ρ ≥ ``loss_correlation``), else TARGET_LOST
@@ -179,6 +180,7 @@ class TrackingConfig(SetupConfig):
     odometry: str = "auto"
     loss_correlation: float = 0.5
     loss_patience: int = 10
+    loss_hold: bool = True
     lost_error: tuple = (0.02, float(np.deg2rad(20.0)))
     max_outside: float = 0.25
     settle_time: float = 1.0
@@ -242,7 +244,8 @@ class TrackingConfig(SetupConfig):
     def stop_config(self) -> StopConfig:
         """The servo's stop tests for this task: ROI out, singular, non-finite, target lost."""
         return StopConfig(max_iter=10**9, max_outside=self.max_outside, rcond=self.rcond,
-                          loss_correlation=self.loss_correlation, loss_patience=self.loss_patience)
+                          loss_correlation=self.loss_correlation, loss_patience=self.loss_patience,
+                          loss_hold=self.loss_hold)
 
     @property
     def n_iterations(self) -> int:
@@ -550,7 +553,7 @@ def _result(run: _Run, trace, nrows, reason, message, t_lost, T_img) -> Tracking
         "smoothing_mm": fc.smoothing[-1] * 1e3, "prefilter": fc.prefilter,
         "init_iterations": n_pre, "lost_time_s": t_lost,
         "min_correlation": float(np.nanmin(tr[:, col["correlation"]])) if len(tr) else None,
-        "loss_correlation": cfg.loss_correlation, "loss_patience": cfg.loss_patience,
+        "loss_correlation": cfg.loss_correlation, "loss_patience": cfg.loss_patience, "loss_hold": cfg.loss_hold,
         "lost_error": [cfg.lost_error[0] * 1e3, float(np.rad2deg(cfg.lost_error[1]))],
         "noise_floor": noise_floor, "intensity_noise_variance": cfg.intensity_noise,
         "pose_noise": [cfg.pose_noise[0] * 1e3, float(np.rad2deg(cfg.pose_noise[1]))],
