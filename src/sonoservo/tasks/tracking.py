@@ -50,10 +50,9 @@ The run stops safely (zero twist, ``lost = True``) when
 - ``ROI_OUT_OF_VOLUME``: more than ``max_outside`` of the rendered samples fall outside
   the volume (they read 0: no echo);
 - ``TARGET_LOST``: the zero-mean normalised cross-correlation ρ between s and s* stays
-  below ``loss_correlation`` for ``loss_patience`` consecutive tracking iterations. ρ is
-  1 at the target and ≈ 0 for an unrelated image of the same tissue, so the test does
-  not depend on the contrast or the pre-filter (C² ≈ 2 var(s*)(1 − ρ) when the means
-  and variances agree). 0 disables it;
+  below ``loss_correlation`` for ``loss_patience`` consecutive tracking iterations (the probe
+  holds meanwhile, ``loss_hold``). ρ is 1 at the target and ≈ 0 for an unrelated image of the
+  same tissue, whatever the contrast or the pre-filter. 0 disables it;
 - ``DIVERGED``: a non-finite visual error or twist; ``SINGULAR``: L̂ᵀL̂ singular.
 
 A run that lasts its whole duration ends with ``ITERATION_LIMIT`` and ``lost = False`` only if it
@@ -64,8 +63,7 @@ never fire, while the probe looks at other tissue). SIGINT / SIGTERM end the loo
 With ``reacquire`` a ``TARGET_LOST`` of the correlation test starts a re-acquisition instead
 (:mod:`sonoservo.tasks.reacquire`: the global stage, a fresh servo; ``lost_intervals``).
 
-Speed: every per-iteration buffer (errors, feature copies, the trace) is allocated
-before the loop; BLAS runs single-threaded inside it.
+Speed: every per-iteration buffer is allocated before the loop; BLAS runs single-threaded.
 """
 
 from __future__ import annotations
