@@ -85,15 +85,19 @@ def test_the_step_moves_the_target_and_without_reacquire_the_run_stops_target_lo
 
 
 def test_the_probe_holds_while_the_correlation_is_below_the_loss_threshold(vol):
-    """loss_hold (default): from the first frame with ρ below loss_correlation to the loss, the
-    twist is zero; with loss_hold off the servo keeps moving on the wrong image."""
+    """loss_hold (default): after the first frame with ρ below loss_correlation, the twist is zero
+    on every low frame whose ρ did not rise by more than loss_hold_rise; with loss_hold off the
+    servo keeps moving on the wrong image."""
     held = _run(vol, STEP, 3.0)
     free = _run(vol, STEP, 3.0, loss_hold=False)
     for res, hold in ((held, True), (free, False)):
         tr = res.trace
-        low = (tr[:, COL["time_s"]] >= 1.5) & (tr[:, COL["correlation"]] < 0.5)
-        assert low.sum() >= 5 and res.reason == StopReason.TARGET_LOST
-        v = np.abs(tr[low][:, COL["vx_mm_s"]:COL["vx_mm_s"] + 6]).max()
+        rho = tr[:, COL["correlation"]]
+        low = np.flatnonzero((tr[:, COL["time_s"]] >= 1.5) & (rho < 0.5))
+        assert len(low) >= 5 and res.reason == StopReason.TARGET_LOST
+        flat = [i for i in low[1:-1] if rho[i] <= rho[i - 1] + 0.01]   # the last: the loss itself
+        assert len(flat) >= 3, rho[low]
+        v = np.abs(tr[flat][:, COL["vx_mm_s"]:COL["vx_mm_s"] + 6]).max()
         assert (v == 0.0) if hold else (v > 1.0), (hold, v)
     assert held.extra["loss_hold"] is True and free.extra["loss_hold"] is False
 

@@ -115,7 +115,7 @@ def _add_reacquire_options(p):
     r.add_argument("--reacquire-min-ncc", type=float, default=0.2, metavar="NCC",
                    help="hand-over check: the image reached must match the desired one with a masked NCC above "
                         "this and above the image's at the loss (default: %(default)s)")
-    r.add_argument("--reacquire-predict", default="velocity", choices=["none", "velocity", "acceleration"],
+    r.add_argument("--reacquire-predict", default="acceleration", choices=["none", "velocity", "acceleration"],
                    help="the tissue motion assumed during the re-acquisition, from the twists applied before the "
                         "loss: none, their last value held, or extrapolated with their last rate of change (1 s); "
                         "from the second registration on, the twist between the last two registered target poses "

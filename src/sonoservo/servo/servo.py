@@ -294,6 +294,7 @@ class IntensityServo:
         self._has_prev = False
         self._n_low = 0
         self._carried = False   # True after a level switch that carried the gz estimate
+        self._rho_prev = 1.0
         if getattr(self, "_trust", None) is not None:
             self._trust.reset()
 
@@ -385,8 +386,10 @@ class IntensityServo:
         if reason is None and not open_loop:
             reason, message = self._closed_loop_stops(k, Cs, rho, v)
         if reason is None and open_loop and k + 1 >= self.cfg.stop.max_iter:
-            if reason is None and self._n_low > 0 and self.cfg.stop.loss_hold:
-                v = np.zeros(6)   # ρ below the loss threshold: hold rather than servo on a wrong image
+            if reason is None and self._n_low > 1 and self.cfg.stop.loss_hold and rho <= self._rho_prev + \
+                    self.cfg.stop.loss_hold_rise:
+                v = np.zeros(6)   # ρ low and not rising: hold rather than servo on a wrong image
+        self._rho_prev = rho
             reason = StopReason.ITERATION_LIMIT
             message = f"iteration limit {self.cfg.stop.max_iter} reached during the open-loop start"
         sigma = sensor.sigma

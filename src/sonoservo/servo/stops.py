@@ -6,6 +6,8 @@ Every run ends with one :class:`StopReason`; :class:`StopMonitor` applies the te
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from enum import Enum
 
@@ -88,9 +90,11 @@ class StopConfig:
     target lost (tracking): the zero-mean normalised cross-correlation ρ(s, s*) below
     ``loss_correlation`` for ``loss_patience`` iterations (0 disables). ρ is 1 at the target
     and ≈ 0 for an unrelated image of the same tissue, whatever the contrast. ``loss_hold``:
-    while ρ is below ``loss_correlation`` (before the loss fires, or ρ recovers) the twist is
-    zero: the probe holds instead of servoing on an image that does not match the target
-    (docs/GLOBAL.md §7: without it the probe ran 9–14 mm the wrong way before the loss fired).
+    while ρ is below ``loss_correlation`` the law acts on the first such frame and then only
+    while ρ rises by more than ``loss_hold_rise`` per frame (the law is bringing the target
+    back); otherwise the twist is zero and the probe holds instead of servoing on an image that
+    does not match the target (docs/GLOBAL.md §7: without it the probe ran 7–15 mm the wrong
+    way before the loss fired).
     rcond : the singularity test of L̂ᵀL̂, relative to its largest eigenvalue.
 
     >>> StopConfig(max_iter=500).visual_tol
@@ -111,6 +115,7 @@ class StopConfig:
     loss_correlation: float = 0.0
     loss_patience: int = 10
     loss_hold: bool = True
+    loss_hold_rise: float = 0.01
 
     def __post_init__(self):
         if int(self.max_iter) < 1:
@@ -122,6 +127,8 @@ class StopConfig:
         if int(self.loss_patience) != self.loss_patience or self.loss_patience < 1:
             raise ValueError(f"loss_patience must be an integer ≥ 1 iterations, got {self.loss_patience}")
         self.loss_patience = int(self.loss_patience)
+        if not (math.isfinite(self.loss_hold_rise) and 0.0 <= self.loss_hold_rise < 1.0):
+            raise ValueError(f"loss_hold_rise must be in [0, 1) (a rise of ρ per frame), got {self.loss_hold_rise}")
         if self.visual_tol < 0:
             raise ValueError(f"visual_tol must be ≥ 0 grey levels, got {self.visual_tol}")
 

@@ -104,7 +104,7 @@ class ReacquireConfig:
     max_move_time: float = 5.0
     box: tuple = (0.08, float(np.deg2rad(45.0)))
     settle: float = 1.0
-    predict: str = "velocity"
+    predict: str = "acceleration"
     history: float = 0.2
     horizon: float = 1.0
     registration_velocity: bool = True
