@@ -293,8 +293,8 @@ class IntensityServo:
         self._fresh = True
         self._has_prev = False
         self._n_low = 0
-        self._carried = False   # True after a level switch that carried the gz estimate
         self._rho_prev = 1.0
+        self._carried = False   # True after a level switch that carried the gz estimate
         if getattr(self, "_trust", None) is not None:
             self._trust.reset()
 
@@ -385,11 +385,11 @@ class IntensityServo:
         Cs = rl.compensated_error(e, rl.last) if (rl is not None and v is not None and not open_loop) else C
         if reason is None and not open_loop:
             reason, message = self._closed_loop_stops(k, Cs, rho, v)
-        if reason is None and open_loop and k + 1 >= self.cfg.stop.max_iter:
             if reason is None and self._n_low > 1 and self.cfg.stop.loss_hold and rho <= self._rho_prev + \
                     self.cfg.stop.loss_hold_rise:
                 v = np.zeros(6)   # ρ low and not rising: hold rather than servo on a wrong image
         self._rho_prev = rho
+        if reason is None and open_loop and k + 1 >= self.cfg.stop.max_iter:
             reason = StopReason.ITERATION_LIMIT
             message = f"iteration limit {self.cfg.stop.max_iter} reached during the open-loop start"
         sigma = sensor.sigma
