@@ -13,6 +13,8 @@ Everything here is small, pure and NumPy-only.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = [
@@ -40,33 +42,60 @@ def skew(w: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -wz, wy], [wz, 0.0, -wx], [-wy, wx, 0.0]])
 
 
+def _coefficients(th2: float) -> tuple[float, float, float]:
+    """A = sin θ/θ, B = (1 − cos θ)/θ², C = (θ − sin θ)/θ³ from θ²; series below θ = 1e-4
+    (exact to double precision there, where the closed forms lose digits)."""
+    if th2 < 1e-8:
+        return (1.0 - th2 / 6.0 * (1.0 - th2 / 20.0), 0.5 - th2 / 24.0 * (1.0 - th2 / 30.0),
+                1.0 / 6.0 - th2 / 120.0 * (1.0 - th2 / 42.0))
+    th = math.sqrt(th2)
+    sn = math.sin(th)
+    return sn / th, (1.0 - math.cos(th)) / th2, (th - sn) / (th2 * th)
+
+
+def _rotation_rows(w0: float, w1: float, w2: float, A: float, B: float):
+    """Rows of R = I + A[w]x + B[w]x² ([w]x² = w wᵀ − θ² I), as three 3-tuples of floats."""
+    th2 = w0 * w0 + w1 * w1 + w2 * w2
+    bw0, bw1 = B * w0, B * w1
+    return ((1.0 + bw0 * w0 - B * th2, bw0 * w1 - A * w2, bw0 * w2 + A * w1),
+            (bw0 * w1 + A * w2, 1.0 + bw1 * w1 - B * th2, bw1 * w2 - A * w0),
+            (bw0 * w2 - A * w1, bw1 * w2 + A * w0, 1.0 + B * w2 * w2 - B * th2))
+
+
 def rot_from_thetau(tu: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3×3) of a θu vector (rad), by Rodrigues' formula."""
-    tu = np.asarray(tu, dtype=float)
-    theta = float(np.linalg.norm(tu))
-    K = skew(tu)
-    if theta < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + np.sin(theta) / theta * K + (1.0 - np.cos(theta)) / theta**2 * (K @ K)
+    """Rotation matrix (3×3) of a θu vector (rad), by Rodrigues' formula.
+
+    >>> np.allclose(rot_from_thetau([0, 0, np.pi / 2]) @ [1, 0, 0], [0, 1, 0])
+    True
+    """
+    w0, w1, w2 = np.asarray(tu, dtype=float).reshape(3).tolist()
+    A, B, _ = _coefficients(w0 * w0 + w1 * w1 + w2 * w2)
+    return np.array(_rotation_rows(w0, w1, w2, A, B))
 
 
 def thetau_from_rot(R: np.ndarray) -> np.ndarray:
-    """θu vector (rad, shape (3,)) of a rotation matrix; θ in [0, π]."""
+    """θu vector (rad, shape (3,)) of a rotation matrix; θ in [0, π].
+
+    >>> np.allclose(thetau_from_rot(rot_from_thetau([0.1, -0.2, 0.3])), [0.1, -0.2, 0.3])
+    True
+    """
     R = np.asarray(R, dtype=float)
-    c = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    theta = float(np.arccos(c))
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R[:3, :3].tolist()
+    c = min(max((r00 + r11 + r22 - 1.0) / 2.0, -1.0), 1.0)
+    theta = math.acos(c)
+    v0, v1, v2 = r21 - r12, r02 - r20, r10 - r01
     if theta < 1e-7:
-        return 0.5 * v
-    if np.pi - theta < 1e-4:
+        return np.array([0.5 * v0, 0.5 * v1, 0.5 * v2])
+    if math.pi - theta < 1e-4:
         # near π: axis from the symmetric part
-        B = (R + np.eye(3)) / 2.0
+        B = (R[:3, :3] + np.eye(3)) / 2.0
         k = int(np.argmax(np.diag(B)))
         axis = B[:, k] / np.sqrt(max(B[k, k], 1e-300))
-        if np.dot(axis, v) < 0:
+        if np.dot(axis, [v0, v1, v2]) < 0:
             axis = -axis
         return theta * axis / np.linalg.norm(axis)
-    return theta / (2.0 * np.sin(theta)) * v
+    f = theta / (2.0 * math.sin(theta))
+    return np.array([f * v0, f * v1, f * v2])
 
 
 def _left_jacobian(w: np.ndarray) -> np.ndarray:
@@ -97,13 +126,22 @@ def _pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def exp_twist(xi: np.ndarray) -> np.ndarray:
-    """Exponential map of a twist displacement ``xi = (v, ω)`` (m, rad) → 4×4 pose.
+    """Exponential map of a twist displacement ``xi = (v, ω)`` (m, rad) → 4×4 pose:
+    R = exp([ω]x) and t = V v with the left Jacobian V = I + B[ω]x + C[ω]x² (scalar code:
+    2 µs a call, it is in every simulated period).
 
     >>> np.allclose(exp_twist([0.01, 0, 0, 0, 0, 0])[:3, 3], [0.01, 0, 0])
     True
     """
-    xi = _six(xi, "a twist (v, w)")
-    return _pose(rot_from_thetau(xi[3:]), _left_jacobian(xi[3:]) @ xi[:3])
+    v0, v1, v2, w0, w1, w2 = _six(xi, "a twist (v, w)").tolist()
+    A, B, C = _coefficients(w0 * w0 + w1 * w1 + w2 * w2)
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _rotation_rows(w0, w1, w2, A, B)
+    c0, c1, c2 = w1 * v2 - w2 * v1, w2 * v0 - w0 * v2, w0 * v1 - w1 * v0      # ω × v
+    d0, d1, d2 = w1 * c2 - w2 * c1, w2 * c0 - w0 * c2, w0 * c1 - w1 * c0      # ω × (ω × v)
+    return np.array([[r00, r01, r02, v0 + B * c0 + C * d0],
+                     [r10, r11, r12, v1 + B * c1 + C * d1],
+                     [r20, r21, r22, v2 + B * c2 + C * d2],
+                     [0.0, 0.0, 0.0, 1.0]])
 
 
 def log_pose(T: np.ndarray) -> np.ndarray:
@@ -149,10 +187,17 @@ def mm_deg_from_pose(T: np.ndarray) -> np.ndarray:
 
 
 def inv(T: np.ndarray) -> np.ndarray:
-    """Inverse of a homogeneous transform (4×4)."""
-    T = np.asarray(T, dtype=float)
-    R = T[:3, :3]
-    return _pose(R.T, -R.T @ T[:3, 3])
+    """Inverse of a homogeneous transform (4×4): (Rᵀ, −Rᵀt).
+
+    >>> T = pose_from_mm_deg([10, 0, 0, 0, 0, 90])
+    >>> np.allclose(inv(T) @ T, np.eye(4))
+    True
+    """
+    (r00, r01, r02, t0), (r10, r11, r12, t1), (r20, r21, r22, t2) = np.asarray(T, dtype=float)[:3].tolist()
+    return np.array([[r00, r10, r20, -(r00 * t0 + r10 * t1 + r20 * t2)],
+                     [r01, r11, r21, -(r01 * t0 + r11 * t1 + r21 * t2)],
+                     [r02, r12, r22, -(r02 * t0 + r12 * t1 + r22 * t2)],
+                     [0.0, 0.0, 0.0, 1.0]])
 
 
 def adjoint(T_a_b: np.ndarray) -> np.ndarray:
