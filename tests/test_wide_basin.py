@@ -155,3 +155,62 @@ def test_options_are_validated_and_reach_the_configs():
         C.feature_config(p.parse_args(["--coarse-roi", "10x10"]), "matrix")
     with pytest.raises(ValueError, match="--trust-limit"):
         C.control_config(p.parse_args(["--trust-limit", "0"]))
+
+
+def test_a_stalled_coarse_level_escalates_once_then_goes_down():
+    from sonoservo.servo.schedule import CoarseToFine
+
+    sch = CoarseToFine((8e-3, 4e-3), patience=3, escalate=16e-3, escalate_ratio=0.5)
+    seen = [sch.sigma]
+    for _ in range(4):                       # no progress at 8 mm: 10 grey levels all along
+        if sch.update(10.0):
+            seen.append(sch.sigma)
+    assert seen == [8e-3, 16e-3] and sch.escalated
+    assert sch.advance() and sch.sigma == 8e-3          # the 16 mm level ended: down again
+    for _ in range(4):
+        sch.update(10.0)
+    assert sch.sigma == 4e-3 and sch.at_finest           # only once
+    off = CoarseToFine((8e-3, 4e-3), patience=3)         # the option off: down at once
+    for _ in range(4):
+        off.update(10.0)
+    assert off.sigma == 4e-3
+    low = CoarseToFine((8e-3, 4e-3), patience=3, escalate=16e-3, escalate_ratio=0.5)
+    for c in (10.0, 2.0, 2.0, 2.0, 2.0):              # it went below half its first error: down
+        low.update(c)
+    assert low.sigma == 4e-3 and not low.escalated
+    with pytest.raises(ValueError, match="c2f_escalate"):
+        FeatureConfig(smoothing=(8e-3, 4e-3), c2f_escalate=8e-3)
+    with pytest.raises(ValueError, match="c2f_escalate_ratio"):
+        FeatureConfig(c2f_escalate_ratio=0.0)
+
+
+def test_the_servo_escalates_from_a_stalled_level_and_converges(small):
+    """A coarse level that stalls at once (a schedule that wants 50 % per iteration) goes up to
+    8 mm, then down through 4 and 2 mm, and the run converges at the user's finest σ."""
+    from sonoservo.servo.schedule import CoarseToFine
+
+    fc = FeatureConfig(gradient="filters", smoothing=(4e-3, 2e-3), c2f_escalate=8e-3)
+    sensor = make_sensor(small, "2d", fc, probe=Probe2D(**PROBE))
+    servo = IntensityServo(sensor, ServoConfig(period=0.04, stop=StopConfig(max_iter=800)))
+    assert servo.schedule.escalate == 8e-3
+    servo.schedule = CoarseToFine((4e-3, 2e-3), patience=3, min_rel_decrease=0.5, escalate=8e-3)
+    servo.set_desired(np.eye(4))
+    probe = FreeProbe(se3.pose_from_mm_deg((1.5, -1.0, 1.0, -1.0, 1.0, 1.0)))
+    sig = []
+    for _ in range(800):
+        cmd = servo.step(probe.pose())
+        sig.append(cmd.sigma)
+        if cmd.stop:
+            break
+        probe.step(cmd.twist, 0.04)
+    assert cmd.reason == StopReason.CONVERGED, (cmd.reason, cmd.message)
+    levels = [s for i, s in enumerate(sig) if i == 0 or s != sig[i - 1]]
+    assert levels == [4e-3, 8e-3, 4e-3, 2e-3], levels
+    assert np.abs(se3.mm_deg_from_pose(probe.pose())).max() < 0.1
+    p = argparse.ArgumentParser()
+    C.add_feature_options(p)
+    a = p.parse_args(["--escalate", "16", "--escalate-ratio", "0.25"])
+    fc = C.feature_config(a, "2d")
+    assert (fc.c2f_escalate, fc.c2f_escalate_ratio) == (16e-3, 0.25)
+    with pytest.raises(ValueError, match="--escalate"):
+        C.feature_config(p.parse_args(["--escalate", "6"]), "2d")

@@ -71,6 +71,12 @@ def add_feature_options(p, probe_default="2d", with_probe=True):
                    help="ROI size (pixels) at the levels of --smoothing coarser than the finest, never below "
                         "--roi-size, clipped to the image; the finest level keeps --roi-size (docs/METHOD.md "
                         "§1d) (default: --roi-size at every level)")
+    g.add_argument("--escalate", type=float, default=None, metavar="MM",
+                   help="a σ coarser than the first of --smoothing: a coarse level that stalls above "
+                        "--escalate-ratio × its first visual error goes up to it once, then down again "
+                        "(docs/METHOD.md §1d) (default: none, the schedule only goes down)")
+    g.add_argument("--escalate-ratio", type=float, default=0.5,
+                   help="--escalate: the fraction of the level's first visual error, in (0, 1] (default: %(default)s)")
     g.add_argument("--prefilter", default="volume", choices=["volume", "image"],
                    help="smooth the volume once (fast) or each rendered image in-plane (default: %(default)s)")
     g.add_argument("--elevation-step", type=float, default=None, metavar="MM",
@@ -195,7 +201,8 @@ def feature_config(args, kind: str) -> FeatureConfig:
         ("--n-ls", lambda v: v >= 1, "an integer ≥ 1 (the estimator's window, images)"),
         ("--beta", lambda v: 0 < v <= 1, "a forgetting factor in (0, 1]"),
         ("--elevation-step", _finite_pos, "a step > 0 mm"),
-        ("--unweighted-step", _finite_pos, "a constant elevation step > 0 mm")])
+        ("--unweighted-step", _finite_pos, "a constant elevation step > 0 mm"),
+        ("--escalate-ratio", lambda v: 0 < v <= 1, "a fraction in (0, 1]")])
     bad = inapplicable_options(args, kind, grad)
     if bad:
         raise ValueError(f"{'; '.join(bad)}: not used by --probe {kind} with --gradient {grad}; remove "
@@ -207,10 +214,15 @@ def feature_config(args, kind: str) -> FeatureConfig:
     cr = None if cr is None else parse_size(cr, "--coarse-roi", maximum=MAX_IMAGE_SIDE)
     if cr is not None and kind == "matrix":
         raise ValueError("--coarse-roi: the matrix probe has no ROI (--probe 2d or motorized)")
+    esc = getattr(args, "escalate", None)
+    if esc is not None and not (math.isfinite(esc) and esc > max(sig)):
+        raise ValueError(f"--escalate {esc:g}: expected a σ above the first of --smoothing ({max(sig):g} mm)")
     return FeatureConfig(smoothing=tuple(s * 1e-3 for s in sig), prefilter=args.prefilter, gradient=grad,
                          elevation_step=es, unweighted_step=None if us is None else us * 1e-3, n_ls=args.n_ls, beta=args.beta, n_init=args.n_init,
                          init_return=not getattr(args, "no_init_return", False),
-                         online_reference=args.online_reference, coarse_roi=cr)
+                         online_reference=args.online_reference, coarse_roi=cr,
+                         c2f_escalate=None if esc is None else esc * 1e-3,
+                         c2f_escalate_ratio=getattr(args, "escalate_ratio", 0.5))
 
 
 def control_config(args) -> ControlConfig:

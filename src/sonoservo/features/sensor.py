@@ -106,6 +106,10 @@ class FeatureConfig:
         its finest σ (2d and motorized probes; docs/METHOD.md §1d); never smaller than the
         probe's ROI, clipped to the image. The finest level keeps the probe's ROI (the final
         accuracy). None (default): the probe's ROI at every level.
+    c2f_escalate, c2f_escalate_ratio : a σ (m) coarser than the schedule's first: a coarse level
+        that stalls (no progress for c2f_patience iterations, or a local minimum) above
+        c2f_escalate_ratio × its first visual error goes up to it once, then down again through
+        the level it left (docs/METHOD.md §1d). None (default): the schedule only goes down.
     unweighted_step : the constant elevation step (m) of the motorized probe's non-weighted
         filters; None → the distance at the ROI's centre row, ρ_c·tan α (the most favourable
         constant: unbiased at the centre, ±(ρ − ρ_c)/ρ_c off elsewhere).
@@ -128,9 +132,17 @@ class FeatureConfig:
     online_reference: str = "keyframe"
     unweighted_step: float | None = None
     coarse_roi: tuple[int, int] | None = None
+    c2f_escalate: float | None = None
+    c2f_escalate_ratio: float = 0.5
 
     def __post_init__(self):
         self.coarse_roi = check_coarse_roi(self.coarse_roi)
+        if self.c2f_escalate is not None and not (np.isfinite(self.c2f_escalate)
+                                                  and self.c2f_escalate > max(self.smoothing)):
+            raise ValueError(f"c2f_escalate must be a σ (m) above the schedule's first {max(self.smoothing):g} m, "
+                             f"or None, got {self.c2f_escalate!r}")
+        if not (np.isfinite(self.c2f_escalate_ratio) and 0 < self.c2f_escalate_ratio <= 1):
+            raise ValueError(f"c2f_escalate_ratio must be in (0, 1], got {self.c2f_escalate_ratio!r}")
         s = np.atleast_1d(np.asarray(self.smoothing, dtype=float))
         if s.size == 0 or np.any(~np.isfinite(s)) or np.any(s < 0):
             raise ValueError(f"smoothing: σ values must be ≥ 0 (m), got {self.smoothing}")
@@ -207,7 +219,7 @@ class Sensor:
         self.sigma = None
         self._estimator = None
         if config.prefilter == "volume" and not self.external:  # every σ of a schedule now, not inside the loop
-            for sig in config.smoothing:
+            for sig in config.smoothing + ((config.c2f_escalate,) if config.c2f_escalate else ()):
                 self._smoothed_volume(sig)
         self.set_sigma(config.smoothing[0])
 

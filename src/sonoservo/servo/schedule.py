@@ -34,7 +34,7 @@ class CoarseToFine:
     reset at each switch since errors at different σ are not comparable.
     """
 
-    def __init__(self, sigmas, patience=20, min_rel_decrease=0.01):
+    def __init__(self, sigmas, patience=20, min_rel_decrease=0.01, escalate=None, escalate_ratio=0.5):
         s = np.asarray(sigmas, dtype=float).reshape(-1)
         if s.size == 0 or np.any(~np.isfinite(s)) or np.any(s < 0):
             raise ValueError(f"sigmas must be a non-empty sequence of σ ≥ 0 (m), got {sigmas!r}")
@@ -45,16 +45,25 @@ class CoarseToFine:
         min_rel_decrease = float(min_rel_decrease)
         if not (0.0 <= min_rel_decrease < 1.0):
             raise ValueError(f"min_rel_decrease must be in [0, 1), got {min_rel_decrease!r}")
-        self.sigmas = tuple(float(x) for x in s)
+        self.base_sigmas = tuple(float(x) for x in s)
         self.patience = int(patience)
         self.min_rel_decrease = min_rel_decrease
+        if escalate is not None and not (math.isfinite(escalate) and escalate > self.base_sigmas[0]):
+            raise ValueError(f"escalate must be a σ (m) above the coarsest of the schedule "
+                             f"{self.base_sigmas[0]:g} m, or None, got {escalate!r}")
+        if not (0.0 < float(escalate_ratio) <= 1.0):
+            raise ValueError(f"escalate_ratio must be in (0, 1], got {escalate_ratio!r}")
+        self.escalate, self.escalate_ratio = escalate, float(escalate_ratio)
         self.reset()
 
     def reset(self) -> None:
-        """Back to the coarsest σ."""
+        """Back to the coarsest σ (and the schedule as given)."""
+        self.sigmas = self.base_sigmas
         self.index = 0
         self._best = math.inf
         self._stall = 0
+        self._first = None       # the level's first visual error
+        self.escalated = False
 
     @property
     def sigma(self) -> float:
@@ -70,22 +79,36 @@ class CoarseToFine:
         e = float(visual_error)
         if not math.isfinite(e) or e < 0:
             raise ValueError(f"visual_error must be a finite number ≥ 0, got {visual_error!r}")
+        if self._first is None:
+            self._first = e
         if e < self._best * (1.0 - self.min_rel_decrease):
             self._best = e
             self._stall = 0
             return False
         self._stall += 1
         if self._stall >= self.patience:
-            return self.advance()
+            return self.advance(e)
         return False
 
-    def advance(self) -> bool:
-        """Move to the next σ now (e.g. the coarse task converged); False at the finest."""
+    def advance(self, stalled_error=None) -> bool:
+        """Move to the next σ now (e.g. the coarse task converged); False at the finest.
+
+        ``stalled_error``: the visual error of a level that stalled (no progress for
+        ``patience`` updates, or a local minimum). With ``escalate`` (a σ coarser than the
+        schedule's), a coarse level that stalled above ``escalate_ratio`` × its first error
+        goes up to that σ once, instead of down (docs/METHOD.md §1d), and then down again
+        through the level it left."""
         if self.at_finest:
             return False
-        self.index += 1
+        if (self.escalate is not None and not self.escalated and stalled_error is not None
+                and self._first is not None and float(stalled_error) > self.escalate_ratio * self._first):
+            self.sigmas = self.sigmas[:self.index] + (float(self.escalate),) + self.sigmas[self.index:]
+            self.escalated = True
+        else:
+            self.index += 1
         self._best = math.inf
         self._stall = 0
+        self._first = None
         return True
 
 

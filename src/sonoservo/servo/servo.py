@@ -196,7 +196,8 @@ class IntensityServo:
         fc = self.sensor.cfg
         if len(fc.smoothing) == 1 or self.cfg.task == "tracking":
             return None
-        return CoarseToFine(fc.smoothing, patience=fc.c2f_patience)
+        return CoarseToFine(fc.smoothing, patience=fc.c2f_patience, escalate=fc.c2f_escalate,
+                            escalate_ratio=fc.c2f_escalate_ratio)
 
     # -- the desired image ----------------------------------------------------------------
     def set_desired(self, frame) -> None:
@@ -580,7 +581,7 @@ class IntensityServo:
         sch = self.schedule
         switched = sch.update(C)
         if not switched and reason in (StopReason.CONVERGED, StopReason.STALLED):
-            switched = sch.advance()   # the coarse task ended: go on at the next σ
+            switched = sch.advance(C if reason == StopReason.STALLED else None)   # the coarse task ended
         if switched:
             est = self.sensor.estimator if self.online else None
             carry = (est.carried_state() if est is not None and self.sensor.cfg.c2f_online == "carry"
