@@ -482,9 +482,10 @@ def test_latency_monitor_warns_when_the_image_latency_grows(caplog):
         LatencyMonitor(window=1)
 
 
-def test_live_loop_freezes_the_heap_during_the_loop_only(small_phantom):
-    """The loop runs with the pre-loop heap frozen (no collection walks it: docs/METHOD.md §8.4),
-    collections still run on what the loop makes, and the heap is given back afterwards."""
+def test_live_loop_freezes_the_heap_during_the_run_only(small_phantom):
+    """The run goes with the heap of before its first frame frozen (no collection walks it:
+    docs/METHOD.md §8.4), collections still run on what the loop makes, and the heap is given back
+    afterwards."""
     import gc
 
     seen = []
@@ -502,7 +503,7 @@ def test_live_loop_freezes_the_heap_during_the_loop_only(small_phantom):
     assert gc.get_freeze_count() == 0
     res = run_live(_Probe(scene, robot, desired=np.eye(4)), robot, live_config(60), desired="first")
     assert gc.get_freeze_count() == 0                     # unfrozen on leaving
-    assert seen[0] == 0 and max(seen[1:]) > 1000          # the first frame before, the loop's frozen
+    assert min(seen) > 1000                               # frozen from before the first frame
     gp = res.extra["gc_pauses"]
     assert gp["heap_frozen"] is True and gp["collections"] >= 1   # the loop's cycles were collected
     assert gp["max_ms"] < 1e3 and set(gp["by_generation"]) == {"0", "1", "2"}

@@ -255,22 +255,27 @@ class SimServer(LinkPeer):
         the first client is connected.
         """
         cfg = self.config
-        st = self.stats
         if cfg.command_log:
             self._log = open(cfg.command_log, "a", encoding="utf8")
         try:
-            deadline = None if cfg.client_timeout is None else time.monotonic() + cfg.client_timeout
-            if not self._wait_client(stop, deadline):
-                st.reason = "stopped" if (stop is not None and stop()) else "no_client"
-                return self._finish()
-            if on_start is not None:
-                on_start(self)
-            with steady_heap():   # no collection walks the whole heap between two frames
-                return self._stream(stop)
+            with steady_heap():   # frozen before the first client: no collection walks the heap between two frames
+                return self._serve(stop, on_start)
         finally:
             if self._log is not None:
                 self._log.close()
                 self._log = None
+
+    def _serve(self, stop, on_start) -> SimServerStats:
+        """:meth:`serve` once the command log is open."""
+        cfg = self.config
+        st = self.stats
+        deadline = None if cfg.client_timeout is None else time.monotonic() + cfg.client_timeout
+        if not self._wait_client(stop, deadline):
+            st.reason = "stopped" if (stop is not None and stop()) else "no_client"
+            return self._finish()
+        if on_start is not None:
+            on_start(self)
+        return self._stream(stop)
 
     def _stream(self, stop) -> SimServerStats:
         """The frame loop of :meth:`serve` (a client is connected)."""

@@ -471,7 +471,7 @@ def run(args) -> int:
               + (f", growth {la['growth_ms']:+.1f} ms (first → last {la['window']} frames)" if "growth_ms" in la else ""))
     gcp = res.extra.get("gc_pauses")
     if gcp and gcp["collections"]:
-        print(f"  garbage collections in the loop: {gcp['collections']}, longest {gcp['max_ms']:.2f} ms"
+        print(f"  garbage collections during the run: {gcp['collections']}, longest {gcp['max_ms']:.2f} ms"
               + ("" if gcp["heap_frozen"] else " (heap not frozen: --no-freeze-heap)"))
     print(f"  wrote {out}/result.json, trace.csv" + ("" if args.no_plots or not len(res.trace) else ", plots"))
     return rc

@@ -129,8 +129,8 @@ class LiveConfig:
         with the motion ``"constant"`` (the paper), ``"gain"``, ``"affine"``, ``"affine+depth"``.
     latency_warn_growth : s of growth of the image latency (windowed median, last 100 frames
         against the first 100) that logs a warning (:mod:`sonoservo.tasks.live_latency`).
-    freeze_heap : a full garbage collection before the loop, then ``gc.freeze()``, so that the
-        collector's passes in the loop only walk what the loop made (:mod:`sonoservo.realtime`;
+    freeze_heap : a full garbage collection before the first frame, then ``gc.freeze()``, so that
+        the collector's passes in the loop only walk what the run made (:mod:`sonoservo.realtime`;
         docs/METHOD.md §8.4). The collections seen go into result.json (``gc_pauses``).
     """
 
@@ -262,13 +262,21 @@ def run_live(source, robot, config: LiveConfig | None = None, supervisor: Safety
     KeyboardInterrupt (SIGINT, or SIGTERM turned into one by the caller) returns the
     ``INTERRUPTED`` result of what was measured.
     """
+    cfg = config or LiveConfig()
+    run = _Live(source, robot, cfg, supervisor or SafetySupervisor(SafetyConfig(period=cfg.period)), progress)
+    run.scene = scene
+    # the heap frozen before the first frame is asked for: the full collection (60–100 ms) then
+    # delays no frame of the loop
+    with steady_heap(cfg.freeze_heap) as run.gc_pauses:
+        return _run(run, source, cfg, desired)
+
+
+def _run(run, source, cfg, desired) -> LiveResult:
+    """The body of :func:`run_live` (its heap frozen)."""
     from sonoservo.bridges.igtl import IGTLError
     from sonoservo.bridges.robots import RobotError
     from sonoservo.servo.servo import NoTextureError
 
-    cfg = config or LiveConfig()
-    run = _Live(source, robot, cfg, supervisor or SafetySupervisor(SafetyConfig(period=cfg.period)), progress)
-    run.scene = scene
     try:
         if desired is None:
             desired = source.desired_frame(cfg.first_frame_timeout)
@@ -281,7 +289,7 @@ def run_live(source, robot, config: LiveConfig | None = None, supervisor: Safety
             run.start(frame, None if first else desired)
         except NoTextureError as exc:   # a blank desired image: nothing to servo on
             return run.finish(StopReason.SINGULAR, str(exc))
-        with threadpool_limits(1), steady_heap(cfg.freeze_heap) as run.gc_pauses:
+        with threadpool_limits(1):
             # the newest frame once warmed up: the first one may be old by now (with a given target
             # it only gave the geometry), and catching up on old frames would bunch the commands
             nxt = run.next_frame()
@@ -531,7 +539,7 @@ class _Live:
               "old_frames": self.n_old, "weights": cfg.weights, "intensity_model": cfg.intensity_model}
         ex.update(_link_facts(self.source, self.scene))
         ex.update(self.latency.report())
-        if self.gc_pauses is not None:   # the collector's pauses in the loop (sonoservo.realtime)
+        if self.gc_pauses is not None:   # the collector's pauses during the run (sonoservo.realtime)
             ex["gc_pauses"] = {**self.gc_pauses.summary(), "heap_frozen": bool(self.cfg.freeze_heap)}
         desired_img = None
         if self.sensor is not None:
