@@ -246,6 +246,16 @@ def test_settings_mismatch_is_refused(volume, tmp_path):
     with pytest.raises(D.SettingsMismatch, match="volume"):
         D.run_domain(s, v2, out, workers=0, progress=False, echo=None)
     assert len(read_csv(out / "domain.csv")) == n  # nothing was added
+    # a study made before a setting existed (the key absent from its file) resumes when the setting
+    # is at its default, and is refused when it is not
+    st = json.loads((out / "domain.json").read_text())
+    del st["study"]["base"]["control"]["trust"], st["study"]["base"]["stop"]["loss_hold"]
+    (out / "domain.json").write_text(json.dumps(st))
+    assert D.run_domain(s, volume, out, workers=0, progress=False, echo=None, plot=False)["this_call"]["runs"] == 0
+    (out / "domain.json").write_text(json.dumps(st))
+    with pytest.raises(D.SettingsMismatch, match="trust"):
+        D.run_domain(dataclasses.replace(s, base=dataclasses.replace(s.base, control=dataclasses.replace(
+            s.base.control, trust="damping"))), volume, out, workers=0, progress=False, echo=None)
     # a CSV without its settings file is refused too
     (out / "domain.json").unlink()
     with pytest.raises(D.SettingsMismatch, match="without"):

@@ -76,7 +76,9 @@ class DomainStore:
                 old = json.loads(self.json.read_text())
             except json.JSONDecodeError as exc:
                 raise SettingsMismatch(f"{self.json}: unreadable ({exc}); remove it or use another --out") from None
-            diffs = _diff("study", old.get("study"), new["study"])
+            # a setting added after the study was made (absent from its file) counts as its default:
+            # new options keep the earlier behaviour by default, so such studies resume
+            diffs = _diff("study", old.get("study"), new["study"], type(settings)().study_dict())
             ov, nv = old.get("volume", {}), volume_info
             if ov.get("fingerprint") != nv.get("fingerprint"):
                 diffs.append(f"volume: {ov.get('id')} ({ov.get('fingerprint')}) ≠ {nv.get('id')} "
@@ -201,10 +203,18 @@ def _parse_row(d: dict, path: Path | str = "domain.csv", lineno: int | None = No
     return out
 
 
-def _diff(path, a, b) -> list[str]:
+_MISSING = "<missing>"
+
+
+def _diff(path, a, b, defaults=None) -> list[str]:
+    """The differences "path: stored ≠ now" between two settings trees; a key missing from the
+    stored tree ``a`` is no difference where ``b`` holds its value in ``defaults``."""
     if isinstance(a, dict) and isinstance(b, dict):
         out = []
+        d = defaults if isinstance(defaults, dict) else {}
         for k in sorted(set(a) | set(b)):
-            out += _diff(f"{path}.{k}", a.get(k, "<missing>"), b.get(k, "<missing>"))
+            if k not in a and k in b and k in d and b[k] == d[k]:
+                continue   # a setting newer than the study, at its default
+            out += _diff(f"{path}.{k}", a.get(k, _MISSING), b.get(k, _MISSING), d.get(k))
         return out
     return [] if a == b else [f"{path}: {a!r} ≠ {b!r}"]
