@@ -47,7 +47,7 @@ import numpy as np
 
 from sonoservo import features as ft  # the package re-exports prefilter, sobel, online
 from sonoservo.features.multires import check_coarse_roi, level_probe
-from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D
+from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D, check_scale
 from sonoservo.imaging.render import render_frames
 from sonoservo.imaging.volume import Volume
 
@@ -202,7 +202,7 @@ class Sensor:
                 f"gradient {config.gradient!r} is not available for the {kind} probe; "
                 f"choose one of {GRADIENTS[kind]}")
         if volume is not None:
-            _check_scale(volume, probe)
+            check_scale(volume, probe)
         self.volume_raw = volume
         if config.coarse_roi is not None and kind == "matrix":
             raise ValueError("coarse_roi: the matrix probe has no ROI to grow (2d and motorized probes only)")
@@ -566,22 +566,6 @@ class Sensor:
         if mask is not None:
             img = img * mask
         return img
-
-
-#: largest ratio of the volume's voxel size to the probe's pixel size: beyond it a pixel samples
-#: a small part of one voxel's interpolant and the image shows no structure
-MAX_VOXEL_TO_PIXEL = 20.0
-
-
-def _check_scale(volume, probe) -> None:
-    """Refuse a volume whose voxels dwarf the probe's pixels (e.g. a spacing given in m where mm
-    were meant): the ValueError names both sizes."""
-    ps = probe.voxel_size if probe.kind == "matrix" else probe.pixel_size
-    vs = min(float(s) for s in volume.spacing)
-    if vs > MAX_VOXEL_TO_PIXEL * max(float(s) for s in ps):
-        raise ValueError(f"the volume's voxels ({vs * 1e3:g} mm) are {vs / max(ps):.0f}× the probe's pixels "
-                         f"({max(ps) * 1e3:g} mm), more than {MAX_VOXEL_TO_PIXEL:g}×: the image cannot show "
-                         "structure (check the volume's spacing, or the probe's --pixel-size)")
 
 
 class FrameError(ValueError):

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ROI", "Probe2D", "MotorizedProbe", "MatrixProbe", "Frames", "ProbeError", "geometry_mm"]
+__all__ = ["ROI", "Probe2D", "MotorizedProbe", "MatrixProbe", "Frames", "ProbeError", "geometry_mm", "check_scale", "MAX_VOXEL_TO_PIXEL"]
 
 
 class ProbeError(ValueError):
@@ -350,3 +350,19 @@ def geometry_mm(probe) -> dict:
         d.update(n_frames=int(probe.n_frames), alpha_deg=round(float(np.rad2deg(probe.alpha)), 6),
                  motor_offset_mm=round(probe.motor_offset * 1e3, 6))
     return d
+
+
+#: largest ratio of the volume's voxel size to the probe's pixel size: beyond it a pixel samples
+#: a small part of one voxel's interpolant and the image shows no structure
+MAX_VOXEL_TO_PIXEL = 20.0
+
+
+def check_scale(volume, probe) -> None:
+    """Refuse a volume whose voxels dwarf the probe's pixels (e.g. a spacing given in m where mm
+    were meant): the ValueError names both sizes."""
+    ps = probe.voxel_size if probe.kind == "matrix" else probe.pixel_size
+    vs = min(float(s) for s in volume.spacing)
+    if vs > MAX_VOXEL_TO_PIXEL * max(float(s) for s in ps):
+        raise ValueError(f"the volume's voxels ({vs * 1e3:g} mm) are {vs / max(ps):.0f}× the probe's pixels "
+                         f"({max(ps) * 1e3:g} mm), more than {MAX_VOXEL_TO_PIXEL:g}×: the image cannot show "
+                         "structure (check the volume's spacing, or the probe's --pixel-size)")

@@ -6,8 +6,7 @@ One step (docs/MODEL.md §5–§7):
 1. the sensor measures the frame (a pose in simulation, an image from a scanner): features
    s and, when the law needs it, ∇I (the on-line estimator gets the odometry);
 2. visual error e = s − s*, C = √(eᵀe/N), correlation ρ(s, s*);
-3. safety first: too much of the ROI outside the volume (``ROI_OUT_OF_VOLUME``), a
-   non-finite error (``DIVERGED``);
+3. safety first: the ROI outside the volume (``ROI_OUT_OF_VOLUME``), a non-finite error;
 4. the open-loop elevation start of the on-line estimator (``n_init`` periods out and, with
    ``init_return``, as many back; repeated, at most 4 times, until the estimator has its
    first gz sample), or the law: L̂ = L(∇I) (current), L_s* (desired) or L((∇I + ∇I*)/2)
@@ -17,16 +16,13 @@ One step (docs/MODEL.md §5–§7):
    (tracking: ``predictor``, e.g. the Kalman filter of :mod:`sonoservo.servo.kalman`), and the
    saturation of the twist keeping its direction;
 5. the stop monitor: positioning stops on convergence, a local minimum, divergence or the
-   iteration limit; tracking on losing the target (ρ below ``loss_correlation``);
-6. the coarse-to-fine schedule of the pre-filter (positioning): at a level switch the
-   sensor changes σ, s* (and L_s*) are re-measured at the desired frame, the stop tests
-   start again and the on-line estimator carries its gz map to the new σ (rescaled; the law
-   stays closed-loop: ``FeatureConfig.c2f_online="carry"``) or, with ``"restart"``, starts
-   again with its open-loop motion.
+   iteration limit; tracking on losing the target (ρ low; the probe holds meanwhile);
+6. the coarse-to-fine schedule (positioning): at a level switch the sensor changes σ, s* (and
+   L_s*) are re-measured, the stop tests start again and the on-line estimator carries its gz
+   map to the new σ (``FeatureConfig.c2f_online="carry"``) or restarts its open-loop motion.
 
-The servo never moves anything: it returns a :class:`Command` whose twist the caller applies
-for one period (a carrier's ``step(v, dt)``, a robot's ``send_twist``), and it records every
-step in :attr:`IntensityServo.history`.
+The servo never moves anything: it returns a :class:`Command` whose twist the caller applies for
+one period (a carrier's ``step(v, dt)``, a robot's ``send_twist``); :attr:`history` records it.
 
 Example: servo a simulated probe back to the desired image (your own loop, SI units).
 
