@@ -391,6 +391,7 @@ def test_volume_truncated_anywhere(volume_files, tmp_path, fmt, frac):
 @FAST
 @given(fmt=st.sampled_from(_FORMATS), flips=st.lists(st.tuples(st.floats(0, 0.999), st.integers(1, 255)),
                                                       min_size=1, max_size=6))
+@example(fmt=(".mha", True), flips=[(0.38671875, 128)])   # CompressedDataSize '4¹1': isdigit() but not int()
 def test_volume_header_byte_flips(volume_files, tmp_path, fmt, flips):
     def mutate(raw, suffix):
         b = bytearray(raw)

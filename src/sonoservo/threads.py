@@ -143,7 +143,7 @@ def _parse_mode(mode) -> str | int:
         s = mode.strip().lower()
         if s == "auto":
             return "auto"
-        if not s.isdigit():
+        if not (s.isascii() and s.isdigit()):
             raise ValueError(f"{ENV_VAR} / thread policy must be 'auto' or a thread count 1…{cap}, got {mode!r}")
         mode = int(s)
     if isinstance(mode, bool) or not isinstance(mode, int) or not 1 <= mode <= cap:

@@ -319,9 +319,15 @@ def _text_header(path: Path, last_key, sep: str) -> tuple[dict, int | None, set]
                 return fields, n, frames
 
 
+def _digits(text: str) -> bool:
+    """``text`` is a non-empty run of ASCII digits 0–9 (``str.isdigit`` also takes '¹' or '٣',
+    which ``int`` refuses)."""
+    return text.isascii() and text.isdigit()
+
+
 def _whole_numbers(path: Path, field: str, text: str, n: int | None = None) -> list[int]:
     parts = text.replace(",", " ").split()
-    if not parts or not all(p.isdigit() for p in parts) or (n is not None and len(parts) != n):
+    if not parts or not all(_digits(p) for p in parts) or (n is not None and len(parts) != n):
         want = f"{n} whole numbers" if n is not None else "whole numbers"
         raise VolumeError(f"{path}: corrupt header: {field} = {text!r}, expected {want} > 0")
     vals = [int(p) for p in parts]
@@ -361,7 +367,7 @@ def _check_meta(path: Path) -> None:
     if hlen is None:
         raise VolumeError(f"{path}: not a MetaImage file, or its header is cut off (no ElementDataFile line)")
     ndims = fields.get("ndims", "3")
-    if not ndims.strip().isdigit() or not 1 <= int(ndims) <= 8:
+    if not _digits(ndims.strip()) or not 1 <= int(ndims) <= 8:
         raise VolumeError(f"{path}: corrupt header: NDims = {ndims!r}, expected a whole number in [1, 8]")
     if "dimsize" not in fields:
         raise VolumeError(f"{path}: corrupt header: no DimSize line")
@@ -371,20 +377,20 @@ def _check_meta(path: Path) -> None:
     etype = fields.get("elementtype", "")
     channels = fields.get("elementnumberofchannels", "1")
     where = fields.get("elementdatafile", "")
-    nch = max(int(channels), 1) if channels.isdigit() else 1
+    nch = max(int(channels), 1) if _digits(channels) else 1
     expected = _expected_bytes(path, "DimSize", dims, _META_BYTES.get(etype, 1) * nch)
-    if etype not in _META_BYTES or not channels.isdigit() or where.upper() == "LIST" or "%" in where:
+    if etype not in _META_BYTES or not _digits(channels) or where.upper() == "LIST" or "%" in where:
         return  # SimpleITK decides (and says why)
     if where.upper() == "LOCAL":
         data, got = path, path.stat().st_size - hlen
     else:
         data = _data_file(path, where)
         skip = fields.get("headersize", "0")
-        got = data.stat().st_size - (int(skip) if skip.isdigit() else 0)
+        got = data.stat().st_size - (int(skip) if _digits(skip) else 0)
     compressed = fields.get("compresseddata", "false").lower() == "true"
     csize = fields.get("compresseddatasize", "")
     what = "voxel data" + ("" if data == path else f" in {data.name}")
-    if compressed and csize.isdigit() and got < int(csize):
+    if compressed and _digits(csize) and got < int(csize):
         raise _short(path, "compressed " + what, int(csize), got)
     if not compressed and got < expected:
         raise _short(path, what, expected, got)
@@ -400,7 +406,7 @@ def _check_nrrd(path: Path) -> None:
         if name not in fields:
             raise VolumeError(f"{path}: corrupt header: no '{name}:' line")
     dim = fields["dimension"]
-    dims = _whole_numbers(path, "sizes", fields["sizes"], int(dim) if dim.isdigit() else -1)
+    dims = _whole_numbers(path, "sizes", fields["sizes"], int(dim) if _digits(dim) else -1)
     if frames:
         raise _plus_sequence(path, frames, dims)
     enc = fields.get("encoding", "raw").lower()
@@ -417,7 +423,7 @@ def _check_nrrd(path: Path) -> None:
     else:
         data, got = path, path.stat().st_size - hlen
     skip = fields.get("byte skip", "0")
-    got -= int(skip) if skip.isdigit() else 0
+    got -= int(skip) if _digits(skip) else 0
     if got < expected:
         raise _short(path, "voxel data" + ("" if data == path else f" in {data.name}"), expected, got)
 
