@@ -256,6 +256,15 @@ def test_settings_mismatch_is_refused(volume, tmp_path):
     with pytest.raises(D.SettingsMismatch, match="trust"):
         D.run_domain(dataclasses.replace(s, base=dataclasses.replace(s.base, control=dataclasses.replace(
             s.base.control, trust="damping"))), volume, out, workers=0, progress=False, echo=None)
+    # a setting whose default changed when it came (c2f_escalate: None before, "auto" now): the
+    # old study resumes only with the old value
+    del st["study"]["base"]["features"]["c2f_escalate"]
+    (out / "domain.json").write_text(json.dumps(st))
+    with pytest.raises(D.SettingsMismatch, match="c2f_escalate"):
+        D.run_domain(s, volume, out, workers=0, progress=False, echo=None)
+    old_fc = dataclasses.replace(s.base.features, c2f_escalate=None)
+    s_old = dataclasses.replace(s, base=dataclasses.replace(s.base, features=old_fc))
+    assert D.run_domain(s_old, volume, out, workers=0, progress=False, echo=None, plot=False)["this_call"]["runs"] == 0
     # a CSV without its settings file is refused too
     (out / "domain.json").unlink()
     with pytest.raises(D.SettingsMismatch, match="without"):

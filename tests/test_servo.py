@@ -494,8 +494,8 @@ def test_coarse_to_fine_after_a_converged_coarse_level():
 
 
 def test_coarse_to_fine_when_the_error_stops_decreasing():
-    s = StubSensor(smoothing=(S1, S2), c2f_patience=3)
-    servo, _ = _servo(s)
+    s = StubSensor(smoothing=(S1, S2), c2f_patience=3, c2f_escalate=None)   # the plain schedule
+    servo, _ = _servo(s)                                                      # (escalation: test_wide_basin)
     rev = s.revision
     cmds = [servo.step(Frame(XI0)) for _ in range(10)]   # the pose is held: C is constant
     # k = 0 sets the best error, k = 1, 2, 3 make no progress: the switch is at k = 3
@@ -648,8 +648,8 @@ def test_history_rows_columns_and_csv_round_trip(tmp_path):
 # ---------------------------------------------------------------------------------------
 # a real Sensor on the smooth synthetic volume
 # ---------------------------------------------------------------------------------------
-def _real(vol, smoothing=(0.0,), c2f_patience=20):
-    fc = FeatureConfig(gradient="filters", smoothing=smoothing, c2f_patience=c2f_patience)
+def _real(vol, smoothing=(0.0,), c2f_patience=20, c2f_escalate="auto"):
+    fc = FeatureConfig(gradient="filters", smoothing=smoothing, c2f_patience=c2f_patience, c2f_escalate=c2f_escalate)
     probe = Probe2D(width=41, height=41, pixel_size=(0.6e-3, 0.6e-3), roi_size=(24, 30))
     return make_sensor(vol, "2d", fc, probe=probe), fc, probe
 
@@ -683,7 +683,7 @@ def test_real_sensor_one_step_matches_lstsq(smooth_volume, matrix):
 
 
 def test_real_sensor_coarse_to_fine_remeasures_s_star(smooth_volume):
-    sensor, fc, probe = _real(smooth_volume, smoothing=(2e-3, 1e-3), c2f_patience=1)
+    sensor, fc, probe = _real(smooth_volume, smoothing=(2e-3, 1e-3), c2f_patience=1, c2f_escalate=None)
     servo = IntensityServo(sensor, ServoConfig(control=ControlConfig(gain=0.8)))
     servo.set_desired(np.eye(4))
     s1 = servo.s_star.copy()

@@ -69,11 +69,12 @@ def add_feature_options(p, probe_default="2d", with_probe=True):
                    help="ROI size (pixels) at the levels of --smoothing coarser than the finest, never below "
                         "--roi-size, clipped to the image; the finest level keeps --roi-size (docs/METHOD.md "
                         "§1d) (default: --roi-size at every level)")
-    g.add_argument("--escalate", type=float, default=None, metavar="MM",
+    g.add_argument("--escalate", default="auto", metavar="MM|auto|none",
                    help="a σ coarser than the first of --smoothing: a coarse level that stalls above "
                         "--escalate-ratio × its first visual error goes up to it once, then down again "
-                        "(docs/METHOD.md §1d) (default: none, the schedule only goes down)")
-    g.add_argument("--escalate-ratio", type=float, default=0.5,
+                        "(docs/METHOD.md §1d); auto = twice the first σ of a schedule of two levels or more; "
+                        "none = the schedule only goes down (default: %(default)s)")
+    g.add_argument("--escalate-ratio", type=float, default=0.25,
                    help="--escalate: the fraction of the level's first visual error, in (0, 1] (default: %(default)s)")
     g.add_argument("--prefilter", default="volume", choices=["volume", "image"],
                    help="smooth the volume once (fast) or each rendered image in-plane (default: %(default)s)")
@@ -212,15 +213,27 @@ def feature_config(args, kind: str) -> FeatureConfig:
     cr = None if cr is None else parse_size(cr, "--coarse-roi", maximum=MAX_IMAGE_SIDE)
     if cr is not None and kind == "matrix":
         raise ValueError("--coarse-roi: the matrix probe has no ROI (--probe 2d or motorized)")
-    esc = getattr(args, "escalate", None)
-    if esc is not None and not (math.isfinite(esc) and esc > max(sig)):
-        raise ValueError(f"--escalate {esc:g}: expected a σ above the first of --smoothing ({max(sig):g} mm)")
+    esc = _escalate(getattr(args, "escalate", "auto"), sig)
     return FeatureConfig(smoothing=tuple(s * 1e-3 for s in sig), prefilter=args.prefilter, gradient=grad,
                          elevation_step=es, unweighted_step=None if us is None else us * 1e-3, n_ls=args.n_ls, beta=args.beta, n_init=args.n_init,
                          init_return=not getattr(args, "no_init_return", False),
                          online_reference=args.online_reference, coarse_roi=cr,
-                         c2f_escalate=None if esc is None else esc * 1e-3,
-                         c2f_escalate_ratio=getattr(args, "escalate_ratio", 0.5))
+                         c2f_escalate=esc, c2f_escalate_ratio=getattr(args, "escalate_ratio", 0.25))
+
+
+def _escalate(text, sig_mm) -> float | str | None:
+    """--escalate MM|auto|none → FeatureConfig.c2f_escalate (m, "auto" or None)."""
+    t = str(text).strip().lower()
+    if t in ("auto", "none"):
+        return None if t == "none" else "auto"
+    try:
+        v = float(t)
+    except ValueError:
+        v = float("nan")
+    if not (math.isfinite(v) and v > max(sig_mm)):
+        raise ValueError(f"--escalate {text!r}: expected a σ in mm above the first of --smoothing "
+                         f"({max(sig_mm):g} mm), auto or none")
+    return v * 1e-3
 
 
 def control_config(args) -> ControlConfig:

@@ -109,7 +109,9 @@ class FeatureConfig:
     c2f_escalate, c2f_escalate_ratio : a σ (m) coarser than the schedule's first: a coarse level
         that stalls (no progress for c2f_patience iterations, or a local minimum) above
         c2f_escalate_ratio × its first visual error goes up to it once, then down again through
-        the level it left (docs/METHOD.md §1d). None (default): the schedule only goes down.
+        the level it left (docs/METHOD.md §1d). ``"auto"`` (default): twice the schedule's first
+        σ when it has two levels or more (16 mm for 8 → 4), made only when a level escalates;
+        None: the schedule only goes down (:func:`~sonoservo.servo.schedule.escalate_sigma`).
     unweighted_step : the constant elevation step (m) of the motorized probe's non-weighted
         filters; None → the distance at the ROI's centre row, ρ_c·tan α (the most favourable
         constant: unbiased at the centre, ±(ρ − ρ_c)/ρ_c off elsewhere).
@@ -132,15 +134,16 @@ class FeatureConfig:
     online_reference: str = "keyframe"
     unweighted_step: float | None = None
     coarse_roi: tuple[int, int] | None = None
-    c2f_escalate: float | None = None
-    c2f_escalate_ratio: float = 0.5
+    c2f_escalate: float | str | None = "auto"
+    c2f_escalate_ratio: float = 0.25
 
     def __post_init__(self):
         self.coarse_roi = check_coarse_roi(self.coarse_roi)
-        if self.c2f_escalate is not None and not (np.isfinite(self.c2f_escalate)
-                                                  and self.c2f_escalate > max(self.smoothing)):
+        if self.c2f_escalate != "auto" and self.c2f_escalate is not None and not (
+                isinstance(self.c2f_escalate, (int, float)) and np.isfinite(self.c2f_escalate)
+                and self.c2f_escalate > max(self.smoothing)):
             raise ValueError(f"c2f_escalate must be a σ (m) above the schedule's first {max(self.smoothing):g} m, "
-                             f"or None, got {self.c2f_escalate!r}")
+                             f"'auto' or None, got {self.c2f_escalate!r}")
         if not (np.isfinite(self.c2f_escalate_ratio) and 0 < self.c2f_escalate_ratio <= 1):
             raise ValueError(f"c2f_escalate_ratio must be in (0, 1], got {self.c2f_escalate_ratio!r}")
         s = np.atleast_1d(np.asarray(self.smoothing, dtype=float))
@@ -219,7 +222,7 @@ class Sensor:
         self.sigma = None
         self._estimator = None
         if config.prefilter == "volume" and not self.external:  # every σ of a schedule now, not inside the loop
-            for sig in config.smoothing + ((config.c2f_escalate,) if config.c2f_escalate else ()):
+            for sig in config.smoothing:   # (an escalation's σ only if a level escalates: 3.7 s at 16 mm)
                 self._smoothed_volume(sig)
         self.set_sigma(config.smoothing[0])
 

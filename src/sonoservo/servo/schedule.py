@@ -13,10 +13,24 @@ import math
 
 import numpy as np
 
-__all__ = ["CoarseToFine", "switch_excursion", "EXCURSION_STEPS"]
+__all__ = ["CoarseToFine", "switch_excursion", "escalate_sigma", "EXCURSION_STEPS"]
 
 #: periods of the elevation excursion after a level switch (:func:`switch_excursion`)
 EXCURSION_STEPS = 3
+
+
+def escalate_sigma(escalate, smoothing) -> float | None:
+    """The σ (m) a stalled coarse level escalates to: ``FeatureConfig.c2f_escalate`` resolved
+    against the schedule ``smoothing`` (m, coarse to fine); ``"auto"`` is twice the first σ of a
+    schedule of two levels or more.
+
+    >>> escalate_sigma("auto", (8e-3, 4e-3)), escalate_sigma("auto", (4e-3,)), escalate_sigma(None, (8e-3, 4e-3))
+    (0.016, None, None)
+    """
+    if escalate != "auto":
+        return None if escalate is None else float(escalate)
+    first = float(smoothing[0])
+    return 2.0 * first if len(smoothing) >= 2 and first > 0 else None
 
 
 class CoarseToFine:

@@ -65,7 +65,7 @@ from sonoservo.servo.interaction import normal_equations
 from sonoservo.servo.kalman import target_velocity_from_normal_equations
 from sonoservo.servo.laws import ControlConfig, control_velocity, saturate, scaled_solve, spectrum, visual_error
 from sonoservo.servo.robust import RobustConfig, RobustLaw
-from sonoservo.servo.schedule import EXCURSION_STEPS, CoarseToFine, switch_excursion
+from sonoservo.servo.schedule import EXCURSION_STEPS, CoarseToFine, escalate_sigma, switch_excursion
 from sonoservo.servo.history import HISTORY_COLUMNS, Command, ServoHistory  # noqa: F401 (re-exported)
 from sonoservo.servo.stops import StopConfig, StopMonitor, StopReason
 from sonoservo.servo.trust import TrustRegion
@@ -192,8 +192,8 @@ class IntensityServo:
         fc = self.sensor.cfg
         if len(fc.smoothing) == 1 or self.cfg.task == "tracking":
             return None
-        return CoarseToFine(fc.smoothing, patience=fc.c2f_patience, escalate=fc.c2f_escalate,
-                            escalate_ratio=fc.c2f_escalate_ratio)
+        return CoarseToFine(fc.smoothing, patience=fc.c2f_patience,
+                            escalate=escalate_sigma(fc.c2f_escalate, fc.smoothing), escalate_ratio=fc.c2f_escalate_ratio)
 
     # -- the desired image ----------------------------------------------------------------
     def set_desired(self, frame) -> None:

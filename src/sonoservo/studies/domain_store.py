@@ -204,6 +204,9 @@ def _parse_row(d: dict, path: Path | str = "domain.csv", lineno: int | None = No
 
 
 _MISSING = "<missing>"
+#: settings whose default now differs from the behaviour before they existed: a study whose file
+#: lacks them was made with these values
+_BEFORE = {"c2f_escalate": None}
 
 
 def _diff(path, a, b, defaults=None) -> list[str]:
@@ -213,8 +216,8 @@ def _diff(path, a, b, defaults=None) -> list[str]:
         out = []
         d = defaults if isinstance(defaults, dict) else {}
         for k in sorted(set(a) | set(b)):
-            if k not in a and k in b and k in d and b[k] == d[k]:
-                continue   # a setting newer than the study, at its default
+            if k not in a and k in b and k in d and b[k] == _BEFORE.get(k, d[k]):
+                continue   # a setting newer than the study, at the value it then had
             out += _diff(f"{path}.{k}", a.get(k, _MISSING), b.get(k, _MISSING), d.get(k))
         return out
     return [] if a == b else [f"{path}: {a!r} ≠ {b!r}"]
