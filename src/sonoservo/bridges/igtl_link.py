@@ -508,10 +508,33 @@ class IGTLLink:
             return self._commands.popleft()
 
     # -- closing ------------------------------------------------------------------------------
+    def flush(self, timeout: float = 1.0) -> bool:
+        """Wait (at most ``timeout`` s, while connected) until pyigtl's sender thread has taken every
+        queued message (``send_*`` only queue them); True when the queue is empty."""
+        peer = self._peer
+        q, lock = getattr(peer, "outgoing_messages", None), getattr(peer, "lock_outgoing_messages", None)
+        if q is None or lock is None:
+            return True
+        end = time.monotonic() + max(0.0, float(timeout))
+        while True:
+            with lock:
+                if not q:
+                    break
+            if time.monotonic() >= end or not peer.is_connected():
+                return False
+            time.sleep(0.001)
+        time.sleep(0.005)   # the last one taken is being written (sendall)
+        return True
+
     def close(self) -> None:
-        """Stop the client or server (idempotent)."""
+        """Stop the client or server (idempotent), after flushing what is queued (at most 0.5 s:
+        a stop command queued just before must reach the peer)."""
         if self._closed:
             return
+        try:
+            self.flush(0.5)
+        except Exception as exc:  # a peer already gone: nothing to flush
+            log.debug("OpenIGTLink %s flush: %s", self.role, exc)
         self._closed = True
         with self._cond:
             self._cond.notify_all()

@@ -34,7 +34,6 @@ direction of the twist.
 from __future__ import annotations
 
 import logging
-import time
 
 import numpy as np
 
@@ -187,7 +186,7 @@ class IGTLRobot(RobotInterface):
 
     def _release(self) -> None:
         if self._owns:
-            time.sleep(0.02)  # let pyigtl's thread flush the stop command
+            self.link.flush(1.0)  # the stop command queued last must reach the peer before the close
             self.link.close()
 
 
