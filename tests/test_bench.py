@@ -285,7 +285,8 @@ def test_bench_global_stage_times_the_registration(tmp_path, capsys):
     assert cli.main(["bench", "--global-stage", "1", "--quick", "--json", str(out)]) == 0
     rep = json.loads(out.read_text())
     assert rep["calls"] == 1 and rep["register_s"]["median"] > 0
-    assert rep["global_start_s"]["median"] >= rep["register_s"]["median"] > 0 and rep["pyramid_s"] >= 0
+    # (no order between the two times: a test asserts no timing; both are measured and positive)
+    assert rep["global_start_s"]["median"] > 0 and rep["register_s"]["median"] > 0 and rep["pyramid_s"] >= 0
     assert "registration of one image" in capsys.readouterr().out
     assert cli.main(["bench", "--global-stage", "1", "--load"]) == 2
     assert "run of its own" in capsys.readouterr().err

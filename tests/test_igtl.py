@@ -406,3 +406,25 @@ def test_scene_for_slicer_places_the_image_where_the_probe_pose_puts_it():
     desired = np.array(struct.unpack(">12f", msgs["TRANSFORM", "DesiredProbe"][5])).reshape(4, 3).T
     np.testing.assert_allclose(desired[:, :3], Td[:3, :3], atol=1e-6)
     np.testing.assert_allclose(desired[:, 3], Td[:3, 3] * 1e3, atol=1e-4)
+
+
+def test_the_desired_view_outlives_the_image_ring():
+    """A session's DesiredImage stays readable after more frames than the image ring holds have
+    arrived (a client slow to ask for it lost it: 'sent no IMAGE DesiredImage' under load)."""
+    import pyigtl
+
+    from sonoservo.bridges.igtl_link import IGTLLink
+    from sonoservo.bridges.igtl_wire import DESIRED_NAME
+
+    link = IGTLLink(None, "client", "127.0.0.1", 1, max_images=4)
+    img = np.zeros((1, 5, 6), np.uint8)
+    link._record(pyigtl.ImageMessage(img + 7, device_name=DESIRED_NAME))
+    for k in range(10):
+        link._record(pyigtl.ImageMessage(img + k, device_name="Image"))
+    assert link.dropped_images == 7
+    msg, idx = link.next_image(None, 0.0, DESIRED_NAME, newest=False)
+    assert idx == 0 and int(np.asarray(msg.image).max()) == 7
+    assert link.next_image(idx, 0.0, DESIRED_NAME) is None      # nothing newer of that name
+    link.kept_image_names = set()                                # without the keep: gone
+    link._kept.clear()
+    assert link.next_image(None, 0.0, DESIRED_NAME, newest=False) is None

@@ -44,6 +44,7 @@ import numpy as np
 from sonoservo.bridges.igtl_wire import (
     _TIME_TOL,
     DEFAULT_PORT,
+    DESIRED_NAME,
     HEADER_VERSIONS,
     IMAGE_NAME,
     TARGET_NAME,
@@ -122,6 +123,10 @@ class IGTLLink:
         self.port = int(port)
         self._cond = threading.Condition()
         self._images: deque[_Image] = deque(maxlen=int(max_images))
+        #: IMAGE names whose newest message of the session is kept beside the ring: a session's
+        #: desired view must not be pushed out by the frames that follow it before it is read
+        self.kept_image_names = {DESIRED_NAME}
+        self._kept: dict[str, _Image] = {}
         self._n_images = 0
         self.dropped_images = 0
         self._history = int(history)
@@ -220,6 +225,7 @@ class IGTLLink:
             self.fault = self.fault_kind = None
             self._partial = None
             self._images.clear()
+            self._kept.clear()
             self._transforms.clear()
             self._strings.clear()
             self._commands.clear()
@@ -284,7 +290,10 @@ class IGTLLink:
             if mtype == "IMAGE":
                 if len(self._images) == self._images.maxlen:
                     self.dropped_images += 1
-                self._images.append(_Image(message, self._n_images, now, time.time(), self._n_messages))
+                rec = _Image(message, self._n_images, now, time.time(), self._n_messages)
+                self._images.append(rec)
+                if name in self.kept_image_names:
+                    self._kept[name] = rec
                 self._n_images += 1
             elif mtype == "TRANSFORM":
                 h = self._transforms.setdefault(name, deque(maxlen=self._history))
@@ -481,6 +490,9 @@ class IGTLLink:
                         found = rec
                         if newest:
                             break
+                kept = self._kept.get(name) if name is not None else None
+                if found is None and kept is not None and (after is None or kept.index > after):
+                    found = kept   # pushed out of the ring by the frames after it
                 if found is not None:
                     found.message._sonoservo_arrival = (found.wall, found.seq)
                     return found.message, found.index
