@@ -9,8 +9,8 @@ machine (docs/METHOD.md §8.4) – two or three control periods of the live loop
 in the middle of an iteration. The servo iteration itself allocates only short-lived arrays
 and tuples, which reference counting frees; almost nothing it makes survives.
 
-:func:`steady_heap` is the loop-level remedy (used by the live loop, the simulated tasks and
-the bench around their loops): one full collection before the loop, then
+:func:`steady_heap` is the loop-level remedy (used by the live loop and serve-sim, from before
+their first frame): one full collection before the loop, then
 :func:`gc.freeze` moves every object that exists to a permanent generation the collector no
 longer walks. Collections in the loop then only look at what the loop made since: a few µs.
 On leaving, :func:`gc.unfreeze` gives the objects back to the collector (nothing is leaked:

@@ -538,13 +538,13 @@ class IGTLLink:
         time.sleep(0.005)   # the last one taken is being written (sendall)
         return True
 
-    def close(self) -> None:
-        """Stop the client or server (idempotent), after flushing what is queued (at most 0.5 s:
-        a stop command queued just before must reach the peer)."""
+    def close(self, flush_timeout: float = 0.5) -> None:
+        """Stop the client or server (idempotent), after flushing what is queued (at most
+        ``flush_timeout`` s: a stop command queued just before must reach the peer)."""
         if self._closed:
             return
         try:
-            self.flush(0.5)
+            self.flush(flush_timeout)
         except Exception as exc:  # a peer already gone: nothing to flush
             log.debug("OpenIGTLink %s flush: %s", self.role, exc)
         self._closed = True

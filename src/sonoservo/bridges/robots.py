@@ -186,8 +186,7 @@ class IGTLRobot(RobotInterface):
 
     def _release(self) -> None:
         if self._owns:
-            self.link.flush(1.0)  # the stop command queued last must reach the peer before the close
-            self.link.close()
+            self.link.close(flush_timeout=1.0)  # the stop command queued last must reach the peer
 
 
 # ---------------------------------------------------------------------------------------

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sonoservo.servo.laws import ControlConfig
+from sonoservo.servo.laws import TRUST_MODES, ControlConfig
 from sonoservo.servo.stops import StopConfig
 from sonoservo.features.sensor import GRADIENTS, FeatureConfig
 from sonoservo.tasks.results import atomic_open, write_json  # noqa: F401 (C.write_json)
@@ -103,7 +103,7 @@ def add_control_options(p, gain=1.0, max_iter=2000, period=0.04, matrix_choices=
     g.add_argument("--law", default="gn", choices=["gn", "lm"],
                    help="Gauss-Newton (the paper's) or Levenberg-Marquardt (default: %(default)s)")
     g.add_argument("--mu", type=float, default=0.01, help="LM damping μ (default: %(default)s)")
-    g.add_argument("--trust", default="none", choices=["none", "damping", "step"],
+    g.add_argument("--trust", default="none", choices=list(TRUST_MODES),
                    help="trust region: adapt the LM damping (damping) or scale the step (step) by the ratio of "
                         "the actual to the predicted decrease of the visual error (docs/METHOD.md §1d) "
                         "(default: %(default)s)")

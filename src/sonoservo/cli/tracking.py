@@ -69,8 +69,9 @@ def register(sub):
     s.add_argument("--loss-patience", type=int, default=10, metavar="N",
                    help="iterations below --loss-correlation before stopping (default: %(default)s)")
     s.add_argument("--no-loss-hold", action="store_true",
-                   help="keep servoing while ρ is below --loss-correlation (default: the probe holds "
-                        "until ρ recovers or the loss fires, rather than servo on a wrong image)")
+                   help="keep servoing while ρ is below --loss-correlation (default: after the first such "
+                        "frame the probe holds, unless ρ rises by more than 0.01 per frame, until ρ recovers "
+                        "or the loss fires, rather than servo on a wrong image)")
     s.add_argument("--lost-error", default="20,20", metavar="MM,DEG",
                    help="a run that lasts its duration tracked only if its pose error (norms of the "
                         "translation and of the rotation) stayed within these; else it is lost "

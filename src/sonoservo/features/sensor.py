@@ -139,11 +139,6 @@ class FeatureConfig:
 
     def __post_init__(self):
         self.coarse_roi = check_coarse_roi(self.coarse_roi)
-        if self.c2f_escalate != "auto" and self.c2f_escalate is not None and not (
-                isinstance(self.c2f_escalate, (int, float)) and np.isfinite(self.c2f_escalate)
-                and self.c2f_escalate > max(self.smoothing)):
-            raise ValueError(f"c2f_escalate must be a σ (m) above the schedule's first {max(self.smoothing):g} m, "
-                             f"'auto' or None, got {self.c2f_escalate!r}")
         if not (np.isfinite(self.c2f_escalate_ratio) and 0 < self.c2f_escalate_ratio <= 1):
             raise ValueError(f"c2f_escalate_ratio must be in (0, 1], got {self.c2f_escalate_ratio!r}")
         s = np.atleast_1d(np.asarray(self.smoothing, dtype=float))
@@ -152,6 +147,11 @@ class FeatureConfig:
         if np.any(np.diff(s) > 0):
             raise ValueError(f"smoothing: a coarse-to-fine list must be non-increasing, got {self.smoothing}")
         self.smoothing = tuple(float(x) for x in s)
+        if self.c2f_escalate != "auto" and self.c2f_escalate is not None and not (
+                isinstance(self.c2f_escalate, (int, float)) and np.isfinite(self.c2f_escalate)
+                and self.c2f_escalate > max(self.smoothing)):
+            raise ValueError(f"c2f_escalate must be a σ (m) above the schedule's first {max(self.smoothing):g} m, "
+                             f"'auto' or None, got {self.c2f_escalate!r}")
         if self.prefilter not in ("volume", "image"):
             raise ValueError(f"prefilter must be 'volume' or 'image', got {self.prefilter!r}")
         if self.n_parallel not in (3, 5):

@@ -18,7 +18,10 @@ import numba as nb
 import numpy as np
 
 
-__all__ = ["ControlConfig", "control_velocity", "saturate", "visual_error", "is_singular",
+#: the trust-region modes of ``ControlConfig.trust`` (:mod:`sonoservo.servo.trust`)
+TRUST_MODES = ("none", "damping", "step")
+
+__all__ = ["TRUST_MODES", "ControlConfig", "control_velocity", "saturate", "visual_error", "is_singular",
            "spectrum", "scaled_solve", "difference_image"]
 
 
@@ -46,8 +49,8 @@ class ControlConfig:
     trust_limit: float = 100.0
 
     def __post_init__(self):
-        if self.trust not in ("none", "damping", "step"):
-            raise ValueError(f"trust must be 'none', 'damping' or 'step', got {self.trust!r}")
+        if self.trust not in TRUST_MODES:
+            raise ValueError(f"trust must be one of {', '.join(TRUST_MODES)}, got {self.trust!r}")
         if not (np.isfinite(self.trust_limit) and self.trust_limit >= 1):
             raise ValueError(f"trust_limit must be a finite number ≥ 1 (largest μ, or 1/smallest step scale), "
                              f"got {self.trust_limit!r}")

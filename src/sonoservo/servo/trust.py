@@ -30,11 +30,10 @@ import math
 
 import numpy as np
 
-from sonoservo.servo.laws import control_velocity
+from sonoservo.servo.laws import TRUST_MODES, control_velocity
 
 __all__ = ["TRUST_MODES", "TrustRegion", "RHO_LOW", "RHO_HIGH", "MU0"]
 
-TRUST_MODES = ("none", "damping", "step")
 RHO_LOW, RHO_HIGH = 0.25, 0.75   # ρ below: shrink (damp more); above: expand (damp less)
 MU0 = 0.01                       # the first damping after a poor step (from Gauss–Newton)
 

@@ -76,8 +76,8 @@ class DomainStore:
                 old = json.loads(self.json.read_text())
             except json.JSONDecodeError as exc:
                 raise SettingsMismatch(f"{self.json}: unreadable ({exc}); remove it or use another --out") from None
-            # a setting added after the study was made (absent from its file) counts as its default:
-            # new options keep the earlier behaviour by default, so such studies resume
+            # a setting added after the study was made (absent from its file) counts as the value it
+            # then had: its default, or its entry in _BEFORE when the default changed the behaviour
             diffs = _diff("study", old.get("study"), new["study"], type(settings)().study_dict())
             ov, nv = old.get("volume", {}), volume_info
             if ov.get("fingerprint") != nv.get("fingerprint"):

@@ -141,7 +141,7 @@ class TrackingConfig(SetupConfig):
         ``T_odo · exp(−dt·v̂_target)``: an estimate of the motion relative to the tissue that
         a real set-up can compute; needs ``kalman``).
     loss_correlation, loss_patience : the TARGET_LOST test (module docstring); loss_hold: the
-        probe holds while ρ is below loss_correlation (StopConfig.loss_hold).
+        probe holds while ρ is low and not rising (StopConfig.loss_hold).
     lost_error : (translation m, rotation rad) the verdict of a run that lasts its duration: it
         tracked only if the norms of its translation and θu rotation errors stayed within these
         over the tracking phase (and its last ρ ≥ ``loss_correlation``), else TARGET_LOST
