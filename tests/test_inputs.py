@@ -89,6 +89,21 @@ def test_cli_truncated_volume_exit_2(tmp_path, small, capsys):
     assert rc == 2 and "truncated" in err.replace(str(p), "") and str(p) in err and "Traceback" not in err
 
 
+@pytest.mark.parametrize("probe", ["2d", "matrix"])
+def test_cli_volume_smaller_than_the_roi_is_refused_before_filtering(tmp_path, capsys, probe):
+    """A spacing of 0.1 µm (metres written where mm were meant): the volume is 10 µm across, no pose
+    holds the ROI. Before this check the 8 mm pre-filter (80 000 voxels of σ) ran for hours."""
+    rng = np.random.default_rng(1)
+    tiny = Volume((rng.random((40, 40, 40)) * 200).astype(np.float32), (1e-7, 1e-7, 1e-7), source="tiny")
+    p = save_volume(tiny, tmp_path / "tiny.mha")
+    rc = cli.main(["positioning", "--volume", str(p), "--probe", probe, "--out", str(tmp_path / "o"),
+                   "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err
+    assert "smaller than the probe's" in err and "0.0001 mm" in err and "spacing" in err
+    assert not (tmp_path / "o" / "result.json").exists()
+
+
 # ---------------------------------------------------------------------------------------
 # poses
 # ---------------------------------------------------------------------------------------
@@ -224,7 +239,7 @@ def test_domain_roi_check_at_start_leaves_nothing(tmp_path, small):
     from sonoservo.studies.domain import run_domain
 
     out = tmp_path / "study"
-    with pytest.raises(ValueError, match=r"desired ROI"):
+    with pytest.raises(ValueError, match=r"desired ROI|smaller than the probe.s ROI"):
         run_domain(_tiny_settings(), small, out, workers=0, progress=False, plot=False, echo=None)
     assert not (out / "domain.json").exists() and not (out / "domain.csv").exists()
 

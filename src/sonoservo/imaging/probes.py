@@ -359,10 +359,25 @@ MAX_VOXEL_TO_PIXEL = 20.0
 
 def check_scale(volume, probe) -> None:
     """Refuse a volume whose voxels dwarf the probe's pixels (e.g. a spacing given in m where mm
-    were meant): the ValueError names both sizes."""
+    were meant), or a volume whose whole diagonal is shorter than the probe's ROI (block) side (a
+    spacing in mm written where m were meant, or the reverse): the ValueError names both sizes.
+    Called before any volume is pre-filtered (a σ of mm over voxels of 0.1 µm never ends)."""
     ps = probe.voxel_size if probe.kind == "matrix" else probe.pixel_size
     vs = min(float(s) for s in volume.spacing)
     if vs > MAX_VOXEL_TO_PIXEL * max(float(s) for s in ps):
         raise ValueError(f"the volume's voxels ({vs * 1e3:g} mm) are {vs / max(ps):.0f}× the probe's pixels "
                          f"({max(ps) * 1e3:g} mm), more than {MAX_VOXEL_TO_PIXEL:g}×: the image cannot show "
                          "structure (check the volume's spacing, or the probe's --pixel-size)")
+    if probe.kind == "matrix":
+        sides = [n * float(v) for n, v in zip((probe.width, probe.height, probe.depth), probe.voxel_size)]
+        what, opts = "block", "--block-size, --voxel-size"
+    else:
+        sides = [int(n) * float(v) for n, v in zip(probe.roi_size, probe.pixel_size)]
+        what, opts = "ROI", "--roi-size, --pixel-size"
+    diag = float(np.linalg.norm(volume.extent))
+    if diag < min(sides):
+        ext = " × ".join(f"{e * 1e3:.3g}" for e in volume.extent)
+        sz = " × ".join(f"{x * 1e3:.3g}" for x in sides)
+        raise ValueError(f"the volume ({ext} mm, voxels of {vs * 1e3:g} mm) is smaller than the probe's "
+                         f"{what} ({sz} mm): no pose can place the {what} inside it (check the volume's "
+                         f"spacing, e.g. metres written where mm were meant, or the probe's {opts})")
