@@ -15,7 +15,7 @@ from sonoservo.cli import main
 from sonoservo.imaging.phantom import default_phantom
 from sonoservo.imaging.probes import Probe2D
 from sonoservo.imaging.render import render_frames
-from sonoservo.imaging.volume import load_volume
+from sonoservo.imaging.volume import load_volume, save_volume
 from sonoservo.servo.registration import RegistrationConfig, SliceRegistration, register_slice
 from sonoservo.sim.sweep import SweepConfig, SweepError, prior_to_volume, simulate_sweep, sweep_prior, volume_ncc
 from sonoservo.tasks.global_stage import GlobalConfig, SearchConfig, bounded_search, global_stage
@@ -201,13 +201,30 @@ def test_positioning_cli_with_a_prior_volume_or_a_search(tmp_path, prior, capsys
     rng = np.random.default_rng(5)
     junk = save_volume(type(prior)(rng.uniform(1, 255, prior.data.shape).astype(np.float32), prior.spacing),
                        tmp_path / "junk.nrrd")
-    main(["positioning", *small, "--initial-error", "1,-1,1,1,-1,1", "--prior-volume", str(junk),
-          "--out", str(tmp_path / "j")])
+    main(["positioning", *small[:-1], "--max-iter", "300", "--initial-error", "1,-1,1,1,-1,1", "--prior-volume",
+          str(junk), "--out", str(tmp_path / "j")])
     j = json.loads((tmp_path / "j" / "result.json").read_text())["global_stage"]
     assert j["kept"] is False and j["handover_error_mm_deg"] == j["start_error_mm_deg"]
+    said = capsys.readouterr()
+    assert "the intensity law starts where the probe was" in said.out and "Traceback" not in said.err
     assert main(["positioning", *small, "--search", "--prior-volume", str(pv), "--out", str(tmp_path / "b")]) == 2
     assert main(["positioning", "--probe", "matrix", "--search", "--out", str(tmp_path / "m")]) == 2
     assert "Traceback" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("fill", [0.0, 40.0])
+def test_a_prior_with_nothing_to_register_on_is_refused(tmp_path, capsys, prior, fill):
+    """A prior volume of one grey level (or all 0, i.e. all outside): exit 2 before any work, the
+    file named; the library's SliceRegistration refuses it too."""
+    flat = save_volume(type(prior)(np.full((20, 20, 20), fill, np.float32), prior.spacing), tmp_path / "flat.mha")
+    for argv in (["positioning"], ["tracking", "--reacquire"]):
+        out = tmp_path / argv[0]
+        assert main([*argv, "--prior-volume", str(flat), "--out", str(out), "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert str(flat) in err and ("no texture" in err or "no voxel above 0" in err) and "Traceback" not in err
+        assert not (out / "result.json").exists()
+    with pytest.raises(ValueError, match="prior volume"):
+        SliceRegistration(load_volume(flat))
 
 
 class _WrongFirst(SliceRegistration):

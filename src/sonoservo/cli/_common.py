@@ -490,9 +490,18 @@ def global_stage_prior(args, probe: str, robot: str = "free"):
                          + " (the global stage's pose servo moves a free probe)")
     if not given:
         return None
-    from sonoservo.imaging.volume import load_volume
+    return load_prior(args.prior_volume)
 
-    return load_volume(args.prior_volume)
+
+def load_prior(path):
+    """The ``--prior-volume FILE``: loaded, and refused when it has nothing to register on
+    (:func:`~sonoservo.servo.registration.check_prior_texture`), before any other work."""
+    from sonoservo.imaging.volume import load_volume
+    from sonoservo.servo.registration import check_prior_texture
+
+    prior = load_volume(path)
+    check_prior_texture(prior)
+    return prior
 
 
 def wait_desired(source, timeout: float):

@@ -109,6 +109,10 @@ def run(args) -> int:
             if not args.quiet:
                 print(f"global stage ({stage['stage']}): start error {stage['start_error_mm_deg']} → hand-over "
                       f"{stage['handover_error_mm_deg']} (mm, deg)")
+                if not stage["kept"]:
+                    tried = 1 + len(stage.get("alternatives", []))
+                    print(f"  no pose found looks more like the desired image than the start (NCC {stage['ncc_start']:.2f}, "
+                          f"min {stage['min_ncc']:g}; {tried} candidate(s) tried): the intensity law starts where the probe was")
         sensor = _sensor(volume, cfg)
         prog = C.Progress(cfg.stop.max_iter, "positioning", enabled=None if not args.quiet else False)
         res = run_positioning(volume, cfg, sensor=sensor, progress=prog)

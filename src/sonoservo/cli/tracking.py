@@ -157,9 +157,7 @@ def _reacquire_config(args):
                          f"got {args.reacquire_latency!r}") from None
     prior = None
     if args.prior_volume is not None:
-        from sonoservo.imaging.volume import load_volume
-
-        prior = load_volume(args.prior_volume)
+        prior = C.load_prior(args.prior_volume)
     for name in ("max_reacquisitions", "reacquire_attempts"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')}: expected an integer ≥ 1, got {getattr(args, name)}")

@@ -52,6 +52,7 @@ from sonoservo.imaging.render import render_frames
 from sonoservo.imaging.volume import Volume
 
 __all__ = ["RegistrationConfig", "RegistrationResult", "SliceRegistration", "register_slice", "ncc",
+           "check_prior_texture", "MIN_PRIOR_CONTRAST",
            "batch_ncc", "render_poses"]
 
 #: poses rendered per call (bounds the memory of a batch)
@@ -246,6 +247,33 @@ def _downsample_volume(volume: Volume, voxel: float) -> tuple[Volume, np.ndarray
     return low, off
 
 
+#: the least standard deviation (grey levels) of a prior's echo voxels (> 0) worth registering on
+MIN_PRIOR_CONTRAST = 0.05
+
+
+def check_prior_texture(prior: Volume) -> None:
+    """Refuse a prior volume with nothing to register on: no voxel above 0 (0 reads as outside),
+    or echo voxels that vary by less than :data:`MIN_PRIOR_CONTRAST` grey levels (a constant
+    volume). The ValueError names the volume's source. Every second voxel on each axis is read.
+
+    >>> import numpy as np
+    >>> check_prior_texture(Volume(np.full((8, 8, 8), 40, np.float32), (1e-3,) * 3, source="flat.mha"))
+    Traceback (most recent call last):
+    ...
+    ValueError: prior volume flat.mha: no texture to register on: its echo voxels vary by 0.000 grey levels (standard deviation), below 0.05
+    """
+    d = np.asarray(prior.data)[::2, ::2, ::2]
+    echo = d[d > 0]
+    name = prior.source
+    if echo.size == 0:
+        raise ValueError(f"prior volume {name}: no voxel above 0 grey levels (0 reads as outside the "
+                         "volume): nothing to register on")
+    sd = float(np.std(echo, dtype=np.float64))
+    if not sd >= MIN_PRIOR_CONTRAST:
+        raise ValueError(f"prior volume {name}: no texture to register on: its echo voxels vary by "
+                         f"{sd:.3f} grey levels (standard deviation), below {MIN_PRIOR_CONTRAST:g}")
+
+
 class SliceRegistration:
     """Registration of 2-D images in one prior volume (module docstring); keeps the prior's
     pyramid. ``register(image, pixel_size, T_init=None) -> RegistrationResult``."""
@@ -253,6 +281,7 @@ class SliceRegistration:
     def __init__(self, prior: Volume, config: RegistrationConfig | None = None):
         if not isinstance(prior, Volume):
             raise ValueError(f"prior must be a sonoservo Volume, got {type(prior).__name__}")
+        check_prior_texture(prior)
         self.prior = prior
         self.config = config or RegistrationConfig()
         self._levels: dict = {}

@@ -344,7 +344,7 @@ def global_start(volume: Volume, config, prior: Volume | None = None, search: bo
     # the check the stage cannot do itself: does the image reached look more like the desired one
     # than the start image did (masked NCC)? If not (a wrong registration), back to the start
     ncc = float(batch_ncc(_image(volume, pose, probe)[None], want, want > 0)[0])
-    info["ncc_start"], info["ncc_reached"] = round(ncc0, 4), round(ncc, 4)
+    info["ncc_start"], info["ncc_reached"], info["min_ncc"] = round(ncc0, 4), round(ncc, 4), float(min_ncc)
     info["kept"] = bool(ncc > max(ncc0, min_ncc))
     if prior is not None and not info["kept"]:
         # the move is undone (there and back), then the other coarse candidates of the registration
