@@ -104,6 +104,22 @@ def test_cli_volume_smaller_than_the_roi_is_refused_before_filtering(tmp_path, c
     assert not (tmp_path / "o" / "result.json").exists()
 
 
+def test_smoothing_wider_than_the_volume_is_refused(small):
+    """σ above the volume's largest side (its escalation's too) blurs it into one grey level."""
+    from sonoservo.features import FeatureConfig
+    from sonoservo.features.sensor import Sensor
+    from sonoservo.imaging.probes import Probe2D
+
+    probe = Probe2D(width=8, height=8, pixel_size=(1e-3, 1e-3), roi_size=(4, 4))
+    with pytest.raises(ValueError, match=r"smoothing \(--smoothing\): σ = 20 mm .* largest side \(10 mm\)"):
+        Sensor(small, probe, FeatureConfig(smoothing=(0.02,)))
+    with pytest.raises(ValueError, match=r"escalation .* σ = 16 mm"):
+        Sensor(small, probe, FeatureConfig(smoothing=(0.008, 0.004)))   # auto: 2 × 8 mm
+    Sensor(small, probe, FeatureConfig(smoothing=(0.008, 0.004), c2f_escalate=None))   # accepted
+    with pytest.raises(ValueError, match=r"smoothing: σ values must be in \[0, 0.5\] m"):
+        FeatureConfig(smoothing=(1e308,))
+
+
 # ---------------------------------------------------------------------------------------
 # poses
 # ---------------------------------------------------------------------------------------

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import signal
 import sys
 import threading
@@ -230,9 +231,11 @@ def _escalate(text, sig_mm) -> float | str | None:
         v = float(t)
     except ValueError:
         v = float("nan")
-    if not (math.isfinite(v) and v > max(sig_mm)):
+    from sonoservo.features.sensor import MAX_SIGMA
+
+    if not (math.isfinite(v) and max(sig_mm) < v <= MAX_SIGMA * 1e3):
         raise ValueError(f"--escalate {text!r}: expected a σ in mm above the first of --smoothing "
-                         f"({max(sig_mm):g} mm), auto or none")
+                         f"({max(sig_mm):g} mm) and at most {MAX_SIGMA * 1e3:g} mm, auto or none")
     return v * 1e-3
 
 
@@ -474,6 +477,22 @@ def write_interrupted(out, command: str, t0=None, columns=None, **fields) -> dic
             write_trace(Path(out) / "trace.csv", columns, [])
         write_json(Path(out) / "result.json", s)
     return s
+
+
+def check_workers(args) -> None:
+    """``--workers N`` of a study: ≥ 0 and, for the local Dask cluster, at most 4 × the CPU cores
+    (at least 8): each worker is a process with its own copy of the volume."""
+    n = getattr(args, "workers", None)
+    if n is None:
+        return
+    if n < 0:
+        raise ValueError(f"--workers must be ≥ 0, got {n}")
+    cores = os.cpu_count() or 1
+    most = max(8, 4 * cores)
+    if n > most and getattr(args, "scheduler", None) is None:
+        raise ValueError(f"--workers {n}: at most {most} local workers (4 × the {cores} CPU cores here, at least 8; "
+                         "each is a process with its own copy of the volume); for more, start a Dask cluster "
+                         "and pass --scheduler ADDRESS")
 
 
 def global_stage_prior(args, probe: str, robot: str = "free"):

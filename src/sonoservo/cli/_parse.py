@@ -81,8 +81,10 @@ def parse_smoothing(text, option: str = "--smoothing") -> tuple[float, ...]:
     sig = parse_floats(text, option)
     if not sig:
         raise ValueError(f"{option}: expected σ in mm or a coarse-to-fine list such as 8,4, got {text!r}")
-    if any(s < 0 for s in sig):
-        raise ValueError(f"{option}: σ must be ≥ 0 mm, got {text!r}")
+    from sonoservo.features.sensor import MAX_SIGMA
+
+    if any(not 0 <= s <= MAX_SIGMA * 1e3 for s in sig):
+        raise ValueError(f"{option}: σ must be in [0, {MAX_SIGMA * 1e3:g}] mm, got {text!r}")
     if any(np.diff(sig) > 0):
         raise ValueError(f"{option}: a coarse-to-fine list must be non-increasing (e.g. 8,4), got {text!r}")
     return tuple(sig)

@@ -78,8 +78,7 @@ def build_settings(args, prior=None):
         dist["calibration_error"] = tuple(float(abs(x)) for x in dist["calibration_error"])
     if args.trials < 1:
         raise ValueError(f"--trials must be ≥ 1, got {args.trials}")
-    if args.workers is not None and args.workers < 0:
-        raise ValueError(f"--workers must be ≥ 0, got {args.workers}")
+    C.check_workers(args)
     cw = C.parse_floats(args.converged_within, "--converged-within", 2)
     if min(cw) <= 0:
         raise ValueError(f"--converged-within: both thresholds must be > 0, got {args.converged_within!r}")

@@ -56,8 +56,7 @@ def run(args) -> int:
     from sonoservo.studies.reproduce import EXPERIMENTS
 
     names = select_experiments(args.only)  # bad names fail before any work
-    if args.workers is not None and args.workers < 0:
-        raise ValueError(f"--workers must be ≥ 0, got {args.workers}")
+    C.check_workers(args)
     # one run per folder: report.md, results.json and the experiments' sub-folders are ours
     out = C.run_dir(args.out, args.overwrite, names=("report.md", "results.json", *EXPERIMENTS))
     if args.volume:

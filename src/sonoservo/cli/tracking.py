@@ -191,6 +191,12 @@ def build_config(args):
 
     if not (args.duration >= 0 and np.isfinite(args.duration)):
         raise ValueError(f"--duration must be ≥ 0 s, got {args.duration}")
+    if np.isfinite(args.period) and args.period > 0:   # (--period itself is checked with the law's options)
+        n = float(np.floor(args.duration / args.period + 1e-9)) + 1   # TrackingConfig.n_iterations, as a float
+        # (--duration 1e308 must not overflow int())
+        if n > args.max_iter:
+            raise ValueError(f"--duration {args.duration:g} s needs {n:.3g} iterations at --period {args.period:g} s, "
+                             f"more than --max-iter {args.max_iter}: raise --max-iter or shorten --duration")
     fc = C.feature_config(args, args.probe)
     motion = parse_motion(args.motion, period=args.period, duration=args.duration)
     q = _mm_deg_pair(args.kalman_q, "--kalman-q", 2)
@@ -212,8 +218,6 @@ def build_config(args):
         probe_model=C.probe_from_args(args, args.probe, args.frames), reacquire=reacquire,
         **C.force_kwargs(args), **C.disturbance_kwargs(args),
         **C.imaging_kwargs(args), **timing_kwargs(args))
-    if cfg.n_iterations > args.max_iter:
-        cfg.duration = (args.max_iter - 1) * cfg.period
     return cfg
 
 

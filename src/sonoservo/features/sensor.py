@@ -142,15 +142,16 @@ class FeatureConfig:
         if not (np.isfinite(self.c2f_escalate_ratio) and 0 < self.c2f_escalate_ratio <= 1):
             raise ValueError(f"c2f_escalate_ratio must be in (0, 1], got {self.c2f_escalate_ratio!r}")
         s = np.atleast_1d(np.asarray(self.smoothing, dtype=float))
-        if s.size == 0 or np.any(~np.isfinite(s)) or np.any(s < 0):
-            raise ValueError(f"smoothing: σ values must be ≥ 0 (m), got {self.smoothing}")
+        if s.size == 0 or np.any(~np.isfinite(s)) or np.any(s < 0) or np.any(s > MAX_SIGMA):
+            raise ValueError(f"smoothing: σ values must be in [0, {MAX_SIGMA:g}] m, got {self.smoothing}")
         if np.any(np.diff(s) > 0):
             raise ValueError(f"smoothing: a coarse-to-fine list must be non-increasing, got {self.smoothing}")
         self.smoothing = tuple(float(x) for x in s)
         if self.c2f_escalate != "auto" and self.c2f_escalate is not None and not (
                 isinstance(self.c2f_escalate, (int, float)) and np.isfinite(self.c2f_escalate)
-                and self.c2f_escalate > max(self.smoothing)):
-            raise ValueError(f"c2f_escalate must be a σ (m) above the schedule's first {max(self.smoothing):g} m, "
+                and max(self.smoothing) < self.c2f_escalate <= MAX_SIGMA):
+            raise ValueError(f"c2f_escalate must be a σ (m) above the schedule's first {max(self.smoothing):g} m "
+                             f"(at most {MAX_SIGMA:g} m), "
                              f"'auto' or None, got {self.c2f_escalate!r}")
         if self.prefilter not in ("volume", "image"):
             raise ValueError(f"prefilter must be 'volume' or 'image', got {self.prefilter!r}")
@@ -166,6 +167,25 @@ class FeatureConfig:
             raise ValueError(f"unweighted_step must be > 0 m, got {self.unweighted_step}")
         if self.elevation_step is not None and not self.elevation_step > 0:
             raise ValueError(f"elevation_step must be > 0 m, got {self.elevation_step}")
+
+
+#: the largest pre-filter σ (m) a FeatureConfig accepts; a volume bounds it further (check_sigma)
+MAX_SIGMA = 0.5
+
+
+def check_sigma(volume: Volume, config: "FeatureConfig") -> None:
+    """Refuse a schedule whose largest σ (its escalation's included) is above the volume's
+    largest side: the pre-filter would blur the whole volume into one grey level (and its kernel
+    of 8σ would outgrow the volume). The ValueError names σ, the side and the options."""
+    from sonoservo.servo.schedule import escalate_sigma
+
+    side = float(np.max(volume.extent))
+    esc = escalate_sigma(config.c2f_escalate, config.smoothing) if len(config.smoothing) > 1 else None
+    for sig, what in ((max(config.smoothing), "smoothing (--smoothing)"), (esc, "the escalation (--escalate)")):
+        if sig is not None and sig > side:
+            raise ValueError(f"{what}: σ = {sig * 1e3:g} mm is more than the volume's largest side "
+                             f"({side * 1e3:.3g} mm): the pre-filter would blur the volume into one grey "
+                             f"level; choose σ ≤ {side * 1e3:.3g} mm" + (" (or --escalate none)" if sig is esc else ""))
 
 
 @dataclass
@@ -206,6 +226,7 @@ class Sensor:
                 f"choose one of {GRADIENTS[kind]}")
         if volume is not None:
             check_scale(volume, probe)
+            check_sigma(volume, config)
         self.volume_raw = volume
         if config.coarse_roi is not None and kind == "matrix":
             raise ValueError("coarse_roi: the matrix probe has no ROI to grow (2d and motorized probes only)")

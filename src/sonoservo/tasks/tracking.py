@@ -203,6 +203,8 @@ class TrackingConfig(SetupConfig):
             raise ValueError(f"duration must be ≥ 0 s, got {self.duration}")
         if not (np.isfinite(self.period) and self.period > 0):
             raise ValueError(f"period must be > 0 s, got {self.period}")
+        if self.duration / self.period >= 1e9:   # the servo's own bound (stop_config's max_iter)
+            raise ValueError(f"duration {self.duration:g} s at period {self.period:g} s needs 1e9 iterations or more")
         # a motion faster than half the control rate, or outside the tracked time, is not seen
         check_motion(self.motion, self.period, self.duration, "motion")
         dp = np.asarray(self.desired_pose, dtype=float)
