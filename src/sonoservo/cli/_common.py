@@ -189,6 +189,15 @@ def inapplicable_options(args, kind: str, gradient: str) -> list[str]:
             if getattr(args, dest, default) != default and not applies(kind, gradient)]
 
 
+#: the on-line estimator's options, checked by every command that has them (check_numbers rules)
+ONLINE_RULES = [
+    ("--n-init", lambda v: v >= 0, "an integer ≥ 0 iterations"),
+    ("--n-ls", lambda v: v >= 1, "an integer ≥ 1 (the estimator's window, images)"),
+    ("--beta", lambda v: 0 < v <= 1, "a forgetting factor in (0, 1]"),
+    ("--d0", _finite_pos, "a regularisation length d0 > 0 mm"),
+    ("--init-speed", lambda v: math.isfinite(v) and v != 0, "a non-zero finite speed (mm/s)")]
+
+
 def feature_config(args, kind: str) -> FeatureConfig:
     """FeatureConfig of the options; ``kind`` is the --probe kind ('2d', 'motorized', 'matrix').
     Refuses values out of range and options that the chosen probe and gradient do not use."""
@@ -196,10 +205,7 @@ def feature_config(args, kind: str) -> FeatureConfig:
     if grad not in GRADIENTS[kind]:
         raise ValueError(f"--gradient {grad} is not available for --probe {kind}; choose one of "
                          f"{', '.join(GRADIENTS[kind])}")
-    check_numbers(args, [
-        ("--n-init", lambda v: v >= 0, "an integer ≥ 0 iterations"),
-        ("--n-ls", lambda v: v >= 1, "an integer ≥ 1 (the estimator's window, images)"),
-        ("--beta", lambda v: 0 < v <= 1, "a forgetting factor in (0, 1]"),
+    check_numbers(args, ONLINE_RULES + [
         ("--elevation-step", _finite_pos, "a step > 0 mm"),
         ("--unweighted-step", _finite_pos, "a constant elevation step > 0 mm"),
         ("--escalate-ratio", lambda v: 0 < v <= 1, "a fraction in (0, 1]")])
@@ -239,16 +245,28 @@ def _escalate(text, sig_mm) -> float | str | None:
     return v * 1e-3
 
 
+#: the longest control period (s) the commands accept: 0.1 Hz
+MAX_PERIOD = 10.0
+
+
+#: the largest contact-force setpoint (N) the commands accept (probes are held at 1–30 N)
+MAX_FORCE = 100.0
+
+
 def control_config(args) -> ControlConfig:
     """ControlConfig of --gain, --law, --mu, --matrix, --max-speed (mm/s, deg/s → SI); checks
     --period, --max-iter and --seed too."""
     check_numbers(args, [
         ("--gain", _finite_pos, "a gain λ > 0 (1/s)"),
         ("--mu", lambda v: math.isfinite(v) and v >= 0, "a damping μ ≥ 0"),
-        ("--period", _finite_pos, "a control period > 0 s"),
+        ("--period", lambda v: math.isfinite(v) and 0 < v <= MAX_PERIOD, f"a control period in (0, {MAX_PERIOD:g}] s"),
         ("--max-iter", lambda v: v >= 1, "an iteration limit ≥ 1"),
         ("--trust-limit", lambda v: math.isfinite(v) and v >= 1, "a limit ≥ 1 (largest μ, 1/smallest scale)"),
         ("--seed", lambda v: v >= 0, "a seed ≥ 0")])
+    if args.gain * args.period > 2:
+        raise ValueError(f"--gain {args.gain:g} with --period {args.period:g} s: λ·period = {args.gain * args.period:.3g} > 2, "
+                         f"where each step of the discrete loop (e ← (1 − λ·period)·e) overshoots the goal by more "
+                         f"than the error it started from; choose --gain ≤ {2 / args.period:.3g}")
     if args.law != "lm" and getattr(args, "mu", 0.01) != 0.01:
         raise ValueError(f"--mu {args.mu}: the damping of --law lm only; --law is {args.law}")
     ms = parse_floats(args.max_speed, "--max-speed", 2)
@@ -362,10 +380,15 @@ def add_force_options(g):
 def force_kwargs(args) -> dict:
     """The SetupConfig force fields of --force, --force-gain, --stiffness (checked)."""
     check_numbers(args, [
-        ("--force", lambda v: math.isfinite(v) and v >= 0, "a contact force ≥ 0 N (0 = no force control)"),
+        ("--force", lambda v: math.isfinite(v) and 0 <= v <= MAX_FORCE,
+         f"a contact force in [0, {MAX_FORCE:g}] N (0 = no force control)"),
         ("--force-gain", _finite_pos, "a force gain λ_f > 0 (1/s)"),
         ("--stiffness", _finite_pos, "a contact stiffness > 0 N/m"),
-        ("--desired-force", lambda v: math.isfinite(v) and v >= 0, "a contact force ≥ 0 N")])
+        ("--desired-force", lambda v: math.isfinite(v) and 0 <= v <= MAX_FORCE, f"a contact force in [0, {MAX_FORCE:g}] N")])
+    if args.force > 0 and args.force_gain * args.period > 2:
+        raise ValueError(f"--force-gain {args.force_gain:g} with --period {args.period:g} s: λ_f·period = "
+                         f"{args.force_gain * args.period:.3g} > 2, the force loop diverges; choose --force-gain ≤ "
+                         f"{2 / args.period:.3g}")
     return {"force": args.force, "force_gain": args.force_gain, "contact_stiffness": args.stiffness,
             "desired_force": args.desired_force}
 

@@ -67,6 +67,10 @@ def register(sub):
     p.set_defaults(func=run)
 
 
+#: the most runs per cell (a study's rows are one file and one table in memory)
+MAX_TRIALS = 100_000
+
+
 def build_settings(args, prior=None):
     """The DomainSettings of the parsed options (``prior``: the loaded --prior-volume)."""
     from sonoservo.studies.domain import DomainSettings
@@ -76,8 +80,8 @@ def build_settings(args, prior=None):
     dist = C.disturbance_kwargs(args)
     if args.calibration_signs == "random":
         dist["calibration_error"] = tuple(float(abs(x)) for x in dist["calibration_error"])
-    if args.trials < 1:
-        raise ValueError(f"--trials must be ≥ 1, got {args.trials}")
+    if not 1 <= args.trials <= MAX_TRIALS:
+        raise ValueError(f"--trials must be in [1, {MAX_TRIALS}] runs per cell, got {args.trials}")
     C.check_workers(args)
     cw = C.parse_floats(args.converged_within, "--converged-within", 2)
     if min(cw) <= 0:

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import time
@@ -239,10 +240,18 @@ def build_config(args):
 
     check_timing(args)
     sig = C.parse_smoothing(args.smoothing)
-    if args.init_speed == 0:
-        raise ValueError("--init-speed must be non-zero (mm/s)")
-    if args.d0 is not None and not args.d0 > 0:
-        raise ValueError(f"--d0 must be > 0 mm, got {args.d0}")
+    C.check_numbers(args, C.ONLINE_RULES + [
+        ("--visual-tol", lambda v: math.isfinite(v) and v >= 0, "a visual error ≥ 0 grey levels"),
+        ("--max-force", lambda v: math.isfinite(v) and v >= 0, "a force limit ≥ 0 N (0 = none)"),
+        ("--black-level", math.isfinite, "a finite grey level")])
+    if args.pixel_size:   # checked before connecting (used once the first frame has come)
+        C.parse_spacing(args.pixel_size, "--pixel-size", 2)
+    for opt, name in (("--image-name", args.image_name), ("--pose-name", args.pose_name)):
+        if name is not None and not (opt == "--pose-name" and str(name).lower() == "none"):
+            b = str(name).encode("utf8")
+            if not 1 <= len(b) <= 20:
+                raise ValueError(f"{opt} {name!r}: an OpenIGTLink device name holds 1 to 20 bytes, this one "
+                                 f"{len(b)}" + (" (--pose-name none: no poses)" if opt == "--pose-name" else ""))
     fc = FeatureConfig(smoothing=tuple(s * 1e-3 for s in sig), prefilter="image", gradient="online",
                        n_ls=args.n_ls, beta=args.beta, d0=None if args.d0 is None else args.d0 * 1e-3,
                        n_init=args.n_init, init_speed=args.init_speed * 1e-3, init_return=not args.no_init_return,

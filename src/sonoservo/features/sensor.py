@@ -165,6 +165,18 @@ class FeatureConfig:
             raise ValueError(f"online_reference must be 'keyframe' or 'previous', got {self.online_reference!r}")
         if self.unweighted_step is not None and not (np.isfinite(self.unweighted_step) and self.unweighted_step > 0):
             raise ValueError(f"unweighted_step must be > 0 m, got {self.unweighted_step}")
+        if int(self.n_ls) != self.n_ls or self.n_ls < 1:
+            raise ValueError(f"n_ls must be an integer ≥ 1 (images in the estimator's window), got {self.n_ls!r}")
+        if not (np.isfinite(self.beta) and 0 < self.beta <= 1):
+            raise ValueError(f"beta must be a forgetting factor in (0, 1], got {self.beta!r}")
+        if self.d0 is not None and not (np.isfinite(self.d0) and self.d0 > 0):
+            raise ValueError(f"d0 must be > 0 m (or None: the default), got {self.d0!r}")
+        if int(self.n_init) != self.n_init or self.n_init < 0:
+            raise ValueError(f"n_init must be an integer ≥ 0 (open-loop frames), got {self.n_init!r}")
+        if not (np.isfinite(self.init_speed) and self.init_speed != 0):
+            raise ValueError(f"init_speed must be a non-zero finite speed (m/s), got {self.init_speed!r}")
+        if int(self.c2f_patience) != self.c2f_patience or self.c2f_patience < 1:
+            raise ValueError(f"c2f_patience must be an integer ≥ 1 iterations, got {self.c2f_patience!r}")
         if self.elevation_step is not None and not self.elevation_step > 0:
             raise ValueError(f"elevation_step must be > 0 m, got {self.elevation_step}")
 

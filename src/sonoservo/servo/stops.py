@@ -129,8 +129,18 @@ class StopConfig:
         self.loss_patience = int(self.loss_patience)
         if not (math.isfinite(self.loss_hold_rise) and 0.0 <= self.loss_hold_rise < 1.0):
             raise ValueError(f"loss_hold_rise must be in [0, 1) (a rise of ρ per frame), got {self.loss_hold_rise}")
-        if self.visual_tol < 0:
+        if not (math.isfinite(self.visual_tol) and self.visual_tol >= 0):
             raise ValueError(f"visual_tol must be ≥ 0 grey levels, got {self.visual_tol}")
+        for nm, unit in (("linear_tol", "m/s"), ("angular_tol", "rad/s"), ("rcond", "")):
+            v = getattr(self, nm)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{nm} must be ≥ 0 {unit}".rstrip() + f", got {v}")
+        for nm in ("hold", "velocity_window", "stall_patience", "diverge_patience"):
+            v = getattr(self, nm)
+            if int(v) != v or v < 1:
+                raise ValueError(f"{nm} must be an integer ≥ 1 iterations, got {v}")
+        if not (math.isfinite(self.diverge_factor) and self.diverge_factor > 1):
+            raise ValueError(f"diverge_factor must be > 1 (× the least visual error), got {self.diverge_factor}")
 
 
 class StopMonitor:
