@@ -52,14 +52,14 @@ def register(sub):
     k.add_argument("--kalman", action="store_true",
                    help="feed the Kalman prediction of the target twist forward: "
                         "v = −λ L̂⁺(s − s*) + v̂_target")
-    k.add_argument("--kalman-q", default=_si_pair_text("kalman_q"), metavar="MM,DEG",
+    k.add_argument("--kalman-q", default=_KALMAN_DEFAULTS["kalman_q"], metavar="MM,DEG",
                    help="process-noise densities of the white jerk (order 2) or acceleration (order 1): "
                         "translation (mm/s³)²·s, rotation (deg/s³)²·s (default: %(default)s)")
-    k.add_argument("--kalman-r", default=_si_pair_text("kalman_r"), metavar="MM,DEG",
+    k.add_argument("--kalman-r", default=_KALMAN_DEFAULTS["kalman_r"], metavar="MM,DEG",
                    help="variances of one velocity measurement: (mm/s)², (deg/s)² (default: %(default)s)")
-    k.add_argument("--kalman-order", type=int, default=2, choices=[1, 2],
+    k.add_argument("--kalman-order", type=int, default=_KALMAN_DEFAULTS["kalman_order"], choices=[1, 2],
                    help="2: velocity + acceleration state; 1: velocity random walk (default: %(default)s)")
-    k.add_argument("--kalman-ahead", type=float, default=1.0, metavar="PERIODS",
+    k.add_argument("--kalman-ahead", type=float, default=_KALMAN_DEFAULTS["kalman_ahead"], metavar="PERIODS",
                    help="prediction horizon in control periods (default: %(default)s)")
     s = p.add_argument_group("losing the target")
     s.add_argument("--loss-correlation", type=float, default=0.5, metavar="RHO",
@@ -102,26 +102,27 @@ def _add_reacquire_options(p):
     r.add_argument("--search", action="store_true",
                    help="with --reacquire: the bounded search about the pose at the loss (elevation ± "
                         "--search-range MM, tilts ± DEG), executed at --reacquire-speed; the default stage")
-    r.add_argument("--search-range", default="20,20", metavar="MM,DEG",
+    r.add_argument("--search-range", default=_REACQUIRE_DEFAULTS["search_range"], metavar="MM,DEG",
                    help="the search's elevation and tilt half-ranges (steps 1 mm, 2°) (default: %(default)s)")
-    r.add_argument("--max-reacquisitions", type=int, default=3, metavar="N",
+    r.add_argument("--max-reacquisitions", type=int, default=_REACQUIRE_DEFAULTS["max_reacquisitions"], metavar="N",
                    help="re-acquisitions allowed in one run; the next loss stops it (default: %(default)s)")
-    r.add_argument("--reacquire-attempts", type=int, default=4, metavar="N",
+    r.add_argument("--reacquire-attempts", type=int, default=_REACQUIRE_DEFAULTS["reacquire_attempts"], metavar="N",
                    help="registrations per re-acquisition with --prior-volume (default: %(default)s)")
-    r.add_argument("--reacquire-latency", default="measured", metavar="S",
+    r.add_argument("--reacquire-latency", default=_REACQUIRE_DEFAULTS["reacquire_latency"], metavar="S",
                    help="seconds the probe holds still while a registration runs: a number, or 'measured' "
                         "(its compute time on this machine) (default: %(default)s)")
-    r.add_argument("--reacquire-speed", default="100,60", metavar="MM_S,DEG_S",
+    r.add_argument("--reacquire-speed", default=_REACQUIRE_DEFAULTS["reacquire_speed"], metavar="MM_S,DEG_S",
                    help="speed bounds of the re-acquisition's moves and of the search (default: %(default)s)")
-    r.add_argument("--reacquire-min-ncc", type=float, default=0.2, metavar="NCC",
+    r.add_argument("--reacquire-min-ncc", type=float, default=_REACQUIRE_DEFAULTS["reacquire_min_ncc"], metavar="NCC",
                    help="hand-over check: the image reached must match the desired one with a masked NCC above "
                         "this and above the image's at the loss (default: %(default)s)")
-    r.add_argument("--reacquire-predict", default="acceleration", choices=["none", "velocity", "acceleration"],
+    r.add_argument("--reacquire-predict", default=_REACQUIRE_DEFAULTS["reacquire_predict"],
+                   choices=["none", "velocity", "acceleration"],
                    help="the tissue motion assumed during the re-acquisition, from the twists applied before the "
                         "loss: none, their last value held, or extrapolated with their last rate of change (1 s); "
                         "from the second registration on, the twist between the last two registered target poses "
                         "(default: %(default)s)")
-    r.add_argument("--reacquire-box", default="80,45", metavar="MM,DEG",
+    r.add_argument("--reacquire-box", default=_REACQUIRE_DEFAULTS["reacquire_box"], metavar="MM,DEG",
                    help="safety box: the re-acquisition never sends the probe farther than this from its pose at "
                         "t = 0 (default: %(default)s)")
 
@@ -177,6 +178,26 @@ def _si_pair_text(name):
     return f"{a * 1e6:.6g},{b * np.rad2deg(1.0) ** 2:.4g}"
 
 
+#: the options of --reacquire and of --kalman with their defaults: given without their switch they
+#: would be ignored, so they are refused (:func:`_unused_options`)
+_REACQUIRE_DEFAULTS = {"search_range": "20,20", "max_reacquisitions": 3, "reacquire_attempts": 4,
+                       "reacquire_latency": "measured", "reacquire_speed": "100,60", "reacquire_min_ncc": 0.2,
+                       "reacquire_predict": "acceleration", "reacquire_box": "80,45"}
+_KALMAN_DEFAULTS = {"kalman_q": _si_pair_text("kalman_q"), "kalman_r": _si_pair_text("kalman_r"),
+                    "kalman_order": 2, "kalman_ahead": 1.0}
+
+
+def _unused_options(args) -> None:
+    """Refuse the options of --reacquire / --kalman given without that switch (each named)."""
+    for switch, defaults in (("--reacquire", _REACQUIRE_DEFAULTS), ("--kalman", _KALMAN_DEFAULTS)):
+        if getattr(args, switch[2:]):
+            continue
+        bad = ["--" + d.replace("_", "-") for d, v in defaults.items() if getattr(args, d) != v]
+        if bad:
+            raise ValueError(f"{', '.join(bad)}: only with {switch}, which is not given; add {switch} or remove "
+                             f"{'it' if len(bad) == 1 else 'them'}")
+
+
 def _mm_deg_pair(text, name, power):
     """'a,b' in mm-based and deg-based units → SI (power: 1 for m, 2 for variances)."""
     a, b = C.parse_floats(text, name, 2)
@@ -189,6 +210,7 @@ def build_config(args):
     from sonoservo.tasks.tracking import TrackingConfig
     from sonoservo.sim.motion_spec import parse_motion
 
+    _unused_options(args)
     if not (args.duration >= 0 and np.isfinite(args.duration)):
         raise ValueError(f"--duration must be ≥ 0 s, got {args.duration}")
     if np.isfinite(args.period) and args.period > 0:   # (--period itself is checked with the law's options)
