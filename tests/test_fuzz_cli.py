@@ -84,6 +84,7 @@ OPTION_CASES = [
     (["tracking", "--gain", "100"], "--gain"),
     (["tracking", "--force", "1e308"], "--force"),
     (["tracking", "--force", "5", "--force-gain", "1000"], "--force-gain"),
+    (["positioning", "--stiffness", "500"], "only with --force"),
     (["reproduce", "--workers", "100000"], "--workers"),
     (["positioning", "--probe", "4d"], "--probe"),
     (["positioning", "--gradient", "magic"], "--gradient"),

@@ -249,6 +249,9 @@ def _escalate(text, sig_mm) -> float | str | None:
 MAX_PERIOD = 10.0
 
 
+#: the defaults of --force-gain (1/s) and --stiffness (N/m): options of the force control only
+FORCE_DEFAULTS = (3.0, 1000.0)
+
 #: the largest contact-force setpoint (N) the commands accept (probes are held at 1–30 N)
 MAX_FORCE = 100.0
 
@@ -369,8 +372,8 @@ def add_force_options(g):
     g.add_argument("--force", type=float, default=0.0, metavar="NEWTONS",
                    help="hybrid force/vision control with this contact force along y_p (N; paper: 1 on "
                         "the phantom, 3 ex vivo); 0 = vision on all 6 dof (default)")
-    g.add_argument("--force-gain", type=float, default=3.0, help="force-control gain λ_f in 1/s (default: %(default)s)")
-    g.add_argument("--stiffness", type=float, default=1000.0,
+    g.add_argument("--force-gain", type=float, default=FORCE_DEFAULTS[0], help="force-control gain λ_f in 1/s (default: %(default)s)")
+    g.add_argument("--stiffness", type=float, default=FORCE_DEFAULTS[1],
                    help="simulated tissue contact stiffness, N/m (default: %(default)s)")
     g.add_argument("--desired-force", type=float, default=None, metavar="NEWTONS",
                    help="the contact force under which the desired image was acquired, for the force-"
@@ -385,6 +388,11 @@ def force_kwargs(args) -> dict:
         ("--force-gain", _finite_pos, "a force gain λ_f > 0 (1/s)"),
         ("--stiffness", _finite_pos, "a contact stiffness > 0 N/m"),
         ("--desired-force", lambda v: math.isfinite(v) and 0 <= v <= MAX_FORCE, f"a contact force in [0, {MAX_FORCE:g}] N")])
+    unused = [o for o, d, v in (("--force-gain", FORCE_DEFAULTS[0], args.force_gain),
+                                ("--stiffness", FORCE_DEFAULTS[1], args.stiffness)) if v != d]
+    if args.force == 0 and unused:
+        raise ValueError(f"{', '.join(unused)}: only with --force NEWTONS (the force control, off at 0); add --force "
+                         f"or remove {'it' if len(unused) == 1 else 'them'}")
     if args.force > 0 and args.force_gain * args.period > 2:
         raise ValueError(f"--force-gain {args.force_gain:g} with --period {args.period:g} s: λ_f·period = "
                          f"{args.force_gain * args.period:.3g} > 2, the force loop diverges; choose --force-gain ≤ "
