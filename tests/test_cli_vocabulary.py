@@ -129,7 +129,7 @@ def test_smoothing_is_a_coarse_to_fine_list_on_every_command(command, capsys, tm
     fc = (cfg[0] if command == "run" else cfg.base if command == "domain" else cfg).features
     assert fc.smoothing == pytest.approx((3e-3,))
     _fails(capsys, [command, *extra, "--smoothing", "4,8", "--out", str(tmp_path)], "--smoothing", "non-increasing")
-    _fails(capsys, [command, *extra, "--smoothing", "4,-1", "--out", str(tmp_path)], "--smoothing", "≥ 0")
+    _fails(capsys, [command, *extra, "--smoothing", "4,-1", "--out", str(tmp_path)], "--smoothing", "in [0, 500] mm")
     _fails(capsys, [command, *extra, "--smoothing", "a", "--out", str(tmp_path)], "--smoothing")
 
 

@@ -120,6 +120,26 @@ def test_smoothing_wider_than_the_volume_is_refused(small):
         FeatureConfig(smoothing=(1e308,))
 
 
+def test_a_probe_too_large_for_the_volume_gets_one_that_fits(tmp_path, capsys):
+    """The paper's probe (an ROI of 60 × 90 mm) in a 40 mm volume: exit 2, and the message names a
+    smaller probe of the same pixel size that fits at the desired pose; that probe then runs."""
+    import re
+
+    from scipy import ndimage
+
+    rng = np.random.default_rng(3)
+    data = ndimage.gaussian_filter(rng.random((80, 80, 80)), 3).astype(np.float32) * 400
+    p = save_volume(Volume(data, (0.5e-3,) * 3, source="small40"), tmp_path / "v.mha")
+    base = ["positioning", "--volume", str(p), "--quiet", "--max-iter", "5", "--initial-error", "1,0,0,0,0,1"]
+    assert cli.main(base + ["--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    m = re.search(r"at this pose --image-size (\d+x\d+) --roi-size (\d+x\d+) fits", err)
+    assert m and "outside the volume" in err, err
+    rc = cli.main(base + ["--image-size", m[1], "--roi-size", m[2], "--out", str(tmp_path / "b")])
+    assert rc in (0, 1), capsys.readouterr().err
+    assert (tmp_path / "b" / "result.json").exists()
+
+
 # ---------------------------------------------------------------------------------------
 # poses
 # ---------------------------------------------------------------------------------------

@@ -51,7 +51,7 @@ from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D, check
 from sonoservo.imaging.render import render_frames
 from sonoservo.imaging.volume import Volume
 
-__all__ = ["FrameError", "DEFAULT_SMOOTHING", "desired_outside_message", "FeatureConfig", "Observation", "Sensor", "make_sensor", "GRADIENTS"]
+__all__ = ["FrameError", "DEFAULT_SMOOTHING", "desired_outside_message", "fitting_probe", "FeatureConfig", "Observation", "Sensor", "make_sensor", "GRADIENTS"]
 
 GRADIENTS = {
     "2d": ("online", "filters", "exact"),
@@ -304,11 +304,12 @@ class Sensor:
         """Whether the simulated images carry intensity noise (two looks differ)."""
         return self.noise is not None
 
-    def desired_error(self, outside: float) -> str | None:
-        """Why a desired observation with this ``outside`` fraction is unusable (None: fine)."""
+    def desired_error(self, outside: float, T: np.ndarray | None = None) -> str | None:
+        """Why a desired observation with this ``outside`` fraction is unusable (None: fine); with
+        the desired pose ``T`` (4×4) the message proposes a smaller probe that fits there."""
         if self.external or outside <= 0:
             return None
-        return desired_outside_message(outside, self)
+        return desired_outside_message(outside, self, T)
 
     # -- configuration ---------------------------------------------------------------
     @property
@@ -608,12 +609,48 @@ class FrameError(ValueError):
     """An external image does not fit the geometry of the sensor (size changed)."""
 
 
-def desired_outside_message(outside: float, sensor: Sensor) -> str:
-    """The error for a desired pose whose features are partly outside the volume."""
+def desired_outside_message(outside: float, sensor: Sensor, T: np.ndarray | None = None) -> str:
+    """The error for a desired pose whose features are partly outside the volume; with the
+    desired pose ``T`` it names the largest probe of the same kind and pixel size, scaled down,
+    that fits there (:func:`fitting_probe`)."""
     ext = " × ".join(f"{e * 1e3:.0f}" for e in sensor.volume_raw.extent)
+    fit = None if T is None else fitting_probe(sensor.volume_raw, sensor.user_probe, T, sensor.margin)
+    hint = "" if fit is None else f"; at this pose {fit[1]} fits"
     return (f"the desired ROI is {outside:.0%} outside the volume ({ext} mm): choose a desired pose "
             f"inside it, or a smaller probe (--image-size, --roi-size, --pixel-size; matrix: "
-            f"--block-size, --voxel-size)")
+            f"--block-size, --voxel-size){hint}")
+
+
+def fitting_probe(volume: Volume, probe, T: np.ndarray, margin: int = 0):
+    """The largest probe like ``probe`` (same kind and pixel / voxel size, every side scaled by the
+    same factor, from 0.95 down to 0.05, the ROI centred) whose ROI (block) plus ``margin`` pixels
+    lies wholly inside ``volume`` at pose ``T`` (4×4): ``(probe, its options as CLI text)``, or None.
+
+    >>> import numpy as np
+    >>> from sonoservo.imaging.probes import Probe2D
+    >>> vol = Volume(np.ones((30, 30, 30), np.float32), (1e-3, 1e-3, 1e-3))   # 30 mm; the ROI: 60 × 90 mm
+    >>> fitting_probe(vol, Probe2D(), np.eye(4))[1]
+    '--image-size 75x75 --roi-size 30x45'
+    """
+    import dataclasses
+
+    for k in range(19, 0, -1):
+        f = k / 20
+        if probe.kind == "matrix":
+            w, h, d = (max(3, int(n * f)) for n in (probe.width, probe.height, probe.depth))
+            cand = dataclasses.replace(probe, width=w, height=h, depth=d)
+            fr, text = cand.frames(margin=margin), f"--block-size {w}x{h}x{d}"
+        else:
+            W, H = (max(8, int(n * f)) for n in (probe.width, probe.height))
+            rw, rh = (max(3, min(int(n * f), m)) for n, m in zip(probe.roi_size, (W, H)))
+            try:
+                cand = dataclasses.replace(probe, width=W, height=H, roi_size=(rw, rh), roi_offset=(0, 0))
+            except ValueError:
+                continue
+            fr, text = cand.frames(margin=margin), f"--image-size {W}x{H} --roi-size {rw}x{rh}"
+        if render_frames(volume, T, fr).outside == 0:
+            return cand, text
+    return None
 
 
 def make_sensor(volume: Volume, probe_kind: str, config: FeatureConfig, probe=None, noise=None,

@@ -412,8 +412,9 @@ def check_desired_roi(settings: DomainSettings, volume: Volume, volume_id: str) 
     spec = make_spec(settings.seed, settings.translations_mm[0], settings.rotations_deg[0], 0)
     cfg = run_config(settings, spec)
     sensor = _sensor_for(volume, volume_id, cfg)
-    ob = sensor.observe(pose_from_vector(np.asarray(cfg.desired_pose, float)), gradient=False)
-    msg = sensor.desired_error(ob.outside)
+    T_des = pose_from_vector(np.asarray(cfg.desired_pose, float))
+    ob = sensor.observe(T_des, gradient=False)
+    msg = sensor.desired_error(ob.outside, T_des)
     if msg:
         raise ValueError(msg)
 
