@@ -305,11 +305,12 @@ class Sensor:
         return self.noise is not None
 
     def desired_error(self, outside: float, T: np.ndarray | None = None) -> str | None:
-        """Why a desired observation with this ``outside`` fraction is unusable (None: fine); with
-        the desired pose ``T`` (4×4) the message proposes a smaller probe that fits there."""
+        """Why a desired observation with this ``outside`` fraction is unusable (None: fine); the
+        message proposes a smaller probe that fits at the desired pose ``T`` (4×4; default: the
+        pose of the last :meth:`observe`)."""
         if self.external or outside <= 0:
             return None
-        return desired_outside_message(outside, self, T)
+        return desired_outside_message(outside, self, T if T is not None else getattr(self, "_last_pose", None))
 
     # -- configuration ---------------------------------------------------------------
     @property
@@ -517,6 +518,7 @@ class Sensor:
         """
         cfg = self.cfg
         exact = cfg.gradient == "exact" and gradient
+        self._last_pose = T   # desired_error's pose (no copy: read only right after set_desired's look)
         imgs, outside, G = self._render(T, want_grad=exact)
         cr = self._crop
         fm = self.fm

@@ -202,7 +202,7 @@ class IntensityServo:
         sensor = self.sensor
         self._frame_star = frame
         ob = sensor.observe(frame, gradient=False)
-        msg = sensor.desired_error(ob.outside, None if sensor.external else frame)
+        msg = sensor.desired_error(ob.outside)
         if msg:
             raise ValueError(msg)
         contrast = float(np.std(ob.s, dtype=np.float64))
