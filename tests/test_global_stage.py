@@ -71,8 +71,18 @@ def test_sweep_of_another_speckle_seed_is_not_the_source(vol):
 
 
 def test_a_sweep_outside_the_volume_is_refused(vol):
-    with pytest.raises(SweepError, match="leaves the volume"):
+    with pytest.raises(SweepError, match="leaves the volume") as e:
         simulate_sweep(vol, SweepConfig(probe=SWEEP_PROBE, length=0.2, step=2e-3))
+    assert "smaller image" not in str(e.value)   # 200 mm: no image size helps, the sweep is too long
+    # an image wider than the volume: the error names one that fits, and that one is accepted
+    wide = Probe2D(width=200, height=200, pixel_size=SWEEP_PROBE.pixel_size, roi_size=(40, 40))
+    with pytest.raises(SweepError, match=r"--image-size (\d+)x(\d+) --roi-size (\d+)x(\d+)") as e:
+        simulate_sweep(vol, SweepConfig(probe=wide, length=0.01, step=2e-3))
+    import re
+
+    W, H, rw, rh = (int(x) for x in re.search(r"--image-size (\d+)x(\d+) --roi-size (\d+)x(\d+)", str(e.value)).groups())
+    fit = Probe2D(width=W, height=H, pixel_size=SWEEP_PROBE.pixel_size, roi_size=(rw, rh))
+    assert simulate_sweep(vol, SweepConfig(probe=fit, length=0.01, step=2e-3)).sequence.n_frames == 6
     with pytest.raises(SweepError, match="2-D probe"):
         SweepConfig(probe=object())
 

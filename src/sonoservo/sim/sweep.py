@@ -155,6 +155,26 @@ def sweep_poses(config: SweepConfig) -> tuple[np.ndarray, np.ndarray]:
     return true, tracked
 
 
+def _smaller_image_hint(volume, poses, probe, max_outside) -> str:
+    """', or --image-size WxH --roi-size WxH (a fitting probe)': the largest image of the same pixel
+    size, every side scaled by one factor (0.95 … 0.05), that keeps every image of the sweep within
+    ``max_outside``; '' when none does (the sweep itself is too long)."""
+    import dataclasses
+
+    for k in range(19, 0, -1):
+        f = k / 20
+        W, H = (max(8, int(n * f)) for n in (probe.width, probe.height))
+        rw, rh = (max(3, min(int(n * f), m)) for n, m in zip(probe.roi_size, (W, H)))
+        try:
+            cand = dataclasses.replace(probe, width=W, height=H, roi_size=(rw, rh), roi_offset=(0, 0))
+        except ValueError:
+            continue
+        fr = cand.frames(full=True)
+        if all(render_frames(volume, T, fr).outside <= max_outside for T in poses):
+            return f", or a smaller image: --image-size {W}x{H} --roi-size {rw}x{rh} keeps every image within that limit"
+    return ""
+
+
 def simulate_sweep(volume: Volume, config: SweepConfig | None = None) -> SweepResult:
     """Render a freehand sweep of ``volume`` (module docstring) into a PLUS sequence.
 
@@ -186,7 +206,8 @@ def simulate_sweep(volume: Volume, config: SweepConfig | None = None) -> SweepRe
         ext = volume.extent * 1e3
         raise SweepError(f"the sweep leaves the volume: image {i} of {len(true)} (at {np.round(p[:3], 1).tolist()} mm) "
                          f"is {outside[i]:.0%} outside the {ext[0]:.0f} x {ext[1]:.0f} x {ext[2]:.0f} mm volume "
-                         f"(max_outside {cfg.max_outside:.0%}); shorten the sweep or move its centre")
+                         f"(max_outside {cfg.max_outside:.0%}); shorten the sweep or move its centre"
+                         + _smaller_image_hint(volume, true, probe, cfg.max_outside))
     Tw = volume.T_world_volume
     seq = Sequence(imgs, {"ProbeToReference": Tw @ tracked,
                           "ImageToProbe": image_to_probe_centered(probe.width, probe.height, probe.pixel_size)},
