@@ -376,6 +376,27 @@ def test_local_loop_safety_stops(small_phantom):
     assert res.reason is StopReason.SINGULAR
 
 
+def test_a_frame_with_nan_pixels_is_dropped_and_counted(small_phantom):
+    """A float stream's frame with NaN / inf pixels in the ROI is not servoed on (it used to stop
+    the run as 'diverged: non-finite visual error'): dropped, counted, the loop goes on and converges."""
+    scene = SimScene(small_phantom, IMAGE, (0.6e-3, 0.6e-3))
+    render, n = scene.render, [0]
+
+    def faulty(T):
+        n[0] += 1
+        img = render(T).astype(np.float32)
+        if n[0] in (12, 13):
+            img[IMAGE[1] // 2, IMAGE[0] // 2] = np.nan if n[0] == 12 else np.inf
+        return img
+
+    scene.render = faulty
+    robot = SimRobot(pose=np.eye(4), dt=0.04)
+    res = run_live(_JumpSource(scene, robot, desired=np.eye(4)), robot, live_config(400), desired="first")
+    assert res.reason is StopReason.CONVERGED, res.message
+    assert res.extra["corrupt_frames"] == 2 and "2 frames with NaN or infinite pixels were dropped" in res.message
+    assert np.all(np.isfinite(res.trace[:, LIVE_TRACE_COLUMNS.index("visual_error")]))
+
+
 def test_live_config_and_geometry_errors(small_phantom):
     # no coarse-to-fine on external images: the finest σ of a schedule
     assert LiveConfig(features=FeatureConfig(smoothing=(2e-3, 1e-3))).features.smoothing == (1e-3,)

@@ -41,6 +41,7 @@ client), the first frame received (``desired="first"``: an explicit choice, for 
 send no desired view), or a given full frame of the frames' size. A frame whose timestamp is not
 newer than the last one processed (sent out of order, or an old one again) is not a new image:
 it is skipped and counted (``old_frames``), and only new images feed the stale-image watchdog.
+A float image with NaN or infinite pixels is dropped the same way and counted (``corrupt_frames``).
 SIGINT / SIGTERM (a :class:`KeyboardInterrupt` in the main thread) ends the run with
 ``INTERRUPTED`` and the frames measured so far; a connection that ends (the server left, reset
 it, sent bytes that are not OpenIGTLink) ends it with ``ERROR`` and the link's diagnosis. There is no ground-truth pose here: the trace records the measured pose, and the
@@ -342,6 +343,7 @@ class _Live:
         self.t_loop = 0.0
         self.n_missed = 0
         self.n_old = 0
+        self.n_corrupt = 0
         self.key_prev = self.M_prev = self.t_prev = None
         self.scene = None
         self.latency = LatencyMonitor(window=100, warn_growth=cfg.latency_warn_growth)
@@ -428,6 +430,12 @@ class _Live:
                 self.n_old += 1  # out of order or an old one again: not a new image
                 log.debug("live: frame %s skipped: timestamp %.6f not newer than %.6f", frame.index,
                           frame.timestamp, self.t_prev)
+                frame = None
+            elif frame is not None and frame.image.dtype.kind == "f" and not np.isfinite(frame.image).all():
+                self.n_corrupt += 1  # NaN / inf pixels (a float stream's processing fault): dropped, counted
+                log.warning("live: frame %s dropped: %d non-finite pixel(s)", frame.index,
+                            int(np.count_nonzero(~np.isfinite(frame.image))))
+                self.key_prev = (frame.message_id, frame.timestamp)
                 frame = None
             if frame is None:
                 stop = self.no_frame()
@@ -517,6 +525,8 @@ class _Live:
         if self.n_old:
             message += (f" ({self.n_old} frames whose timestamp was not newer than the last one "
                         f"processed were skipped)")
+        if self.n_corrupt:
+            message += f" ({self.n_corrupt} frames with NaN or infinite pixels were dropped)"
         # info: the result carries the reason to the caller (`run` prints it, once)
         log.info("live servo ended (%s): %s", reason.value, message)
         self.stop_robot()
@@ -536,7 +546,7 @@ class _Live:
               "init_return": bool(getattr(fc, "init_return", False)),
               "pose_error_source": self.err_src, "robot": "none" if self.robot is None else getattr(self.robot, "name", type(self.robot).__name__),
               "wall_time_s": round(time.monotonic() - self.t_start, 3), "missed_frames": self.n_missed,
-              "old_frames": self.n_old, "weights": cfg.weights, "intensity_model": cfg.intensity_model}
+              "old_frames": self.n_old, "corrupt_frames": self.n_corrupt, "weights": cfg.weights, "intensity_model": cfg.intensity_model}
         ex.update(_link_facts(self.source, self.scene))
         ex.update(self.latency.report())
         if self.gc_pauses is not None:   # the collector's pauses during the run (sonoservo.realtime)
