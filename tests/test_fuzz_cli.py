@@ -44,6 +44,12 @@ def files(tmp_path_factory) -> dict[str, Path]:
     f["bad_csv"].write_text("t,tx,ty,tz,rx,ry,rz\n0,0,0,0,0,0,0\n1,zero,0,0,0,0,0\n")
     f["spin_csv"] = d / "spin.csv"
     f["spin_csv"].write_text("t,tx,ty,tz,rx,ry,rz\n0,0,0,0,0,0,0\n1,0,0,0,360,0,0\n")
+    f["nan_npy"] = d / "nan.npy"
+    a = rng.random((20, 20)).astype(np.float32)
+    a[5, 5] = np.nan
+    np.save(f["nan_npy"], a)
+    f["str_npy"] = d / "str.npy"
+    np.save(f["str_npy"], np.array([["a", "b"], ["c", "d"]]))
     f["csv_dir"] = d / "folder.csv"
     f["csv_dir"].mkdir()
     return f
@@ -75,6 +81,8 @@ OPTION_CASES = [
     (["domain", "--trials", "1000000000000000000000000000000"], "--trials"),
     (["positioning", "--period", "1e308"], "--period"),
     (["run", "--igtl", "127.0.0.1:9", "--beta", "nan"], "--beta"),
+    (["run", "--igtl", "127.0.0.1:9", "--desired", "FILE:nan_npy"], "NaN or infinite"),
+    (["run", "--igtl", "127.0.0.1:9", "--desired", "FILE:str_npy"], "grey levels"),
     (["run", "--igtl", "127.0.0.1:9", "--n-ls", "0"], "--n-ls"),
     (["run", "--igtl", "127.0.0.1:9", "--visual-tol", "nan"], "--visual-tol"),
     (["run", "--igtl", "127.0.0.1:9", "--image-name", ""], "--image-name"),

@@ -327,7 +327,13 @@ def load_desired(path):
         raise ValueError(f"--desired: cannot read {path}: {exc}") from None
     if img.ndim != 2:
         raise ValueError(f"--desired: {path} holds an array of shape {img.shape}; a 2-D frame [v, u] expected")
-    return img.astype(np.float32)
+    if img.dtype.kind not in "uif" or img.dtype == np.bool_:
+        raise ValueError(f"--desired: {path} holds {img.dtype} values; grey levels (integers or floats) expected")
+    img = img.astype(np.float32)
+    bad = int(np.count_nonzero(~np.isfinite(img)))
+    if bad:
+        raise ValueError(f"--desired: {path} has {bad} NaN or infinite pixel(s); a desired frame must be finite")
+    return img
 
 
 class _Signals:
