@@ -1,3 +1,5 @@
+import re
+
 import numpy as np
 import pytest
 
@@ -70,6 +72,32 @@ def test_bad_inputs_name_the_problem(tmp_path):
         Volume(d, (1e-3, 1e-3, 1e-3))
     with pytest.raises(VolumeError, match="pixel type"):
         Volume(np.zeros((4, 4, 4), np.complex64), (1e-3, 1e-3, 1e-3))
+
+
+_MHA = ("ObjectType = Image\nNDims = 3\nDimSize = 6 5 4\nElementType = MET_UCHAR\nElementSpacing = 0.5 0.5 0.5\n"
+        "{extra}ElementDataFile = LOCAL\n")
+_NRRD = "NRRD0004\ntype: uint8\ndimension: 3\nsizes: 6 5 4\nencoding: raw\n{extra}\n\n"
+
+
+@pytest.mark.parametrize("suffix, extra, words", [
+    (".mha", "Offset = nan 0 0\n", "Offset = 'nan 0 0', expected finite numbers"),   # ITK reads it as 0
+    (".mha", "Offset = 1e308 0 0\n", "more than 100 m"),
+    (".mha", "TransformMatrix = 1 0 0 0 0 0 0 0 1\n", "is singular"),
+    (".mha", "TransformMatrix = 1 0 0 0.7 0.7 0 0 0 1\n", "not a rotation"),
+    (".nrrd", "space: left-posterior-superior\nspace directions: (0.5,0,0) (0.35,0.35,0) (0,0,0.5)\n"
+              "space origin: (0,0,0)", "not a rotation"),
+    (".nrrd", "space: left-posterior-superior\nspace directions: (0.5,0,0) none (0,0,0.5)\nspace origin: (0,0,0)",
+     "not spatial"),   # ITK gives the axis 1 mm
+])
+def test_a_header_that_itk_would_read_wrongly_is_refused(tmp_path, suffix, extra, words):
+    head = (_MHA if suffix == ".mha" else _NRRD).format(extra=extra).encode()
+    p = tmp_path / f"v{suffix}"
+    p.write_bytes(head + bytes(range(120)))
+    with pytest.raises(VolumeError, match=re.escape(words)) as e:
+        load_volume(p)
+    assert str(p) in str(e.value)
+    p.write_bytes((_MHA if suffix == ".mha" else _NRRD).format(extra="").encode() + bytes(range(120)))
+    assert load_volume(p).data.shape == (4, 5, 6)   # the same file with a plain header is read
 
 
 def test_2d_file_and_vector_file_rejected(tmp_path):

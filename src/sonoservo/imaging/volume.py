@@ -140,6 +140,10 @@ def _suffix(path: Path) -> str:
     return path.suffix.lower()
 
 
+#: the farthest a volume's origin may lie from its file's frame (mm): 100 m
+MAX_ORIGIN_MM = 1e5
+
+
 def load_volume(path: str | Path) -> Volume:
     """Load a 3-D volume from NRRD, MetaImage (.mha/.mhd) or NIfTI.
 
@@ -182,6 +186,13 @@ def load_volume(path: str | Path) -> Volume:
     direction = np.array(img.GetDirection(), dtype=float).reshape(3, 3)
     if not (np.all(np.isfinite(origin)) and np.all(np.isfinite(direction))):
         raise VolumeError(f"{path}: non-finite origin {origin.tolist()} mm or direction {direction.tolist()}")
+    if np.max(np.abs(origin)) > MAX_ORIGIN_MM:
+        raise VolumeError(f"{path}: origin {origin.tolist()} mm is more than {MAX_ORIGIN_MM / 1e3:g} m from the "
+                          "scanner's frame: the header is corrupt")
+    err = float(np.max(np.abs(direction.T @ direction - np.eye(3))))
+    if err > 1e-3:
+        raise VolumeError(f"{path}: its direction cosines {np.round(direction, 4).tolist()} are not a rotation "
+                          f"(columns not orthonormal: |DᵀD − I| = {err:.3g}); the voxel grid must be rectilinear")
     return Volume(data=arr, spacing=spacing_mm * 1e-3, origin=origin * 1e-3, direction=direction,
                   source=str(path))
 
@@ -362,6 +373,21 @@ def _data_file(path: Path, name: str) -> Path:
     return data
 
 
+#: MetaImage header fields of numbers (lower-case key → the name in the file)
+_META_NUMBERS = {"offset": "Offset", "origin": "Origin", "position": "Position", "elementspacing": "ElementSpacing",
+                 "elementsize": "ElementSize", "transformmatrix": "TransformMatrix", "rotation": "Rotation",
+                 "orientation": "Orientation", "centerofrotation": "CenterOfRotation"}
+
+
+def _finite_numbers(text: str) -> bool:
+    """Whether ``text`` is one or more whitespace-separated finite numbers."""
+    parts = text.split()
+    try:
+        return bool(parts) and all(math.isfinite(float(p)) for p in parts)
+    except ValueError:
+        return False
+
+
 def _check_meta(path: Path) -> None:
     fields, hlen, frames = _text_header(path, lambda k, line: k == "ElementDataFile", "=")
     if hlen is None:
@@ -374,6 +400,14 @@ def _check_meta(path: Path) -> None:
     dims = _whole_numbers(path, "DimSize", fields["dimsize"], int(ndims))
     if frames or "ultrasoundimageorientation" in fields:
         raise _plus_sequence(path, frames, dims)
+    for key, name in _META_NUMBERS.items():   # ITK reads 'nan' or a word there as 0, silently
+        if key in fields and not _finite_numbers(fields[key]):
+            raise VolumeError(f"{path}: corrupt header: {name} = {fields[key]!r}, expected finite numbers")
+    for key in ("transformmatrix", "rotation", "orientation"):
+        m = fields.get(key, "").split()
+        if len(m) == 9 and abs(np.linalg.det(np.array(m, float).reshape(3, 3))) < 1e-6:
+            raise VolumeError(f"{path}: corrupt header: {_META_NUMBERS[key]} = {fields[key]!r} is singular (its "
+                              "axes are not independent)")
     etype = fields.get("elementtype", "")
     channels = fields.get("elementnumberofchannels", "1")
     where = fields.get("elementdatafile", "")
@@ -409,6 +443,10 @@ def _check_nrrd(path: Path) -> None:
     dims = _whole_numbers(path, "sizes", fields["sizes"], int(dim) if _digits(dim) else -1)
     if frames:
         raise _plus_sequence(path, frames, dims)
+    sd = fields.get("space directions", "").split()
+    if len(dims) == 3 and len(sd) == 3 and "none" in (d.lower() for d in sd):
+        raise VolumeError(f"{path}: 'space directions: {fields['space directions']}': an axis without a direction "
+                          "(none) is not spatial, so this is not a 3-D volume (ITK would give it 1 mm spacing)")
     enc = fields.get("encoding", "raw").lower()
     where = fields.get("data file", fields.get("datafile", ""))
     nbytes = _NRRD_BYTES.get(fields["type"].lower())
