@@ -164,7 +164,15 @@ def test_sweep_and_reconstruct_commands_write_their_outputs(tmp_path, capsys):
     again = load_volume(out2)
     assert again.data.shape == prior.data.shape
     assert np.allclose(again.origin, prior.origin, atol=1e-6)
-    assert "wrote" in capsys.readouterr().out
+    assert "from 13 of 13 frames" in capsys.readouterr().out
+    # a frame whose tracked transform is NaN is left out, and the count says so
+    text = seq.read_bytes()
+    key = b"Seq_Frame0004_ProbeToReferenceTransform = "
+    i = text.index(key) + len(key)
+    seq.write_bytes(text[:i] + b"nan" + text[text.index(b" ", i):])
+    assert main(["reconstruct", str(seq), "--out", str(tmp_path / "holed.mha")]) == 0
+    said = capsys.readouterr().out
+    assert "from 12 of 13 frames" in said and "no valid, finite tracked transform" in said
 
 
 def _fails(capsys, argv, *words):

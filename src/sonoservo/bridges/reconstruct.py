@@ -307,5 +307,5 @@ def reconstruct_volume(sequence: Sequence, image_to_probe=None, spacing=0.5e-3,
     if fill_holes and int(fill_holes) > 0:
         values, known = _fill_holes(values, known, int(fill_holes))
     vol = Volume(values.astype(np.float32), sp, origin=lo, direction=np.eye(3),
-                 source=f"{src} (reconstructed in {ref})")
+                 source=f"{src} (reconstructed in {ref} from {idx.size} of {len(sequence.frames)} frames)")
     return (vol, known) if return_mask else vol

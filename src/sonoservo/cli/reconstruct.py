@@ -70,10 +70,19 @@ def run(args) -> int:
     t0 = time.perf_counter()
     seq = read_sequence(args.sequence)
     cal = _calibration(args, seq)
+    if cal is None and seq.transforms and "ImageToProbe" not in seq.transforms:   # (none at all: the next error)
+        W, H = seq.image_size
+        raise ValueError(f"{args.sequence}: the sequence holds no ImageToProbe transform (the pixel → probe "
+                         f"calibration): give --image-to-probe M11,...,M44 (PLUS's ImageToProbe, mm per pixel, from "
+                         f"the PLUS configuration file) or --pixel-size MM for the centred image frame of its "
+                         f"{W} × {H} pixels")
     vol = reconstruct_prior(seq, spacing=args.spacing * 1e-3, fill_holes=int(args.fill_holes),
                             image_to_probe=cal, transform_name=args.transform, interpolation=args.interpolation)
     save_volume(vol, out, dtype=np.float32)   # as reconstructed (interpolation may overshoot 0–255 by rounding)
     nx, ny, nz = vol.shape_xyz
-    print(f"wrote {out}: {nx} x {ny} x {nz} voxels of {args.spacing:.3g} mm from {seq.n_frames} frames of "
-          f"{args.sequence}; {time.perf_counter() - t0:.1f} s")
+    used = vol.source[vol.source.rindex(" from ") + 6:-len(" frames)")]   # 'N of M' (reconstruct_volume's source)
+    skipped = "" if used.split(" of ")[0] == used.split(" of ")[1] else (
+        " (the others have no valid, finite tracked transform, or an image status not OK)")
+    print(f"wrote {out}: {nx} x {ny} x {nz} voxels of {args.spacing:.3g} mm from {used} frames of "
+          f"{args.sequence}{skipped}; {time.perf_counter() - t0:.1f} s")
     return 0
