@@ -47,7 +47,7 @@ import numpy as np
 
 from sonoservo import features as ft  # the package re-exports prefilter, sobel, online
 from sonoservo.features.multires import check_coarse_roi, level_probe
-from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D, check_scale
+from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D, check_scale, scaled_probes
 from sonoservo.imaging.render import render_frames
 from sonoservo.imaging.volume import Volume
 
@@ -634,23 +634,8 @@ def fitting_probe(volume: Volume, probe, T: np.ndarray, margin: int = 0):
     >>> fitting_probe(vol, Probe2D(), np.eye(4))[1]
     '--image-size 75x75 --roi-size 30x45'
     """
-    import dataclasses
-
-    for k in range(19, 0, -1):
-        f = k / 20
-        if probe.kind == "matrix":
-            w, h, d = (max(3, int(n * f)) for n in (probe.width, probe.height, probe.depth))
-            cand = dataclasses.replace(probe, width=w, height=h, depth=d)
-            fr, text = cand.frames(margin=margin), f"--block-size {w}x{h}x{d}"
-        else:
-            W, H = (max(8, int(n * f)) for n in (probe.width, probe.height))
-            rw, rh = (max(3, min(int(n * f), m)) for n, m in zip(probe.roi_size, (W, H)))
-            try:
-                cand = dataclasses.replace(probe, width=W, height=H, roi_size=(rw, rh), roi_offset=(0, 0))
-            except ValueError:
-                continue
-            fr, text = cand.frames(margin=margin), f"--image-size {W}x{H} --roi-size {rw}x{rh}"
-        if render_frames(volume, T, fr).outside == 0:
+    for cand, text in scaled_probes(probe):
+        if render_frames(volume, T, cand.frames(margin=margin)).outside == 0:
             return cand, text
     return None
 

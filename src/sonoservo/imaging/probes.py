@@ -21,7 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ROI", "Probe2D", "MotorizedProbe", "MatrixProbe", "Frames", "ProbeError", "geometry_mm", "check_scale", "MAX_VOXEL_TO_PIXEL"]
+__all__ = ["ROI", "Probe2D", "MotorizedProbe", "MatrixProbe", "Frames", "ProbeError", "geometry_mm", "check_scale",
+           "MAX_VOXEL_TO_PIXEL", "scaled_probes"]
 
 
 class ProbeError(ValueError):
@@ -381,3 +382,29 @@ def check_scale(volume, probe) -> None:
         raise ValueError(f"the volume ({ext} mm, voxels of {vs * 1e3:g} mm) is smaller than the probe's "
                          f"{what} ({sz} mm): no pose can place the {what} inside it (check the volume's "
                          f"spacing, e.g. metres written where mm were meant, or the probe's {opts})")
+
+
+def scaled_probes(probe):
+    """Smaller probes like ``probe`` (same kind and pixel / voxel size), every side scaled by one
+    factor from 0.95 down to 0.05 (image ≥ 8, ROI / block ≥ 3 pixels a side, the ROI centred),
+    largest first: ``(probe, its size options as CLI text)`` pairs, for a probe that must fit a
+    volume.
+
+    >>> [text for _, text in scaled_probes(Probe2D())][:2]
+    ['--image-size 237x237 --roi-size 95x142', '--image-size 225x225 --roi-size 90x135']
+    """
+    import dataclasses
+
+    for k in range(19, 0, -1):
+        f = k / 20
+        if probe.kind == "matrix":
+            w, h, d = (max(3, int(n * f)) for n in (probe.width, probe.height, probe.depth))
+            yield dataclasses.replace(probe, width=w, height=h, depth=d), f"--block-size {w}x{h}x{d}"
+            continue
+        W, H = (max(8, int(n * f)) for n in (probe.width, probe.height))
+        rw, rh = (max(3, min(int(n * f), m)) for n, m in zip(probe.roi_size, (W, H)))
+        try:
+            cand = dataclasses.replace(probe, width=W, height=H, roi_size=(rw, rh), roi_offset=(0, 0))
+        except ValueError:
+            continue
+        yield cand, f"--image-size {W}x{H} --roi-size {rw}x{rh}"

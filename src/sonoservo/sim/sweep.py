@@ -159,19 +159,12 @@ def _smaller_image_hint(volume, poses, probe, max_outside) -> str:
     """', or --image-size WxH --roi-size WxH (a fitting probe)': the largest image of the same pixel
     size, every side scaled by one factor (0.95 … 0.05), that keeps every image of the sweep within
     ``max_outside``; '' when none does (the sweep itself is too long)."""
-    import dataclasses
+    from sonoservo.imaging.probes import scaled_probes
 
-    for k in range(19, 0, -1):
-        f = k / 20
-        W, H = (max(8, int(n * f)) for n in (probe.width, probe.height))
-        rw, rh = (max(3, min(int(n * f), m)) for n, m in zip(probe.roi_size, (W, H)))
-        try:
-            cand = dataclasses.replace(probe, width=W, height=H, roi_size=(rw, rh), roi_offset=(0, 0))
-        except ValueError:
-            continue
+    for cand, text in scaled_probes(probe):
         fr = cand.frames(full=True)
         if all(render_frames(volume, T, fr).outside <= max_outside for T in poses):
-            return f", or a smaller image: --image-size {W}x{H} --roi-size {rw}x{rh} keeps every image within that limit"
+            return f", or a smaller image: {text} keeps every image within that limit"
     return ""
 
 
