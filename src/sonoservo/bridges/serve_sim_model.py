@@ -91,8 +91,13 @@ class SimServerConfig:
         self.initial_error = tuple(_vec6("initial_error", self.initial_error))
         if not (math.isfinite(self.rate) and 0 < self.rate <= 1000):
             raise ValueError(f"rate must be in (0, 1000] Hz, got {self.rate!r}")
-        if not (math.isfinite(self.intensity_noise) and self.intensity_noise >= 0):
-            raise ValueError(f"intensity_noise is a variance in grey², must be ≥ 0, got {self.intensity_noise!r}")
+        from sonoservo.sim.noise import MAX_VARIANCE
+
+        if not (math.isfinite(self.intensity_noise) and 0 <= self.intensity_noise <= MAX_VARIANCE):
+            raise ValueError(f"intensity_noise is a variance in grey², must be in [0, {MAX_VARIANCE:g}], "
+                             f"got {self.intensity_noise!r}")
+        if int(self.seed) != self.seed or self.seed < 0:
+            raise ValueError(f"seed must be an integer ≥ 0, got {self.seed!r}")
         sz = tuple(self.image_size)
         if len(sz) != 2 or any(int(n) != n or not 3 <= n <= 4096 for n in sz):
             raise ValueError(f"image_size must be (W, H) integers in [3, 4096] pixels, got {self.image_size!r}")
@@ -113,8 +118,8 @@ class SimServerConfig:
             raise ValueError(f"linger must be ≥ 0 s, got {self.linger!r}")
         if self.desired_frames is None:
             self.desired_frames = 1 if any(x != 0 for x in self.initial_error) else 0
-        if int(self.desired_frames) != self.desired_frames or self.desired_frames < 0:
-            raise ValueError(f"desired_frames must be an integer ≥ 0 or None, got {self.desired_frames!r}")
+        if int(self.desired_frames) != self.desired_frames or not 0 <= self.desired_frames <= 10_000:
+            raise ValueError(f"desired_frames must be an integer in [0, 10000] or None, got {self.desired_frames!r}")
         self.desired_frames = int(self.desired_frames)
         if self.integration not in ("realtime", "step"):
             raise ValueError(f"integration must be 'realtime' or 'step', got {self.integration!r}")

@@ -286,8 +286,11 @@ def stop_config(args) -> StopConfig:
 
 def disturbance_kwargs(args) -> dict:
     pn = parse_floats(args.pose_noise, "--pose-noise", 2)
-    if args.intensity_noise < 0:
-        raise ValueError(f"--intensity-noise is a variance, must be ≥ 0, got {args.intensity_noise}")
+    from sonoservo.sim.noise import MAX_VARIANCE
+
+    if not 0 <= args.intensity_noise <= MAX_VARIANCE:
+        raise ValueError(f"--intensity-noise is a variance in grey², must be in [0, {MAX_VARIANCE:g}] (σ ≤ 255 grey "
+                         f"levels), got {args.intensity_noise}")
     return {"intensity_noise": args.intensity_noise,
             "pose_noise": (pn[0] * 1e-3, float(np.deg2rad(pn[1]))),
             "calibration_error": tuple(parse_calibration(args.calibration_error))}

@@ -19,6 +19,10 @@ from sonoservo.se3 import exp_twist
 __all__ = ["IntensityNoise", "PoseNoise"]
 
 
+#: the largest intensity-noise variance (grey²): σ = 255, the whole 8-bit range
+MAX_VARIANCE = 255.0 ** 2
+
+
 class IntensityNoise:
     """Additive Gaussian noise N(0, σ²) on rendered grey levels.
 
@@ -35,8 +39,8 @@ class IntensityNoise:
 
     def __init__(self, variance: float = 3.0, seed=None, clip: tuple[float, float] | None = None):
         variance = float(variance)
-        if not (math.isfinite(variance) and variance >= 0):
-            raise ValueError(f"variance: must be ≥ 0 grey², got {variance}")
+        if not (math.isfinite(variance) and 0 <= variance <= MAX_VARIANCE):
+            raise ValueError(f"variance: must be in [0, {MAX_VARIANCE:g}] grey² (σ ≤ 255 grey levels), got {variance}")
         if clip is not None:
             lo, hi = (float(c) for c in clip)
             if not lo < hi:
