@@ -44,6 +44,7 @@ def files(tmp_path_factory) -> dict[str, Path]:
     f["bad_csv"].write_text("t,tx,ty,tz,rx,ry,rz\n0,0,0,0,0,0,0\n1,zero,0,0,0,0,0\n")
     f["spin_csv"] = d / "spin.csv"
     f["spin_csv"].write_text("t,tx,ty,tz,rx,ry,rz\n0,0,0,0,0,0,0\n1,0,0,0,360,0,0\n")
+    f["out_mha"] = d / "out.mha"   # not made: a sweep's --out
     f["nan_npy"] = d / "nan.npy"
     a = rng.random((20, 20)).astype(np.float32)
     a[5, 5] = np.nan
@@ -129,6 +130,8 @@ OPTION_CASES = [
     (["serve-sim", "--seed", "-1"], "seed"),
     (["serve-sim", "--desired-frames", "1000000000"], "desired_frames"),
     (["positioning", "--intensity-noise", "1e308"], "--intensity-noise"),
+    (["sweep", "--tilt", "1e30", "--out", "FILE:out_mha"], "tilt_sigma"),
+    (["sweep", "--step", "20", "--length", "10", "--out", "FILE:out_mha"], "longer than the sweep"),
     (["reproduce", "--only", "fig99"], "fig99"),
     (["reproduce", "--workers", "-1"], "--workers"),
     (["bench", "--repeat", "often"], "--repeat"),

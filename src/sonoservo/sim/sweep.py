@@ -91,6 +91,9 @@ class SweepConfig:
                 raise SweepError(f"{name} must be > 0, got {v!r}")
         if self.length / self.step > 20000:
             raise SweepError(f"length/step = {self.length / self.step:.0f} images: at most 20000")
+        if self.step > self.length:
+            raise SweepError(f"step {self.step * 1e3:g} mm is longer than the sweep ({self.length * 1e3:g} mm): "
+                             "one image is no sweep to reconstruct a volume from")
         tn = np.atleast_1d(np.asarray(self.tracker_noise, float))
         if tn.shape != (2,) or not np.all(np.isfinite(tn)) or np.any(tn < 0):
             raise SweepError(f"tracker_noise must be (σ_t m, σ_r rad) ≥ 0, got {self.tracker_noise!r}")
@@ -98,6 +101,12 @@ class SweepConfig:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise SweepError(f"{name} must be ≥ 0, got {v!r}")
+        if self.tilt_sigma > np.deg2rad(30.0):   # a hand's slow tilts; beyond it they wrap round
+            raise SweepError(f"tilt_sigma must be at most 30° (a hand's slow tilts), got "
+                             f"{np.rad2deg(self.tilt_sigma):.3g}°")
+        if np.any(tn > (0.01, np.deg2rad(10.0))):
+            raise SweepError(f"tracker_noise must be at most (10 mm, 10°), got ({tn[0] * 1e3:.3g} mm, "
+                             f"{np.rad2deg(tn[1]):.3g}°)")
         if self.spacing is not None and not (np.isfinite(self.spacing) and self.spacing > 0):
             raise SweepError(f"spacing must be > 0 m, got {self.spacing!r}")
         if not 0 < self.max_outside <= 1:
