@@ -56,7 +56,8 @@ def run(args) -> int:
     T = pose_from_mm_deg(parse_pose(args.pose, "--pose"))
     fx = parse_imaging(args.imaging)
     C.check_numbers(args, [("--time", math.isfinite, "a time in s"),
-                           ("--force", lambda v: math.isfinite(v) and v >= 0, "a contact force ≥ 0 N")])
+                           ("--force", lambda v: math.isfinite(v) and 0 <= v <= C.MAX_FORCE,
+                            f"a contact force in [0, {C.MAX_FORCE:g}] N")])
     volume = C.load_volume_arg(args)
     r = render_frames(volume, T, probe.frames(full=True))
     img = r.images[0]
