@@ -135,6 +135,8 @@ OPTION_CASES = [
     (["reproduce", "--only", "fig99"], "fig99"),
     (["reproduce", "--workers", "-1"], "--workers"),
     (["bench", "--repeat", "often"], "--repeat"),
+    (["bench", "--json", "nan"], "unsupported file type"),
+    (["serve-sim", "--log-commands", "nan"], "unsupported file type"),
     (["phantom", "--size", "huge"], "--size"),
     (["nonsense-command"], "invalid choice"),
 ]

@@ -67,7 +67,7 @@ def run(args) -> int:
     from sonoservo.cli._common import check_output_file
     from sonoservo.tasks.results import write_json
 
-    out = check_output_file(args.json, "--json") if args.json else None   # before the timings
+    out = check_output_file(args.json, "--json", (".json",)) if args.json else None   # before the timings
     from sonoservo.threads import ThreadPolicy, get_thread_policy
 
     get_thread_policy()              # a bad SONOSERVO_THREADS is refused before the timings

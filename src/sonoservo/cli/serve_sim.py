@@ -208,7 +208,7 @@ def run(args) -> int:
     if args.save_desired:
         C.check_output_file(args.save_desired, "--save-desired", (".npy",))
     if args.log_commands:
-        C.check_output_file(args.log_commands, "--log-commands")
+        C.check_output_file(args.log_commands, "--log-commands", (".jsonl", ".json", ".log", ".txt"))
     if not args.quiet:
         logging.basicConfig(level=logging.INFO, format="serve-sim: %(message)s")
     stop = _Stop()
