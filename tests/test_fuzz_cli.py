@@ -119,6 +119,7 @@ OPTION_CASES = [
     (["domain", "--desired-pose", "0,0,0,400,0,0"], "--desired-pose"),
     (["domain", "--scheduler-timeout", "0"], "--scheduler-timeout"),
     (["domain", "--scheduler-timeout", "nan"], "--scheduler-timeout"),
+    (["domain", "--scheduler-timeout", "30"], "only with --scheduler"),
     (["domain", "--scheduler", "nonsense"], "--scheduler"),
     (["domain", "--workers", "-1"], "--workers"),
     (["view", "--pose", "1,2"], "--pose"),
