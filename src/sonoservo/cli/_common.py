@@ -237,7 +237,7 @@ def _escalate(text, sig_mm) -> float | str | None:
         v = float(t)
     except ValueError:
         v = float("nan")
-    from sonoservo.features.sensor import MAX_SIGMA
+    from sonoservo.features.config import MAX_SIGMA
 
     if not (math.isfinite(v) and max(sig_mm) < v <= MAX_SIGMA * 1e3):
         raise ValueError(f"--escalate {text!r}: expected a σ in mm above the first of --smoothing "

@@ -81,7 +81,7 @@ def parse_smoothing(text, option: str = "--smoothing") -> tuple[float, ...]:
     sig = parse_floats(text, option)
     if not sig:
         raise ValueError(f"{option}: expected σ in mm or a coarse-to-fine list such as 8,4, got {text!r}")
-    from sonoservo.features.sensor import MAX_SIGMA
+    from sonoservo.features.config import MAX_SIGMA
 
     if any(not 0 <= s <= MAX_SIGMA * 1e3 for s in sig):
         raise ValueError(f"{option}: σ must be in [0, {MAX_SIGMA * 1e3:g}] mm, got {text!r}")

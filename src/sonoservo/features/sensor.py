@@ -46,158 +46,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from sonoservo import features as ft  # the package re-exports prefilter, sobel, online
-from sonoservo.features.multires import check_coarse_roi, level_probe
-from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D, check_scale, scaled_probes
+from sonoservo.features.fit import check_sigma, desired_outside_message, fitting_probe  # (the last two re-exported)
+from sonoservo.features.config import DEFAULT_SMOOTHING, GRADIENTS, FeatureConfig  # (re-exported)
+from sonoservo.features.multires import level_probe
+from sonoservo.imaging.probes import MatrixProbe, MotorizedProbe, Probe2D, check_scale
 from sonoservo.imaging.render import render_frames
 from sonoservo.imaging.volume import Volume
 
 __all__ = ["FrameError", "DEFAULT_SMOOTHING", "desired_outside_message", "fitting_probe", "FeatureConfig", "Observation", "Sensor", "make_sensor", "GRADIENTS"]
-
-GRADIENTS = {
-    "2d": ("online", "filters", "exact"),
-    "motorized": ("weighted", "unweighted", "exact"),
-    "matrix": ("filters", "exact"),
-}
-
-
-#: default pre-filter schedule (m): σ = 8 mm until the visual error stops decreasing (or
-#: the coarse task converges), then 4 mm (docs/METHOD.md §1 for the measurements)
-DEFAULT_SMOOTHING = (8e-3, 4e-3)
-
-
-@dataclass
-class FeatureConfig:
-    """How features and gradients are computed (SI units).
-
-    smoothing : σ of the Gaussian pre-filter in m; a tuple is a coarse-to-fine
-        schedule (non-increasing); (0,) = the paper's raw intensities. Default
-        :data:`DEFAULT_SMOOTHING`, 8 then 4 mm: positioning starts coarse (wide basin)
-        and finishes at 4 mm; tasks that start at the desired image (tracking, the live
-        loop) use the finest σ of the schedule.
-    prefilter : ``"volume"`` or ``"image"``.
-    gradient : see the module table.
-    elevation_step : dz (m) between the parallel images of the 2-D ``filters`` method
-        (None → the in-plane pixel size s_y).
-    n_parallel : 3 or 5 parallel images for the 2-D ``filters`` method.
-    n_ls, beta, d0 : on-line estimator (window, forgetting factor, threshold distance m;
-        ε = d0², None → one pixel).
-    n_init, init_speed, init_return : open-loop elevation translation of the first n_init
-        iterations (then, with init_return, as many back to the start)
-        (m/s) that initialises the on-line estimator.
-    online_reference : ``"keyframe"`` (ours: compare with the image at the last gz update)
-        or ``"previous"`` (the paper read literally: consecutive images); see
-        :class:`~sonoservo.features.online.OnlineGradientEstimator`.
-    c2f_patience : iterations without progress before the schedule moves to the next σ.
-    c2f_online : what the on-line estimator does at a level switch of the schedule:
-        ``"carry"`` (default) keeps its gz map, rescaled by the ratio of the in-plane gradient
-        RMS at the new and the old σ, drops the samples of the old σ and keeps the law
-        closed-loop (no elevation motion: the switch does not leave the basin);
-        ``"restart"`` starts it again from gz0 with the open-loop elevation motion (n_init
-        periods out and back, 4 mm by default: the pose error grows by that much).
-    c2f_excursion : with ``c2f_online="carry"``, the amplitude a (m) of the elevation
-        excursion added to the law's twist over the three periods after a switch that comes
-        before the coarse level converged (−a, +2a, −a:
-        :func:`~sonoservo.servo.schedule.switch_excursion`), which gives the estimator one
-        sample of 2a at the new σ; None → 0.6·d0 (2a = 1.2 d0, just above the sample
-        threshold; 0.36 mm with 0.6 mm pixels), 0 → none (the carried map alone). A switch
-        after a converged coarse level makes none (the pose is already within the stop
-        tolerances: the excursion would only add a to the error to take back).
-    coarse_roi : (width, height) pixels of the ROI at every level of the schedule coarser than
-        its finest σ (2d and motorized probes; docs/METHOD.md §1d); never smaller than the
-        probe's ROI, clipped to the image. The finest level keeps the probe's ROI (the final
-        accuracy). None (default): the probe's ROI at every level.
-    c2f_escalate, c2f_escalate_ratio : a σ (m) coarser than the schedule's first: a coarse level
-        that stalls (no progress for c2f_patience iterations, or a local minimum) above
-        c2f_escalate_ratio × its first visual error goes up to it once, then down again through
-        the level it left (docs/METHOD.md §1d). ``"auto"`` (default): twice the schedule's first
-        σ when it has two levels or more (16 mm for 8 → 4), made only when a level escalates;
-        None: the schedule only goes down (:func:`~sonoservo.servo.schedule.escalate_sigma`).
-    unweighted_step : the constant elevation step (m) of the motorized probe's non-weighted
-        filters; None → the distance at the ROI's centre row, ρ_c·tan α (the most favourable
-        constant: unbiased at the centre, ±(ρ − ρ_c)/ρ_c off elsewhere).
-    """
-
-    smoothing: tuple[float, ...] = DEFAULT_SMOOTHING
-    prefilter: str = "volume"
-    gradient: str = "online"
-    elevation_step: float | None = None
-    n_parallel: int = 3
-    n_ls: int = 3
-    beta: float = 0.9
-    d0: float | None = None
-    n_init: int = 5
-    init_return: bool = True
-    init_speed: float = 0.02
-    c2f_patience: int = 20
-    c2f_online: str = "carry"
-    c2f_excursion: float | None = None
-    online_reference: str = "keyframe"
-    unweighted_step: float | None = None
-    coarse_roi: tuple[int, int] | None = None
-    c2f_escalate: float | str | None = "auto"
-    c2f_escalate_ratio: float = 0.25
-
-    def __post_init__(self):
-        self.coarse_roi = check_coarse_roi(self.coarse_roi)
-        if not (np.isfinite(self.c2f_escalate_ratio) and 0 < self.c2f_escalate_ratio <= 1):
-            raise ValueError(f"c2f_escalate_ratio must be in (0, 1], got {self.c2f_escalate_ratio!r}")
-        s = np.atleast_1d(np.asarray(self.smoothing, dtype=float))
-        if s.size == 0 or np.any(~np.isfinite(s)) or np.any(s < 0) or np.any(s > MAX_SIGMA):
-            raise ValueError(f"smoothing: σ values must be in [0, {MAX_SIGMA:g}] m, got {self.smoothing}")
-        if np.any(np.diff(s) > 0):
-            raise ValueError(f"smoothing: a coarse-to-fine list must be non-increasing, got {self.smoothing}")
-        self.smoothing = tuple(float(x) for x in s)
-        if self.c2f_escalate != "auto" and self.c2f_escalate is not None and not (
-                isinstance(self.c2f_escalate, (int, float)) and np.isfinite(self.c2f_escalate)
-                and max(self.smoothing) < self.c2f_escalate <= MAX_SIGMA):
-            raise ValueError(f"c2f_escalate must be a σ (m) above the schedule's first {max(self.smoothing):g} m "
-                             f"(at most {MAX_SIGMA:g} m), "
-                             f"'auto' or None, got {self.c2f_escalate!r}")
-        if self.prefilter not in ("volume", "image"):
-            raise ValueError(f"prefilter must be 'volume' or 'image', got {self.prefilter!r}")
-        if self.n_parallel not in (3, 5):
-            raise ValueError(f"n_parallel must be 3 or 5, got {self.n_parallel}")
-        if self.c2f_online not in ("carry", "restart"):
-            raise ValueError(f"c2f_online must be 'carry' or 'restart', got {self.c2f_online!r}")
-        if self.c2f_excursion is not None and not (np.isfinite(self.c2f_excursion) and self.c2f_excursion >= 0):
-            raise ValueError(f"c2f_excursion must be ≥ 0 m (or None: 0.6·d0), got {self.c2f_excursion!r}")
-        if self.online_reference not in ("keyframe", "previous"):
-            raise ValueError(f"online_reference must be 'keyframe' or 'previous', got {self.online_reference!r}")
-        if self.unweighted_step is not None and not (np.isfinite(self.unweighted_step) and self.unweighted_step > 0):
-            raise ValueError(f"unweighted_step must be > 0 m, got {self.unweighted_step}")
-        if int(self.n_ls) != self.n_ls or self.n_ls < 1:
-            raise ValueError(f"n_ls must be an integer ≥ 1 (images in the estimator's window), got {self.n_ls!r}")
-        if not (np.isfinite(self.beta) and 0 < self.beta <= 1):
-            raise ValueError(f"beta must be a forgetting factor in (0, 1], got {self.beta!r}")
-        if self.d0 is not None and not (np.isfinite(self.d0) and self.d0 > 0):
-            raise ValueError(f"d0 must be > 0 m (or None: the default), got {self.d0!r}")
-        if int(self.n_init) != self.n_init or self.n_init < 0:
-            raise ValueError(f"n_init must be an integer ≥ 0 (open-loop frames), got {self.n_init!r}")
-        if not (np.isfinite(self.init_speed) and self.init_speed != 0):
-            raise ValueError(f"init_speed must be a non-zero finite speed (m/s), got {self.init_speed!r}")
-        if int(self.c2f_patience) != self.c2f_patience or self.c2f_patience < 1:
-            raise ValueError(f"c2f_patience must be an integer ≥ 1 iterations, got {self.c2f_patience!r}")
-        if self.elevation_step is not None and not self.elevation_step > 0:
-            raise ValueError(f"elevation_step must be > 0 m, got {self.elevation_step}")
-
-
-#: the largest pre-filter σ (m) a FeatureConfig accepts; a volume bounds it further (check_sigma)
-MAX_SIGMA = 0.5
-
-
-def check_sigma(volume: Volume, config: "FeatureConfig") -> None:
-    """Refuse a schedule whose largest σ (its escalation's included) is above the volume's
-    largest side: the pre-filter would blur the whole volume into one grey level (and its kernel
-    of 8σ would outgrow the volume). The ValueError names σ, the side and the options."""
-    from sonoservo.servo.schedule import escalate_sigma
-
-    side = float(np.max(volume.extent))
-    esc = escalate_sigma(config.c2f_escalate, config.smoothing) if len(config.smoothing) > 1 else None
-    for sig, what in ((max(config.smoothing), "smoothing (--smoothing)"), (esc, "the escalation (--escalate)")):
-        if sig is not None and sig > side:
-            raise ValueError(f"{what}: σ = {sig * 1e3:g} mm is more than the volume's largest side "
-                             f"({side * 1e3:.3g} mm): the pre-filter would blur the volume into one grey "
-                             f"level; choose σ ≤ {side * 1e3:.3g} mm" + (" (or --escalate none)" if sig is esc else ""))
 
 
 @dataclass
@@ -609,35 +465,6 @@ class Sensor:
 
 class FrameError(ValueError):
     """An external image does not fit the geometry of the sensor (size changed)."""
-
-
-def desired_outside_message(outside: float, sensor: Sensor, T: np.ndarray | None = None) -> str:
-    """The error for a desired pose whose features are partly outside the volume; with the
-    desired pose ``T`` it names the largest probe of the same kind and pixel size, scaled down,
-    that fits there (:func:`fitting_probe`)."""
-    ext = " × ".join(f"{e * 1e3:.0f}" for e in sensor.volume_raw.extent)
-    fit = None if T is None else fitting_probe(sensor.volume_raw, sensor.user_probe, T, sensor.margin)
-    hint = "" if fit is None else f"; at this pose {fit[1]} fits"
-    return (f"the desired ROI is {outside:.0%} outside the volume ({ext} mm): choose a desired pose "
-            f"inside it, or a smaller probe (--image-size, --roi-size, --pixel-size; matrix: "
-            f"--block-size, --voxel-size){hint}")
-
-
-def fitting_probe(volume: Volume, probe, T: np.ndarray, margin: int = 0):
-    """The largest probe like ``probe`` (same kind and pixel / voxel size, every side scaled by the
-    same factor, from 0.95 down to 0.05, the ROI centred) whose ROI (block) plus ``margin`` pixels
-    lies wholly inside ``volume`` at pose ``T`` (4×4): ``(probe, its options as CLI text)``, or None.
-
-    >>> import numpy as np
-    >>> from sonoservo.imaging.probes import Probe2D
-    >>> vol = Volume(np.ones((30, 30, 30), np.float32), (1e-3, 1e-3, 1e-3))   # 30 mm; the ROI: 60 × 90 mm
-    >>> fitting_probe(vol, Probe2D(), np.eye(4))[1]
-    '--image-size 75x75 --roi-size 30x45'
-    """
-    for cand, text in scaled_probes(probe):
-        if render_frames(volume, T, cand.frames(margin=margin)).outside == 0:
-            return cand, text
-    return None
 
 
 def make_sensor(volume: Volume, probe_kind: str, config: FeatureConfig, probe=None, noise=None,

@@ -93,8 +93,9 @@ from sonoservo.tasks.results import TRACKING_TRACE_GROUPS as TRACE_GROUPS
 from sonoservo.tasks.results import TrackingResult, _AX, _COL, _TW  # noqa: F401
 from sonoservo.tasks.timed import make_predictor, timing_report, tracking_tick
 from sonoservo.tasks.trace import Trace
+from sonoservo.tasks.tracking_stats import proportional_lag, trace_statistics
 from sonoservo.imaging.volume import Volume
-from sonoservo.sim.motion import Motion, SinusoidalMotion, StaticMotion, twist_in_frame
+from sonoservo.sim.motion import Motion, StaticMotion, twist_in_frame
 from sonoservo.sim.motion_spec import check_motion, parse_motion
 from sonoservo.sim.timing import PREDICT_MODES
 
@@ -103,15 +104,6 @@ __all__ = ["TrackingConfig", "TrackingResult", "run_tracking", "TRACE_COLUMNS", 
 
 #: the paper's Fig. 9 disturbance: 7 mm vertical (y) and 15 mm out-of-plane (z), period 5 s
 FIG9_MOTION = "sin:ty=7mm,tz=15mm,period=5s"
-
-def proportional_lag(amplitude: float, period: float, gain: float) -> float:
-    """Steady lag amplitude A·ω/√(λ² + ω²) of a proportional law on a sinusoid (same unit as A).
-
-    ``period`` in s, ``gain`` λ in 1/s (continuous-time first-order loop, docs/MODEL.md §7 note).
-    """
-    w = 2.0 * math.pi / float(period)
-    return float(amplitude) * w / math.sqrt(float(gain) ** 2 + w * w)
-
 
 @dataclass
 class TrackingConfig(SetupConfig):
@@ -522,7 +514,7 @@ def _result(run: _Run, trace, nrows, reason, message, t_lost, T_img) -> Tracking
     cfg, sensor, contact, motion = run.cfg, run.sensor, run.contact, run.motion
     cc, fc, dt, n_pre = cfg.control, sensor.cfg, cfg.period, run.n_pre
     col = _COL
-    c_err, c_vh, c_vt = col["tx_mm"], col["vhat_vx_mm_s"], col["vtrue_vx_mm_s"]
+    c_err, c_vt = col["tx_mm"], col["vtrue_vx_mm_s"]
     geometry = run.geometry
     noise_floor = run.servo.floors[0]
     n_sat, n_loop, t_loop = run.n_sat, run.n_loop, run.t_loop
@@ -564,37 +556,8 @@ def _result(run: _Run, trace, nrows, reason, message, t_lost, T_img) -> Tracking
         "max_target_speed_mm_s": float(np.linalg.norm(vt[:, :3], axis=1).max()),
         **({} if not (cfg.timed or cfg.predict != "none") else timing_report(run.driver, cfg.timing, cfg.predict)),
     }
-    st = tr[tr[:, col["time_s"]] >= cfg.settle_time - 1e-9] if len(tr) else tr
-    extra["settle_time_s"] = cfg.settle_time
-    if len(st):
-        es = st[:, c_err:c_err + 6]
-        extra["steady_max_pose_error"] = [round(float(x), 6) for x in np.abs(es).max(axis=0)]
-        extra["steady_rms_pose_error"] = [round(float(x), 6) for x in np.sqrt(np.mean(es * es, axis=0))]
-        extra["steady_max_translation_error_mm"] = float(np.linalg.norm(es[:, :3], axis=1).max())
-        extra["steady_max_visual_error"] = float(np.nanmax(st[:, col["visual_error"]]))
-    else:
-        extra["steady_max_pose_error"] = extra["steady_rms_pose_error"] = None
-        extra["steady_max_translation_error_mm"] = extra["steady_max_visual_error"] = None
-    if contact is not None and len(tr):
-        f = tr[:, col["force_n"]]
-        fs = st[:, col["force_n"]] if len(st) else f
-        extra["final_force_n"] = float(f[-1])
-        extra["max_force_error_n"] = float(np.abs(f - cfg.force).max())
-        extra["steady_max_force_error_n"] = float(np.abs(fs - cfg.force).max())
-        extra["max_roi_shift_px"] = int(np.abs(tr[:, col["roi_shift_px"]]).max())
-    if cfg.kalman and len(tr) > 1:
-        dv = tr[1:, c_vh:c_vh + 6] - tr[1:, c_vt:c_vt + 6]
-        extra["kalman_rms_velocity_error"] = [round(float(x), 6) for x in np.sqrt(np.mean(dv * dv, axis=0))]
-        extra["kalman_q"] = list(cfg.kalman_q)
-        extra["kalman_r"] = list(cfg.kalman_r)
-        extra["kalman_order"] = cfg.kalman_order
+    extra.update(trace_statistics(tr, cfg, col, contact is not None))   # steady_*, force, Kalman, lag
     extra.update(result_fields(run.reacq, trace, cfg.settle_time))   # lost_intervals, the re-acquisitions
-    if isinstance(motion, SinusoidalMotion):   # A·ω/√(λ² + ω²) per axis (mm, deg)
-        amp = np.abs(motion.amplitude)
-        per = motion.period
-        extra["proportional_lag_estimate"] = [
-            round(proportional_lag(a, p, cc.gain) * (1e3 if j < 3 else float(np.rad2deg(1.0))), 4)
-            for j, (a, p) in enumerate(zip(amp, per, strict=True))]
     return TrackingResult(
         lost=lost, reason=reason, message=message, iterations=nrows, tracked_time=tracked,
         max_pose_error=max_err, rms_pose_error=rms_err, max_visual_error=max_C, rms_visual_error=rms_C,
