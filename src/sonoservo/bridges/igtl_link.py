@@ -51,6 +51,7 @@ from sonoservo.bridges.igtl_wire import (
     VELOCITY_NAME,
     IGTLError,
     _check_vec,
+    check_device_name,
     _pose_from_mm,
     _pose_to_mm,
     _iface_address,
@@ -334,10 +335,7 @@ class IGTLLink:
 
     # -- sending ------------------------------------------------------------------------------
     def _send(self, message) -> bool:
-        name = message.device_name
-        if len(name.encode("utf8")) > 20 or not name:
-            raise ValueError(f"OpenIGTLink device names hold 1 to 20 bytes, {name!r} has "
-                             f"{len(name.encode('utf8'))}")
+        check_device_name(message.device_name)
         if self._closed:
             raise IGTLError(f"OpenIGTLink {self.role} {self.host}:{self.port} is closed")
         if not self._peer.is_connected():

@@ -57,6 +57,8 @@ DESIRED_NAME = "DesiredImage"
 #: TRANSFORM with the probe pose of that desired view (same timestamp), mm
 DESIRED_POSE_NAME = "DesiredToReference"
 HEADER_SIZE = 58  # bytes: version, type[12], device name[20], timestamp, body size, CRC
+#: bytes of the header's device-name field
+DEVICE_NAME_BYTES = 20
 #: the largest body accepted (bytes): a 4096×4096 float32 frame is 64 MiB
 MAX_BODY_BYTES = 256 * 2 ** 20
 _HEADER = struct.Struct("> H 12s 20s I I Q Q")
@@ -70,6 +72,21 @@ _RAS_FROM_LPS = np.diag([-1.0, -1.0, 1.0, 1.0])
 
 class IGTLError(RuntimeError):
     """An OpenIGTLink connection problem; the message names the peer and what failed."""
+
+
+def check_device_name(name, what: str = "device name", hint: str = "") -> None:
+    """Refuse a device name that no OpenIGTLink header can carry: 1 to :data:`DEVICE_NAME_BYTES`
+    bytes (UTF-8). The ValueError names ``what`` (e.g. the option) and the length, then ``hint``.
+
+    >>> check_device_name("CommandedProbeToReference", "--pose-name")
+    Traceback (most recent call last):
+    ...
+    ValueError: --pose-name 'CommandedProbeToReference': an OpenIGTLink device name holds 1 to 20 bytes, this one 25
+    """
+    n = len(str(name).encode("utf8"))
+    if not 1 <= n <= DEVICE_NAME_BYTES:
+        raise ValueError(f"{what} {name!r}: an OpenIGTLink device name holds 1 to {DEVICE_NAME_BYTES} bytes, "
+                         f"this one {n}{hint}")
 
 
 def _fixed_text(raw: bytes, what: str) -> str:

@@ -182,6 +182,18 @@ _METHOD_OPTIONS = (
 )
 
 
+def refuse_without(args, switch: str, on: bool, defaults: dict, why: str = "") -> None:
+    """Refuse the options of ``defaults`` (dest → its default) set to another value while the
+    ``switch`` they belong to is off (``on`` False): they would be ignored. The ValueError names
+    each and the switch (``why``: a parenthesis on it)."""
+    if on:
+        return
+    bad = ["--" + d.replace("_", "-") for d, v in defaults.items() if getattr(args, d, v) != v]
+    if bad:
+        raise ValueError(f"{', '.join(bad)}: only with {switch}{why}; add {switch.split()[0]} or remove "
+                         f"{'it' if len(bad) == 1 else 'them'}")
+
+
 def inapplicable_options(args, kind: str, gradient: str) -> list[str]:
     """The gradient-method options given (other than their default) that the --probe ``kind`` with
     ``gradient`` does not use, each as 'OPTION (only with …)'."""
@@ -250,7 +262,7 @@ MAX_PERIOD = 10.0
 
 
 #: the defaults of --force-gain (1/s) and --stiffness (N/m): options of the force control only
-FORCE_DEFAULTS = (3.0, 1000.0)
+FORCE_DEFAULTS = {"force_gain": 3.0, "stiffness": 1000.0}
 
 #: the largest contact-force setpoint (N) the commands accept (probes are held at 1–30 N)
 MAX_FORCE = 100.0
@@ -375,8 +387,8 @@ def add_force_options(g):
     g.add_argument("--force", type=float, default=0.0, metavar="NEWTONS",
                    help="hybrid force/vision control with this contact force along y_p (N; paper: 1 on "
                         "the phantom, 3 ex vivo); 0 = vision on all 6 dof (default)")
-    g.add_argument("--force-gain", type=float, default=FORCE_DEFAULTS[0], help="force-control gain λ_f in 1/s (default: %(default)s)")
-    g.add_argument("--stiffness", type=float, default=FORCE_DEFAULTS[1],
+    g.add_argument("--force-gain", type=float, default=FORCE_DEFAULTS["force_gain"], help="force-control gain λ_f in 1/s (default: %(default)s)")
+    g.add_argument("--stiffness", type=float, default=FORCE_DEFAULTS["stiffness"],
                    help="simulated tissue contact stiffness, N/m (default: %(default)s)")
     g.add_argument("--desired-force", type=float, default=None, metavar="NEWTONS",
                    help="the contact force under which the desired image was acquired, for the force-"
@@ -391,11 +403,7 @@ def force_kwargs(args) -> dict:
         ("--force-gain", _finite_pos, "a force gain λ_f > 0 (1/s)"),
         ("--stiffness", _finite_pos, "a contact stiffness > 0 N/m"),
         ("--desired-force", lambda v: math.isfinite(v) and 0 <= v <= MAX_FORCE, f"a contact force in [0, {MAX_FORCE:g}] N")])
-    unused = [o for o, d, v in (("--force-gain", FORCE_DEFAULTS[0], args.force_gain),
-                                ("--stiffness", FORCE_DEFAULTS[1], args.stiffness)) if v != d]
-    if args.force == 0 and unused:
-        raise ValueError(f"{', '.join(unused)}: only with --force NEWTONS (the force control, off at 0); add --force "
-                         f"or remove {'it' if len(unused) == 1 else 'them'}")
+    refuse_without(args, "--force NEWTONS", args.force > 0, FORCE_DEFAULTS, " (the force control, off at 0)")
     if args.force > 0 and args.force_gain * args.period > 2:
         raise ValueError(f"--force-gain {args.force_gain:g} with --period {args.period:g} s: λ_f·period = "
                          f"{args.force_gain * args.period:.3g} > 2, the force loop diverges; choose --force-gain ≤ "

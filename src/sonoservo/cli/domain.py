@@ -129,9 +129,8 @@ def run(args) -> int:
     prior = C.global_stage_prior(args, args.probe)   # a bad file is refused before any work
     settings = build_settings(args, prior)
     timeout = check_scheduler_timeout(args.scheduler_timeout)
-    if args.scheduler is None and args.scheduler_timeout != DEFAULT_SCHEDULER_TIMEOUT:
-        raise ValueError("--scheduler-timeout: only with --scheduler ADDRESS (the local cluster needs no wait); "
-                         "add --scheduler or remove it")
+    C.refuse_without(args, "--scheduler ADDRESS", args.scheduler is not None,
+                     {"scheduler_timeout": DEFAULT_SCHEDULER_TIMEOUT}, " (the local cluster needs no wait)")
     if args.scheduler is not None:
         connect_scheduler(args.scheduler, timeout).close()  # before the volume is made or read
     volume = C.load_volume_arg(args)

@@ -246,12 +246,12 @@ def build_config(args):
         ("--black-level", math.isfinite, "a finite grey level")])
     if args.pixel_size:   # checked before connecting (used once the first frame has come)
         C.parse_spacing(args.pixel_size, "--pixel-size", 2)
-    for opt, name in (("--image-name", args.image_name), ("--pose-name", args.pose_name)):
-        if name is not None and not (opt == "--pose-name" and str(name).lower() == "none"):
-            b = str(name).encode("utf8")
-            if not 1 <= len(b) <= 20:
-                raise ValueError(f"{opt} {name!r}: an OpenIGTLink device name holds 1 to 20 bytes, this one "
-                                 f"{len(b)}" + (" (--pose-name none: no poses)" if opt == "--pose-name" else ""))
+    from sonoservo.bridges.igtl_wire import check_device_name
+
+    if args.image_name is not None:
+        check_device_name(args.image_name, "--image-name")
+    if str(args.pose_name).lower() != "none":
+        check_device_name(args.pose_name, "--pose-name", " (--pose-name none: no poses)")
     fc = FeatureConfig(smoothing=tuple(s * 1e-3 for s in sig), prefilter="image", gradient="online",
                        n_ls=args.n_ls, beta=args.beta, d0=None if args.d0 is None else args.d0 * 1e-3,
                        n_init=args.n_init, init_speed=args.init_speed * 1e-3, init_return=not args.no_init_return,

@@ -179,23 +179,12 @@ def _si_pair_text(name):
 
 
 #: the options of --reacquire and of --kalman with their defaults: given without their switch they
-#: would be ignored, so they are refused (:func:`_unused_options`)
+#: would be ignored, so they are refused (:func:`~sonoservo.cli._common.refuse_without`)
 _REACQUIRE_DEFAULTS = {"search_range": "20,20", "max_reacquisitions": 3, "reacquire_attempts": 4,
                        "reacquire_latency": "measured", "reacquire_speed": "100,60", "reacquire_min_ncc": 0.2,
                        "reacquire_predict": "acceleration", "reacquire_box": "80,45"}
 _KALMAN_DEFAULTS = {"kalman_q": _si_pair_text("kalman_q"), "kalman_r": _si_pair_text("kalman_r"),
                     "kalman_order": 2, "kalman_ahead": 1.0}
-
-
-def _unused_options(args) -> None:
-    """Refuse the options of --reacquire / --kalman given without that switch (each named)."""
-    for switch, defaults in (("--reacquire", _REACQUIRE_DEFAULTS), ("--kalman", _KALMAN_DEFAULTS)):
-        if getattr(args, switch[2:]):
-            continue
-        bad = ["--" + d.replace("_", "-") for d, v in defaults.items() if getattr(args, d) != v]
-        if bad:
-            raise ValueError(f"{', '.join(bad)}: only with {switch}, which is not given; add {switch} or remove "
-                             f"{'it' if len(bad) == 1 else 'them'}")
 
 
 def _mm_deg_pair(text, name, power):
@@ -210,7 +199,8 @@ def build_config(args):
     from sonoservo.tasks.tracking import TrackingConfig
     from sonoservo.sim.motion_spec import parse_motion
 
-    _unused_options(args)
+    C.refuse_without(args, "--reacquire", args.reacquire, _REACQUIRE_DEFAULTS)
+    C.refuse_without(args, "--kalman", args.kalman, _KALMAN_DEFAULTS)
     if not (args.duration >= 0 and np.isfinite(args.duration)):
         raise ValueError(f"--duration must be ≥ 0 s, got {args.duration}")
     if np.isfinite(args.period) and args.period > 0:   # (--period itself is checked with the law's options)
