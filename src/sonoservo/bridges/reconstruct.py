@@ -30,7 +30,7 @@ from numba import njit
 from sonoservo.bridges.plus_sequence import Sequence, SequenceError, _split_name
 from sonoservo.imaging.volume import Volume
 
-__all__ = ["reconstruct_volume"]
+__all__ = ["reconstruct_volume", "frames_used"]
 
 
 # ---------------------------------------------------------------------------------------
@@ -242,6 +242,15 @@ def _splat_frames(frames: np.ndarray, idx: np.ndarray, T_ref_img: np.ndarray, re
 # ---------------------------------------------------------------------------------------
 # the reconstruction
 # ---------------------------------------------------------------------------------------
+def frames_used(sequence: Sequence, transform_name: str = "ProbeToReference", reference: str | None = None,
+                frames=None) -> np.ndarray:
+    """Indices of the frames :func:`reconstruct_volume` splats with these arguments: a valid, finite
+    ``transform_name`` (chained to ``reference``), image status OK, and selected by ``frames``."""
+    probe, to = _split_name(transform_name, sequence.source)
+    T_ref_probe, ok = sequence.transform(f"{probe}To{to if reference is None else str(reference)}")
+    return _frames_to_use(sequence, T_ref_probe, ok, frames)
+
+
 def reconstruct_volume(sequence: Sequence, image_to_probe=None, spacing=0.5e-3,
                        transform_name: str = "ProbeToReference", reference: str | None = None, *,
                        interpolation: str = "linear", clip=None, fill_holes: int = 2,

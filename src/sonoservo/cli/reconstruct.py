@@ -61,6 +61,7 @@ def _calibration(args, seq):
 
 def run(args) -> int:
     from sonoservo.bridges.plus import read_sequence
+    from sonoservo.bridges.reconstruct import frames_used
     from sonoservo.imaging.volume import SUPPORTED_SUFFIXES, save_volume
     from sonoservo.sim.sweep import reconstruct_prior
 
@@ -80,9 +81,8 @@ def run(args) -> int:
                             image_to_probe=cal, transform_name=args.transform, interpolation=args.interpolation)
     save_volume(vol, out, dtype=np.float32)   # as reconstructed (interpolation may overshoot 0–255 by rounding)
     nx, ny, nz = vol.shape_xyz
-    used = vol.source[vol.source.rindex(" from ") + 6:-len(" frames)")]   # 'N of M' (reconstruct_volume's source)
-    skipped = "" if used.split(" of ")[0] == used.split(" of ")[1] else (
-        " (the others have no valid, finite tracked transform, or an image status not OK)")
-    print(f"wrote {out}: {nx} x {ny} x {nz} voxels of {args.spacing:.3g} mm from {used} frames of "
+    used, n = frames_used(seq, args.transform).size, seq.n_frames
+    skipped = "" if used == n else " (the others have no valid, finite tracked transform, or an image status not OK)"
+    print(f"wrote {out}: {nx} x {ny} x {nz} voxels of {args.spacing:.3g} mm from {used} of {n} frames of "
           f"{args.sequence}{skipped}; {time.perf_counter() - t0:.1f} s")
     return 0

@@ -20,7 +20,7 @@ phantom, rendered with another speckle seed) different speckle.
 :func:`prior_to_volume` gives the pose of the prior's frame in the swept volume's frame.
 
 >>> from sonoservo.imaging.phantom import default_phantom
->>> from sonoservo.imaging.probes import Probe2D
+>>> from sonoservo.imaging.probes import Probe2D, scaled_probes
 >>> vol = default_phantom("small")
 >>> cfg = SweepConfig(probe=Probe2D(width=80, height=80, roi_size=(40, 40)), length=0.02, step=1e-3)
 >>> prior, sweep = sweep_prior(vol, cfg)
@@ -168,8 +168,6 @@ def _smaller_image_hint(volume, poses, probe, max_outside) -> str:
     """', or --image-size WxH --roi-size WxH (a fitting probe)': the largest image of the same pixel
     size, every side scaled by one factor (0.95 … 0.05), that keeps every image of the sweep within
     ``max_outside``; '' when none does (the sweep itself is too long)."""
-    from sonoservo.imaging.probes import scaled_probes
-
     for cand, text in scaled_probes(probe):
         fr = cand.frames(full=True)
         if all(render_frames(volume, T, fr).outside <= max_outside for T in poses):
