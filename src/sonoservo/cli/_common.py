@@ -28,6 +28,7 @@ from sonoservo.cli._output import (  # noqa: F401  (the output paths, re-exporte
 from sonoservo.cli._parse import (  # noqa: F401  (the value syntax, re-exported)
     SIZE_FORMS, SMOOTHING_HELP, mm_deg_to_si, parse_calibration, parse_floats, parse_size, parse_smoothing,
     parse_spacing)
+from sonoservo.cli._prior import global_stage_prior, load_prior  # noqa: F401  (the global stage's prior, re-exported)
 
 DEFAULT_GRADIENT = {"2d": "online", "motorized": "weighted", "matrix": "filters"}
 
@@ -535,34 +536,6 @@ def check_workers(args) -> None:
         raise ValueError(f"--workers {n}: at most {most} local workers (4 × the {cores} CPU cores here, at least 8; "
                          "each is a process with its own copy of the volume); for more, start a Dask cluster "
                          "and pass --scheduler ADDRESS")
-
-
-def global_stage_prior(args, probe: str, robot: str = "free"):
-    """The ``--prior-volume FILE`` / ``--search`` of a command (positioning, domain): refused both
-    at once, or with another probe than 2d or carrier than the free one (the global stage's pose
-    servo moves a free probe); returns the prior Volume, loaded (a bad file refused before any
-    work), or None (``--search``, or neither)."""
-    search, given = bool(args.search), args.prior_volume is not None
-    if search and given:
-        raise ValueError("--prior-volume and --search: choose one global stage")
-    if (search or given) and (probe != "2d" or robot != "free"):
-        raise ValueError("--prior-volume / --search need --probe 2d" + (" and --robot free" if hasattr(args, "robot")
-                                                                         else "")
-                         + " (the global stage's pose servo moves a free probe)")
-    if not given:
-        return None
-    return load_prior(args.prior_volume)
-
-
-def load_prior(path):
-    """The ``--prior-volume FILE``: loaded, and refused when it has nothing to register on
-    (:func:`~sonoservo.servo.registration.check_prior_texture`), before any other work."""
-    from sonoservo.imaging.volume import load_volume
-    from sonoservo.servo.registration import check_prior_texture
-
-    prior = load_volume(path)
-    check_prior_texture(prior)
-    return prior
 
 
 def wait_desired(source, timeout: float):

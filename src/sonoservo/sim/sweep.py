@@ -20,7 +20,7 @@ phantom, rendered with another speckle seed) different speckle.
 :func:`prior_to_volume` gives the pose of the prior's frame in the swept volume's frame.
 
 >>> from sonoservo.imaging.phantom import default_phantom
->>> from sonoservo.imaging.probes import Probe2D, scaled_probes
+>>> from sonoservo.imaging.probes import Probe2D
 >>> vol = default_phantom("small")
 >>> cfg = SweepConfig(probe=Probe2D(width=80, height=80, roi_size=(40, 40)), length=0.02, step=1e-3)
 >>> prior, sweep = sweep_prior(vol, cfg)
@@ -37,7 +37,7 @@ import numpy as np
 from sonoservo import se3
 from sonoservo.bridges.plus_sequence import Sequence, SequenceError, image_to_probe_centered
 from sonoservo.bridges.reconstruct import reconstruct_volume
-from sonoservo.imaging.probes import Probe2D
+from sonoservo.imaging.probes import Probe2D, scaled_probes
 from sonoservo.imaging.render import render_frames
 from sonoservo.imaging.volume import Volume
 

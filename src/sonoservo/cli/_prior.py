@@ -1,0 +1,34 @@
+"""The ``--prior-volume FILE`` / ``--search`` options of the global stage (docs/GLOBAL.md): which
+commands and probes take them, and the prior loaded and checked before any other work.
+Re-exported by :mod:`sonoservo.cli._common`.
+"""
+
+from __future__ import annotations
+
+
+def global_stage_prior(args, probe: str, robot: str = "free"):
+    """The ``--prior-volume FILE`` / ``--search`` of a command (positioning, domain): refused both
+    at once, or with another probe than 2d or carrier than the free one (the global stage's pose
+    servo moves a free probe); returns the prior Volume, loaded (a bad file refused before any
+    work), or None (``--search``, or neither)."""
+    search, given = bool(args.search), args.prior_volume is not None
+    if search and given:
+        raise ValueError("--prior-volume and --search: choose one global stage")
+    if (search or given) and (probe != "2d" or robot != "free"):
+        raise ValueError("--prior-volume / --search need --probe 2d" + (" and --robot free" if hasattr(args, "robot")
+                                                                         else "")
+                         + " (the global stage's pose servo moves a free probe)")
+    if not given:
+        return None
+    return load_prior(args.prior_volume)
+
+
+def load_prior(path):
+    """The ``--prior-volume FILE``: loaded, and refused when it has nothing to register on
+    (:func:`~sonoservo.servo.registration.check_prior_texture`), before any other work."""
+    from sonoservo.imaging.volume import load_volume
+    from sonoservo.servo.registration import check_prior_texture
+
+    prior = load_volume(path)
+    check_prior_texture(prior)
+    return prior
