@@ -5,6 +5,7 @@ search, and the `sweep` / `reconstruct` commands. Small phantom, small probes.""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -78,8 +79,6 @@ def test_a_sweep_outside_the_volume_is_refused(vol):
     wide = Probe2D(width=200, height=200, pixel_size=SWEEP_PROBE.pixel_size, roi_size=(40, 40))
     with pytest.raises(SweepError, match=r"--image-size (\d+)x(\d+) --roi-size (\d+)x(\d+)") as e:
         simulate_sweep(vol, SweepConfig(probe=wide, length=0.01, step=2e-3))
-    import re
-
     W, H, rw, rh = (int(x) for x in re.search(r"--image-size (\d+)x(\d+) --roi-size (\d+)x(\d+)", str(e.value)).groups())
     fit = Probe2D(width=W, height=H, pixel_size=SWEEP_PROBE.pixel_size, roi_size=(rw, rh))
     assert simulate_sweep(vol, SweepConfig(probe=fit, length=0.01, step=2e-3)).sequence.n_frames == 6
@@ -199,9 +198,6 @@ def test_the_commands_refuse_bad_inputs_with_exit_2(tmp_path, capsys):
 def test_positioning_cli_with_a_prior_volume_or_a_search(tmp_path, prior, capsys):
     """`positioning --prior-volume FILE` and `--search`: the global stage before the intensity law,
     recorded in result.json; both at once, or with another probe, are refused (exit 2)."""
-    from sonoservo.cli import main
-    from sonoservo.imaging.volume import save_volume
-
     pv = save_volume(prior, tmp_path / "prior.nrrd")
     small = ["--phantom-size", "small", "--image-size", "64x64", "--roi-size", "32x32", "--gradient", "filters",
              "--smoothing", "2", "--quiet"]
