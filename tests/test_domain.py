@@ -169,7 +169,8 @@ def test_summary_table_and_heat_map(tmp_path):
     assert cells[(11.0, 22.0)]["n"] == 1
     assert (sm["runs"], sm["expected_runs"], sm["converged"], sm["diverged"]) == (7, 8, 3, 2)
     acc = sm["acceptance"]
-    assert acc["up_to_10mm_14deg"] == {"cells": 1, "n": 2, "converged": 2, "fraction": 1.0, "worst_cell_rate": 1.0}
+    assert acc["up_to_10mm_14deg"] == {"cells": 1, "n": 2, "converged": 2, "fraction": 1.0, "worst_cell_rate": 1.0,
+                                       "grid_reaches": True}
     assert acc["up_to_5mm_8deg"]["fraction"] == 1.0
     # up to 20 mm / 30°: all four cells, the worst at 0 %
     assert acc["up_to_20mm_30deg"]["cells"] == 4 and acc["up_to_20mm_30deg"]["worst_cell_rate"] == 0.0
@@ -180,6 +181,11 @@ def test_summary_table_and_heat_map(tmp_path):
     assert acc2["fraction"] == pytest.approx(3 / 4) and acc2["worst_cell_rate"] == 0.5
     table = D.format_table(sm)
     assert "100% (3.0)" in table and "0% (-)" in table and "50% (6.0)" in table
+    # a grid that stops at 11 mm / 22° says so beside the 20 mm / 30° figure, not beside 10 / 14
+    assert not acc["up_to_20mm_30deg"]["grid_reaches"]
+    line = next(x for x in table.splitlines() if "up to 20mm 30deg" in x)
+    assert "the grid stops at 11 mm / 22 deg, short of this region" in line
+    assert "short of" not in next(x for x in table.splitlines() if "up to 10mm 14deg" in x)
     png = D.plot_domain(sm, tmp_path / "d.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
 

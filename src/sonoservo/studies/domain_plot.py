@@ -43,8 +43,10 @@ def format_table(summary: dict) -> str:
         lines.append(s)
     for name, a in summary["acceptance"].items():
         fr = "n/a" if a["fraction"] is None else f"{100 * a['fraction']:.1f} %"
+        short = ("" if a.get("grid_reaches", True) or not a["n"] else
+                 f"; the grid stops at {max(ts):g} mm / {max(rs):g} deg, short of this region")
         lines.append(f"converged {name.replace('_', ' ')}: {fr} ({a['converged']}/{a['n']} runs, "
-                     f"{a['cells']} cells)")
+                     f"{a['cells']} cells{short})")
     return "\n".join(lines)
 
 
@@ -131,6 +133,8 @@ def summarize(rows: list[dict], settings: DomainSettings) -> dict:
                           "max_time_s": float(np.max(tt)) if tt else None,
                           "mean_wall_s": float(np.mean([r["wall_s"] for r in rs])) if rs else None})
     acc = {}
+    t_top = max(settings.translations_mm, default=0.0)
+    r_top = max(settings.rotations_deg, default=0.0)
     for tm, rm in ACCEPTANCE_REGIONS:
         sel = [c for c in cells if c["t_mm"] <= tm + 1e-9 and c["r_deg"] <= rm + 1e-9]
         n = sum(c["n"] for c in sel)
@@ -138,7 +142,10 @@ def summarize(rows: list[dict], settings: DomainSettings) -> dict:
         rates = [c["rate"] for c in sel if c["n"]]
         acc[f"up_to_{tm:g}mm_{rm:g}deg"] = {"cells": len(sel), "n": n, "converged": k,
                                               "fraction": k / n if n else None,
-                                              "worst_cell_rate": min(rates) if rates else None}
+                                              "worst_cell_rate": min(rates) if rates else None,
+                                              # False: the grid stops short of this region's corner,
+                                              # so its figure covers a smaller region
+                                              "grid_reaches": bool(t_top >= tm - 1e-9 and r_top >= rm - 1e-9)}
     n = sum(c["n"] for c in cells)
     walls = [r["wall_s"] for r in rows]
     ttc = [r["time_to_converge_s"] for r in rows if r["outcome"] == "converged"
