@@ -71,6 +71,11 @@ def add_feature_options(p, probe_default="2d", with_probe=True):
                    help="ROI size (pixels) at the levels of --smoothing coarser than the finest, never below "
                         "--roi-size, clipped to the image; the finest level keeps --roi-size (docs/METHOD.md "
                         "§1d) (default: --roi-size at every level)")
+    g.add_argument("--coarse-moments", type=int, default=0, metavar="K",
+                   help="at the levels of --smoothing coarser than the finest, servo the photometric moments "
+                        "of degree ≤ K of the ROI ((K+1)(K+2)/2 of them; K in 2..12, e.g. 6) instead of its grey "
+                        "levels; the finest level servos the grey levels (docs/MODEL.md §6.6, docs/METHOD.md "
+                        "§1d); 0 = off (default: %(default)s)")
     g.add_argument("--escalate", default="auto", metavar="MM|auto|none",
                    help="a σ coarser than the first of --smoothing: a coarse level that stalls above "
                         "--escalate-ratio × its first visual error goes up to it once, then down again "
@@ -234,11 +239,31 @@ def feature_config(args, kind: str) -> FeatureConfig:
     if cr is not None and kind == "matrix":
         raise ValueError("--coarse-roi: the matrix probe has no ROI (--probe 2d or motorized)")
     esc = _escalate(getattr(args, "escalate", "auto"), sig)
+    cm = _moments_option(getattr(args, "coarse_moments", 0), kind)
+    if cm and len(sig) < 2:
+        raise ValueError(f"--coarse-moments {cm}: --smoothing {args.smoothing} has one level, which is the finest "
+                         "(it servos the grey levels), so the moments would never be used; give a coarse-to-fine "
+                         "list (e.g. --smoothing 8,4) or remove --coarse-moments")
     return FeatureConfig(smoothing=tuple(s * 1e-3 for s in sig), prefilter=args.prefilter, gradient=grad,
                          elevation_step=es, unweighted_step=None if us is None else us * 1e-3, n_ls=args.n_ls, beta=args.beta, n_init=args.n_init,
                          init_return=not getattr(args, "no_init_return", False),
                          online_reference=args.online_reference, coarse_roi=cr,
-                         c2f_escalate=esc, c2f_escalate_ratio=getattr(args, "escalate_ratio", 0.25))
+                         c2f_escalate=esc, c2f_escalate_ratio=getattr(args, "escalate_ratio", 0.25),
+                         coarse_moments=cm)
+
+
+def _moments_option(text, kind: str) -> int:
+    """--coarse-moments K → FeatureConfig.coarse_moments (0 off, 2..12)."""
+    from sonoservo.features.moments import MAX_MOMENT_ORDER, check_moment_order
+
+    try:
+        k = check_moment_order(str(text).strip()) if not isinstance(text, int) else check_moment_order(text)
+    except ValueError:
+        raise ValueError(f"--coarse-moments: expected 0 (off) or an integer degree K in 2..{MAX_MOMENT_ORDER}, "
+                         f"got {text!r}") from None
+    if k and kind == "matrix":
+        raise ValueError("--coarse-moments: the moments are taken over an image's ROI (--probe 2d or motorized)")
+    return k
 
 
 def _escalate(text, sig_mm) -> float | str | None:

@@ -186,6 +186,9 @@ _REACQUIRE_DEFAULTS = {"search_range": "20,20", "max_reacquisitions": 3, "reacqu
 _KALMAN_DEFAULTS = {"kalman_q": _si_pair_text("kalman_q"), "kalman_r": _si_pair_text("kalman_r"),
                     "kalman_order": 2, "kalman_ahead": 1.0}
 
+#: the options of positioning's coarse levels: tracking has none (the finest σ only)
+_COARSE_DEFAULTS = {"coarse_roi": None, "coarse_moments": 0, "escalate": "auto", "escalate_ratio": 0.25}
+
 
 def _mm_deg_pair(text, name, power):
     """'a,b' in mm-based and deg-based units → SI (power: 1 for m, 2 for variances)."""
@@ -201,6 +204,11 @@ def build_config(args):
 
     C.refuse_without(args, "--reacquire", args.reacquire, _REACQUIRE_DEFAULTS)
     C.refuse_without(args, "--kalman", args.kalman, _KALMAN_DEFAULTS)
+    coarse = ["--" + d.replace("_", "-") for d, v in _COARSE_DEFAULTS.items() if getattr(args, d, v) != v]
+    if coarse:
+        raise ValueError(f"{', '.join(coarse)}: tracking starts at the desired image and servos at the finest σ "
+                         f"of --smoothing only, so the coarse levels' options would be ignored; remove "
+                         f"{'it' if len(coarse) == 1 else 'them'} (they act on positioning and domain)")
     if not (args.duration >= 0 and np.isfinite(args.duration)):
         raise ValueError(f"--duration must be ≥ 0 s, got {args.duration}")
     if np.isfinite(args.period) and args.period > 0:   # (--period itself is checked with the law's options)

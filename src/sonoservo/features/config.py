@@ -68,6 +68,11 @@ class FeatureConfig:
         its finest σ (2d and motorized probes; docs/METHOD.md §1d); never smaller than the
         probe's ROI, clipped to the image. The finest level keeps the probe's ROI (the final
         accuracy). None (default): the probe's ROI at every level.
+    coarse_moments : K, the polynomial degree of the photometric moments the law servos at the
+        levels coarser than the finest σ instead of the ROI's grey levels (2d and motorized
+        probes; :mod:`sonoservo.features.moments`, docs/MODEL.md §6.6, docs/METHOD.md §1d):
+        0 (default) = off, 2..12 = the (K + 1)(K + 2)/2 moments of degree ≤ K. The finest level
+        servos the grey levels (the final accuracy).
     c2f_escalate, c2f_escalate_ratio : a σ (m) coarser than the schedule's first: a coarse level
         that stalls (no progress for c2f_patience iterations, or a local minimum) above
         c2f_escalate_ratio × its first visual error goes up to it once, then down again through
@@ -98,9 +103,13 @@ class FeatureConfig:
     coarse_roi: tuple[int, int] | None = None
     c2f_escalate: float | str | None = "auto"
     c2f_escalate_ratio: float = 0.25
+    coarse_moments: int = 0
 
     def __post_init__(self):
+        from sonoservo.features.moments import check_moment_order   # (it imports the servo package)
+
         self.coarse_roi = check_coarse_roi(self.coarse_roi)
+        self.coarse_moments = check_moment_order(self.coarse_moments)
         if not (np.isfinite(self.c2f_escalate_ratio) and 0 < self.c2f_escalate_ratio <= 1):
             raise ValueError(f"c2f_escalate_ratio must be in (0, 1], got {self.c2f_escalate_ratio!r}")
         s = np.atleast_1d(np.asarray(self.smoothing, dtype=float))

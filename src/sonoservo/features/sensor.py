@@ -98,6 +98,9 @@ class Sensor:
         self.volume_raw = volume
         if config.coarse_roi is not None and kind == "matrix":
             raise ValueError("coarse_roi: the matrix probe has no ROI to grow (2d and motorized probes only)")
+        if config.coarse_moments and kind == "matrix":
+            raise ValueError("coarse_moments: the moments are polynomials over an image's ROI (2d and motorized "
+                             "probes only), not over the matrix probe's voxel block")
         self.user_probe = self.probe = probe   # the user's ROI; probe: the ROI of the current σ
         self.cfg = config
         self.noise = noise

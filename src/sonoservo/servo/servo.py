@@ -54,7 +54,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -63,8 +62,9 @@ from sonoservo.features.multires import carry_map
 from sonoservo.features.online import init_motion_twist
 from sonoservo.servo.interaction import normal_equations
 from sonoservo.servo.kalman import target_velocity_from_normal_equations
-from sonoservo.servo.laws import ControlConfig, control_velocity, saturate, scaled_solve, spectrum, visual_error
-from sonoservo.servo.robust import RobustConfig, RobustLaw
+from sonoservo.servo.laws import control_velocity, saturate, scaled_solve, spectrum, visual_error
+from sonoservo.servo.robust import RobustLaw
+from sonoservo.servo.config import ServoConfig  # noqa: F401 (re-exported: the settings live in servo/config.py)
 from sonoservo.servo.schedule import EXCURSION_STEPS, CoarseToFine, escalate_sigma, switch_excursion
 from sonoservo.servo.history import HISTORY_COLUMNS, Command, ServoHistory  # noqa: F401 (re-exported)
 from sonoservo.servo.stops import StopConfig, StopMonitor, StopReason
@@ -77,49 +77,6 @@ class NoTextureError(ValueError):
 
 
 _OPEN_LOOP_REPEATS = 4   # open-loop starts tried before closing the loop without a gz sample
-
-
-@dataclass
-class ServoConfig:
-    """Settings of :class:`IntensityServo` (SI units).
-
-    control : gain λ (1/s), law ('gn' or 'lm'), μ, matrix ('current', 'desired', 'mean'),
-        twist saturation (m/s, rad/s).
-    stop : the stop tests (:class:`~sonoservo.servo.stops.StopConfig`).
-    period : control period dt (s): the time one command acts; used by the feed-forward's
-        measurement of the target twist.
-    task : ``"positioning"`` (reach the desired image: stops on convergence, a local minimum,
-        divergence, the iteration limit; coarse-to-fine schedule) or ``"tracking"`` (hold
-        it while the tissue moves: no convergence stop, ``TARGET_LOST`` by correlation,
-        the finest σ of the schedule).
-    noise_aware_stop : widen the convergence tolerances by the noise floor measured at the
-        desired frame (two looks at it, and the twist that noise alone commands).
-    min_contrast : the smallest standard deviation (grey levels) of the desired ROI: below it
-        the image has no texture to servo on (a constant volume, voxels much larger than the
-        pixels) and :meth:`IntensityServo.set_desired` refuses it.
-    robust : per-pixel weights (M-estimator, confidence map) and the intensity model of the
-        law (:class:`~sonoservo.servo.robust.RobustConfig`, docs/MODEL.md §11); the default
-        is the paper's law.
-
-    >>> ServoConfig(task="tracking").task
-    'tracking'
-    """
-
-    control: ControlConfig = field(default_factory=ControlConfig)
-    stop: StopConfig = field(default_factory=StopConfig)
-    period: float = 0.04
-    task: str = "positioning"
-    noise_aware_stop: bool = True
-    min_contrast: float = 0.05
-    robust: RobustConfig = field(default_factory=RobustConfig)
-
-    def __post_init__(self):
-        if not (math.isfinite(self.period) and self.period > 0):
-            raise ValueError(f"period must be > 0 s, got {self.period!r}")
-        if self.task not in ("positioning", "tracking"):
-            raise ValueError(f"task must be 'positioning' or 'tracking', got {self.task!r}")
-        if not (math.isfinite(self.min_contrast) and self.min_contrast >= 0):
-            raise ValueError(f"min_contrast must be ≥ 0 grey levels, got {self.min_contrast!r}")
 
 
 def open_loop_init_twist(k: int, fc) -> np.ndarray:
@@ -186,6 +143,9 @@ class IntensityServo:
         self._b2 = np.empty(6)
         self._trust = (None if cc.trust == "none" else
                        TrustRegion(cc.trust, cc.trust_limit, cc.gain, self.cfg.period, cc.law, cc.mu))
+        from sonoservo.features.moments import servo_moments   # (it imports this package's kernels)
+
+        self._moments = servo_moments(fc.coarse_moments, cc.trust, self.cfg.robust.active)   # §6.6
 
     def _new_schedule(self) -> CoarseToFine | None:
         """The coarse-to-fine schedule of a positioning task (None: one σ, or tracking)."""
@@ -446,13 +406,19 @@ class IntensityServo:
         if rl is not None:
             return self._robust_law(rl, ob, e, gL, target_twist)
         normal_equations(*gL, sensor.x, sensor.y, self._z(), e, H, b)
-        if cc.matrix == "desired":
+        Hc, bc = H, b    # the law's: the grey levels', or their moments' at a coarse level (§6.6)
+        if self._moments is not None and sensor.sigma > sensor.cfg.smoothing[-1]:
+            Hc, bc = self._moments.normal_equations(*gL, sensor.x, sensor.y, self._z(), e)
+            singular, cond = spectrum(Hc, self.cfg.stop.rcond)
+            if singular:
+                return None, StopReason.SINGULAR, "the moments' L̂ᵀL̂ is singular (no image gradient in the ROI)", cond, False
+        elif cc.matrix == "desired":
             cond = self._cond_star
         else:
             singular, cond = spectrum(H, self.cfg.stop.rcond)
             if singular:
                 return None, StopReason.SINGULAR, "L̂ᵀL̂ is singular (no image gradient in the ROI)", cond, False
-        v = (control_velocity(H, b, cc.gain, cc.law, cc.mu) if self._trust is None else   # §1d
+        v = (control_velocity(Hc, bc, cc.gain, cc.law, cc.mu) if self._trust is None else   # §1d
              self._trust.law(H, b, e, sensor.revision, self._v_prev if self._has_prev else None, self.floors[0]))
         if self.predictor is not None:
             v = v + self._predict(gL, H, target_twist, v_fb=v)

@@ -223,6 +223,9 @@ class PositioningConfig(SetupConfig):
                 raise ValueError(f"{name} must be 6 finite numbers (t m, θu rad), got {getattr(self, name)}")
         if self.odometry not in ("encoders", "pose"):
             raise ValueError(f"odometry must be 'encoders' or 'pose', got {self.odometry!r}")
+        from sonoservo.features.moments import check_moments_law
+
+        check_moments_law(self.features.coarse_moments, self.control.trust, self.robust_config().active)
 
     @staticmethod
     def from_mm_deg(initial_error=FIG6_START, desired_pose=(0, 0, 0, 0, 0, 0), **kw) -> "PositioningConfig":
