@@ -39,16 +39,39 @@ def add_volume_options(p):
                    help="3-D US volume (.nrrd, .mha/.mhd, .nii[.gz]); default: the embedded phantom")
     g.add_argument("--phantom-size", default="default", choices=["default", "small"],
                    help="size of the embedded phantom when --volume is not given (default: %(default)s)")
+    g.add_argument("--intensity-range", default="auto", metavar="auto|none|MIN,MAX",
+                   help="map the volume's intensities linearly to grey levels 0-255, the scale of every "
+                        "threshold (docs/MODEL.md §2.1): auto = a volume outside [0, 255] or spanning less than "
+                        "16 of it (floats in [0, 1], 16-bit, dB) from its [min, max], else kept; MIN,MAX = "
+                        "those values to 0 and 255 (not clipped); none = as stored (default: %(default)s)")
 
 
 def load_volume_arg(args):
-    from sonoservo.imaging.volume import load_volume
+    """The --volume (or the embedded phantom), on the grey-level scale of --intensity-range; a
+    mapped volume is announced on stderr and carries ``intensity_map`` (result.json)."""
+    from sonoservo.imaging.intensity import parse_intensity_range
 
+    mode = parse_intensity_range(getattr(args, "intensity_range", "auto"))   # refused before any reading
     if getattr(args, "volume", None):
-        return load_volume(args.volume)
-    from sonoservo.imaging.phantom import default_phantom
+        from sonoservo.imaging.volume import load_volume
 
-    return default_phantom(size=getattr(args, "phantom_size", "default"), seed=0)
+        vol = load_volume(args.volume)
+    else:
+        from sonoservo.imaging.phantom import default_phantom
+
+        vol = default_phantom(size=getattr(args, "phantom_size", "default"), seed=0)
+    return grey_volume(vol, mode)
+
+
+def grey_volume(vol, mode="auto"):
+    """``vol`` through :func:`~sonoservo.imaging.intensity.to_grey_levels`, with its note on stderr."""
+    from sonoservo.imaging.intensity import describe, to_grey_levels
+
+    out = to_grey_levels(vol, mode)
+    note = describe(out)
+    if note and out is not vol:
+        print(f"note: {note}", file=sys.stderr)
+    return out
 
 
 def add_feature_options(p, probe_default="2d", with_probe=True):

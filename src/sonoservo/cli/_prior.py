@@ -29,6 +29,8 @@ def load_prior(path):
     from sonoservo.imaging.volume import load_volume
     from sonoservo.servo.registration import check_prior_texture
 
-    prior = load_volume(path)
+    from sonoservo.cli._common import grey_volume
+
+    prior = grey_volume(load_volume(path))   # its own range: a sweep's reconstruction need not share the volume's
     check_prior_texture(prior)
     return prior

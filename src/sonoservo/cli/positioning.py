@@ -121,7 +121,7 @@ def run(args) -> int:
         C.write_interrupted(out, "positioning", t0, TRACE_COLUMNS)
         raise
     write_outputs(res, sensor, out, video=video, period=cfg.period, t0=t0, record=record, bounds=volume,
-                  volume=volume.source, **({"global_stage": stage} if stage is not None else {}))
+                  volume=volume.source, volume_intensity_map=volume.intensity_map, **({"global_stage": stage} if stage is not None else {}))
     print_summary(res, out)
     return exit_code(res.reason, "positioning")
 

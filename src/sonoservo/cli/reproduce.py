@@ -62,7 +62,7 @@ def run(args) -> int:
     if args.volume:
         from sonoservo.imaging.volume import load_volume
 
-        volume = load_volume(args.volume)
+        volume = C.grey_volume(load_volume(args.volume))   # on the grey-level scale (auto)
         vid = str(Path(args.volume).resolve())
     else:
         from sonoservo.imaging.phantom import default_phantom

@@ -258,7 +258,7 @@ def run(args) -> int:
     except KeyboardInterrupt:
         C.write_interrupted(out, "tracking", t0, TRACE_COLUMNS, motion_spec=args.motion)
         raise
-    write_outputs(res, out, t0=t0, volume=volume.source, motion_spec=args.motion, record=record)
+    write_outputs(res, out, t0=t0, volume=volume.source, volume_intensity_map=volume.intensity_map, motion_spec=args.motion, record=record)
     if record:
         from sonoservo.tasks.record import record_run
 

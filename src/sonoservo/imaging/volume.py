@@ -51,6 +51,9 @@ class Volume:
         World position (m) of voxel (0, 0, 0), as in ITK.
     direction : (3, 3) float
         Direction cosines (columns = index axes in the world), as in ITK.
+    source : where it came from (a path, ``<array>``).
+    intensity_map : None, or how its intensities were mapped to grey levels 0–255
+        (:func:`sonoservo.imaging.intensity.to_grey_levels`).
     """
 
     data: np.ndarray
@@ -58,6 +61,7 @@ class Volume:
     origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
     direction: np.ndarray = field(default_factory=lambda: np.eye(3))
     source: str = "<array>"
+    intensity_map: dict | None = None
 
     def __post_init__(self):
         src = self.source

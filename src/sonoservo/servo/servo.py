@@ -169,7 +169,8 @@ class IntensityServo:
         if not contrast >= self.cfg.min_contrast:
             raise NoTextureError(f"the desired ROI has no texture to servo on: its grey levels vary by {contrast:.2f} "
                              f"(standard deviation) < min_contrast {self.cfg.min_contrast:g} grey levels — a "
-                             "constant volume, or voxels much larger than the pixels (check the volume's spacing)")
+                             "constant volume, voxels much larger than the pixels (check the volume's spacing), or "
+                             "intensities on another scale than grey levels 0-255 (--intensity-range)")
         self.s_star = ob.s.astype(np.float32, copy=True)
         self.desired_image = ob.image.copy()
         n = self.s_star.size

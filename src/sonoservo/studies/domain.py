@@ -528,7 +528,7 @@ def _run_study(settings, volume, out: Path, fp, vid, client, scheduler, workers,
             app.close()
     elapsed = time.perf_counter() - t0
     summary = summarize([r for r in rows if r["key"] in wanted], settings)
-    summary["volume"] = {"id": vid, "fingerprint": fp}
+    summary["volume"] = {"id": vid, "fingerprint": fp, "intensity_map": getattr(volume, "intensity_map", None)}
     summary["this_call"] = {"runs": len(todo), "resumed_from": n_done, "wall_s": round(elapsed, 3),
                             "workers": n_workers, "scheduler": scheduler}
     write_json(Path(out, "summary.json"), summary)
