@@ -397,6 +397,34 @@ def test_a_frame_with_nan_pixels_is_dropped_and_counted(small_phantom):
     assert np.all(np.isfinite(res.trace[:, LIVE_TRACE_COLUMNS.index("visual_error")]))
 
 
+@pytest.mark.parametrize("encoding", ["uint16", "float01"])
+def test_a_16_bit_or_unit_float_stream_is_mapped_to_grey_levels_and_converges(small_phantom, encoding):
+    """Frames off the 0–255 scale (a 12-bit scanner in a 16-bit container, floats in [0, 1]) are
+    mapped from the desired image's range (docs/MODEL.md §2.1); as sent, a [0, 1] stream's visual
+    error is below the 1-grey-level tolerance from the first frame."""
+    scene = SimScene(small_phantom, IMAGE, (0.6e-3, 0.6e-3))
+    render = scene.render
+    if encoding == "uint16":
+        scene.render = lambda T: (render(T).astype(np.uint16) * 16 + 7)
+    else:
+        scene.render = lambda T: render(T).astype(np.float32) / 255.0
+    robot = SimRobot(pose=np.eye(4), dt=0.04)
+    res = run_live(_JumpSource(scene, robot, desired=np.eye(4)), robot, live_config(400), desired="first")
+    assert res.reason is StopReason.CONVERGED, res.message
+    assert np.linalg.norm(res.final_pose_error[:3]) < 0.05 and np.linalg.norm(res.final_pose_error[3:]) < 0.1
+    m = res.extra["intensity_map"]
+    assert m["mode"] == "auto" and m["to"] == [0.0, 255.0] and m["from"][1] > m["from"][0]
+    ve = res.trace[:, LIVE_TRACE_COLUMNS.index("visual_error")]
+    assert np.nanmax(ve) > 1.0                       # on the grey-level scale, not the stream's
+    # an 8-bit stream is not mapped
+    robot = SimRobot(pose=np.eye(4), dt=0.04)
+    res8 = run_live(_JumpSource(SimScene(small_phantom, IMAGE, (0.6e-3, 0.6e-3)), robot, desired=np.eye(4)),
+                    robot, live_config(3), desired="first")
+    assert res8.extra["intensity_map"] is None
+    with pytest.raises(ValueError, match="--intensity-range"):
+        live_config(3, intensity_range=(5.0, 5.0))
+
+
 def test_live_config_and_geometry_errors(small_phantom):
     # no coarse-to-fine on external images: the finest σ of a schedule
     assert LiveConfig(features=FeatureConfig(smoothing=(2e-3, 1e-3))).features.smoothing == (1e-3,)

@@ -11,9 +11,10 @@ the twists go out through :class:`~sonoservo.bridges.robot_hardware.ROS2Robot`
 
 Units and conventions (SI, as the rest of the API):
 
-- images: encodings ``mono8``/``8UC1``, ``mono16``/``16UC1``, ``32FC1``, ``64FC1`` (grey levels
-  as sent; ``is_bigendian`` and the row ``step`` are honoured); any other encoding is refused
-  with an error naming it. sensor_msgs/Image carries no pixel size: it is a parameter
+- images: encodings ``mono8``/``8UC1``, ``mono16``/``16UC1``, ``32FC1``, ``64FC1`` (values as
+  sent, ``is_bigendian`` and the row ``step`` honoured; the live loop maps a stream off the
+  0–255 scale, ``LiveConfig.intensity_range``); any other encoding is refused with an error
+  naming it. sensor_msgs/Image carries no pixel size: it is a parameter
   (``pixel_size``, (s_u, s_v) m).
 - timestamps: ``header.stamp`` (s) is the acquisition time of a frame and of a pose; a zero
   stamp (a driver that sets none) is replaced by the arrival time (``time.time()``), and the

@@ -14,6 +14,7 @@ import numpy as np
 
 from sonoservo.cli import _common as C
 from sonoservo.cli import _ros2
+from sonoservo.imaging.intensity import parse_intensity_range
 from sonoservo.cli import add_record_option, check_record, output_name
 
 DESCRIPTION = """\
@@ -166,7 +167,12 @@ def register(sub):
     g.add_argument("--max-black", type=float, default=0.5, metavar="FRACTION",
                    help="stop when more than this fraction of the ROI is 'no echo' (default: %(default)s)")
     g.add_argument("--black-level", type=float, default=0.0, metavar="GREY",
-                   help="grey level at or below which a pixel is 'no echo' (default: %(default)s)")
+                   help="grey level at or below which a pixel is 'no echo', on the scale of --intensity-range "
+                        "(default: %(default)s)")
+    g.add_argument("--intensity-range", default="auto", metavar="auto|none|MIN,MAX",
+                   help="map the frames linearly to grey levels 0-255, fixed for the run (docs/MODEL.md §2.1): "
+                        "auto = a stream off that scale (16-bit, float) from the desired image's [min, max]; "
+                        "MIN,MAX = those values to 0 and 255; none = as sent (default: %(default)s)")
     g.add_argument("--divergence", default="3,10", metavar="RATIO,FRAMES",
                    help="stop when the visual error stays above RATIO × its minimum for FRAMES frames "
                         "(default: %(default)s)")
@@ -265,7 +271,8 @@ def build_config(args):
                       first_frame_timeout=args.first_frame_timeout, frame_timeout=args.frame_timeout,
                       max_duration=args.duration, black_level=args.black_level,
                       odometry=C.odometry_config(args, "run"), weights=_weights(args.weights),
-                      intensity_model=args.intensity_model, freeze_heap=not args.no_freeze_heap)
+                      intensity_model=args.intensity_model, freeze_heap=not args.no_freeze_heap,
+                      intensity_range=parse_intensity_range(args.intensity_range))
     sv = C.parse_floats(args.safety_speed, "--safety-speed", 2)
     sa = C.parse_floats(args.safety_accel, "--safety-accel", 2)
     dv = C.parse_floats(args.divergence, "--divergence", 2)

@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-__all__ = ["AUTO_MIN_SPAN", "GREY_MAX", "describe", "parse_intensity_range", "to_grey_levels"]
+__all__ = ["AUTO_MIN_SPAN", "GREY_MAX", "GreyMap", "describe", "parse_intensity_range", "to_grey_levels"]
 
 #: the top of the grey-level scale
 GREY_MAX = 255.0
@@ -77,19 +77,12 @@ def to_grey_levels(volume, mode="auto"):
     >>> m["outside"], m["mode"]
     (256, 'range')
     """
-    if mode == "none":
-        return volume
     data = volume.data
-    if mode == "auto":
-        lo, hi = float(data.min()), float(data.max())
-        if hi <= lo or (lo >= 0.0 and hi <= GREY_MAX and hi - lo >= AUTO_MIN_SPAN):
-            return volume
-        outside = 0
-    else:
-        lo, hi = (float(x) for x in mode)
-        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-            raise ValueError(f"intensity range must be (lo, hi) with lo < hi finite, got {mode!r}")
-        outside = int(np.count_nonzero((data < lo) | (data > hi)))
+    lohi = _range_of(data, mode)
+    if lohi is None:
+        return volume
+    lo, hi = lohi
+    outside = 0 if mode == "auto" else int(np.count_nonzero((data < lo) | (data > hi)))
     scale = np.float32(GREY_MAX / (hi - lo))
     mapped = (data - np.float32(lo)) * scale
     return dataclasses.replace(volume, data=mapped, intensity_map={
@@ -106,3 +99,67 @@ def describe(volume) -> str | None:
     how = ("its values span" if m["mode"] == "auto" else "--intensity-range")
     return (f"{volume.source}: intensities mapped linearly to grey levels 0–{GREY_MAX:g} ({how} [{lo:.6g}, {hi:.6g}]"
             f"{extra}); --intensity-range none keeps them as they are")
+
+
+def _range_of(values, mode) -> tuple[float, float] | None:
+    """(lo, hi) that ``mode`` maps onto [0, 255] for ``values``; None: keep them."""
+    if mode == "none":
+        return None
+    if mode == "auto":
+        lo, hi = float(np.min(values)), float(np.max(values))
+        if hi <= lo or (lo >= 0.0 and hi <= GREY_MAX and hi - lo >= AUTO_MIN_SPAN):
+            return None
+        return lo, hi
+    lo, hi = (float(x) for x in mode)
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise ValueError(f"intensity range must be (lo, hi) with lo < hi finite, got {mode!r}")
+    return lo, hi
+
+
+class GreyMap:
+    """The grey-level map of a stream of external images (the live loop): fixed for the run
+    from the desired image (``auto``: its [min, max] when it is off the 0–255 scale, as
+    :func:`to_grey_levels` does for a volume), or given (lo, hi), or none. Calling it maps a
+    frame into one buffer allocated per frame shape (the returned array is reused by the next
+    call); an unmapped stream is passed through.
+
+    >>> m = GreyMap.for_image(np.array([[0, 4095], [100, 2000]], np.uint16))
+    >>> m.record()["from"], m(np.array([[4095, 0], [0, 0]], np.uint16))[0, 0]
+    ([0.0, 4095.0], np.float32(255.0))
+    >>> GreyMap.for_image(np.array([[0, 200]], np.uint8)).active
+    False
+    """
+
+    def __init__(self, lohi: tuple[float, float] | None, mode: str = "auto"):
+        self.lohi = lohi
+        self.mode = mode
+        self._buf = None
+        if lohi is not None:
+            self._lo = np.float32(lohi[0])
+            self._scale = np.float32(GREY_MAX / (lohi[1] - lohi[0]))
+
+    @classmethod
+    def for_image(cls, image, mode="auto") -> "GreyMap":
+        """The map of a stream whose desired image is ``image`` (2-D array)."""
+        return cls(_range_of(np.asarray(image), mode), "auto" if mode == "auto" else ("none" if mode == "none" else "range"))
+
+    @property
+    def active(self) -> bool:
+        """Whether frames are mapped."""
+        return self.lohi is not None
+
+    def __call__(self, image):
+        if self.lohi is None:
+            return image
+        img = np.asarray(image)
+        if self._buf is None or self._buf.shape != img.shape:
+            self._buf = np.empty(img.shape, np.float32)
+        np.subtract(img, self._lo, out=self._buf, casting="unsafe")
+        self._buf *= self._scale
+        return self._buf
+
+    def record(self) -> dict | None:
+        """result.json's ``intensity_map`` (None when frames are not mapped)."""
+        if self.lohi is None:
+            return None
+        return {"from": [float(self.lohi[0]), float(self.lohi[1])], "to": [0.0, GREY_MAX], "mode": self.mode}

@@ -64,6 +64,7 @@ from threadpoolctl import threadpool_limits
 
 from sonoservo import se3
 from sonoservo.features.sensor import FeatureConfig, FrameError, Sensor
+from sonoservo.imaging.intensity import GreyMap, parse_intensity_range
 from sonoservo.servo.laws import ControlConfig
 from sonoservo.servo.robust import RobustConfig
 from sonoservo.servo.safety import SafetyConfig, SafetySupervisor
@@ -130,6 +131,10 @@ class LiveConfig:
         with the motion ``"constant"`` (the paper), ``"gain"``, ``"affine"``, ``"affine+depth"``.
     latency_warn_growth : s of growth of the image latency (windowed median, last 100 frames
         against the first 100) that logs a warning (:mod:`sonoservo.tasks.live_latency`).
+    intensity_range : ``"auto"`` (default), ``"none"`` or (lo, hi): the frames' grey-level map,
+        fixed from the desired image (:class:`~sonoservo.imaging.intensity.GreyMap`: ``auto`` maps
+        a stream off the 0–255 scale, 16-bit or float, from the desired image's [min, max]);
+        ``black_level`` is on the mapped scale.
     freeze_heap : a full garbage collection before the first frame, then ``gc.freeze()``, so that
         the collector's passes in the loop only walk what the run made (:mod:`sonoservo.realtime`;
         docs/METHOD.md §8.4). The collections seen go into result.json (``gc_pauses``).
@@ -151,6 +156,7 @@ class LiveConfig:
     intensity_model: str = "constant"
     latency_warn_growth: float = 0.05
     freeze_heap: bool = True
+    intensity_range: str | tuple = "auto"
 
     def __post_init__(self):
         if not (math.isfinite(self.latency_warn_growth) and self.latency_warn_growth > 0):
@@ -181,6 +187,8 @@ class LiveConfig:
             raise ValueError(f"odometry must be 'auto', 'pose' (the frames' TRANSFORMs) or 'encoders' (the "
                              f"robot's pose()) — the --odometry names — got {self.odometry!r}")
         self.robust  # ValueError naming a bad weights or intensity model
+        ir = self.intensity_range   # "auto", "none", "MIN,MAX" or (lo, hi): ValueError naming --intensity-range
+        self.intensity_range = parse_intensity_range(ir if isinstance(ir, str) else ",".join(map(str, np.ravel(ir))))
 
     @property
     def robust(self) -> RobustConfig:
@@ -363,20 +371,21 @@ class _Live:
         stop = dataclasses.replace(cfg.stop, max_outside=1.0)   # "no echo" is the supervisor's test
         self.servo = IntensityServo(self.sensor, ServoConfig(control=cfg.control, stop=stop, period=cfg.period,
                                                              robust=cfg.robust))
-        self.servo.warm_up(frame.image)
+        dimg = frame.image if desired is None else np.asarray(getattr(desired, "image", desired), np.float32)
+        self.grey = GreyMap.for_image(dimg, cfg.intensity_range)   # fixed for the run (docs/MODEL.md §2.1)
+        self.servo.warm_up(self.grey(frame.image))
         key0 = (frame.message_id, frame.timestamp)
         if desired is None:
-            self.servo.set_desired(frame.image)
+            self.servo.set_desired(self.grey(frame.image))
             self.T_des = None if frame.pose is None else np.asarray(frame.pose, float)
             # the first frame is the desired image, not a servo iteration (as in positioning, the
             # estimator starts from the first image at the start pose)
             self.key_prev, self.t_prev = key0, frame.timestamp
         else:
-            dimg = np.asarray(getattr(desired, "image", desired), np.float32)
             shape = (self.sensor.probe.height, self.sensor.probe.width)
             if dimg.ndim != 2 or dimg.shape != shape:
                 raise ValueError(f"desired image of shape {dimg.shape}, expected the frames' {shape} [v, u]")
-            self.servo.set_desired(dimg)
+            self.servo.set_desired(self.grey(dimg))
             dp = getattr(desired, "pose", None)
             self.T_des = None if dp is None else np.asarray(dp, float)
         nmax = int(cfg.stop.max_iter)
@@ -468,7 +477,7 @@ class _Live:
                                       f"no TRANSFORM and the robot gives no pose")
         odo = None if self.M_prev is None else se3.inv(self.M_prev) @ M
         self.M_prev = M
-        cmd = self.servo.step(frame.image, odometry=odo)
+        cmd = self.servo.step(self.grey(frame.image), odometry=odo)
         roi = self.servo.observation.image
         if self.initial is None:
             self.initial = np.array(roi, np.float32)
@@ -546,7 +555,8 @@ class _Live:
               "init_return": bool(getattr(fc, "init_return", False)),
               "pose_error_source": self.err_src, "robot": "none" if self.robot is None else getattr(self.robot, "name", type(self.robot).__name__),
               "wall_time_s": round(time.monotonic() - self.t_start, 3), "missed_frames": self.n_missed,
-              "old_frames": self.n_old, "corrupt_frames": self.n_corrupt, "weights": cfg.weights, "intensity_model": cfg.intensity_model}
+              "old_frames": self.n_old, "corrupt_frames": self.n_corrupt, "weights": cfg.weights, "intensity_model": cfg.intensity_model,
+              "intensity_map": None if getattr(self, "grey", None) is None else self.grey.record()}
         ex.update(_link_facts(self.source, self.scene))
         ex.update(self.latency.report())
         if self.gc_pauses is not None:   # the collector's pauses during the run (sonoservo.realtime)
