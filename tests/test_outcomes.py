@@ -323,3 +323,19 @@ def test_outcomes_doc_lists_every_stop_reason_and_exit_code():
         assert any(f"`{r.value}`" in cell for cell in rows), r.value
     for code in {exit_code(r) for r in StopReason} | {2}:
         assert f"\n| {code} |" in doc, code
+
+
+@pytest.mark.parametrize("command", ["positioning", "tracking", "reproduce"])
+def test_a_refused_volume_leaves_the_earlier_run_as_it_was(tmp_path, capsys, command):
+    """--overwrite removes an earlier run's files only once the inputs are read: a volume that
+    cannot be read (exit 2) leaves them, and makes no folder where there was none."""
+    out = tmp_path / "o"
+    out.mkdir()
+    name = "results.json" if command == "reproduce" else "result.json"
+    (out / name).write_text('{"earlier": true}')
+    extra = ["--only", "fig6", "--workers", "0"] if command == "reproduce" else []
+    assert main([command, "--volume", str(tmp_path / "missing.nrrd"), *extra, "--out", str(out), "--overwrite"]) == 2
+    assert "missing.nrrd: no such file" in _err(capsys)
+    assert (out / name).read_text() == '{"earlier": true}'
+    assert main([command, "--volume", str(tmp_path / "missing.nrrd"), *extra, "--out", str(tmp_path / "new")]) == 2
+    assert not (tmp_path / "new").exists()

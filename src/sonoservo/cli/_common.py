@@ -24,7 +24,8 @@ from sonoservo.servo.stops import StopConfig
 from sonoservo.features.sensor import GRADIENTS, FeatureConfig
 from sonoservo.tasks.results import atomic_open, write_json  # noqa: F401 (C.write_json)
 from sonoservo.cli._output import (  # noqa: F401  (the output paths, re-exported)
-    RUN_FILES, OutputPathError, add_output_options, check_output_file, check_output_path, out_dir, run_dir)
+    RUN_FILES, OutputPathError, add_output_options, check_output_file, check_output_path, check_run_dir, out_dir,
+    run_dir)
 from sonoservo.cli._parse import (  # noqa: F401  (the value syntax, re-exported)
     SIZE_FORMS, SMOOTHING_HELP, mm_deg_to_si, parse_calibration, parse_floats, parse_size, parse_smoothing,
     parse_spacing)

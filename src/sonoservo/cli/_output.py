@@ -11,7 +11,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-__all__ = ["OutputPathError", "check_output_path", "out_dir", "check_output_file", "add_output_options",
+__all__ = ["OutputPathError", "check_output_path", "check_run_dir", "out_dir", "check_output_file", "add_output_options",
            "RUN_FILES", "run_dir"]
 
 
@@ -101,18 +101,33 @@ def _earlier_run(d: Path, names) -> list[Path]:
                   if f.name in ours or (f.name.endswith(".tmp") and any(f.name.startswith(t) for t in temps)))
 
 
+def check_run_dir(path, overwrite: bool = False, names=RUN_FILES, option: str = "--out") -> Path:
+    """The checks of :func:`run_dir` that change nothing on disk (the path, an earlier run without
+    ``overwrite``): a command makes them before it reads its inputs, and calls :func:`run_dir`
+    once they are read, so that a refused input leaves an earlier run's files as they were."""
+    d = check_output_path(path, option, "dir")
+    if not d.exists():   # prove it can be made, and leave nothing: made again by run_dir
+        made = [a for a in (d, *d.absolute().parents) if not a.exists()]
+        _make_folder(d, option, path)
+        for a in made:
+            with contextlib.suppress(OSError):
+                a.rmdir()
+    earlier = _earlier_run(d, names) if d.is_dir() else []
+    if earlier and not overwrite:
+        shown = ", ".join(f.name for f in earlier[:6]) + (", …" if len(earlier) > 6 else "")
+        raise OutputPathError(f"{option} {path}: holds the files of an earlier run ({shown}); pass --overwrite "
+                              f"to replace them, or choose another {option}")
+    return d
+
+
 def run_dir(path, overwrite: bool = False, names=RUN_FILES, option: str = "--out") -> Path:
     """The output folder of one run (docs/OUTCOMES.md): checked and created like :func:`out_dir`;
     when it holds the files of an earlier run (``names``, what result.json lists) the run is
     refused (:class:`OutputPathError`) unless ``overwrite``, which removes those files (and
     sub-folders named in ``names``) at the start. Files that are not ours are never touched."""
+    check_run_dir(path, overwrite, names, option)
     d = out_dir(path, option)
-    earlier = _earlier_run(d, names)
-    if earlier and not overwrite:
-        shown = ", ".join(f.name for f in earlier[:6]) + (", …" if len(earlier) > 6 else "")
-        raise OutputPathError(f"{option} {path}: holds the files of an earlier run ({shown}); pass --overwrite "
-                              f"to replace them, or choose another {option}")
-    for f in earlier:
+    for f in _earlier_run(d, names) if overwrite else ():
         try:
             shutil.rmtree(f) if f.is_dir() and not f.is_symlink() else f.unlink()
         except OSError as exc:

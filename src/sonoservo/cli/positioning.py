@@ -97,10 +97,11 @@ def run(args) -> int:
     prior = C.global_stage_prior(args, cfg.probe, cfg.robot)
     video = check_video(args.video, args.overwrite)
     record = check_record(args.record, args.overwrite)
+    C.check_run_dir(args.out, args.overwrite)   # refused before any work; made once the volume is read
+    volume = C.load_volume_arg(args)             # (a bad volume leaves an earlier run as it was)
     out = C.run_dir(args.out, args.overwrite)
     t0 = time.time()
     try:
-        volume = C.load_volume_arg(args)
         stage = None
         if prior is not None or args.search:
             from sonoservo.tasks.global_stage import global_start

@@ -57,8 +57,7 @@ def run(args) -> int:
 
     names = select_experiments(args.only)  # bad names fail before any work
     C.check_workers(args)
-    # one run per folder: report.md, results.json and the experiments' sub-folders are ours
-    out = C.run_dir(args.out, args.overwrite, names=("report.md", "results.json", *EXPERIMENTS))
+    C.check_run_dir(args.out, args.overwrite, names=("report.md", "results.json", *EXPERIMENTS))   # before any work
     if args.volume:
         from sonoservo.imaging.volume import load_volume
 
@@ -73,6 +72,9 @@ def run(args) -> int:
     if not (far[0] > 0 and 0 < far[1] < 90):
         raise ValueError(f"--far: expected MM > 0 and DEG in (0, 90), got {args.far!r}")
     timing = timing_kwargs(args)["timing"]
+    # one run per folder: report.md, results.json and the experiments' sub-folders are ours; made
+    # once the options and the volume are read (a refused call leaves an earlier run as it was)
+    out = C.run_dir(args.out, args.overwrite, names=("report.md", "results.json", *EXPERIMENTS))
     setup = Setup(out=out, quick=args.quick, workers=args.workers, scheduler=args.scheduler, volume_id=vid,
                   progress=(not args.quiet) and sys.stderr.isatty(), timing=timing, far=tuple(far))
     res = run_reproduce(volume, setup, only=names)

@@ -247,10 +247,11 @@ def run(args) -> int:
 
     cfg = build_config(args)
     record = check_record(args.record, args.overwrite)
+    C.check_run_dir(args.out, args.overwrite)   # refused before any work; made once the volume is read
+    volume = C.load_volume_arg(args)             # (a bad volume leaves an earlier run as it was)
     out = C.run_dir(args.out, args.overwrite)
     t0 = time.time()
     try:
-        volume = C.load_volume_arg(args)
         sensor = cfg.make_sensor(volume)
         prog = C.Progress(cfg.n_iterations, "tracking", enabled=None if not args.quiet else False)
         res = run_tracking(volume, cfg, sensor=sensor, progress=prog)
