@@ -73,6 +73,28 @@ def test_replay_commands_a_twist_back_toward_the_desired_frame(sweep):
     assert s["desired_frame"] == DESIRED and s["transform"] == "ProbeToReference"
 
 
+def test_a_16_bit_recording_replays_as_its_8_bit_original(sweep, tmp_path):
+    """Frames off the 0–255 scale are mapped from the desired frame's range (docs/MODEL.md §2.1):
+    the same frames stored ×16 + 5 in 16 bits command the same twists."""
+    path, _ = sweep
+    seq = read_sequence(path)
+    wide = Sequence((seq.frames.astype(np.uint16) * 16 + 5), seq.transforms, timestamps=seq.timestamps,
+                    pixel_spacing=(SP, SP))
+    p16 = write_sequence(tmp_path / "wide.igs.mha", wide)
+    a, b = run_replay(path, _cfg()), run_replay(p16, _cfg())
+    assert a.extra["intensity_map"] is None and b.extra["intensity_map"]["mode"] == "auto"
+    lo, hi = b.extra["intensity_map"]["from"]
+    tw = slice(REPLAY_COLUMNS.index("vx_mm_s"), REPLAY_COLUMNS.index("vx_mm_s") + 6)
+    # the desired frame's range is not 0–255 exactly, so the scale differs by (hi − lo)/16/255
+    k = (hi - lo) / 16.0 / 255.0
+    np.testing.assert_allclose(b.trace[:, tw], a.trace[:, tw], rtol=0.02 + abs(1 - k), atol=1e-3)
+    # the visual error is on the grey-level scale (as stored it would be 16 times the 8-bit one)
+    ve = REPLAY_COLUMNS.index("visual_error")
+    np.testing.assert_allclose(b.trace[:, ve], a.trace[:, ve] / k, rtol=1e-3, atol=1e-4)
+    with pytest.raises(ReplayError, match="--intensity-range"):
+        _cfg(intensity_range="2,1")
+
+
 def test_replay_cli_writes_result_and_trace(sweep, tmp_path, capsys):
     path, _ = sweep
     out = tmp_path / "out"

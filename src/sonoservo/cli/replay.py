@@ -82,6 +82,10 @@ def register(sub):
         g.add_argument(flag, **kw)
     g.add_argument("--black-level", type=float, default=0.0, metavar="GREY",
                    help="grey level at or below which a pixel is 'no echo' (default: %(default)s)")
+    g.add_argument("--intensity-range", default="auto", metavar="auto|none|MIN,MAX",
+                   help="map the frames linearly to grey levels 0-255, fixed from the desired frame (docs/MODEL.md "
+                        "§2.1): auto = frames off that scale (16-bit, float) from the desired frame's [min, max]; "
+                        "MIN,MAX = those values to 0 and 255; none = as recorded (default: %(default)s)")
     g = p.add_argument_group("control law")
     g.add_argument("--law", default="gn", choices=["gn", "lm"],
                    help="Gauss-Newton (the paper's) or Levenberg-Marquardt (default: %(default)s)")
@@ -128,7 +132,8 @@ def build_config(args):
     return ReplayConfig(desired_frame=args.desired_frame, features=fc, control=C.control_config(args),
                         roi_size=C.parse_size(args.roi_size, "--roi-size", minimum=3),
                         roi_offset=(int(off[0]), int(off[1])), transform=args.transform, image_to_probe=cal,
-                        pixel_spacing=ps, period=args.period, black_level=args.black_level)
+                        pixel_spacing=ps, period=args.period, black_level=args.black_level,
+                        intensity_range=args.intensity_range)
 
 
 def run(args) -> int:

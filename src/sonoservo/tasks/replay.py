@@ -68,6 +68,7 @@ from threadpoolctl import threadpool_limits
 
 from sonoservo import se3
 from sonoservo.features.sensor import FeatureConfig, Sensor
+from sonoservo.imaging.intensity import GreyMap, parse_intensity_range
 from sonoservo.servo.laws import ControlConfig
 from sonoservo.servo.servo import IntensityServo, ServoConfig
 from sonoservo.servo.stops import StopConfig, StopReason
@@ -104,7 +105,9 @@ class ReplayConfig:
         ``ImageToProbe``, else the centred image frame).
     pixel_spacing : (s_u, s_v) m overriding the file's, when there is no calibration.
     period : s between frames when the recording has no increasing timestamps.
-    black_level : grey level at or below which an ROI pixel is "no echo".
+    black_level : grey level at or below which an ROI pixel is "no echo" (on the mapped scale).
+    intensity_range : ``"auto"``, ``"none"`` or (lo, hi): the frames' grey-level map, fixed from the
+        desired frame (:class:`~sonoservo.imaging.intensity.GreyMap`, docs/MODEL.md §2.1).
 
     >>> ReplayConfig(desired_frame=3).features.smoothing
     (0.004,)
@@ -120,8 +123,14 @@ class ReplayConfig:
     pixel_spacing: tuple | None = None
     period: float = 0.04
     black_level: float = 0.0
+    intensity_range: str | tuple = "auto"
 
     def __post_init__(self):
+        ir = self.intensity_range
+        try:
+            self.intensity_range = parse_intensity_range(ir if isinstance(ir, str) else ",".join(map(str, np.ravel(ir))))
+        except ValueError as exc:
+            raise ReplayError(str(exc)) from None
         if int(self.desired_frame) != self.desired_frame or self.desired_frame < 0:
             raise ReplayError(f"desired_frame must be a frame index ≥ 0, got {self.desired_frame!r}")
         self.desired_frame = int(self.desired_frame)
@@ -338,7 +347,7 @@ def _row(k, t, cmd, servo, T, N, prev, usable, times) -> np.ndarray:
 
 
 def _setup(seq, cfg: ReplayConfig):
-    """(sensor, servo, image poses, usable frames, pixel size, set-up notes)."""
+    """(sensor, servo, image poses, usable frames, set-up notes, the frames' grey-level map)."""
     n = seq.n_frames
     N = cfg.desired_frame
     if not 0 <= N < n:
@@ -358,7 +367,8 @@ def _setup(seq, cfg: ReplayConfig):
     stop = StopConfig(max_iter=10 ** 9, max_outside=1.0)
     servo = IntensityServo(sensor, ServoConfig(control=cfg.control, stop=stop, period=cfg.period,
                                                task="tracking", noise_aware_stop=False))
-    desired = np.asarray(seq.frames[N], np.float32)
+    grey = GreyMap.for_image(seq.frames[N], cfg.intensity_range)   # fixed from the desired frame
+    desired = np.array(grey(np.asarray(seq.frames[N], np.float32)), np.float32)
     servo.warm_up(desired)
     try:
         servo.set_desired(desired)
@@ -367,8 +377,9 @@ def _setup(seq, cfg: ReplayConfig):
     r = sensor.probe.roi
     notes = {"transform": name, "calibration": how, "pixel_size_mm": [float(x * 1e3) for x in sp],
              "image_size": [W, H], "roi": {"u": r.u, "v": r.v, "width": r.width, "height": r.height},
-             "desired_frame": N, "desired_pose": [float(x) for x in se3.mm_deg_from_pose(T[N])]}
-    return sensor, servo, T, usable, notes
+             "desired_frame": N, "desired_pose": [float(x) for x in se3.mm_deg_from_pose(T[N])],
+             "intensity_map": grey.record()}
+    return sensor, servo, T, usable, notes, grey
 
 
 def run_replay(sequence, config: ReplayConfig | None = None) -> ReplayResult:
@@ -387,7 +398,7 @@ def run_replay(sequence, config: ReplayConfig | None = None) -> ReplayResult:
     seq = _load(sequence)
     times, time_source = _times(seq, cfg.period)
     with threadpool_limits(1):
-        sensor, servo, T, usable, notes = _setup(seq, cfg)
+        sensor, servo, T, usable, notes, grey = _setup(seq, cfg)
         rows, prev = [], None
         for k in range(seq.n_frames):
             if not usable[k]:
@@ -396,7 +407,7 @@ def run_replay(sequence, config: ReplayConfig | None = None) -> ReplayResult:
                 rows.append(r)
                 continue
             odo = None if prev is None else se3.inv(T[prev]) @ T[k]
-            cmd = servo.step(np.asarray(seq.frames[k], np.float32), odometry=odo)
+            cmd = servo.step(grey(np.asarray(seq.frames[k], np.float32)), odometry=odo)
             rows.append(_row(k, times[k], cmd, servo, T, cfg.desired_frame, prev, usable, times))
             prev = k
     fc, cc = cfg.features, cfg.control
