@@ -22,13 +22,16 @@ from sonoservo.features.sensor import DEFAULT_SMOOTHING, FeatureConfig, Sensor
 __all__ = ["servo_iteration_setup"]
 
 
-def _servo_loop(ctx: BenchContext, kind: str, gradient: str, probe, robust: RobustConfig | None):
-    """One closed-loop iteration callable (and the sensor) of a servo that never stops."""
+def _servo_loop(ctx: BenchContext, kind: str, gradient: str, probe, robust: RobustConfig | None, moments: int = 0):
+    """One closed-loop iteration callable (and the sensor) of a servo that never stops; with
+    ``moments`` the coarse level (8 mm of an 8 → 4 schedule that never moves on) servos them."""
     key = ("volumes", id(ctx.volume))
     volumes = ctx.extras.setdefault(key, {})
     if probe is None:
         probe = {"2d": Probe2D, "motorized": MotorizedProbe, "matrix": MatrixProbe}[kind]()
-    fc = FeatureConfig(gradient=gradient, smoothing=DEFAULT_SMOOTHING[:1])   # one σ: no schedule
+    fc = (FeatureConfig(gradient=gradient, smoothing=DEFAULT_SMOOTHING[:1]) if not moments   # one σ: no schedule
+          else FeatureConfig(gradient=gradient, smoothing=DEFAULT_SMOOTHING, coarse_moments=moments,
+                             c2f_patience=10**9))   # the coarse level, kept
     sensor = Sensor(ctx.volume, probe, fc, volumes=volumes)   # the smoothed volume made once per run
     # a run that never stops: the stage times the iteration, not a task
     servo = IntensityServo(sensor, ServoConfig(stop=StopConfig(max_iter=10**9, stall_patience=10**9,
@@ -65,16 +68,18 @@ def _servo_loop(ctx: BenchContext, kind: str, gradient: str, probe, robust: Robu
     return iteration, sensor
 
 
-def servo_iteration_setup(kind: str, gradient: str, probe_factory=None, robust: RobustConfig | None = None):
+def servo_iteration_setup(kind: str, gradient: str, probe_factory=None, robust: RobustConfig | None = None,
+                          moments: int = 0):
     """A stage setup timing one closed-loop :meth:`IntensityServo.step` (+ the pose update of a
     free probe) for ``kind`` / ``gradient``, after the on-line estimator's open-loop start.
-    With ``robust`` (weights, intensity model) the reference is the paper's iteration of the
-    same case in the same run (its ``speedup`` is then plain / robust)."""
+    With ``robust`` (weights, intensity model) or ``moments`` (the coarse levels' photometric
+    moments) the reference is the paper's iteration of the same case in the same run (its
+    ``speedup`` is then plain / that one)."""
 
     def setup(ctx: BenchContext) -> StageRun:
         make = probe_factory or (lambda: None)
-        ours, sensor = _servo_loop(ctx, kind, gradient, make(), robust)
-        if robust is None:
+        ours, sensor = _servo_loop(ctx, kind, gradient, make(), robust, moments)
+        if robust is None and not moments:
             return StageRun(ours, None, samples=sensor.n_features, reference_name="")
         plain, _ = _servo_loop(ctx, kind, gradient, make(), None)
         return StageRun(ours, plain, samples=sensor.n_features, reference_name="plain iteration")
@@ -101,3 +106,7 @@ register_stage("2-D on-line + affine intensity model",
                servo_iteration_setup("2d", "online", robust=RobustConfig(intensity="affine")),
                description="the 2-D on-line iteration with the gain/offset eliminated from the law; "
                            "reference: the plain iteration in the same run")
+register_stage("2-D 3-D filters + coarse moments K=6",
+               servo_iteration_setup("2d", "filters", moments=6),
+               description="the 2-D filters iteration at the coarse level servoing the 28 photometric moments "
+                           "(docs/MODEL.md §6.6); reference: the plain iteration in the same run")
