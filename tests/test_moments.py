@@ -3,6 +3,7 @@
 rendered images, the law that uses them only at the coarse levels, and the options' checks."""
 
 import argparse
+import json
 
 import numpy as np
 import pytest
@@ -192,6 +193,11 @@ def test_the_cli_refuses_before_touching_the_output_and_tracking_refuses_coarse_
     rc = main(["positioning", "--coarse-moments", "6", "--weights", "huber", "--max-iter", "2",
                "--out", str(out), "--overwrite", "--quiet"])
     assert rc == 2 and (out / "result.json").read_text() == "{}"
+    good = tmp_path / "good"
+    assert main(["positioning", "--coarse-moments", "4", "--phantom-size", "small", "--image-size", "90x90",
+                 "--roi-size", "60x80", "--gradient", "filters", "--smoothing", "4,2", "--max-iter", "3",
+                 "--out", str(good), "--quiet"]) in (0, 1)
+    assert json.loads((good / "result.json").read_text())["coarse_moments"] == 4
     assert "--weights" in capsys.readouterr().err
     for opts in (["--coarse-moments", "6"], ["--coarse-roi", "150x150"], ["--escalate", "16"]):
         rc = main(["tracking", *opts, "--duration", "0.1", "--out", str(tmp_path / "t"), "--quiet"])
