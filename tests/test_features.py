@@ -451,6 +451,29 @@ def test_prefilter_volume_is_metric_and_anisotropic():
         ft.gaussian_prefilter_volume(vol, -1e-3)
 
 
+def test_a_large_volume_sigma_is_filtered_recursively_within_a_tenth_of_a_grey_level():
+    """σ ≥ RECURSIVE_MIN_VOXELS voxels on every axis: SimpleITK's recursive Gaussian, whose
+    cost does not grow with σ, against scipy's 3σ-truncated kernel (and an impulse's spread)."""
+    rng = np.random.default_rng(3)
+    data = ndimage.gaussian_filter(rng.normal(100, 40, (70, 60, 50)), 1.0).astype(np.float32)
+    vol = Volume(data, (0.5e-3, 0.5e-3, 0.5e-3), source="rec")
+    sigma = 11e-3                                     # 22 voxels on every axis
+    assert sigma / 0.5e-3 >= ft.RECURSIVE_MIN_VOXELS
+    out = ft.gaussian_prefilter_volume(vol, sigma)
+    sd = sigma / 0.5e-3
+    ref = ndimage.gaussian_filter(data, sd, mode="nearest", truncate=ft.TRUNCATE)
+    assert out.data.dtype == np.float32 and out.data.shape == data.shape and out.source == "rec"
+    np.testing.assert_allclose(out.data, ref, atol=0.3)
+    assert np.abs(out.data - ref).mean() < 0.1
+    imp = np.zeros((121, 121, 121), np.float32)
+    imp[60, 60, 60] = 1e6
+    w = ft.gaussian_prefilter_volume(Volume(imp, (1e-3,) * 3), 20e-3).data.astype(float)
+    assert w.sum() == pytest.approx(1e6, rel=1e-3)    # borders 3σ away: nothing lost
+    x = np.arange(121) - 60
+    var = (w.sum(axis=(0, 1)) * x ** 2).sum() / w.sum()
+    assert var == pytest.approx(20.0 ** 2, rel=0.03)  # the untruncated Gaussian's σ² (voxels²)
+
+
 def test_coarse_to_fine():
     c2f = CoarseToFine((2e-3, 1e-3, 0.0), patience=3, min_rel_decrease=0.05)
     assert c2f.sigma == 2e-3 and not c2f.at_finest

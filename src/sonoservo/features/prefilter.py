@@ -12,7 +12,11 @@ The coarse-to-fine schedule of σ during a run is
 
 Speed (2-core development machine, load 2–4): in-plane σ = 1 mm on a 100×150 ROI
 0.05–0.15 ms per frame (a serial numba kernel; scipy.ndimage: 0.3–0.4 ms); volume
-250×250×335 0.8–1.3 s (scipy.ndimage).
+250×250×335 0.8–1.3 s (scipy.ndimage). The cost of the truncated kernel grows with σ (2.4 s at
+8 mm, 4.6 s at 16 mm, 8.9 s at 32 mm on that volume), so a σ of at least
+:data:`RECURSIVE_MIN_VOXELS` voxels along every axis uses SimpleITK's recursive (IIR) Gaussian
+instead, whose cost does not depend on σ (0.9 s) and which differs from the truncated kernel by
+less than 0.1 grey level on the phantom (it is the untruncated Gaussian).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from sonoservo.features.sobel import _pixel_size, _pos
 from sonoservo.imaging.volume import Volume
 
 __all__ = [
+    "RECURSIVE_MIN_VOXELS",
     "TRUNCATE",
     "gaussian_prefilter_images",
     "gaussian_prefilter_volume",
@@ -36,6 +41,8 @@ __all__ = [
 
 #: Gaussian pre-filter truncation, in standard deviations (kernel radius ``int(3σ/s + 0.5)`` px).
 TRUNCATE = 3.0
+#: a volume σ of at least this many voxels along every axis is filtered recursively (SimpleITK)
+RECURSIVE_MIN_VOXELS = 20.0
 
 
 def _sigma(sigma):
@@ -149,11 +156,28 @@ def gaussian_prefilter_images(images, pixel_size, sigma, out=None, truncate=TRUN
     return out
 
 
+def _recursive_gaussian(data: np.ndarray, sd_xyz) -> np.ndarray:
+    """SimpleITK's recursive Gaussian of ``data`` [k, j, i] with σ ``sd_xyz`` voxels (x, y, z),
+    borders extended by their value; float32, the threads of the process's policy."""
+    import SimpleITK as sitk
+
+    from sonoservo.threads import threads_for
+
+    img = sitk.GetImageFromArray(np.ascontiguousarray(data, np.float32))   # spacing 1: σ in voxels
+    f = sitk.SmoothingRecursiveGaussianImageFilter()
+    f.SetSigma([float(x) for x in sd_xyz])
+    f.SetNormalizeAcrossScale(False)
+    f.SetNumberOfThreads(max(1, int(threads_for(data.size))))
+    return sitk.GetArrayFromImage(f.Execute(img)).astype(np.float32, copy=False)
+
+
 def gaussian_prefilter_volume(volume: Volume, sigma, truncate=TRUNCATE) -> Volume:
     """3-D Gaussian low-pass of σ m on a volume (anisotropic in voxels), once per task.
 
     σ may be a scalar (m) or (σx, σy, σz) in m; the standard deviation along each index
-    axis is σ/spacing. Borders use mode 'nearest'. σ = 0 returns ``volume`` itself;
+    axis is σ/spacing. Borders use mode 'nearest'. From :data:`RECURSIVE_MIN_VOXELS` voxels
+    on every axis (and the default truncation) the filter is SimpleITK's recursive Gaussian
+    (module docstring). σ = 0 returns ``volume`` itself;
     otherwise a new :class:`Volume` with the same spacing, origin, direction, source.
     """
     s = np.asarray(sigma, dtype=float).reshape(-1)
@@ -164,7 +188,10 @@ def gaussian_prefilter_volume(volume: Volume, sigma, truncate=TRUNCATE) -> Volum
     if np.all(s == 0):
         return volume
     sd = s / volume.spacing  # (x, y, z) in voxels
-    data = ndimage.gaussian_filter(volume.data, (sd[2], sd[1], sd[0]), mode="nearest",
-                                   truncate=truncate)
+    if np.min(sd) >= RECURSIVE_MIN_VOXELS and truncate == TRUNCATE:
+        data = _recursive_gaussian(volume.data, sd)
+    else:
+        data = ndimage.gaussian_filter(volume.data, (sd[2], sd[1], sd[0]), mode="nearest",
+                                       truncate=truncate)
     return Volume(data, volume.spacing.copy(), volume.origin.copy(), volume.direction.copy(),
                   volume.source)
