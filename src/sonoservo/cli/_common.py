@@ -21,110 +21,17 @@ import numpy as np
 
 from sonoservo.servo.laws import TRUST_MODES, ControlConfig
 from sonoservo.servo.stops import StopConfig
-from sonoservo.features.sensor import GRADIENTS, FeatureConfig
 from sonoservo.tasks.results import atomic_open, write_json  # noqa: F401 (C.write_json)
 from sonoservo.cli._output import (  # noqa: F401  (the output paths, re-exported)
     RUN_FILES, OutputPathError, add_output_options, check_output_file, check_output_path, check_run_dir, out_dir,
     run_dir)
 from sonoservo.cli._parse import (  # noqa: F401  (the value syntax, re-exported)
-    SIZE_FORMS, SMOOTHING_HELP, mm_deg_to_si, parse_calibration, parse_floats, parse_size, parse_smoothing,
-    parse_spacing)
+    MAX_BLOCK_SIDE, MAX_BLOCK_VOXELS, MAX_IMAGE_SIDE, SIZE_FORMS, SMOOTHING_HELP, _finite_pos, check_numbers,
+    mm_deg_to_si, parse_calibration, parse_floats, parse_size, parse_smoothing, parse_spacing)
+from sonoservo.cli._features import (  # noqa: F401  (the feature options, re-exported)
+    DEFAULT_GRADIENT, ONLINE_RULES, add_feature_options, feature_config, inapplicable_options)
+from sonoservo.cli._volume import add_volume_options, grey_volume, load_volume_arg  # noqa: F401 (re-exported)
 from sonoservo.cli._prior import global_stage_prior, load_prior  # noqa: F401  (the global stage's prior, re-exported)
-
-DEFAULT_GRADIENT = {"2d": "online", "motorized": "weighted", "matrix": "filters"}
-
-
-def add_volume_options(p):
-    g = p.add_argument_group("volume")
-    g.add_argument("--volume", metavar="FILE",
-                   help="3-D US volume (.nrrd, .mha/.mhd, .nii[.gz]); default: the embedded phantom")
-    g.add_argument("--phantom-size", default="default", choices=["default", "small"],
-                   help="size of the embedded phantom when --volume is not given (default: %(default)s)")
-    g.add_argument("--intensity-range", default="auto", metavar="auto|none|MIN,MAX",
-                   help="map the volume's intensities linearly to grey levels 0-255, the scale of every "
-                        "threshold (docs/MODEL.md §2.1): auto = a volume outside [0, 255] or spanning less than "
-                        "16 of it (floats in [0, 1], 16-bit, dB) from its [min, max], else kept; MIN,MAX = "
-                        "those values to 0 and 255 (not clipped); none = as stored (default: %(default)s)")
-
-
-def load_volume_arg(args):
-    """The --volume (or the embedded phantom), on the grey-level scale of --intensity-range; a
-    mapped volume is announced on stderr and carries ``intensity_map`` (result.json)."""
-    from sonoservo.imaging.intensity import parse_intensity_range
-
-    mode = parse_intensity_range(getattr(args, "intensity_range", "auto"))   # refused before any reading
-    if getattr(args, "volume", None):
-        from sonoservo.imaging.volume import load_volume
-
-        vol = load_volume(args.volume)
-    else:
-        from sonoservo.imaging.phantom import default_phantom
-
-        vol = default_phantom(size=getattr(args, "phantom_size", "default"), seed=0)
-    return grey_volume(vol, mode)
-
-
-def grey_volume(vol, mode="auto"):
-    """``vol`` through :func:`~sonoservo.imaging.intensity.to_grey_levels`, with its note on stderr."""
-    from sonoservo.imaging.intensity import describe, to_grey_levels
-
-    out = to_grey_levels(vol, mode)
-    note = describe(out)
-    if note and out is not vol:
-        print(f"note: {note}", file=sys.stderr)
-    return out
-
-
-def add_feature_options(p, probe_default="2d", with_probe=True):
-    """--probe, --gradient and the options of each gradient method (see :func:`inapplicable_options`)."""
-    g = p.add_argument_group("features and gradient")
-    if with_probe:
-        g.add_argument("--probe", default=probe_default, choices=["2d", "motorized", "matrix"],
-                       help="probe model (default: %(default)s)")
-    g.add_argument("--gradient", default=None,
-                   choices=["online", "filters", "weighted", "unweighted", "exact"],
-                   help="3-D gradient method: 2d → online|filters, motorized → weighted|unweighted, "
-                        "matrix → filters; exact = analytic gradient of the interpolant (reference). "
-                        "Default: online / weighted / filters")
-    g.add_argument("--frames", type=int, default=5, choices=[3, 5],
-                   help="tilted frames of the motorized probe (default: %(default)s)")
-    g.add_argument("--smoothing", default="8,4", metavar="MM[,MM...]",
-                   help=SMOOTHING_HELP + " (tracking, which starts at the goal, uses the finest) "
-                        "(default: %(default)s)")
-    g.add_argument("--coarse-roi", default=None, metavar="WxH",
-                   help="ROI size (pixels) at the levels of --smoothing coarser than the finest, never below "
-                        "--roi-size, clipped to the image; the finest level keeps --roi-size (docs/METHOD.md "
-                        "§1d) (default: --roi-size at every level)")
-    g.add_argument("--coarse-moments", type=int, default=0, metavar="K",
-                   help="at the levels of --smoothing coarser than the finest, servo the photometric moments "
-                        "of degree ≤ K of the ROI ((K+1)(K+2)/2 of them; K in 2..12, e.g. 6) instead of its grey "
-                        "levels; the finest level servos the grey levels (docs/MODEL.md §6.6, docs/METHOD.md "
-                        "§1d); 0 = off (default: %(default)s)")
-    g.add_argument("--escalate", default="auto", metavar="MM|auto|none",
-                   help="a σ coarser than the first of --smoothing: a coarse level that stalls above "
-                        "--escalate-ratio × its first visual error goes up to it once, then down again "
-                        "(docs/METHOD.md §1d); auto = twice the first σ of a schedule of two levels or more; "
-                        "none = the schedule only goes down (default: %(default)s)")
-    g.add_argument("--escalate-ratio", type=float, default=0.25,
-                   help="--escalate: the fraction of the level's first visual error, in (0, 1] (default: %(default)s)")
-    g.add_argument("--prefilter", default="volume", choices=["volume", "image"],
-                   help="smooth the volume once (fast) or each rendered image in-plane (default: %(default)s)")
-    g.add_argument("--elevation-step", type=float, default=None, metavar="MM",
-                   help="elevation step between the parallel images of the 2d 'filters' method (mm; "
-                        "default: the pixel size)")
-    g.add_argument("--unweighted-step", type=float, default=None, metavar="MM",
-                   help="constant elevation step of the motorized probe's non-weighted filters (mm; "
-                        "default: the tilt distance at the ROI's centre row, ρ_c·tan α)")
-    g.add_argument("--n-ls", type=int, default=3, help="on-line estimator window N_LS (default: %(default)s)")
-    g.add_argument("--beta", type=float, default=0.9,
-                   help="on-line estimator forgetting factor β in (0, 1] (default: %(default)s)")
-    g.add_argument("--online-reference", default="keyframe", choices=["keyframe", "previous"],
-                   help="on-line gz estimator: compare with the image at the last update (keyframe, "
-                        "ours) or with the previous image (the paper read literally) (default: %(default)s)")
-    g.add_argument("--no-init-return", action="store_true",
-                   help="do not move back after the open-loop elevation start (the paper moves one way only)")
-    g.add_argument("--n-init", type=int, default=5,
-                   help="open-loop elevation iterations that initialise the on-line estimator (default: %(default)s)")
 
 
 def add_control_options(p, gain=1.0, max_iter=2000, period=0.04, matrix_choices=("current", "desired", "mean")):
@@ -183,35 +90,6 @@ def imaging_kwargs(args) -> dict:
     return {"imaging": args.imaging, "weights": args.weights, "intensity_model": args.intensity_model}
 
 
-def check_numbers(args, rules) -> None:
-    """Each (option, test, expected) of ``rules`` whose value is set must pass ``test``; else a
-    ValueError naming the option, the value and the expected range."""
-    for option, ok, expected in rules:
-        v = getattr(args, option.lstrip("-").replace("-", "_"), None)
-        if v is not None and not ok(v):
-            raise ValueError(f"{option} {v}: expected {expected}")
-
-
-def _finite_pos(v) -> bool:
-    return math.isfinite(v) and v > 0
-
-
-# an option of a gradient method given with another one: (option, dest, default, applies(kind, gradient))
-_ONLINE_ONLY = lambda k, g: k == "2d" and g == "online"  # noqa: E731
-_METHOD_OPTIONS = (
-    ("--frames", "frames", 5, lambda k, g: k == "motorized", "--probe motorized"),
-    ("--elevation-step", "elevation_step", None, lambda k, g: k == "2d" and g == "filters",
-     "--probe 2d --gradient filters"),
-    ("--unweighted-step", "unweighted_step", None, lambda k, g: k == "motorized" and g == "unweighted",
-     "--probe motorized --gradient unweighted"),
-    ("--n-ls", "n_ls", 3, _ONLINE_ONLY, "--gradient online (2d)"),
-    ("--beta", "beta", 0.9, _ONLINE_ONLY, "--gradient online (2d)"),
-    ("--online-reference", "online_reference", "keyframe", _ONLINE_ONLY, "--gradient online (2d)"),
-    ("--no-init-return", "no_init_return", False, _ONLINE_ONLY, "--gradient online (2d)"),
-    ("--n-init", "n_init", 5, _ONLINE_ONLY, "--gradient online (2d)"),
-)
-
-
 def refuse_without(args, switch: str, on: bool, defaults: dict, why: str = "") -> None:
     """Refuse the options of ``defaults`` (dest → its default) set to another value while the
     ``switch`` they belong to is off (``on`` False): they would be ignored. The ValueError names
@@ -222,89 +100,6 @@ def refuse_without(args, switch: str, on: bool, defaults: dict, why: str = "") -
     if bad:
         raise ValueError(f"{', '.join(bad)}: only with {switch}{why}; add {switch.split()[0]} or remove "
                          f"{'it' if len(bad) == 1 else 'them'}")
-
-
-def inapplicable_options(args, kind: str, gradient: str) -> list[str]:
-    """The gradient-method options given (other than their default) that the --probe ``kind`` with
-    ``gradient`` does not use, each as 'OPTION (only with …)'."""
-    return [f"{opt} (only with {where})" for opt, dest, default, applies, where in _METHOD_OPTIONS
-            if getattr(args, dest, default) != default and not applies(kind, gradient)]
-
-
-#: the on-line estimator's options, checked by every command that has them (check_numbers rules)
-ONLINE_RULES = [
-    ("--n-init", lambda v: v >= 0, "an integer ≥ 0 iterations"),
-    ("--n-ls", lambda v: v >= 1, "an integer ≥ 1 (the estimator's window, images)"),
-    ("--beta", lambda v: 0 < v <= 1, "a forgetting factor in (0, 1]"),
-    ("--d0", _finite_pos, "a regularisation length d0 > 0 mm"),
-    ("--init-speed", lambda v: math.isfinite(v) and v != 0, "a non-zero finite speed (mm/s)")]
-
-
-def feature_config(args, kind: str) -> FeatureConfig:
-    """FeatureConfig of the options; ``kind`` is the --probe kind ('2d', 'motorized', 'matrix').
-    Refuses values out of range and options that the chosen probe and gradient do not use."""
-    grad = args.gradient or DEFAULT_GRADIENT[kind]
-    if grad not in GRADIENTS[kind]:
-        raise ValueError(f"--gradient {grad} is not available for --probe {kind}; choose one of "
-                         f"{', '.join(GRADIENTS[kind])}")
-    check_numbers(args, ONLINE_RULES + [
-        ("--elevation-step", _finite_pos, "a step > 0 mm"),
-        ("--unweighted-step", _finite_pos, "a constant elevation step > 0 mm"),
-        ("--escalate-ratio", lambda v: 0 < v <= 1, "a fraction in (0, 1]")])
-    bad = inapplicable_options(args, kind, grad)
-    if bad:
-        raise ValueError(f"{'; '.join(bad)}: not used by --probe {kind} with --gradient {grad}; remove "
-                         f"{'it' if len(bad) == 1 else 'them'}")
-    sig = parse_smoothing(args.smoothing)
-    es = None if args.elevation_step is None else args.elevation_step * 1e-3
-    us = getattr(args, "unweighted_step", None)
-    cr = getattr(args, "coarse_roi", None)
-    cr = None if cr is None else parse_size(cr, "--coarse-roi", maximum=MAX_IMAGE_SIDE)
-    if cr is not None and kind == "matrix":
-        raise ValueError("--coarse-roi: the matrix probe has no ROI (--probe 2d or motorized)")
-    esc = _escalate(getattr(args, "escalate", "auto"), sig)
-    cm = _moments_option(getattr(args, "coarse_moments", 0), kind)
-    if cm and len(sig) < 2:
-        raise ValueError(f"--coarse-moments {cm}: --smoothing {args.smoothing} has one level, which is the finest "
-                         "(it servos the grey levels), so the moments would never be used; give a coarse-to-fine "
-                         "list (e.g. --smoothing 8,4) or remove --coarse-moments")
-    return FeatureConfig(smoothing=tuple(s * 1e-3 for s in sig), prefilter=args.prefilter, gradient=grad,
-                         elevation_step=es, unweighted_step=None if us is None else us * 1e-3, n_ls=args.n_ls, beta=args.beta, n_init=args.n_init,
-                         init_return=not getattr(args, "no_init_return", False),
-                         online_reference=args.online_reference, coarse_roi=cr,
-                         c2f_escalate=esc, c2f_escalate_ratio=getattr(args, "escalate_ratio", 0.25),
-                         coarse_moments=cm)
-
-
-def _moments_option(text, kind: str) -> int:
-    """--coarse-moments K → FeatureConfig.coarse_moments (0 off, 2..12)."""
-    from sonoservo.features.moments import MAX_MOMENT_ORDER, check_moment_order
-
-    try:
-        k = check_moment_order(str(text).strip()) if not isinstance(text, int) else check_moment_order(text)
-    except ValueError:
-        raise ValueError(f"--coarse-moments: expected 0 (off) or an integer degree K in 2..{MAX_MOMENT_ORDER}, "
-                         f"got {text!r}") from None
-    if k and kind == "matrix":
-        raise ValueError("--coarse-moments: the moments are taken over an image's ROI (--probe 2d or motorized)")
-    return k
-
-
-def _escalate(text, sig_mm) -> float | str | None:
-    """--escalate MM|auto|none → FeatureConfig.c2f_escalate (m, "auto" or None)."""
-    t = str(text).strip().lower()
-    if t in ("auto", "none"):
-        return None if t == "none" else "auto"
-    try:
-        v = float(t)
-    except ValueError:
-        v = float("nan")
-    from sonoservo.features.config import MAX_SIGMA
-
-    if not (math.isfinite(v) and max(sig_mm) < v <= MAX_SIGMA * 1e3):
-        raise ValueError(f"--escalate {text!r}: expected a σ in mm above the first of --smoothing "
-                         f"({max(sig_mm):g} mm) and at most {MAX_SIGMA * 1e3:g} mm, auto or none")
-    return v * 1e-3
 
 
 #: the longest control period (s) the commands accept: 0.1 Hz
@@ -356,13 +151,6 @@ def disturbance_kwargs(args) -> dict:
     return {"intensity_noise": args.intensity_noise,
             "pose_noise": (pn[0] * 1e-3, float(np.deg2rad(pn[1]))),
             "calibration_error": tuple(parse_calibration(args.calibration_error))}
-
-
-#: largest image / ROI side (pixels) and matrix block (voxels per side, voxels in all) of the probe
-#: options: an image of 4096 × 4096 samples (and its gradients) is already about 1 GB of work memory
-MAX_IMAGE_SIDE = 4096
-MAX_BLOCK_SIDE = 512
-MAX_BLOCK_VOXELS = 2 ** 24
 
 
 def add_probe_options(p):

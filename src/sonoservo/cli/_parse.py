@@ -11,6 +11,7 @@ form; none clips or wraps a value.
 
 from __future__ import annotations
 
+import math
 import re
 
 import numpy as np
@@ -18,10 +19,30 @@ import numpy as np
 from sonoservo.se3 import vector_from_mm_deg
 
 __all__ = ["mm_deg_to_si", "parse_floats", "parse_size", "parse_spacing", "parse_smoothing",
-           "parse_calibration", "SIZE_FORMS", "SMOOTHING_HELP"]
+           "parse_calibration", "check_numbers", "SIZE_FORMS", "SMOOTHING_HELP", "MAX_IMAGE_SIDE",
+           "MAX_BLOCK_SIDE", "MAX_BLOCK_VOXELS"]
 
 
 mm_deg_to_si = vector_from_mm_deg
+
+#: largest image / ROI side (pixels) and matrix block (voxels per side, voxels in all) of the probe
+#: options: an image of 4096 × 4096 samples (and its gradients) is already about 1 GB of work memory
+MAX_IMAGE_SIDE = 4096
+MAX_BLOCK_SIDE = 512
+MAX_BLOCK_VOXELS = 2 ** 24
+
+
+def check_numbers(args, rules) -> None:
+    """Each (option, test, expected) of ``rules`` whose value is set must pass ``test``; else a
+    ValueError naming the option, the value and the expected range."""
+    for option, ok, expected in rules:
+        v = getattr(args, option.lstrip("-").replace("-", "_"), None)
+        if v is not None and not ok(v):
+            raise ValueError(f"{option} {v}: expected {expected}")
+
+
+def _finite_pos(v) -> bool:
+    return math.isfinite(v) and v > 0
 
 
 def parse_floats(text: str, name: str, n: int | None = None) -> list[float]:

@@ -5,6 +5,8 @@ Re-exported by :mod:`sonoservo.cli._common`.
 
 from __future__ import annotations
 
+from sonoservo.cli._volume import grey_volume
+
 
 def global_stage_prior(args, probe: str, robot: str = "free"):
     """The ``--prior-volume FILE`` / ``--search`` of a command (positioning, domain): refused both
@@ -28,8 +30,6 @@ def load_prior(path):
     (:func:`~sonoservo.servo.registration.check_prior_texture`), before any other work."""
     from sonoservo.imaging.volume import load_volume
     from sonoservo.servo.registration import check_prior_texture
-
-    from sonoservo.cli._common import grey_volume
 
     prior = grey_volume(load_volume(path))   # its own range: a sweep's reconstruction need not share the volume's
     check_prior_texture(prior)
