@@ -33,3 +33,26 @@ def smooth_volume() -> Volume:
     d = ndimage.gaussian_filter(rng.standard_normal((90, 60, 60)), (6, 3, 3))
     d = (d - d.min()) / (d.max() - d.min()) * 255.0
     return Volume(d.astype(np.float32), (0.6e-3, 0.6e-3, 0.3e-3))
+
+
+def _fd_columns(volume, probe_frames, T, crop, h_t=1e-5, h_r=np.deg2rad(0.01)):
+    """(N, 6) central differences of the images rendered at T·exp(±δ), one dof at a time (grey
+    levels per m or rad), ``crop`` choosing the features of the rendered stack."""
+    from sonoservo import se3
+    from sonoservo.imaging.render import render_frames
+
+    cols = []
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = h_t if i < 3 else h_r
+        sp = render_frames(volume, T @ se3.exp_twist(d), probe_frames).images
+        sm = render_frames(volume, T @ se3.exp_twist(-d), probe_frames).images
+        cols.append((crop(sp) - crop(sm)).reshape(-1) / (2 * d[i]))
+    return np.stack(cols, 1)
+
+
+@pytest.fixture(scope="session")
+def fd_columns():
+    """The finite-difference interaction matrix of rendered images (:func:`_fd_columns`), for
+    the tests that check an analytic one against it."""
+    return _fd_columns

@@ -12,29 +12,18 @@ from sonoservo.imaging.render import render_frames
 POSE = se3.pose_from_mm_deg([1.0, -2.0, 1.5, 4.0, -6.0, 8.0])
 
 
-def _fd_columns(volume, probe_frames, T, crop, h_t=1e-5, h_r=np.deg2rad(0.01)):
-    cols = []
-    for i in range(6):
-        d = np.zeros(6)
-        d[i] = h_t if i < 3 else h_r
-        sp = render_frames(volume, T @ se3.exp_twist(d), probe_frames).images
-        sm = render_frames(volume, T @ se3.exp_twist(-d), probe_frames).images
-        cols.append((crop(sp) - crop(sm)).reshape(-1) / (2 * d[i]))
-    return np.stack(cols, 1)
-
-
 def _rel_err(L, L_fd):
     return np.linalg.norm(L - L_fd, axis=0) / np.linalg.norm(L_fd, axis=0)
 
 
-def test_pixel_L_matches_finite_differences(smooth_volume):
+def test_pixel_L_matches_finite_differences(smooth_volume, fd_columns):
     probe = Probe2D(width=41, height=41, pixel_size=(0.6e-3, 0.6e-3), roi_size=(30, 36))
     fr = probe.frames()
     r = render_frames(smooth_volume, POSE, fr, gradient=True)
     g = r.gradient[0]
     x, y = probe.roi_xy()
     L = interaction_matrix_pixels(g[..., 0], g[..., 1], g[..., 2], x, y)
-    L_fd = _fd_columns(smooth_volume, fr, POSE, lambda im: im[0])
+    L_fd = fd_columns(smooth_volume, fr, POSE, lambda im: im[0])
     err = _rel_err(L, L_fd)
     assert np.all(err < 1e-2), err
     # a wrong sign or a swapped axis must fail
@@ -45,14 +34,14 @@ def test_pixel_L_matches_finite_differences(smooth_volume):
     assert np.all(_rel_err(L_swap, L_fd)[:2] > 0.5)
 
 
-def test_voxel_L_matches_finite_differences(smooth_volume):
+def test_voxel_L_matches_finite_differences(smooth_volume, fd_columns):
     probe = MatrixProbe(width=20, height=16, depth=9, voxel_size=(0.6e-3, 0.6e-3, 0.6e-3))
     fr = probe.frames()
     r = render_frames(smooth_volume, POSE, fr, gradient=True)
     g = r.gradient
     x, y, z = probe.voxel_xyz()
     L = interaction_matrix_voxels(g[..., 0], g[..., 1], g[..., 2], x, y, z)
-    L_fd = _fd_columns(smooth_volume, fr, POSE, lambda im: im)
+    L_fd = fd_columns(smooth_volume, fr, POSE, lambda im: im)
     err = _rel_err(L, L_fd)
     assert np.all(err < 1e-2), err
     # eq. 13 (z ignored) is wrong for off-plane voxels: the rotation columns must differ

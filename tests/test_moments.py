@@ -67,7 +67,7 @@ def test_bad_degrees_and_too_few_samples_are_refused():
         make_sensor(default_phantom("small"), "matrix", FeatureConfig(gradient="filters", coarse_moments=6))
 
 
-def test_the_moments_interaction_matrix_matches_finite_differences(smooth_volume):
+def test_the_moments_interaction_matrix_matches_finite_differences(smooth_volume, fd_columns):
     """L_m = QᵀL̂ predicts the change of the moments Qᵀs of images rendered at T·exp(±δ)."""
     probe = Probe2D(width=41, height=41, pixel_size=(0.6e-3, 0.6e-3), roi_size=(30, 36))
     fr = probe.frames()
@@ -78,14 +78,7 @@ def test_the_moments_interaction_matrix_matches_finite_differences(smooth_volume
     Q = moment_basis(x, y, 4)
     L = interaction_matrix_pixels(g[..., 0], g[..., 1], g[..., 2], x, y)
     Lm = Q.T @ L
-    cols = []
-    for i in range(6):
-        d = np.zeros(6)
-        d[i] = 1e-5 if i < 3 else np.deg2rad(0.01)
-        sp = render_frames(smooth_volume, POSE @ se3.exp_twist(d), fr).images[0].ravel()
-        sm = render_frames(smooth_volume, POSE @ se3.exp_twist(-d), fr).images[0].ravel()
-        cols.append(Q.T @ (sp - sm) / (2 * d[i]))
-    Lm_fd = np.stack(cols, 1)
+    Lm_fd = Q.T @ fd_columns(smooth_volume, fr, POSE, lambda im: im[0])   # the moments are linear in s
     err = np.linalg.norm(Lm - Lm_fd, axis=0) / np.linalg.norm(Lm_fd, axis=0)
     assert np.all(err < 2e-2), err
     bad = Lm.copy()
