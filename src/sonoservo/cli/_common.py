@@ -90,13 +90,18 @@ def imaging_kwargs(args) -> dict:
     return {"imaging": args.imaging, "weights": args.weights, "intensity_model": args.intensity_model}
 
 
+def given_options(args, defaults: dict) -> list[str]:
+    """The options of ``defaults`` (dest → its default) set to another value, as '--name'."""
+    return ["--" + d.replace("_", "-") for d, v in defaults.items() if getattr(args, d, v) != v]
+
+
 def refuse_without(args, switch: str, on: bool, defaults: dict, why: str = "") -> None:
     """Refuse the options of ``defaults`` (dest → its default) set to another value while the
     ``switch`` they belong to is off (``on`` False): they would be ignored. The ValueError names
     each and the switch (``why``: a parenthesis on it)."""
     if on:
         return
-    bad = ["--" + d.replace("_", "-") for d, v in defaults.items() if getattr(args, d, v) != v]
+    bad = given_options(args, defaults)
     if bad:
         raise ValueError(f"{', '.join(bad)}: only with {switch}{why}; add {switch.split()[0]} or remove "
                          f"{'it' if len(bad) == 1 else 'them'}")

@@ -143,7 +143,7 @@ def _moments_option(text, kind: str) -> int:
     from sonoservo.features.moments import MAX_MOMENT_ORDER, check_moment_order
 
     try:
-        k = check_moment_order(str(text).strip()) if not isinstance(text, int) else check_moment_order(text)
+        k = check_moment_order(text)
     except ValueError:
         raise ValueError(f"--coarse-moments: expected 0 (off) or an integer degree K in 2..{MAX_MOMENT_ORDER}, "
                          f"got {text!r}") from None

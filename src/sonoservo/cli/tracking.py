@@ -204,7 +204,7 @@ def build_config(args):
 
     C.refuse_without(args, "--reacquire", args.reacquire, _REACQUIRE_DEFAULTS)
     C.refuse_without(args, "--kalman", args.kalman, _KALMAN_DEFAULTS)
-    coarse = ["--" + d.replace("_", "-") for d, v in _COARSE_DEFAULTS.items() if getattr(args, d, v) != v]
+    coarse = C.given_options(args, _COARSE_DEFAULTS)
     if coarse:
         raise ValueError(f"{', '.join(coarse)}: tracking starts at the desired image and servos at the finest σ "
                          f"of --smoothing only, so the coarse levels' options would be ignored; remove "

@@ -34,16 +34,19 @@ AUTO_MIN_SPAN = 16.0
 
 
 def parse_intensity_range(text) -> str | tuple[float, float]:
-    """``--intensity-range`` → ``"auto"``, ``"none"`` or (lo, hi) with lo < hi finite.
+    """``--intensity-range`` text (or a config's (lo, hi) pair) → ``"auto"``, ``"none"`` or
+    (lo, hi) with lo < hi finite.
 
-    >>> parse_intensity_range("auto"), parse_intensity_range(" -60,0 ")
-    ('auto', (-60.0, 0.0))
+    >>> parse_intensity_range("auto"), parse_intensity_range(" -60,0 "), parse_intensity_range((0, 1))
+    ('auto', (-60.0, 0.0), (0.0, 1.0))
     >>> parse_intensity_range("5,5")
     Traceback (most recent call last):
     ...
     ValueError: --intensity-range: expected auto, none or MIN,MAX with MIN < MAX (the values mapped to grey levels 0 and 255), got '5,5'
     """
-    t = str(text).strip().lower()
+    if not isinstance(text, str):   # a (lo, hi) pair
+        text = ",".join(map(str, np.ravel(text)))
+    t = text.strip().lower()
     if t in ("auto", "none"):
         return t
     try:

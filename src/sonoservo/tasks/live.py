@@ -187,8 +187,8 @@ class LiveConfig:
             raise ValueError(f"odometry must be 'auto', 'pose' (the frames' TRANSFORMs) or 'encoders' (the "
                              f"robot's pose()) — the --odometry names — got {self.odometry!r}")
         self.robust  # ValueError naming a bad weights or intensity model
-        ir = self.intensity_range   # "auto", "none", "MIN,MAX" or (lo, hi): ValueError naming --intensity-range
-        self.intensity_range = parse_intensity_range(ir if isinstance(ir, str) else ",".join(map(str, np.ravel(ir))))
+        # "auto", "none", "MIN,MAX" or (lo, hi): a ValueError names --intensity-range
+        self.intensity_range = parse_intensity_range(self.intensity_range)
 
     @property
     def robust(self) -> RobustConfig:
@@ -373,10 +373,11 @@ class _Live:
                                                              robust=cfg.robust))
         dimg = frame.image if desired is None else np.asarray(getattr(desired, "image", desired), np.float32)
         self.grey = GreyMap.for_image(dimg, cfg.intensity_range)   # fixed for the run (docs/MODEL.md §2.1)
-        self.servo.warm_up(self.grey(frame.image))
+        first = self.grey(frame.image)
+        self.servo.warm_up(first)
         key0 = (frame.message_id, frame.timestamp)
         if desired is None:
-            self.servo.set_desired(self.grey(frame.image))
+            self.servo.set_desired(first)
             self.T_des = None if frame.pose is None else np.asarray(frame.pose, float)
             # the first frame is the desired image, not a servo iteration (as in positioning, the
             # estimator starts from the first image at the start pose)

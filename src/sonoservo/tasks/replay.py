@@ -126,9 +126,8 @@ class ReplayConfig:
     intensity_range: str | tuple = "auto"
 
     def __post_init__(self):
-        ir = self.intensity_range
         try:
-            self.intensity_range = parse_intensity_range(ir if isinstance(ir, str) else ",".join(map(str, np.ravel(ir))))
+            self.intensity_range = parse_intensity_range(self.intensity_range)
         except ValueError as exc:
             raise ReplayError(str(exc)) from None
         if int(self.desired_frame) != self.desired_frame or self.desired_frame < 0:
