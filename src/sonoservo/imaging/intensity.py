@@ -80,6 +80,7 @@ def to_grey_levels(volume, mode="auto"):
     >>> m["outside"], m["mode"]
     (256, 'range')
     """
+    mode = parse_intensity_range(mode)
     data = volume.data
     lohi = _range_of(data, mode)
     if lohi is None:
@@ -105,7 +106,9 @@ def describe(volume) -> str | None:
 
 
 def _range_of(values, mode) -> tuple[float, float] | None:
-    """(lo, hi) that ``mode`` maps onto [0, 255] for ``values``; None: keep them."""
+    """(lo, hi) that ``mode`` (checked by :func:`parse_intensity_range`) maps onto [0, 255] for
+    ``values``; None: keep them."""
+    mode = parse_intensity_range(mode)
     if mode == "none":
         return None
     if mode == "auto":
@@ -113,10 +116,7 @@ def _range_of(values, mode) -> tuple[float, float] | None:
         if hi <= lo or (lo >= 0.0 and hi <= GREY_MAX and hi - lo >= AUTO_MIN_SPAN):
             return None
         return lo, hi
-    lo, hi = (float(x) for x in mode)
-    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-        raise ValueError(f"intensity range must be (lo, hi) with lo < hi finite, got {mode!r}")
-    return lo, hi
+    return mode
 
 
 class GreyMap:
@@ -144,7 +144,8 @@ class GreyMap:
     @classmethod
     def for_image(cls, image, mode="auto") -> "GreyMap":
         """The map of a stream whose desired image is ``image`` (2-D array)."""
-        return cls(_range_of(np.asarray(image), mode), "auto" if mode == "auto" else ("none" if mode == "none" else "range"))
+        mode = parse_intensity_range(mode)
+        return cls(_range_of(np.asarray(image), mode), "auto" if mode == "auto" else "range")
 
     @property
     def active(self) -> bool:
