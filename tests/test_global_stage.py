@@ -292,3 +292,48 @@ def test_a_discarded_registration_tries_the_other_candidates(vol):
     new1, info1 = global_start(vol, cfg, prior=one)
     assert not info1["kept"] and info1["alternatives"] == []
     assert np.allclose(np.asarray(new1.initial_error), np.asarray(cfg.initial_error))
+
+
+def test_a_move_outside_the_safety_box_is_not_made(vol):
+    """GlobalConfig.box bounds the global stage's move about the start: the wrong registration's
+    goal (tens of mm away) is refused without moving (no motion time for it) and the right
+    candidate, inside the box, is kept; a box smaller than the right move refuses every candidate
+    and the probe never moves. The library's outside_box says why."""
+    from sonoservo.tasks.global_stage import global_start, outside_box
+    from sonoservo.tasks.positioning import PositioningConfig
+
+    e0 = (4.0, -3.0, 5.0, 6.0, -5.0, 4.0)                       # the right move: 7.1 mm, 8.8°
+    cfg = PositioningConfig.from_mm_deg(e0, probe_model=PROBE)
+    T0 = se3.pose_from_mm_deg(e0)
+    wrong = se3.pose_from_mm_deg([-15, 10, -8, 20, -15, 10])
+    reg = _WrongFirst(truth=T0, wrong=wrong)
+    reg.vol = vol
+    new, info = global_start(vol, cfg, prior=reg, stage_config=GlobalConfig(box=(0.012, np.deg2rad(15))))
+    assert "outside the safety box (12 mm, 15°)" in info["refused"] and info["kept"]
+    assert np.abs(np.asarray(new.initial_error)).max() < 3e-4
+    right_move_s = info["motion_time_s"]
+    _, unboxed = global_start(vol, cfg, prior=reg)                # default box: the wrong move is made, and undone
+    assert "refused" not in unboxed and unboxed["motion_time_s"] > right_move_s + 2.0
+    new2, tight = global_start(vol, cfg, prior=reg, stage_config=GlobalConfig(box=(0.005, np.deg2rad(5))))
+    assert not tight["kept"] and tight["motion_time_s"] == 0.0
+    assert all("refused" in a for a in tight["alternatives"]) and tight["alternatives"]
+    assert np.allclose(np.asarray(new2.initial_error), np.asarray(cfg.initial_error))
+    assert outside_box(np.eye(4), T0, (0.012, np.deg2rad(15))) == ""
+    assert "7.1 mm" in outside_box(np.eye(4), T0, (0.005, 1.0))
+    with pytest.raises(ValueError, match="box"):
+        GlobalConfig(box=(0.0, 1.0))
+
+
+def test_global_box_option(tmp_path, capsys):
+    """`--global-box MM,DEG` needs a global stage and two values > 0 (exit 2, named); a search
+    whose best pose lies outside the box is not moved to."""
+    assert main(["positioning", "--global-box", "30,20", "--out", str(tmp_path / "a")]) == 2
+    assert "--global-box bounds the global stage" in capsys.readouterr().err
+    assert main(["positioning", "--search", "--global-box", "30,0", "--out", str(tmp_path / "b")]) == 2
+    assert "--global-box: expected two values > 0" in capsys.readouterr().err
+    small = ["--phantom-size", "small", "--image-size", "64x64", "--roi-size", "32x32", "--gradient", "filters",
+             "--smoothing", "2", "--quiet", "--max-iter", "5"]
+    main(["positioning", *small, "--initial-error", "0,0,6,4,0,0", "--search", "--global-box", "1,1",
+          "--out", str(tmp_path / "s")])
+    g = json.loads((tmp_path / "s" / "result.json").read_text())["global_stage"]
+    assert "outside the safety box (1 mm, 1°)" in g["refused"] and g["handover_error_mm_deg"] == g["start_error_mm_deg"]

@@ -18,7 +18,7 @@ import numpy as np
 
 from sonoservo.se3 import vector_from_mm_deg
 
-__all__ = ["mm_deg_to_si", "parse_floats", "parse_size", "parse_spacing", "parse_smoothing",
+__all__ = ["mm_deg_to_si", "mm_deg_pair", "parse_floats", "parse_size", "parse_spacing", "parse_smoothing",
            "parse_calibration", "check_numbers", "SIZE_FORMS", "SMOOTHING_HELP", "MAX_IMAGE_SIDE",
            "MAX_BLOCK_SIDE", "MAX_BLOCK_VOXELS"]
 
@@ -55,6 +55,19 @@ def parse_floats(text: str, name: str, n: int | None = None) -> list[float]:
     if not all(np.isfinite(vals)):
         raise ValueError(f"{name}: non-finite value in {text!r}")
     return vals
+
+
+def mm_deg_pair(text: str, name: str, power: int = 1, positive: bool = False) -> tuple[float, float]:
+    """'a,b' in mm-based and deg-based units → SI (power: 1 for m and rad, 2 for variances); each
+    ≥ 0, or > 0 with ``positive``; else a ValueError naming the option and the value.
+
+    >>> [round(x, 4) for x in mm_deg_pair("80,45", "--box")]
+    [0.08, 0.7854]
+    """
+    a, b = parse_floats(text, name, 2)
+    if (min(a, b) <= 0) if positive else (min(a, b) < 0):
+        raise ValueError(f"{name}: expected two values {'>' if positive else '≥'} 0 (mm, deg), got {text!r}")
+    return float(a * 1e-3 ** power), float(b * np.deg2rad(1.0) ** power)
 
 
 SIZE_FORMS = {2: "WxH", 3: "NXxNYxNZ"}

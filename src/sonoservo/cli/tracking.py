@@ -142,14 +142,9 @@ def _reacquire_config(args):
     from sonoservo.tasks.global_stage import SearchConfig
     from sonoservo.tasks.reacquire import ReacquireConfig
 
-    zr, tr = _mm_deg_pair(args.search_range, "--search-range", 1)
-    speed = _mm_deg_pair(args.reacquire_speed, "--reacquire-speed", 1)
-    box = _mm_deg_pair(args.reacquire_box, "--reacquire-box", 1)
-    for name, pair, text in (("--search-range", (zr, tr), args.search_range),
-                             ("--reacquire-speed", speed, args.reacquire_speed),
-                             ("--reacquire-box", box, args.reacquire_box)):
-        if min(pair) <= 0:
-            raise ValueError(f"{name}: expected two values > 0 (mm, deg), got {text!r}")
+    zr, tr = C.mm_deg_pair(args.search_range, "--search-range", positive=True)
+    speed = C.mm_deg_pair(args.reacquire_speed, "--reacquire-speed", positive=True)
+    box = C.mm_deg_pair(args.reacquire_box, "--reacquire-box", positive=True)
     lat = args.reacquire_latency.strip().lower()
     try:
         latency = None if lat == "measured" else float(lat)
@@ -190,14 +185,6 @@ _KALMAN_DEFAULTS = {"kalman_q": _si_pair_text("kalman_q"), "kalman_r": _si_pair_
 _COARSE_DEFAULTS = {"coarse_roi": None, "coarse_moments": 0, "escalate": "auto", "escalate_ratio": 0.25}
 
 
-def _mm_deg_pair(text, name, power):
-    """'a,b' in mm-based and deg-based units → SI (power: 1 for m, 2 for variances)."""
-    a, b = C.parse_floats(text, name, 2)
-    if a < 0 or b < 0:
-        raise ValueError(f"{name}: expected two values ≥ 0, got {text!r}")
-    return a * 1e-3 ** power, b * np.deg2rad(1.0) ** power
-
-
 def build_config(args):
     from sonoservo.tasks.tracking import TrackingConfig
     from sonoservo.sim.motion_spec import parse_motion
@@ -219,11 +206,11 @@ def build_config(args):
                              f"more than --max-iter {args.max_iter}: raise --max-iter or shorten --duration")
     fc = C.feature_config(args, args.probe)
     motion = parse_motion(args.motion, period=args.period, duration=args.duration)
-    q = _mm_deg_pair(args.kalman_q, "--kalman-q", 2)
-    r = _mm_deg_pair(args.kalman_r, "--kalman-r", 2)
+    q = C.mm_deg_pair(args.kalman_q, "--kalman-q", 2)
+    r = C.mm_deg_pair(args.kalman_r, "--kalman-r", 2)
     if min(r) <= 0:
         raise ValueError(f"--kalman-r: variances must be > 0, got {args.kalman_r!r}")
-    lost = _mm_deg_pair(args.lost_error, "--lost-error", 1)
+    lost = C.mm_deg_pair(args.lost_error, "--lost-error", 1)
     if min(lost) <= 0:
         raise ValueError(f"--lost-error: expected two limits > 0 (mm, deg), got {args.lost_error!r}")
     reacquire = _reacquire_config(args)

@@ -41,7 +41,7 @@ from sonoservo.servo.registration import RegistrationConfig, RegistrationResult,
 from sonoservo.sim.carriers import FreeProbe
 
 __all__ = ["GlobalConfig", "GlobalResult", "global_stage", "pose_servo", "SearchConfig", "SearchResult",
-           "bounded_search", "positioning_from", "global_start", "RegistrationConfig"]
+           "bounded_search", "positioning_from", "global_start", "outside_box", "RegistrationConfig"]
 
 
 @dataclass
@@ -52,6 +52,9 @@ class GlobalConfig:
     period : s, control period of the pose servo; gain : λ (1/s).
     max_speed : (m/s, rad/s) bounds of the commanded twist (translation, rotation norms).
     tol : (m, rad) the pose servo stops within this of the goal; max_time : s.
+    box : (m, rad) the safety box of the move: a goal (or a pose on the path to it) farther than
+        this translation norm or rotation angle from the start pose is not moved to (the default
+        holds every start up to 30 mm / 30° per axis: 52 mm, 52°).
     """
 
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
@@ -60,12 +63,13 @@ class GlobalConfig:
     max_speed: tuple = (0.02, float(np.deg2rad(20.0)))
     tol: tuple = (0.01e-3, float(np.deg2rad(0.01)))
     max_time: float = 30.0
+    box: tuple = (0.08, float(np.deg2rad(60.0)))
 
     def __post_init__(self):
         for name in ("period", "gain", "max_time"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("max_speed", "tol"):
+        for name in ("max_speed", "tol", "box"):
             v = np.asarray(getattr(self, name), float)
             if v.shape != (2,) or not np.all(np.isfinite(v)) or np.any(v <= 0):
                 raise ValueError(f"{name} must be (translation, rotation) > 0, got {getattr(self, name)!r}")
@@ -81,6 +85,8 @@ class GlobalResult:
         images in the prior (:class:`~sonoservo.servo.registration.RegistrationResult`).
     path : (n, 4, 4) poses of the pose servo; motion_time : s of motion; reached : within tol.
     compute_time : s of registration (wall clock).
+    refused : "" or why the move was not made (its goal outside ``GlobalConfig.box``): then
+        ``path`` is the start pose alone and ``reached`` is False.
     """
 
     pose: np.ndarray
@@ -92,6 +98,7 @@ class GlobalResult:
     motion_time: float
     reached: bool
     compute_time: float
+    refused: str = ""
 
     def summary(self) -> dict:
         """JSON-ready (mm, deg, s)."""
@@ -100,7 +107,28 @@ class GlobalResult:
                 "current_registration": self.current.summary(),
                 "desired_registration": self.desired.summary() if self.desired is not None else None,
                 "motion_time_s": round(self.motion_time, 3), "reached": bool(self.reached),
-                "compute_time_s": round(self.compute_time, 3)}
+                "compute_time_s": round(self.compute_time, 3), **({"refused": self.refused} if self.refused else {})}
+
+
+def outside_box(T_start, poses, box) -> str:
+    """"" when every pose of ``poses`` ((n, 4, 4) or (4, 4), m) lies within ``box`` = (m, rad) of
+    ``T_start`` (translation norm, rotation angle of ``T_start⁻¹ · T``), else why not (mm, deg).
+
+    >>> outside_box(np.eye(4), se3.pose_from_mm_deg([30, 0, 0, 0, 0, 0]), (0.08, 1.0))
+    ''
+    >>> outside_box(np.eye(4), se3.pose_from_mm_deg([90, 0, 0, 0, 0, 0]), (0.08, 1.0))[:30]
+    'the move reaches 90.0 mm, 0.0°'
+    """
+    P = np.asarray(poses, float).reshape(-1, 4, 4)
+    Ti = se3.inv(np.asarray(T_start, float))
+    worst_t = worst_r = 0.0
+    for T in P:
+        v = se3.vector_from_pose(Ti @ T)
+        worst_t, worst_r = max(worst_t, float(np.linalg.norm(v[:3]))), max(worst_r, float(np.linalg.norm(v[3:])))
+    if worst_t <= box[0] and worst_r <= box[1]:
+        return ""
+    return (f"the move reaches {worst_t * 1e3:.1f} mm, {np.rad2deg(worst_r):.1f}° from the start pose, outside the "
+            f"safety box ({box[0] * 1e3:g} mm, {np.rad2deg(box[1]):g}°); the probe was not moved there")
 
 
 def pose_servo(T_start, T_goal, config: GlobalConfig | None = None) -> tuple[np.ndarray, float, bool]:
@@ -168,8 +196,11 @@ def global_stage(volume: Volume, prior: Volume | SliceRegistration, T_start, des
     compute = time.perf_counter() - t0
     move = se3.inv(cur.pose) @ T_prior_des
     goal = T_start @ move
-    path, t_move, ok = pose_servo(T_start, goal, cfg)
-    return GlobalResult(path[-1], goal, move, cur, des, path, t_move, ok, compute)
+    path, t_move, ok = pose_servo(T_start, goal, cfg)   # planned, then checked against the box
+    refused = outside_box(T_start, path, cfg.box) or outside_box(T_start, goal, cfg.box)
+    if refused:
+        path, t_move, ok = T_start[None].copy(), 0.0, False
+    return GlobalResult(path[-1], goal, move, cur, des, path, t_move, ok, compute, refused)
 
 
 def positioning_from(pose, T_desired, base=None, **changes):
@@ -264,14 +295,17 @@ def bounded_search(volume: Volume, T_start, desired_image, probe: Probe2D | None
     return SearchResult(P[k], float(S[k]), P, S, t)
 
 
-def _other_candidates(volume, reg, r: GlobalResult, T_start, img0, want, probe, threshold, floor) -> dict:
+def _other_candidates(volume, reg, r: GlobalResult, T_start, img0, want, probe, threshold, floor,
+                      config: GlobalConfig | None = None) -> dict:
     """After a discarded move: refine from each other coarse candidate of the current image's
     registration (skipping those that refine to the pose already tried, within 2 mm / 2°), move
     there under pose control and check the image reached (masked NCC above ``threshold``); the
     first that passes is kept. When none does, the best one is kept if its NCC is above
     ``floor`` (the start's NCC plus a margin: clearly nearer the desired view than the start),
     after a move back to it. Returns {pose (or None), ncc, motion_time (s, moves made including
-    the returns of the discarded ones), tried (per candidate: hand-over pose, NCC)}."""
+    the returns of the discarded ones), tried (per candidate: hand-over pose, NCC; or the pose
+    not moved to, outside ``config.box``, and why)}."""
+    cfg = config or GlobalConfig()
     T_prior_des = r.desired.pose if r.desired is not None else None
     tried, t, seen, best = [], 0.0, [r.current.pose], (-np.inf, None, 0.0)
     for c in r.current.candidates:
@@ -279,7 +313,13 @@ def _other_candidates(volume, reg, r: GlobalResult, T_start, img0, want, probe, 
         if any(_close(alt.pose, q) for q in seen) or T_prior_des is None:
             continue
         seen.append(alt.pose)
-        path, t_move, _ = pose_servo(T_start, T_start @ se3.inv(alt.pose) @ T_prior_des)
+        goal = T_start @ se3.inv(alt.pose) @ T_prior_des
+        path, t_move, _ = pose_servo(T_start, goal, cfg)
+        refused = outside_box(T_start, path, cfg.box) or outside_box(T_start, goal, cfg.box)
+        if refused:
+            tried.append({"pose_mm_deg": [round(float(x), 3) for x in se3.mm_deg_from_pose(goal)],
+                          "score": round(alt.score, 4), "refused": refused})
+            continue
         ncc = float(batch_ncc(_image(volume, path[-1], probe)[None], want, want > 0)[0])
         tried.append({"pose_mm_deg": [round(float(x), 3) for x in se3.mm_deg_from_pose(path[-1])],
                       "ncc": round(ncc, 4), "score": round(alt.score, 4)})
@@ -299,7 +339,7 @@ def _close(A, B, mm: float = 2.0, deg: float = 2.0) -> bool:
 
 
 def global_start(volume: Volume, config, prior: Volume | None = None, search: bool = False, min_ncc: float = 0.2,
-                 min_gain: float = 0.1):
+                 min_gain: float = 0.1, stage_config: GlobalConfig | None = None):
     """The far-start front end of a positioning task: from the start of ``config`` (a
     :class:`~sonoservo.tasks.positioning.PositioningConfig`: its desired pose and initial
     error), the global stage with ``prior`` (a prior Volume of the region) or the
@@ -310,7 +350,9 @@ def global_start(volume: Volume, config, prior: Volume | None = None, search: bo
     other coarse candidates are refined and tried in turn, each checked the same way
     (``alternatives``); when none passes, the best of them is kept if its NCC exceeds the start's
     by ``min_gain``, else the law starts from the start pose (``kept`` False).
-    ``motion_time_s`` counts every move made, the returns of discarded ones included. Returns (config, summary dict in mm, deg, s). The desired image is the one the probe sees at the desired pose; the stage needs the
+    ``motion_time_s`` counts every move made, the returns of discarded ones included. No pose
+    outside ``stage_config.box`` (:class:`GlobalConfig`; default: the box of 80 mm / 60° about
+    the start) is moved to: such a move is reported (``refused``) and treated as discarded. Returns (config, summary dict in mm, deg, s). The desired image is the one the probe sees at the desired pose; the stage needs the
     2-D probe and the free-flying carrier (its pose servo moves a free probe).
 
     >>> from sonoservo.imaging.phantom import default_phantom
@@ -326,6 +368,7 @@ def global_start(volume: Volume, config, prior: Volume | None = None, search: bo
     if config.probe != "2d" or config.robot != "free":
         raise ValueError(f"the global stage needs the 2d probe and the free carrier, got probe {config.probe!r} "
                          f"and robot {config.robot!r}")
+    gcfg = stage_config or GlobalConfig()
     probe = config.make_probe()
     T_des = se3.pose_from_vector(np.asarray(config.desired_pose, float))
     T_start = T_des @ se3.pose_from_vector(np.asarray(config.initial_error, float))
@@ -333,14 +376,17 @@ def global_start(volume: Volume, config, prior: Volume | None = None, search: bo
     img0 = _image(volume, T_start, probe)
     ncc0 = float(batch_ncc(img0[None], want, want > 0)[0])
     if prior is not None:
-        reg = prior if isinstance(prior, SliceRegistration) else SliceRegistration(prior, GlobalConfig().registration)
-        r = global_stage(volume, reg, T_start, want, probe)
+        reg = prior if isinstance(prior, SliceRegistration) else SliceRegistration(prior, gcfg.registration)
+        r = global_stage(volume, reg, T_start, want, probe, gcfg)
         pose, info = r.pose, {"stage": "prior volume", **r.summary()}
     else:
         s = bounded_search(volume, T_start, want, probe)
         pose, info = s.pose, {"stage": "search", "pose_mm_deg": [round(float(x), 4) for x in se3.mm_deg_from_pose(s.pose)],
                               "score": round(s.score, 4), "images": int(len(s.scores)),
                               "motion_time_s": round(s.motion_time, 3)}
+        refused = outside_box(T_start, s.pose, gcfg.box)   # the search's limits may exceed a smaller box
+        if refused:
+            pose, info["refused"] = T_start, refused
     # the check the stage cannot do itself: does the image reached look more like the desired one
     # than the start image did (masked NCC)? If not (a wrong registration), back to the start
     ncc = float(batch_ncc(_image(volume, pose, probe)[None], want, want > 0)[0])
@@ -350,7 +396,7 @@ def global_start(volume: Volume, config, prior: Volume | None = None, search: bo
         # the move is undone (there and back), then the other coarse candidates of the registration
         # are tried in turn, each refined and checked the same way (docs/GLOBAL.md §3)
         t_moved = 2.0 * r.motion_time
-        alt = _other_candidates(volume, reg, r, T_start, img0, want, probe, max(ncc0, min_ncc), ncc0 + min_gain)
+        alt = _other_candidates(volume, reg, r, T_start, img0, want, probe, max(ncc0, min_ncc), ncc0 + min_gain, gcfg)
         info["alternatives"] = alt["tried"]
         t_moved += alt["motion_time"]
         if alt["pose"] is not None:
