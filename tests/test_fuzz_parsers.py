@@ -171,7 +171,8 @@ def sin_specs(draw):
     for a in axes:
         units = _LEN if a.startswith("t") else _ANG
         unit = draw(st.sampled_from(sorted(units)))
-        x = draw(st.floats(min_value=0.01, max_value=100).map(lambda v: round(v, 3)))
+        top = {"deg": 180.0, "rad": 3.141}.get(unit, 100.0)    # a rotation beyond 180° is refused
+        x = draw(st.floats(min_value=0.01, max_value=top).map(lambda v: round(v, 3)))
         amp[AXES.index(a)] = x * units[unit]
         parts.append(f"{a}={x:g}{unit}")
     period = draw(st.floats(min_value=0.01, max_value=100).map(lambda v: round(v, 3)))

@@ -67,7 +67,8 @@ def test_the_step_spec_parses_composes_and_refuses_bad_input():
     jump = se3.inv(fig9.pose(5.0 - 1e-6)) @ fig9.pose(5.0)
     assert abs(jump[2, 3] - 0.02) < 1e-4 and abs(np.rad2deg(se3.log_pose(jump)[3]) - 10.0) < 1e-3
     for bad, word in (("step:tz=2mm", "missing at"), ("step:at=1s", "no non-zero"), ("step:tz=2,at=1s", "unit"),
-                      ("step:tz=2mm,at=1s,period=2s", "unknown key 'period'"), ("step:tz=2mm,at=-1s", "≥ 0")):
+                      ("step:tz=2mm,at=1s,period=2s", "unknown key 'period'"), ("step:tz=2mm,at=-1s", "≥ 0"),
+                      ("step:rx=400deg,at=1s", "more than 180°"), ("sin:ry=-3.2rad,period=5s", "more than 180°")):
         with pytest.raises(ValueError, match=word):
             parse_motion(bad)
     with pytest.raises(ValueError, match="after the end of the tracked time"):

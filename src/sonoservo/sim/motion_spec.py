@@ -72,7 +72,11 @@ def _axis_quantity(spec: str, key: str, val: str) -> float:
     """The value of an axis key (tx…tz: a length, rx…rz: an angle), in m or rad."""
     if AXES.index(key) < 3:
         return _quantity(spec, key, val, _LENGTH, "a translation")
-    return _quantity(spec, key, val, _ANGLE, "a rotation")
+    angle = _quantity(spec, key, val, _ANGLE, "a rotation")
+    if abs(angle) > np.pi:   # a pose turned by 400° is the pose turned by 40°: refused, not wrapped
+        raise ValueError(f"motion {spec!r}: {key}={val!r} is a rotation of more than 180° (the pose would wrap "
+                         f"round); expected |{key}| ≤ 180 deg")
+    return angle
 
 
 def _parse_step(spec: str, body: str) -> StepMotion:
