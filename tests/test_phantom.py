@@ -324,6 +324,8 @@ def test_default_phantom_is_cached(tmp_path, monkeypatch, small_kidney):
     v2 = default_phantom("small", seed=0)
     assert np.array_equal(v2.data, v1.data)
     assert np.allclose(v2.spacing, v1.spacing) and np.allclose(v2.origin, v1.origin)
+    # the same name whether generated or read back (result.json and messages name it, not the cache file)
+    assert v2.source == v1.source == "phantom:kidney:96x96x64:seed=0"
     with pytest.raises(ValueError, match="size"):
         default_phantom("huge")
 

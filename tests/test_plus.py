@@ -235,6 +235,8 @@ def test_reconstruction_input_errors():
         reconstruct_volume(seq, M, -1.0)
     with pytest.raises(SequenceError, match="max_voxels"):
         reconstruct_volume(seq, M, 1e-6)
+    with pytest.raises(SequenceError, match="at least 2 voxels on every axis; use a spacing ≤"):
+        reconstruct_volume(seq, M, 0.5)        # 500 mm voxels: one voxel per axis
     with pytest.raises(KeyError, match="ProbeToTracker"):
         reconstruct_volume(seq, M, 0.5e-3, "ProbeToTracker")
 

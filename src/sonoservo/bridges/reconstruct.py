@@ -213,9 +213,17 @@ def _grid(T_ref_img: np.ndarray, corners_px, sp: np.ndarray, max_voxels: float, 
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     shape_xyz = np.floor((hi - lo) / sp + 1e-9).astype(np.int64) + 1
     nvox = float(np.prod(shape_xyz))
+    ext = " × ".join(f"{x:.1f}" for x in (hi - lo) * 1e3)
+    at = f"{' × '.join(str(int(n)) for n in shape_xyz)} voxels at {' × '.join(f'{x:g}' for x in sp * 1e3)} mm"
     if nvox > max_voxels:
-        raise SequenceError(f"{src}: the sweep spans {(hi - lo) * 1e3} mm, {shape_xyz.tolist()} voxels at "
-                            f"{sp * 1e3} mm ({nvox:.3g} > max_voxels={max_voxels:.3g}); use a larger spacing")
+        raise SequenceError(f"{src}: the sweep spans {ext} mm, {at} ({nvox:.3g} > max_voxels={max_voxels:.3g}); "
+                            f"use a larger spacing")
+    if np.any(shape_xyz < 2):
+        thin = (hi - lo)[shape_xyz < 2] * 1e3
+        hint = (f"use a spacing ≤ {float(thin.min()):.3g} mm" if thin.min() > 0 else
+                "the frames do not span that axis (every image in one plane?)")
+        raise SequenceError(f"{src}: the sweep spans {ext} mm, {at}: a volume needs at least 2 voxels on every "
+                            f"axis; {hint}")
     nx, ny, nz = (int(s) for s in shape_xyz)
     return lo, (nx, ny, nz)
 

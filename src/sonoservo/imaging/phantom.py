@@ -462,7 +462,7 @@ def generate_phantom(config: PhantomConfig | None = None, keep_envelope: bool = 
     env *= np.float32(1.0 / scat.e_ref)
     grey = log_compress(env, cfg.dynamic_range_db, cfg.gain_db)
     tic = _tick(timings, "post", tic)
-    vol = _volume_from_grey(grey, cfg, f"phantom:{cfg.anatomy}:{nx}x{ny}x{nz}:seed={cfg.seed}")
+    vol = _volume_from_grey(grey, cfg, phantom_source(cfg))
     if progress is not None:
         progress(1.0)
     return PhantomResult(vol, labels, env if keep_envelope else None, cfg, time.perf_counter() - t0, timings)
@@ -480,6 +480,13 @@ def cache_dir() -> Path:
 def cache_path(config: PhantomConfig) -> Path:
     """Cache file of a config: ``cache_dir()/phantom-<key>.npz``."""
     return cache_dir() / f"phantom-{config.key()}.npz"
+
+
+def phantom_source(config: PhantomConfig) -> str:
+    """The ``Volume.source`` of the phantom of ``config``, generated or read from the cache alike
+    (``phantom:ANATOMY:NXxNYxNZ:seed=N``): what result.json and messages name."""
+    nx, ny, nz = (int(n) for n in config.shape)
+    return f"phantom:{config.anatomy}:{nx}x{ny}x{nz}:seed={config.seed}"
 
 
 def _volume_from_grey(grey: np.ndarray, config: PhantomConfig, source: str) -> Volume:
@@ -520,7 +527,7 @@ def cached_phantom(config: PhantomConfig, cache: bool = True, with_labels: bool 
                 grey = z["grey"]
                 labels = z["labels"] if with_labels else None
             if grey.shape == tuple(config.shape[::-1]):
-                vol = _volume_from_grey(grey, config, f"{path}")
+                vol = _volume_from_grey(grey, config, phantom_source(config))   # the same as generated
                 return (vol, labels) if with_labels else vol
         except Exception as exc:  # noqa: BLE001 - a corrupt or foreign file is regenerated
             warnings.warn(f"phantom cache {path} unreadable ({exc}); regenerating", RuntimeWarning,
