@@ -157,6 +157,12 @@ def test_bad_reacquire_settings_are_refused():
                      ({"box": (0.05, -1.0)}, "box"), ({"latency": -1.0}, "latency"), ({"prior": "x.mha"}, "prior")):
         with pytest.raises(ValueError, match=word):
             ReacquireConfig(**kw)
+    from sonoservo.tasks.global_stage import SearchConfig
+
+    for kw, word in (({"z_range": 1e6}, "≤ 100 mm"), ({"tilt_range": 7.0}, "≤ 90°"),
+                     ({"z_range": 0.1, "z_step": 1e-6}, "images"), ({"speed": (0.0, 1.0)}, "speed")):
+        with pytest.raises(ValueError, match=word):
+            SearchConfig(**kw)
     with pytest.raises(ValueError, match="robot 'viper'"):
         TrackingConfig(reacquire=ReacquireConfig(), robot="viper")
     with pytest.raises(ValueError, match="loss_correlation 0"):
@@ -180,7 +186,9 @@ def test_the_tracking_command_reacquires_and_records_the_lost_intervals(tmp_path
     for argv, word in ((["--search"], "--reacquire"), (["--reacquire", "--search", "--prior-volume", "p.mha"],
                                                        "choose one"),
                        (["--reacquire", "--reacquire-latency", "soon"], "--reacquire-latency"),
-                       (["--reacquire", "--reacquire-box", "0,10"], "--reacquire-box")):
+                       (["--reacquire", "--reacquire-box", "0,10"], "--reacquire-box"),
+                       (["--reacquire", "--search-range", "1e9,1"], "--search-range 1e9,1: the search's half-ranges"),
+                       (["--reacquire", "--search-range", "20,400"], "≤ 90°")):
         assert main(["tracking", *SMALL, "--out", str(tmp_path / "x"), "--overwrite", *argv]) == 2
         assert word in capsys.readouterr().err
 

@@ -157,7 +157,11 @@ def _reacquire_config(args):
     for name in ("max_reacquisitions", "reacquire_attempts"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')}: expected an integer ≥ 1, got {getattr(args, name)}")
-    return ReacquireConfig(prior=prior, search=SearchConfig(z_range=zr, tilt_range=tr, speed=speed),
+    try:
+        search = SearchConfig(z_range=zr, tilt_range=tr, speed=speed)
+    except ValueError as exc:
+        raise ValueError(f"--search-range {args.search_range}: {exc}") from None
+    return ReacquireConfig(prior=prior, search=search,
                            max_reacquisitions=args.max_reacquisitions, attempts=args.reacquire_attempts,
                            latency=latency, min_ncc=args.reacquire_min_ncc, max_speed=speed, box=box,
                            predict=args.reacquire_predict, registration_velocity=args.reacquire_predict != "none")

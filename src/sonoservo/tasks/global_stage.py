@@ -225,7 +225,15 @@ class SearchConfig:
     """The bounded search without a prior (SI units): an elevation sweep ``±z_range`` by
     ``z_step`` about the current pose, then tilts (θu_x, θu_y) ``±tilt_range`` by ``tilt_step``
     at the best elevation, then the sweep again at the best tilt; ``speed`` (m/s, rad/s) times
-    the motion. The limits are the safety box of the search."""
+    the motion. The limits are the safety box of the search: ``z_range`` ≤ 100 mm,
+    ``tilt_range`` ≤ 90°, at most :attr:`MAX_IMAGES` images in all.
+
+    >>> SearchConfig().n_images()
+    523
+    """
+
+    #: most images one search may take (its memory and time grow with them)
+    MAX_IMAGES = 20000
 
     z_range: float = 0.02
     z_step: float = 1e-3
@@ -237,6 +245,21 @@ class SearchConfig:
         for name in ("z_range", "z_step", "tilt_range", "tilt_step"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.z_range > 0.1 or self.tilt_range > np.pi / 2 + 1e-12:
+            raise ValueError(f"the search's half-ranges must be ≤ 100 mm and ≤ 90°, got {self.z_range * 1e3:g} mm, "
+                             f"{np.rad2deg(self.tilt_range):g}°")
+        v = np.asarray(self.speed, float)
+        if v.shape != (2,) or not np.all(np.isfinite(v)) or np.any(v <= 0):
+            raise ValueError(f"speed must be (m/s, rad/s) > 0, got {self.speed!r}")
+        if self.n_images() > self.MAX_IMAGES:
+            raise ValueError(f"the search would take {self.n_images()} images (at most {self.MAX_IMAGES}): "
+                             f"larger steps or smaller ranges")
+
+    def n_images(self) -> int:
+        """Images the search takes: the elevation sweep, the raster of tilts, the finer sweep."""
+        nz = int(np.floor(self.z_range / self.z_step + 1e-9))
+        na = int(np.floor(self.tilt_range / self.tilt_step + 1e-9))
+        return (2 * nz + 1) + (2 * na + 1) ** 2 + (2 * nz + 1)
 
 
 @dataclass
