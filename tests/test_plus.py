@@ -490,3 +490,18 @@ def test_every_plus_test_recording_reads_and_writes_back(name, tmp_path):
         np.testing.assert_array_equal(seq.frames[0], raw.frames[0][:, ::-1].T)
     for suffix in (".igs.mha", ".seq.nrrd"):
         _same(read_sequence(write_sequence(tmp_path / f"back{suffix}", seq)), seq)
+
+
+@needs_plus_test
+@pytest.mark.parametrize("name", ["SyntheticTrackerBuffer20.igs.mha", "ReferenceToRASCalibration.igs.mha",
+                                  "WaterTankBottomTranslationTrackerBuffer-trimmed.igs.mha"])
+def test_reconstruct_refuses_a_tracker_buffer_before_asking_for_a_calibration(name, tmp_path, capsys):
+    """Frames of 1 × 1 or 0 × 0 pixels are no image sweep: `reconstruct` says so (exit 2) even
+    with a --pixel-size, instead of asking for the ImageToProbe of a '0 × 0 pixels' image."""
+    from sonoservo.cli import main
+
+    for extra in ([], ["--pixel-size", "0.2"]):
+        assert main(["reconstruct", str(PLUS_TEST / name), "--out", str(tmp_path / "v.mha"), *extra]) == 2
+        err = capsys.readouterr().err
+        assert "a tracker buffer, not an image sweep" in err and "Traceback" not in err
+    assert not (tmp_path / "v.mha").exists()

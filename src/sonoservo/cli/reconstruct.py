@@ -70,9 +70,12 @@ def run(args) -> int:
     out = C.check_output_file(args.out, "--out", SUPPORTED_SUFFIXES)
     t0 = time.perf_counter()
     seq = read_sequence(args.sequence)
+    W, H = seq.image_size
+    if min(W, H) < 2:   # before the calibration: no calibration makes a volume of it
+        raise ValueError(f"{args.sequence}: its frames hold {W} × {H} pixels (a tracker buffer, not an image sweep): "
+                         f"nothing to reconstruct; record the sweep with the scanner's images")
     cal = _calibration(args, seq)
     if cal is None and seq.transforms and "ImageToProbe" not in seq.transforms:   # (none at all: the next error)
-        W, H = seq.image_size
         raise ValueError(f"{args.sequence}: the sequence holds no ImageToProbe transform (the pixel → probe "
                          f"calibration): give --image-to-probe M11,...,M44 (PLUS's ImageToProbe, mm per pixel, from "
                          f"the PLUS configuration file) or --pixel-size MM for the centred image frame of its "
