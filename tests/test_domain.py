@@ -169,8 +169,8 @@ def test_summary_table_and_heat_map(tmp_path):
     assert cells[(11.0, 22.0)]["n"] == 1
     assert (sm["runs"], sm["expected_runs"], sm["converged"], sm["diverged"]) == (7, 8, 3, 2)
     acc = sm["acceptance"]
-    assert acc["up_to_10mm_14deg"] == {"cells": 1, "n": 2, "converged": 2, "fraction": 1.0, "worst_cell_rate": 1.0,
-                                       "grid_reaches": True}
+    assert acc["up_to_10mm_14deg"] == {"cells": 1, "n": 2, "converged": 2, "start_outside": 0, "fraction": 1.0,
+                                       "worst_cell_rate": 1.0, "grid_reaches": True}
     assert acc["up_to_5mm_8deg"]["fraction"] == 1.0
     # up to 20 mm / 30°: all four cells, the worst at 0 %
     assert acc["up_to_20mm_30deg"]["cells"] == 4 and acc["up_to_20mm_30deg"]["worst_cell_rate"] == 0.0
@@ -455,3 +455,26 @@ def _limit_and_count():
 
     D.limit_numba_threads()
     return numba.get_num_threads()
+
+
+def test_a_start_outside_the_volume_is_not_run_and_not_counted(volume, tmp_path):
+    """A start whose ROI lies mostly outside the volume (40 mm of elevation in this 60 mm thick
+    volume) is classified start_outside: nothing runs (0 iterations), it is left out of the
+    cell's and the regions' rates and counted apart in the summary and the table."""
+    s = settings(translations_mm=(1.0, 40.0), rotations_deg=(2.0,))
+    out = tmp_path / "o"
+    sm = D.run_domain(s, volume, out, volume_id="synthetic", workers=0, progress=False, echo=None)
+    rows = {r["key"]: r for r in read_csv(out / "domain.csv")}
+    far, near = rows["t40-r2-0"], rows["t1-r2-0"]
+    assert far["outcome"] == "start_outside" and far["iterations"] == "0" and far["reason"] == "roi_out_of_volume"
+    assert near["outcome"] == "converged"
+    cell = {c["t_mm"]: c for c in sm["cells"]}
+    assert cell[40.0]["n"] == 0 and cell[40.0]["runs"] == 1 and cell[40.0]["rate"] is None
+    assert sm["start_outside"] == 1 and sm["runs"] == 2
+    a = sm["acceptance"]["up_to_30mm_30deg"]          # the 40 mm cell lies beyond it: only the 1 mm run
+    assert a["fraction"] == 1.0 and a["n"] == 1
+    table = D.format_table(sm)
+    assert "1 started outside the volume, not counted" in table and "40 mm × 2°: 1 of 1" in table
+    # the rows read back (resume) with the new outcome
+    sm2 = D.run_domain(s, volume, out, volume_id="synthetic", workers=0, progress=False, echo=None, plot=False)
+    assert sm2["this_call"]["runs"] == 0 and sm2["start_outside"] == 1

@@ -29,7 +29,11 @@ Classification (thresholds ``converged_mm``, ``converged_deg``; default 1 mm, 1�
     - *diverged*: the run stopped as diverged / ROI out of the volume / singular
       interaction matrix, or it ended farther than it started, on the normalised
       distance d = √((‖t‖/converged_mm)² + (‖θu‖/converged_deg)²);
-    - *local_minimum*: otherwise (it stalled or ran out of iterations somewhere else).
+    - *local_minimum*: otherwise (it stalled or ran out of iterations somewhere else);
+    - *start_outside*: more of the start image's ROI than the run's ``max_outside`` (25 %) lies
+      outside the volume (a start no probe on a patient has: a real volume's extent, a thin
+      reconstructed sweep): nothing is run, and the run is left out of every rate (the table
+      and summary.json count these starts apart).
 
 Time to converge
     The first time (s, iteration × period) after which the pose error stays within the
@@ -106,7 +110,7 @@ from sonoservo.studies.common import (  # noqa: F401 (re-exported)
     default_workers,
     local_cluster,
 )
-from sonoservo.studies.domain_global import GLOBAL_STAGES, check_global_stage, run_stage
+from sonoservo.studies.domain_global import GLOBAL_STAGES, check_global_stage, empty_stage_row, run_stage
 from sonoservo.studies.domain_plot import ACCEPTANCE_REGIONS, format_table, plot_domain, summarize  # noqa: F401
 from sonoservo.studies.domain_store import (  # noqa: F401 (re-exported)
     _AX,
@@ -117,7 +121,7 @@ from sonoservo.studies.domain_store import (  # noqa: F401 (re-exported)
     SettingsMismatch,
     volume_fingerprint,
 )
-from sonoservo.tasks.positioning import PositioningConfig, TaskResult, run_positioning
+from sonoservo.tasks.positioning import PositioningConfig, TaskResult, run_positioning, start_image_pose
 from sonoservo.tasks.results import json_default, write_json
 
 
@@ -350,21 +354,27 @@ def run_one(spec: RunSpec, settings: DomainSettings, volume: Volume, volume_id: 
     c0 = time.thread_time()
     cfg = run_config(settings, spec)
     sensor = _sensor_for(volume, volume_id, cfg)
-    cfg, stage = run_stage(volume, cfg, settings.global_stage, prior, settings.prior_id)
-    res: TaskResult = run_positioning(volume, cfg, sensor=sensor)
     e0 = spec.initial_error_mm_deg
-    ef = np.asarray(res.final_pose_error, float)
     cm, cd = settings.converged_mm, settings.converged_deg
-    outcome = classify(res.reason, e0, ef, cm, cd)
-    ttc = (time_to_converge(res.time_s, res.pose_errors, ef, cm, cd)
-           if outcome == "converged" else float("nan"))
-    if settings.global_stage != "none" and np.isfinite(ttc):
-        ttc += stage["stage_time_s"]
+    if sensor.observe(start_image_pose(cfg), gradient=False).outside > cfg.stop.max_outside:
+        # the start image is mostly outside the volume: no start a probe on a patient can have,
+        # so neither the global stage nor the law is run, and the run is not counted (start_outside)
+        outcome, reason, iterations, ttc, ef = "start_outside", StopReason.ROI_OUT_OF_VOLUME.value, 0, float("nan"), e0
+        stage = empty_stage_row()
+    else:
+        cfg, stage = run_stage(volume, cfg, settings.global_stage, prior, settings.prior_id)
+        res: TaskResult = run_positioning(volume, cfg, sensor=sensor)
+        ef = np.asarray(res.final_pose_error, float)
+        outcome = classify(res.reason, e0, ef, cm, cd)
+        reason, iterations = res.reason.value, int(res.iterations)
+        ttc = (time_to_converge(res.time_s, res.pose_errors, ef, cm, cd)
+               if outcome == "converged" else float("nan"))
+        if settings.global_stage != "none" and np.isfinite(ttc):
+            ttc += stage["stage_time_s"]
     row = {"key": spec.key, "t_mm": spec.t_mm, "r_deg": spec.r_deg, "trial": spec.trial,
            "signs": _sign_str(spec.signs), "calib_signs": _sign_str(spec.calib_signs)}
     row.update({f"e0_{a}": float(x) for a, x in zip(_AX, e0)})
-    row.update({"outcome": outcome, "reason": res.reason.value, "iterations": int(res.iterations),
-                "time_to_converge_s": ttc})
+    row.update({"outcome": outcome, "reason": reason, "iterations": iterations, "time_to_converge_s": ttc})
     row.update({f"ef_{a}": float(x) for a, x in zip(_AX, ef)})
     row.update(stage)
     row["wall_s"] = time.perf_counter() - t0

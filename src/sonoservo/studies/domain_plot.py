@@ -27,7 +27,9 @@ def format_table(summary: dict) -> str:
     lines = [(f"convergence domain: probe {summary['probe']}, gradient {summary['gradient']}, "
               f"{summary['runs']}/{summary['expected_runs']} runs "
               f"({summary['converged']} converged, {summary['local_minimum']} local minimum, "
-              f"{summary['diverged']} diverged)"),
+              f"{summary['diverged']} diverged"
+              + (f", {summary['start_outside']} started outside the volume, not counted"
+                 if summary.get("start_outside") else "") + ")"),
              ("cell: converged % (mean time to converge s); rows: rotation per axis (deg), "
               "columns: translation per axis (mm)"),
              "r\\t".rjust(6) + "".join(f"{t:g}".rjust(w) for t in ts)]
@@ -41,12 +43,18 @@ def format_table(summary: dict) -> str:
             tm = f"({c['mean_time_s']:.1f})" if c["mean_time_s"] is not None else "(-)"
             s += f"{100 * c['rate']:.0f}% {tm}".rjust(w)
         lines.append(s)
+    outside = [c for c in summary["cells"] if c.get("start_outside")]
+    if outside:
+        lines.append("starts outside the volume (more of the start's ROI outside than the run's limit; not "
+                     "counted): " + ", ".join(f"{c['t_mm']:g} mm × {c['r_deg']:g}°: {c['start_outside']} of "
+                                              f"{c['runs']}" for c in outside))
     for name, a in summary["acceptance"].items():
         fr = "n/a" if a["fraction"] is None else f"{100 * a['fraction']:.1f} %"
         short = ("" if a.get("grid_reaches", True) or not a["n"] else
                  f"; the grid stops at {max(ts):g} mm / {max(rs):g} deg, short of this region")
+        out = f", {a['start_outside']} starts outside not counted" if a.get("start_outside") else ""
         lines.append(f"converged {name.replace('_', ' ')}: {fr} ({a['converged']}/{a['n']} runs, "
-                     f"{a['cells']} cells{short})")
+                     f"{a['cells']} cells{out}{short})")
     return "\n".join(lines)
 
 
@@ -127,8 +135,9 @@ def summarize(rows: list[dict], settings: DomainSettings) -> dict:
             c = {o: sum(1 for r in rs if r["outcome"] == o) for o in OUTCOMES}
             tt = [r["time_to_converge_s"] for r in rs
                   if r["outcome"] == "converged" and np.isfinite(r["time_to_converge_s"])]
-            cells.append({"t_mm": t, "r_deg": rd, "n": len(rs), **c,
-                          "rate": c["converged"] / len(rs) if rs else None,
+            n = len(rs) - c["start_outside"]   # the runs counted: starts inside the volume
+            cells.append({"t_mm": t, "r_deg": rd, "n": n, "runs": len(rs), **c,
+                          "rate": c["converged"] / n if n else None,
                           "mean_time_s": float(np.mean(tt)) if tt else None,
                           "max_time_s": float(np.max(tt)) if tt else None,
                           "mean_wall_s": float(np.mean([r["wall_s"] for r in rs])) if rs else None})
@@ -141,12 +150,13 @@ def summarize(rows: list[dict], settings: DomainSettings) -> dict:
         k = sum(c["converged"] for c in sel)
         rates = [c["rate"] for c in sel if c["n"]]
         acc[f"up_to_{tm:g}mm_{rm:g}deg"] = {"cells": len(sel), "n": n, "converged": k,
+                                              "start_outside": sum(c["start_outside"] for c in sel),
                                               "fraction": k / n if n else None,
                                               "worst_cell_rate": min(rates) if rates else None,
                                               # False: the grid stops short of this region's corner,
                                               # so its figure covers a smaller region
                                               "grid_reaches": bool(t_top >= tm - 1e-9 and r_top >= rm - 1e-9)}
-    n = sum(c["n"] for c in cells)
+    n = sum(c["runs"] for c in cells)
     walls = [r["wall_s"] for r in rows]
     ttc = [r["time_to_converge_s"] for r in rows if r["outcome"] == "converged"
            and np.isfinite(r["time_to_converge_s"])]
@@ -166,6 +176,7 @@ def summarize(rows: list[dict], settings: DomainSettings) -> dict:
         "converged": sum(c["converged"] for c in cells),
         "local_minimum": sum(c["local_minimum"] for c in cells),
         "diverged": sum(c["diverged"] for c in cells),
+        "start_outside": sum(c["start_outside"] for c in cells),
         "mean_wall_s_per_run": float(np.mean(walls)) if walls else None,
         "mean_cpu_s_per_run": float(np.mean([r["cpu_s"] for r in rows])) if rows else None,
         "time_to_converge_s": ({"median": float(np.median(ttc)), "p90": float(np.percentile(ttc, 90)),

@@ -33,7 +33,7 @@ CSV_COLUMNS = (["key", "t_mm", "r_deg", "trial", "signs", "calib_signs"]
 
 
 #: the classes of a run (the classification is in :mod:`.domain`)
-OUTCOMES = ("converged", "local_minimum", "diverged")
+OUTCOMES = ("converged", "local_minimum", "diverged", "start_outside")
 
 
 class SettingsMismatch(ValueError):

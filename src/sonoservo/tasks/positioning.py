@@ -33,7 +33,7 @@ from sonoservo.sim.contact import Contact, roi_shift
 from sonoservo.tasks.results import TRACE_COLUMNS, TRACE_GROUPS, TaskResult
 from sonoservo.tasks.trace import Trace
 
-__all__ = ["SetupConfig", "PositioningConfig", "TaskResult", "run_positioning", "TRACE_COLUMNS", "FIG6_START",
+__all__ = ["SetupConfig", "PositioningConfig", "TaskResult", "run_positioning", "start_image_pose", "TRACE_COLUMNS", "FIG6_START",
            "FIG8_START"]
 
 #: the paper's Fig. 6 initial error (mm, deg)
@@ -245,6 +245,20 @@ def _record(trace, k, cmd, err, dt, dt_it):
     trace[k, "iteration_ms"] = dt_it * 1e3
     trace[k, "compensated_error"] = cmd.compensated_error
     trace[k, "usable"] = cmd.usable
+
+
+def start_image_pose(config: PositioningConfig) -> np.ndarray:
+    """(4, 4) the true image pose at the start of ``config``'s run (F_v, m): the end effector at
+    ``T_ee_des · exp(initial_error)`` seen through the calibration error, as
+    :func:`run_positioning` starts it.
+
+    >>> cfg = PositioningConfig.from_mm_deg(initial_error=(5, 0, 0, 0, 0, 0))
+    >>> np.round(start_image_pose(cfg)[:3, 3] * 1e3, 6).tolist()
+    [5.0, 0.0, 0.0]
+    """
+    calib = CalibrationError(tuple(config.calibration_error))
+    T_ee_des = calib.ee_pose(se3.pose_from_vector(np.asarray(config.desired_pose)))
+    return calib.true_image_pose(T_ee_des @ se3.pose_from_vector(np.asarray(config.initial_error)))
 
 
 def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | None = None,
