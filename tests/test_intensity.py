@@ -21,14 +21,15 @@ def _vol(data):
 
 def test_auto_maps_what_is_off_the_scale_and_keeps_what_is_on_it():
     ramp = np.linspace(0.0, 1.0, 512)
-    for data, lo, hi in ((ramp, 0.0, 1.0), (ramp * 20000 - 5000, -5000.0, 15000.0), (ramp * 60 - 60, -60.0, 0.0),
+    for data, lo, hi in ((ramp, 0.0, 1.0), (ramp * 260 - 3, -3.0, 257.0), (ramp * 20000 - 5000, -5000.0, 15000.0), (ramp * 60 - 60, -60.0, 0.0),
                          (ramp * 10 + 100, 100.0, 110.0)):
         g = to_grey_levels(_vol(data))
         assert g.intensity_map["from"] == [pytest.approx(lo), pytest.approx(hi)] and g.intensity_map["mode"] == "auto"
         assert float(g.data.min()) == pytest.approx(0.0, abs=1e-3) and float(g.data.max()) == pytest.approx(255.0)
         # linear: the order and the relative spacing of the values are kept
         assert np.allclose(np.diff(g.data.ravel()), np.diff(g.data.ravel())[0], rtol=1e-3)
-    for data in (ramp * 200, ramp * 255, np.full(512, 7.0)):       # on the scale, or constant: kept
+    # on the scale (a reconstruction's −5e-15 and 255.3 from rounding included), or constant: kept
+    for data in (ramp * 200, ramp * 255, np.full(512, 7.0), ramp * 250.5 - 4.66e-15, ramp * 255.3):
         v = _vol(data)
         assert to_grey_levels(v) is v and v.intensity_map is None
     v = _vol(ramp)

@@ -25,12 +25,15 @@ import math
 
 import numpy as np
 
-__all__ = ["AUTO_MIN_SPAN", "GREY_MAX", "GreyMap", "describe", "parse_intensity_range", "to_grey_levels"]
+__all__ = ["AUTO_MIN_SPAN", "AUTO_TOLERANCE", "GREY_MAX", "GreyMap", "describe", "parse_intensity_range", "to_grey_levels"]
 
 #: the top of the grey-level scale
 GREY_MAX = 255.0
 #: ``auto`` keeps a volume whose values lie in [0, 255] and span at least this many grey levels
 AUTO_MIN_SPAN = 16.0
+#: ``auto`` counts values within this many grey levels beyond [0, 255] as on the scale: a
+#: reconstruction's interpolation leaves −5e-15 or 255.3 behind, no other scale
+AUTO_TOLERANCE = 1.0
 
 
 def parse_intensity_range(text) -> str | tuple[float, float]:
@@ -63,7 +66,7 @@ def parse_intensity_range(text) -> str | tuple[float, float]:
 def to_grey_levels(volume, mode="auto"):
     """The volume with its intensities on the 0–255 grey-level scale.
 
-    mode : ``"auto"`` (keep a volume whose values lie in [0, 255] and span ≥ AUTO_MIN_SPAN grey
+    mode : ``"auto"`` (keep a volume whose values lie in [0, 255] (± AUTO_TOLERANCE) and span ≥ AUTO_MIN_SPAN grey
         levels; map any other linearly from [min, max] onto [0, 255]; a constant volume is
         kept, for the texture check to refuse), ``"none"`` (keep), or (lo, hi): map lo → 0 and
         hi → 255 linearly (values outside stay outside [0, 255]: not clipped, counted in
@@ -113,7 +116,7 @@ def _range_of(values, mode) -> tuple[float, float] | None:
         return None
     if mode == "auto":
         lo, hi = float(np.min(values)), float(np.max(values))
-        if hi <= lo or (lo >= 0.0 and hi <= GREY_MAX and hi - lo >= AUTO_MIN_SPAN):
+        if hi <= lo or (lo >= -AUTO_TOLERANCE and hi <= GREY_MAX + AUTO_TOLERANCE and hi - lo >= AUTO_MIN_SPAN):
             return None
         return lo, hi
     return mode
