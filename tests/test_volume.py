@@ -72,6 +72,9 @@ def test_bad_inputs_name_the_problem(tmp_path):
         Volume(d, (1e-3, 1e-3, 1e-3))
     with pytest.raises(VolumeError, match="pixel type"):
         Volume(np.zeros((4, 4, 4), np.complex64), (1e-3, 1e-3, 1e-3))
+    # finite doubles beyond float32 (the volume's type) would turn into inf: refused, named
+    with pytest.raises(VolumeError, match="exceed the float32 range"):
+        Volume(np.full((4, 4, 4), 1e300), (1e-3, 1e-3, 1e-3))
 
 
 _MHA = ("ObjectType = Image\nNDims = 3\nDimSize = 6 5 4\nElementType = MET_UCHAR\nElementSpacing = 0.5 0.5 0.5\n"
