@@ -330,3 +330,30 @@ def test_cli_reproduce_far_and_timing_options_are_checked(tmp_path, capsys):
     assert "--far" in capsys.readouterr().err
     assert cli.main(["reproduce", "--only", "timing", "--drop", "1.5", "--out", str(tmp_path / "b")]) == 2
     assert "--drop" in capsys.readouterr().err
+
+
+def test_cli_probe_options_reach_the_experiments(small, tmp_path, capsys):
+    """`reproduce --image-size … --roi-size …` sets the 2d and motorized probes (the matrix one
+    keeps the paper's); the far experiment on a volume the paper's probe does not fit fails with
+    the probe that fits, not with 'no start inside', and runs with that probe."""
+    from argparse import Namespace
+
+    from sonoservo.cli.reproduce import probe_overrides
+
+    none = dict.fromkeys(("image_size", "pixel_size", "roi_size", "alpha", "motor_offset", "block_size",
+                          "voxel_size"))
+    p = probe_overrides(Namespace(**{**none, "image_size": "90x90", "roi_size": "60x80"}))
+    assert set(p) == {"2d", "motorized"} and p["2d"] == Probe2D(width=90, height=90, roi_size=(60, 80))
+    assert p["motorized"].width == 90 and p["motorized"].roi_size == (60, 80)
+    assert set(probe_overrides(Namespace(**{**none, "block_size": "30x26x15"}))) == {"matrix"}
+    assert probe_overrides(Namespace(**none)) == {}
+    # the paper's probe on the small phantom: the far experiment names the probe that fits
+    s = RP.Setup(out=tmp_path / "a", quick=True, max_iter=5, workers=0, far=(3.0, 3.0))
+    r = RP.run_experiment("far", small, s, log=lambda *a: None)
+    assert "desired ROI is" in r["error"] and "--image-size" in r["error"] and "no start" not in r["error"]
+    vol = save_volume(small, tmp_path / "small.nrrd")
+    rc = cli.main(["reproduce", "--only", "fig6ef", "--quick", "--volume", str(vol), "--image-size", "90x90",
+                   "--roi-size", "60x80", "--workers", "0", "--out", str(tmp_path / "c")])
+    assert rc in (0, 1)   # a MISSES row is no failure; the experiment ran with the given probe
+    res = json.loads((tmp_path / "c" / "results.json").read_text())
+    assert res["failed"] == [] and "Traceback" not in capsys.readouterr().err

@@ -41,6 +41,7 @@ def register(sub):
     p.add_argument("--far", default="30,30", metavar="MM,DEG",
                    help="far experiment: per-axis bound of the random starts, mm and degrees "
                         "(default: %(default)s)")
+    C.add_probe_options(p)
     add_timing_options(p, "tracking", predict=False,
                        description="timing experiment: given, these replace its default conditions (100 ms "
                                    "latency; 10 Hz images with 20 % dropped) by one; each case runs without "
@@ -72,11 +73,12 @@ def run(args) -> int:
     if not (far[0] > 0 and 0 < far[1] < 90):
         raise ValueError(f"--far: expected MM > 0 and DEG in (0, 90), got {args.far!r}")
     timing = timing_kwargs(args)["timing"]
+    probes = probe_overrides(args)
     # one run per folder: report.md, results.json and the experiments' sub-folders are ours; made
     # once the options and the volume are read (a refused call leaves an earlier run as it was)
     out = C.run_dir(args.out, args.overwrite, names=("report.md", "results.json", *EXPERIMENTS))
     setup = Setup(out=out, quick=args.quick, workers=args.workers, scheduler=args.scheduler, volume_id=vid,
-                  progress=(not args.quiet) and sys.stderr.isatty(), timing=timing, far=tuple(far))
+                  progress=(not args.quiet) and sys.stderr.isatty(), timing=timing, far=tuple(far), probes=probes)
     res = run_reproduce(volume, setup, only=names)
     rows = [r for n in res["order"] for r in res["experiments"][n].get("rows", [])]
     print()
@@ -90,4 +92,24 @@ def run(args) -> int:
     return EXIT_OK
 
 
-__all__ = ["register", "run"]
+#: the probe options each probe kind of the experiments takes (the 2-D image options set the
+#: motorized probe's frames too)
+_KIND_OPTIONS = {"2d": ("image_size", "pixel_size", "roi_size"),
+                 "motorized": ("image_size", "pixel_size", "roi_size", "alpha", "motor_offset"),
+                 "matrix": ("block_size", "voxel_size")}
+
+
+def probe_overrides(args) -> dict:
+    """{kind: probe geometry} of the probe options (``Setup.probes``): each kind whose options are
+    given gets them, the others keep the paper's probes (e.g. ``--image-size 112x112 --roi-size
+    45x67`` for the 2d and motorized probes of a small real volume)."""
+    from argparse import Namespace
+
+    out = {}
+    for kind, keys in _KIND_OPTIONS.items():
+        if any(getattr(args, k, None) is not None for k in keys):
+            out[kind] = C.probe_from_args(Namespace(**{k: getattr(args, k, None) for k in keys}), kind)
+    return out
+
+
+__all__ = ["probe_overrides", "register", "run"]

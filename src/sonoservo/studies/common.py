@@ -124,8 +124,8 @@ class Setup:
     out : output folder (each experiment writes under ``out/<name>/``).
     quick : the quick mode (smaller Fig. 7 grid, fewer tracking variants, shorter runs).
     probes : probe geometry per kind ('2d', 'motorized', 'matrix') replacing the paper's
-        (tests use small probes on the small phantom); Fig. 7 always uses the default
-        geometry (the domain study has no probe option).
+        (tests use small probes on the small phantom; `reproduce --image-size …` a probe that
+        fits a real volume); Fig. 7 uses the 2d one.
     max_iter : a cap on the iterations of every positioning run (None: the mode's).
     duration : a cap on the duration (s) of every tracking run (None: the mode's).
     grid : Fig. 7 ((translations mm), (rotations deg), trials) instead of the mode's.

@@ -135,6 +135,9 @@ def far(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=print)
     probe = setup.probe("2d")
     sensor = pool.get(probe, fc)
     T_des = np.eye(4)
+    msg = sensor.desired_error(sensor.observe(T_des, gradient=False).outside, T_des)
+    if msg:   # the probe does not fit at the desired pose: say so, not that no start fits
+        raise ValueError(msg)
     starts = _inside_starts(sensor, n, setup.far, T_des)
     if not starts:
         raise ValueError(f"no start within ±{setup.far[0]:g} mm / ±{setup.far[1]:g}° keeps the ROI inside "

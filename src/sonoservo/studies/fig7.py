@@ -38,7 +38,8 @@ def fig7(volume: Volume, setup: Setup, pool: SensorPool | None = None, log=print
     for g in ("filters", "online"):
         base = PositioningConfig(probe="2d", features=FeatureConfig(gradient=g), control=ControlConfig(gain=1.0),
                                  stop=StopConfig(max_iter=max_iter), period=period, intensity_noise=3.0,
-                                 pose_noise=(3e-3, float(np.deg2rad(1.0))), calibration_error=cal)
+                                 pose_noise=(3e-3, float(np.deg2rad(1.0))), calibration_error=cal,
+                                 probe_model=setup.probes.get("2d"))   # None: the paper's probe
         st = D.DomainSettings(base=base, translations_mm=ts, rotations_deg=rs, trials=trials, seed=0)
         out = setup.folder(f"fig7/{g}")
         s = D.run_domain(st, volume, out, volume_id=setup.volume_id, scheduler=setup.scheduler,
