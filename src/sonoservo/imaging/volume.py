@@ -78,7 +78,7 @@ class Volume:
             n = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
             raise VolumeError(f"{src}: {n} non-finite voxel(s) (NaN or inf)")
         big = float(np.max(np.abs(arr))) if arr.dtype == np.float64 and arr.size else 0.0
-        if big > np.finfo(np.float32).max:   # kept in float32: these would become inf
+        if big > float(np.finfo(np.float32).max):   # kept in float32: these would become inf
             raise VolumeError(f"{src}: voxel values up to {big:.3g} exceed the float32 range (±3.4e38) the volume is "
                               f"kept in; store it on a smaller scale")
         self.data = np.ascontiguousarray(arr, dtype=np.float32)
