@@ -403,6 +403,18 @@ def test_domain_global_to_local_with_the_search(tmp_path):
         assert float(row["time_to_converge_s"]) > float(row["stage_time_s"])
     g = sm["global_stage"]
     assert g["stage"] == "search" and g["runs"] == 1 and g["motion_time_s"]["median"] > 0
+    # a safety box smaller than the search's best move: the move is not made, the law starts
+    # where the probe was (hand-over = start); the box is a setting a resume checks
+    sb = dataclasses.replace(s, global_box=(1e-4, np.deg2rad(0.01)))
+    assert sb.study_dict()["global_box"] == [1e-4, pytest.approx(np.deg2rad(0.01))]
+    assert "global_box" not in s.study_dict()
+    D.run_domain(sb, vol, tmp_path / "b", volume_id="small", workers=0, progress=False, echo=None, plot=False)
+    [rb] = read_csv(tmp_path / "b" / "domain.csv")
+    assert rb["stage_kept"] == "no"
+    assert np.allclose([float(rb["handover_mm"]), float(rb["handover_deg"])],
+                       [np.linalg.norm(e0[:3]), np.linalg.norm(e0[3:])], atol=1e-3)
+    with pytest.raises(ValueError, match="global_box"):
+        D.DomainSettings(base=base, global_box=(0.05, 1.0))   # no stage to bound
     # the law alone: empty stage fields, no stage summary
     s0 = D.DomainSettings(base=base, translations_mm=(0.5,), rotations_deg=(5.0,), trials=1)
     sm0 = D.run_domain(s0, vol, tmp_path / "l", volume_id="small", workers=0, progress=False, echo=None, plot=False)
@@ -418,6 +430,10 @@ def test_domain_cli_global_stage_options(tmp_path, capsys):
     assert "--probe 2d" in capsys.readouterr().err
     assert cli.main(["domain", "--prior-volume", str(tmp_path / "missing.mha"), "--out", str(tmp_path / "c")]) == 2
     assert "missing.mha" in capsys.readouterr().err
+    assert cli.main(["domain", "--global-box", "30,20", "--out", str(tmp_path / "d")]) == 2
+    assert "--global-box bounds the global stage" in capsys.readouterr().err
+    assert cli.main(["domain", "--search", "--global-box", "-1,20", "--out", str(tmp_path / "e")]) == 2
+    assert "--global-box: expected two values > 0" in capsys.readouterr().err
 
 
 def _compile_after_pool_launch():

@@ -31,7 +31,8 @@ from sonoservo.cli._parse import (  # noqa: F401  (the value syntax, re-exported
 from sonoservo.cli._features import (  # noqa: F401  (the feature options, re-exported)
     DEFAULT_GRADIENT, ONLINE_RULES, add_feature_options, feature_config, inapplicable_options)
 from sonoservo.cli._volume import add_volume_options, grey_volume, load_volume_arg  # noqa: F401 (re-exported)
-from sonoservo.cli._prior import global_stage_prior, load_prior  # noqa: F401  (the global stage's prior, re-exported)
+from sonoservo.cli._prior import (  # noqa: F401  (the global stage's prior and box, re-exported)
+    add_global_box_option, global_box, global_stage_prior, load_prior)
 
 
 def add_control_options(p, gain=1.0, max_iter=2000, period=0.04, matrix_choices=("current", "desired", "mean")):

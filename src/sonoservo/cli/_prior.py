@@ -5,6 +5,7 @@ Re-exported by :mod:`sonoservo.cli._common`.
 
 from __future__ import annotations
 
+from sonoservo.cli._parse import mm_deg_pair
 from sonoservo.cli._volume import grey_volume
 
 
@@ -34,3 +35,21 @@ def load_prior(path):
     prior = grey_volume(load_volume(path))   # its own range: a sweep's reconstruction need not share the volume's
     check_prior_texture(prior)
     return prior
+
+
+def add_global_box_option(g):
+    """``--global-box MM,DEG`` on the global stage's argument group."""
+    g.add_argument("--global-box", default=None, metavar="MM,DEG",
+                   help="the safety box of the global stage's move: no pose farther than this translation "
+                        "and rotation from the start is moved to (such a registration is discarded, and said) "
+                        "(default: 80,60, which holds every start up to 30 mm / 30° per axis)")
+
+
+def global_box(args, prior) -> tuple[float, float] | None:
+    """(m, rad) of ``--global-box``, or None (the default box); refused without --prior-volume
+    or --search (there is no move to bound)."""
+    if args.global_box is None:
+        return None
+    if prior is None and not args.search:
+        raise ValueError("--global-box bounds the global stage's move: give --prior-volume FILE or --search with it")
+    return mm_deg_pair(args.global_box, "--global-box", positive=True)

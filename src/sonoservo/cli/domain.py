@@ -40,6 +40,7 @@ def register(sub):
     g.add_argument("--search", action="store_true",
                    help="every run first makes the bounded search (elevation sweep ±20 mm, tilts ±20°) for the "
                         "image that best matches the desired one, then the intensity law")
+    C.add_global_box_option(g)
     g = p.add_argument_group("study")
     g.add_argument("--translations", default="1,3,5,7,9,11", metavar="MM,…",
                    help="translation error magnitudes per axis, mm (default: %(default)s)")
@@ -105,13 +106,15 @@ def build_settings(args, prior=None):
 
 def _global_stage(args, prior) -> dict:
     """global_stage / prior_id of the options (checked by :func:`~sonoservo.cli._common.global_stage_prior`)."""
+    box = C.global_box(args, prior) if hasattr(args, "global_box") else None
+    boxed = {"global_box": box} if box is not None else {}
     if prior is not None:
         from sonoservo.studies.domain import volume_fingerprint
 
-        return {"global_stage": "prior", "prior_id": volume_fingerprint(prior)}
+        return {"global_stage": "prior", "prior_id": volume_fingerprint(prior), **boxed}
     if getattr(args, "prior_volume", None) is not None:
         raise ValueError("--prior-volume: the volume was not loaded (give build_settings the prior)")
-    return {"global_stage": "search"} if getattr(args, "search", False) else {}
+    return {"global_stage": "search", **boxed} if getattr(args, "search", False) else {}
 
 
 def volume_id(args) -> str:

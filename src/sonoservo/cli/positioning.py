@@ -54,10 +54,7 @@ def register(sub):
     g.add_argument("--search", action="store_true",
                    help="without a prior volume: a bounded search (elevation sweep ±20 mm, tilts ±20°) for the "
                         "image that best matches the desired one, then the intensity law")
-    g.add_argument("--global-box", default=None, metavar="MM,DEG",
-                   help="the safety box of the global stage's move: no pose farther than this translation "
-                        "and rotation from the start is moved to (such a registration is discarded, and said) "
-                        "(default: 80,60, which holds every start up to 30 mm / 30° per axis)")
+    C.add_global_box_option(g)
     p.set_defaults(func=run)
 
 
@@ -99,7 +96,12 @@ def run(args) -> int:
 
     cfg = build_config(args)
     prior = C.global_stage_prior(args, cfg.probe, cfg.robot)
-    stage_cfg = _global_config(args, prior)
+    box = C.global_box(args, prior)
+    stage_cfg = None
+    if box is not None:
+        from sonoservo.tasks.global_stage import GlobalConfig
+
+        stage_cfg = GlobalConfig(box=box)
     video = check_video(args.video, args.overwrite)
     record = check_record(args.record, args.overwrite)
     C.check_run_dir(args.out, args.overwrite)   # refused before any work; made once the volume is read
@@ -133,17 +135,6 @@ def run(args) -> int:
                   volume=volume.source, volume_intensity_map=volume.intensity_map, **({"global_stage": stage} if stage is not None else {}))
     print_summary(res, out)
     return exit_code(res.reason, "positioning")
-
-
-def _global_config(args, prior):
-    """The global stage's settings: ``--global-box`` (refused without --prior-volume / --search)."""
-    if args.global_box is None:
-        return None
-    if prior is None and not args.search:
-        raise ValueError("--global-box bounds the global stage's move: give --prior-volume FILE or --search with it")
-    from sonoservo.tasks.global_stage import GlobalConfig
-
-    return GlobalConfig(box=C.mm_deg_pair(args.global_box, "--global-box", positive=True))
 
 
 def _sensor(volume, cfg):

@@ -163,7 +163,8 @@ class DomainSettings:
     global_stage : "none" (the intensity law alone), "search" (the bounded search first) or
         "prior" (registration in a prior volume first; :mod:`.domain_global`): the
         global-to-local pipeline. prior_id : the prior volume's content fingerprint (stage
-        "prior"; a resume checks it).
+        "prior"; a resume checks it). global_box : (m, rad) the safety box of the stage's
+        move (:class:`~sonoservo.tasks.global_stage.GlobalConfig`), None: its default.
     """
 
     base: PositioningConfig = field(default_factory=PositioningConfig)
@@ -176,6 +177,7 @@ class DomainSettings:
     converged_deg: float = 1.0
     global_stage: str = "none"
     prior_id: str = ""
+    global_box: tuple | None = None
 
     def __post_init__(self):
         if not isinstance(self.base, PositioningConfig):
@@ -197,6 +199,13 @@ class DomainSettings:
             raise ValueError(f"global_stage must be one of {', '.join(GLOBAL_STAGES)}, got {self.global_stage!r}")
         if (self.global_stage == "prior") != bool(self.prior_id):
             raise ValueError("prior_id (the prior volume's fingerprint) is needed with global_stage 'prior' only")
+        if self.global_box is not None:
+            if self.global_stage == "none":
+                raise ValueError("global_box bounds the global stage's move: it needs global_stage 'prior' or 'search'")
+            b = np.asarray(self.global_box, float)
+            if b.shape != (2,) or not np.all(np.isfinite(b)) or np.any(b <= 0):
+                raise ValueError(f"global_box must be (m, rad) > 0, got {self.global_box!r}")
+            self.global_box = (float(b[0]), float(b[1]))
         if self.global_stage != "none" and (self.base.probe != "2d" or self.base.robot != "free"):
             raise ValueError(f"global_stage {self.global_stage!r} needs the 2d probe and the free carrier, got "
                              f"probe {self.base.probe!r} and robot {self.base.robot!r}")
@@ -210,6 +219,8 @@ class DomainSettings:
              "converged_mm": self.converged_mm, "converged_deg": self.converged_deg}
         if self.global_stage != "none":   # (absent for the law alone: older studies resume)
             d["global_stage"], d["prior_id"] = self.global_stage, self.prior_id
+            if self.global_box is not None:   # (absent for the default box: older studies resume)
+                d["global_box"] = list(self.global_box)
         return json.loads(json.dumps(d, default=json_default))
 
     def to_dict(self) -> dict:
@@ -362,7 +373,7 @@ def run_one(spec: RunSpec, settings: DomainSettings, volume: Volume, volume_id: 
         outcome, reason, iterations, ttc, ef = "start_outside", StopReason.ROI_OUT_OF_VOLUME.value, 0, float("nan"), e0
         stage = empty_stage_row()
     else:
-        cfg, stage = run_stage(volume, cfg, settings.global_stage, prior, settings.prior_id)
+        cfg, stage = run_stage(volume, cfg, settings.global_stage, prior, settings.prior_id, settings.global_box)
         res: TaskResult = run_positioning(volume, cfg, sensor=sensor)
         ef = np.asarray(res.final_pose_error, float)
         outcome = classify(res.reason, e0, ef, cm, cd)

@@ -63,24 +63,26 @@ def _registration(prior, prior_id: str):
     return cache[1]
 
 
-def run_stage(volume, cfg, stage: str, prior=None, prior_id: str = ""):
+def run_stage(volume, cfg, stage: str, prior=None, prior_id: str = "", box=None):
     """The global stage of one run: (the PositioningConfig that starts the law at the pose
     reached, its row fields :data:`STAGE_COLUMNS`). ``stage`` "none" returns ``cfg`` unchanged.
 
     volume : the rendering Volume; cfg : the run's PositioningConfig (2-D probe, free carrier);
     prior : the prior Volume (stage "prior"); prior_id : a key of its content (the registration's
-    pyramid is cached per worker thread under it).
+    pyramid is cached per worker thread under it); box : (m, rad) the safety box of the move
+    (None: :class:`~sonoservo.tasks.global_stage.GlobalConfig`'s default).
     """
     import time
 
-    from sonoservo.tasks.global_stage import global_start
+    from sonoservo.tasks.global_stage import GlobalConfig, global_start
 
     check_global_stage(stage, prior)
     if stage == "none":
         return cfg, empty_stage_row()
     reg = _registration(prior, prior_id) if stage == "prior" else None
     t0 = time.perf_counter()
-    new, info = global_start(volume, cfg, prior=reg, search=stage == "search")
+    new, info = global_start(volume, cfg, prior=reg, search=stage == "search",
+                             stage_config=GlobalConfig(box=box) if box is not None else None)
     wall = time.perf_counter() - t0
     h = np.asarray(info["handover_error_mm_deg"], float)
     t_move = float(info.get("motion_time_s", 0.0))   # every move made, discarded ones there and back
