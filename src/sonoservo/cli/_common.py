@@ -35,6 +35,10 @@ from sonoservo.cli._prior import (  # noqa: F401  (the global stage's prior and 
     add_global_box_option, global_box, global_stage_prior, load_prior)
 
 
+#: the options of --coarse-law descent and their defaults (refused without it)
+DESCENT_DEFAULTS = {"descent_gain": 4.0, "descent_sigma": 16.0}
+
+
 def add_control_options(p, gain=1.0, max_iter=2000, period=0.04, matrix_choices=("current", "desired", "mean")):
     g = p.add_argument_group("control law")
     g.add_argument("--matrix", default="current", choices=list(matrix_choices),
@@ -48,6 +52,16 @@ def add_control_options(p, gain=1.0, max_iter=2000, period=0.04, matrix_choices=
                         "(default: %(default)s)")
     g.add_argument("--trust-limit", type=float, default=100.0,
                    help="--trust: largest damping μ, or 1/smallest step scale, ≥ 1 (default: %(default)s)")
+    g.add_argument("--coarse-law", default="gn", choices=["gn", "descent"],
+                   help="the law of the --smoothing levels coarser than the finest: gn (--law at every level) "
+                        "or descent, the steepest descent in a block-scaled metric at the levels of σ ≥ "
+                        "--descent-sigma, which far starts need (docs/MODEL.md §5.7, docs/METHOD.md §1d) "
+                        "(default: %(default)s)")
+    g.add_argument("--descent-gain", type=float, default=DESCENT_DEFAULTS["descent_gain"], metavar="K",
+                   help="--coarse-law descent: its gain, K × λ, in (0, 20] (default: %(default)s)")
+    g.add_argument("--descent-sigma", type=float, default=DESCENT_DEFAULTS["descent_sigma"], metavar="MM",
+                   help="--coarse-law descent: the levels of σ ≥ MM use it, the finer ones --law; 0 = every "
+                        "coarse level (default: %(default)s)")
     g.add_argument("--gain", type=float, default=gain, help="gain λ in 1/s (default: %(default)s)")
     g.add_argument("--period", type=float, default=period,
                    help="control period in s (default: %(default)s, the paper's 25 Hz)")
@@ -138,9 +152,18 @@ def control_config(args) -> ControlConfig:
     ms = parse_floats(args.max_speed, "--max-speed", 2)
     if min(ms) <= 0:
         raise ValueError(f"--max-speed {args.max_speed}: expected two speeds > 0 (mm/s, deg/s)")
+    law = getattr(args, "coarse_law", "gn")
+    refuse_without(args, "--coarse-law descent", law == "descent", DESCENT_DEFAULTS)
+    check_numbers(args, [("--descent-gain", lambda v: math.isfinite(v) and 0 < v <= 20, "a gain in (0, 20] (× λ)"),
+                         ("--descent-sigma", lambda v: math.isfinite(v) and 0 <= v <= 1000, "a σ in [0, 1000] mm")])
+    if law == "descent" and getattr(args, "trust", "none") != "none":
+        raise ValueError(f"--coarse-law descent with --trust {args.trust}: the trust region adapts the law's "
+                         f"Gauss-Newton / LM model; use one or the other")
     return ControlConfig(gain=args.gain, law=args.law, mu=args.mu, matrix=args.matrix,
                          max_linear_speed=ms[0] * 1e-3, max_angular_speed=np.deg2rad(ms[1]),
-                         trust=getattr(args, "trust", "none"), trust_limit=getattr(args, "trust_limit", 100.0))
+                         trust=getattr(args, "trust", "none"), trust_limit=getattr(args, "trust_limit", 100.0),
+                         coarse_law=law, descent_gain=getattr(args, "descent_gain", DESCENT_DEFAULTS["descent_gain"]),
+                         descent_sigma=getattr(args, "descent_sigma", DESCENT_DEFAULTS["descent_sigma"]) * 1e-3)
 
 
 def stop_config(args) -> StopConfig:

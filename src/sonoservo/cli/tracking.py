@@ -186,7 +186,8 @@ _KALMAN_DEFAULTS = {"kalman_q": _si_pair_text("kalman_q"), "kalman_r": _si_pair_
                     "kalman_order": 2, "kalman_ahead": 1.0}
 
 #: the options of positioning's coarse levels: tracking has none (the finest σ only)
-_COARSE_DEFAULTS = {"coarse_roi": None, "coarse_moments": 0, "escalate": "auto", "escalate_ratio": 0.25}
+_COARSE_DEFAULTS = {"coarse_roi": None, "coarse_moments": 0, "escalate": "auto", "escalate_ratio": 0.25,
+                    "coarse_law": "gn", **C.DESCENT_DEFAULTS}
 
 
 def build_config(args):

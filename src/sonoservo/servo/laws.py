@@ -2,6 +2,8 @@
 
 Gauss–Newton (the paper's law):     v = −λ L̂⁺ (s − s*) = −λ (L̂ᵀL̂)⁻¹ L̂ᵀ (s − s*)
 Levenberg–Marquardt:                v = −λ (H + μ·diag H)⁻¹ L̂ᵀ (s − s*),   H = L̂ᵀL̂
+Steepest descent (coarse levels):   v = −κλ D⁻¹ L̂ᵀ (s − s*),   D = blockdiag(h_t I₃, h_ω I₃)
+                                    (ours, docs/MODEL.md §5.7; h = the block's mean diagonal)
 
 L̂ is the current interaction matrix, the desired one L_s* (computed once) or their
 mean. Only the 6×6 normal equations are solved. The twist is then saturated
@@ -20,8 +22,11 @@ import numpy as np
 
 #: the trust-region modes of ``ControlConfig.trust`` (:mod:`sonoservo.servo.trust`)
 TRUST_MODES = ("none", "damping", "step")
+#: the laws of the levels coarser than the schedule's finest σ (``ControlConfig.coarse_law``)
+COARSE_LAWS = ("gn", "descent")
 
-__all__ = ["TRUST_MODES", "ControlConfig", "control_velocity", "saturate", "visual_error", "is_singular",
+__all__ = ["TRUST_MODES", "COARSE_LAWS", "ControlConfig", "control_velocity", "descent_velocity",
+           "check_coarse_law", "saturate", "visual_error", "is_singular",
            "spectrum", "scaled_solve", "difference_image"]
 
 
@@ -37,6 +42,11 @@ class ControlConfig:
         or ``"step"`` (the law's twist scaled by ρ); :mod:`sonoservo.servo.trust`,
         docs/METHOD.md §1d. trust_limit : the largest μ (damping) or the inverse of the
         smallest scale (step), ≥ 1.
+    coarse_law : the law of the schedule's levels coarser than its finest σ: ``"gn"``
+        (default: ``law`` at every level) or ``"descent"`` (:func:`descent_velocity`,
+        docs/MODEL.md §5.7): at the levels of σ ≥ ``descent_sigma`` (m; None: every coarse
+        level) the steepest descent of the cost in the block-scaled metric, with the gain
+        ``descent_gain`` × λ; the finer levels, and the finest always, use ``law``.
     """
 
     gain: float = 1.0
@@ -47,8 +57,20 @@ class ControlConfig:
     max_angular_speed: float = np.deg2rad(30.0)
     trust: str = "none"
     trust_limit: float = 100.0
+    coarse_law: str = "gn"
+    descent_gain: float = 4.0
+    descent_sigma: float | None = 0.016
 
     def __post_init__(self):
+        if self.coarse_law not in COARSE_LAWS:
+            raise ValueError(f"coarse_law must be one of {', '.join(COARSE_LAWS)}, got {self.coarse_law!r}")
+        if not (np.isfinite(self.descent_gain) and 0 < self.descent_gain <= 20):
+            raise ValueError(f"descent_gain must be in (0, 20] (× λ), got {self.descent_gain!r}")
+        if self.descent_sigma is not None and not (np.isfinite(self.descent_sigma) and self.descent_sigma >= 0):
+            raise ValueError(f"descent_sigma must be a σ ≥ 0 (m) or None, got {self.descent_sigma!r}")
+        if self.coarse_law == "descent" and self.trust != "none":
+            raise ValueError(f"coarse_law 'descent' (--coarse-law) with trust={self.trust!r} (--trust): the trust "
+                             "region adapts the law's Gauss–Newton / LM model; use one or the other")
         if self.trust not in TRUST_MODES:
             raise ValueError(f"trust must be one of {', '.join(TRUST_MODES)}, got {self.trust!r}")
         if not (np.isfinite(self.trust_limit) and self.trust_limit >= 1):
@@ -162,6 +184,64 @@ def control_velocity(H: np.ndarray, b: np.ndarray, gain: float, law: str = "gn",
     [-0.5, -0.0, -0.0, -0.0, -0.0, 0.5]
     """
     return -gain * _solve_kernel(_m6(H), _v6(b), float(mu) if law == "lm" else 0.0)
+
+
+def descent_velocity(H: np.ndarray, b: np.ndarray, gain: float) -> np.ndarray:
+    """Twist (6,) = −gain · D⁻¹ b: the steepest descent of ½‖e‖² in the metric
+    D = blockdiag(h_t I₃, h_ω I₃), h_t = tr(H_tt)/3 and h_ω = tr(H_ωω)/3 the mean curvatures of the
+    translation and rotation blocks of H = L̂ᵀL̂ (docs/MODEL.md §5.7). It ignores the coupling
+    of the blocks and the anisotropy within each, which the Gauss–Newton step trusts; the scale
+    makes it invariant to the image contrast and the ROI size, as that step is, and equal to it
+    when H = D. b = L̂ᵀ(s − s*); units as :func:`control_velocity`. Raises
+    ``np.linalg.LinAlgError`` when a block has no curvature (no gradient in the ROI).
+
+    >>> import numpy as np
+    >>> descent_velocity(np.diag([2.0, 2, 2, 1, 1, 1]), np.array([2.0, 0, 0, 0, 0, -1]), 0.5).tolist()
+    [-0.5, -0.0, -0.0, -0.0, -0.0, 0.5]
+    >>> H = np.diag([4.0, 1, 1, 2, 2, 2]); H[0, 3] = H[3, 0] = 1.0     # D = diag(2, 2, 2, 2, 2, 2)
+    >>> descent_velocity(H, np.ones(6), 1.0).tolist()
+    [-0.5, -0.5, -0.5, -0.5, -0.5, -0.5]
+    """
+    H, b = _m6(H), _v6(b)
+    ht = (H[0, 0] + H[1, 1] + H[2, 2]) / 3.0
+    hw = (H[3, 3] + H[4, 4] + H[5, 5]) / 3.0
+    if not (np.isfinite(ht) and np.isfinite(hw) and ht > 0 and hw > 0):
+        raise np.linalg.LinAlgError(f"descent metric: a block of L̂ᵀL̂ has no curvature (h_t {ht:g}, h_ω {hw:g})")
+    v = np.empty(6)
+    v[:3] = -gain * b[:3] / ht
+    v[3:] = -gain * b[3:] / hw
+    return v
+
+
+def check_coarse_law(control: ControlConfig, smoothing, escalate=None, robust_active: bool = False) -> None:
+    """Refuse ``coarse_law`` "descent" where it would never act or cannot (ValueError naming the
+    options): a schedule ``smoothing`` (m, coarse to fine) of one level, or none of whose coarse
+    levels (nor the level it escalates to, ``escalate`` m or None) is at or above
+    ``descent_sigma``; or the robust law, which solves its own weighted system.
+
+    >>> check_coarse_law(ControlConfig(coarse_law="descent"), (0.032, 0.016, 0.004))
+    >>> check_coarse_law(ControlConfig(coarse_law="descent"), (0.004,))
+    Traceback (most recent call last):
+    ...
+    ValueError: coarse_law 'descent' (--coarse-law) acts at the levels coarser than the finest σ of --smoothing; this schedule has one level (give a coarse-to-fine list, e.g. --smoothing 32,24,16,8,4)
+    """
+    if control.coarse_law != "descent":
+        return
+    s = [float(x) for x in smoothing]
+    if len(s) < 2:
+        raise ValueError("coarse_law 'descent' (--coarse-law) acts at the levels coarser than the finest σ of "
+                         "--smoothing; this schedule has one level (give a coarse-to-fine list, e.g. --smoothing "
+                         "32,24,16,8,4)")
+    coarse = [x for x in s[:-1] if x > s[-1]] + ([float(escalate)] if escalate else [])
+    floor = control.descent_sigma or 0.0
+    if not any(x >= floor - 1e-12 for x in coarse):
+        raise ValueError(f"coarse_law 'descent' (--coarse-law) acts at the levels of σ ≥ {floor * 1e3:g} mm "
+                         f"(--descent-sigma); the coarse levels of this schedule are "
+                         f"{', '.join(f'{x * 1e3:g}' for x in coarse) or 'none'} mm: lower --descent-sigma or start "
+                         f"the schedule higher (e.g. --smoothing 32,24,16,8,4)")
+    if robust_active:
+        raise ValueError("coarse_law 'descent' (--coarse-law) with weights or an intensity model (--weights, "
+                         "--intensity-model): the robust law solves its own weighted system; use one or the other")
 
 
 def scaled_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:

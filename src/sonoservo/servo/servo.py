@@ -62,7 +62,8 @@ from sonoservo.features.multires import carry_map
 from sonoservo.features.online import init_motion_twist
 from sonoservo.servo.interaction import normal_equations
 from sonoservo.servo.kalman import target_velocity_from_normal_equations
-from sonoservo.servo.laws import control_velocity, saturate, scaled_solve, spectrum, visual_error
+from sonoservo.servo.laws import (check_coarse_law, control_velocity, descent_velocity, saturate, scaled_solve, spectrum,
+                                  visual_error)
 from sonoservo.servo.robust import RobustLaw
 from sonoservo.servo.config import ServoConfig  # noqa: F401 (re-exported: the settings live in servo/config.py)
 from sonoservo.servo.schedule import EXCURSION_STEPS, CoarseToFine, escalate_sigma, switch_excursion
@@ -146,6 +147,9 @@ class IntensityServo:
         from sonoservo.features.moments import servo_moments   # (it imports this package's kernels)
 
         self._moments = servo_moments(fc.coarse_moments, cc.trust, self.cfg.robust.active)   # §6.6
+        if not tracking:   # (tracking servos at the finest σ only: no coarse level)
+            check_coarse_law(cc, fc.smoothing, escalate_sigma(fc.c2f_escalate, fc.smoothing),
+                             self.cfg.robust.active)   # §5.7
 
     def _new_schedule(self) -> CoarseToFine | None:
         """The coarse-to-fine schedule of a positioning task (None: one σ, or tracking)."""
@@ -419,12 +423,25 @@ class IntensityServo:
             singular, cond = spectrum(H, self.cfg.stop.rcond)
             if singular:
                 return None, StopReason.SINGULAR, "L̂ᵀL̂ is singular (no image gradient in the ROI)", cond, False
-        v = (control_velocity(Hc, bc, cc.gain, cc.law, cc.mu) if self._trust is None else   # §1d
-             self._trust.law(H, b, e, sensor.revision, self._v_prev if self._has_prev else None, self.floors[0]))
+        if self._descent_level():   # the coarse levels' steepest descent (docs/MODEL.md §5.7)
+            v = descent_velocity(Hc, bc, cc.gain * cc.descent_gain)
+        else:
+            v = (control_velocity(Hc, bc, cc.gain, cc.law, cc.mu) if self._trust is None else   # §1d
+                 self._trust.law(H, b, e, sensor.revision, self._v_prev if self._has_prev else None, self.floors[0]))
         if self.predictor is not None:
             v = v + self._predict(gL, H, target_twist, v_fb=v)
         v, sat = saturate(v, cc.max_linear_speed, cc.max_angular_speed)
         return v, None, "", cond, sat
+
+    def _descent_level(self) -> bool:
+        """Whether this level's law is the steepest descent: ``coarse_law`` "descent", a level
+        coarser than the schedule's finest σ and at or above ``descent_sigma``."""
+        cc = self.cfg.control
+        if cc.coarse_law != "descent" or self.schedule is None:
+            return False
+        sigma = self.sensor.sigma
+        return sigma > self.sensor.cfg.smoothing[-1] + 1e-12 and (cc.descent_sigma is None
+                                                                   or sigma >= cc.descent_sigma - 1e-12)
 
     def _robust_law(self, rl, ob, e, gL, target_twist):
         """The law on √w-scaled rows, with the photometric parameters eliminated

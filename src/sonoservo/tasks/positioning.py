@@ -24,7 +24,7 @@ from sonoservo import se3
 from sonoservo.features.sensor import FeatureConfig, Sensor, make_sensor
 from sonoservo.imaging.probes import geometry_mm
 from sonoservo.imaging.volume import Volume
-from sonoservo.servo.laws import ControlConfig, visual_error
+from sonoservo.servo.laws import ControlConfig, check_coarse_law, visual_error
 from sonoservo.servo.servo import IntensityServo, ServoConfig
 from sonoservo.servo.stops import StopConfig, StopReason
 from sonoservo.sim.calibration import CalibrationError
@@ -226,6 +226,11 @@ class PositioningConfig(SetupConfig):
         from sonoservo.features.moments import check_moments_law
 
         check_moments_law(self.features.coarse_moments, self.control.trust, self.robust_config().active)
+        from sonoservo.servo.schedule import escalate_sigma
+
+        fs = self.features
+        check_coarse_law(self.control, fs.smoothing, escalate_sigma(fs.c2f_escalate, fs.smoothing),
+                         self.robust_config().active)
 
     @staticmethod
     def from_mm_deg(initial_error=FIG6_START, desired_pose=(0, 0, 0, 0, 0, 0), **kw) -> "PositioningConfig":
@@ -448,7 +453,10 @@ def _extra(cfg, geometry, floors, contact, T_des, pose0, loop=None) -> dict:
     return {"probe": cfg.probe, "probe_geometry": geometry, "gradient": fc.gradient, "c2f_online": fc.c2f_online,
             "matrix": cfg.control.matrix, "law": cfg.control.law,
             "gain": cfg.control.gain, "period_s": cfg.period, "smoothing_mm": [s * 1e3 for s in fc.smoothing],
-            "prefilter": fc.prefilter, "coarse_moments": fc.coarse_moments,
+            "prefilter": fc.prefilter, "coarse_moments": fc.coarse_moments, "coarse_law": cfg.control.coarse_law,
+            **({"descent_gain": cfg.control.descent_gain,
+                "descent_sigma_mm": None if cfg.control.descent_sigma is None else cfg.control.descent_sigma * 1e3}
+               if cfg.control.coarse_law == "descent" else {}),
             "noise_floor": floors[0], "robot": cfg.robot, "odometry": cfg.odometry,
             "noise_velocity_floor": [float(floors[1] * 1e3), float(np.rad2deg(floors[2]))],
             "force_setpoint_n": cfg.force,
