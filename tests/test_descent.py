@@ -95,6 +95,19 @@ def test_the_servo_descends_at_the_coarse_levels_of_sigma_at_least_descent_sigma
         assert np.allclose(c.twist, control_velocity(H, b, 1.0), rtol=1e-5, atol=1e-9)
 
 
+def test_a_level_turns_to_gauss_newton_once_its_error_is_below_descent_until_of_its_first(small):
+    T = se3.pose_from_mm_deg([1.5, -1.0, 1.0, -1.0, 1.0, 1.0])
+    for until, descends in ((0.25, False), (0.0, True)):
+        servo = _servo(small, descent_until=until)
+        c0 = servo.step(T).visual_error                  # the level's first visual error
+        servo.schedule.update(0.2 * c0)                  # the level has come down to 0.2 × it
+        assert servo.schedule.level_progress == pytest.approx(0.2)
+        cmd = servo.step(T)
+        H, b = _normal_equations(servo)
+        want = descent_velocity(H, b, 4.0) if descends else control_velocity(H, b, 1.0)
+        assert np.allclose(cmd.twist, want, rtol=1e-5, atol=1e-9), until
+
+
 def test_a_run_descends_then_switches_to_gauss_newton_and_converges(small):
     servo = _servo(small)
     probe = FreeProbe(se3.pose_from_mm_deg([2.0, -1.5, 1.5, -2.0, 2.0, 2.0]))
@@ -114,6 +127,7 @@ def test_a_run_descends_then_switches_to_gauss_newton_and_converges(small):
 def test_bad_settings_are_refused():
     for kw, word in (({"coarse_law": "sd"}, "coarse_law"), ({"descent_gain": 0.0}, "descent_gain"),
                      ({"descent_gain": 50.0}, "descent_gain"), ({"descent_sigma": -1.0}, "descent_sigma"),
+                     ({"descent_until": 1.0}, "descent_until"),
                      ({"coarse_law": "descent", "trust": "damping"}, "--trust")):
         with pytest.raises(ValueError, match=word):
             ControlConfig(**kw)
@@ -139,9 +153,11 @@ def test_the_cli_options(tmp_path, capsys):
     assert main(["positioning", *small, "--coarse-law", "descent", "--descent-sigma", "3", "--descent-gain", "2",
                  "--out", str(tmp_path / "p")]) in (0, 1)
     r = json.loads((tmp_path / "p" / "result.json").read_text())
-    assert (r["coarse_law"], r["descent_gain"], r["descent_sigma_mm"]) == ("descent", 2.0, 3.0)
+    assert (r["coarse_law"], r["descent_gain"], r["descent_sigma_mm"], r["descent_until"]) == ("descent", 2.0, 3.0,
+                                                                                                0.25)
     for argv, word in ((["positioning", "--descent-gain", "2"], "only with --coarse-law descent"),
                        (["positioning", "--coarse-law", "descent", "--descent-gain", "0"], "--descent-gain"),
+                       (["positioning", "--coarse-law", "descent", "--descent-until", "1"], "--descent-until"),
                        (["positioning", "--coarse-law", "descent", "--escalate", "none"], "--descent-sigma"),
                        (["tracking", "--coarse-law", "descent", "--duration", "0.1"], "servos at the finest σ"),
                        (["run", "--coarse-law", "descent", "--igtl", "localhost:1"], "servos at the finest σ")):

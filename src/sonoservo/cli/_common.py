@@ -36,7 +36,7 @@ from sonoservo.cli._prior import (  # noqa: F401  (the global stage's prior and 
 
 
 #: the options of --coarse-law descent and their defaults (refused without it)
-DESCENT_DEFAULTS = {"descent_gain": 4.0, "descent_sigma": 16.0}
+DESCENT_DEFAULTS = {"descent_gain": 4.0, "descent_sigma": 16.0, "descent_until": 0.25}
 
 
 def add_control_options(p, gain=1.0, max_iter=2000, period=0.04, matrix_choices=("current", "desired", "mean")):
@@ -62,6 +62,9 @@ def add_control_options(p, gain=1.0, max_iter=2000, period=0.04, matrix_choices=
     g.add_argument("--descent-sigma", type=float, default=DESCENT_DEFAULTS["descent_sigma"], metavar="MM",
                    help="--coarse-law descent: the levels of σ ≥ MM use it, the finer ones --law; 0 = every "
                         "coarse level (default: %(default)s)")
+    g.add_argument("--descent-until", type=float, default=DESCENT_DEFAULTS["descent_until"], metavar="FRACTION",
+                   help="--coarse-law descent: a level turns to --law once its visual error is below FRACTION × "
+                        "its first; 0 = descent throughout the level (default: %(default)s)")
     g.add_argument("--gain", type=float, default=gain, help="gain λ in 1/s (default: %(default)s)")
     g.add_argument("--period", type=float, default=period,
                    help="control period in s (default: %(default)s, the paper's 25 Hz)")
@@ -155,7 +158,8 @@ def control_config(args) -> ControlConfig:
     law = getattr(args, "coarse_law", "gn")
     refuse_without(args, "--coarse-law descent", law == "descent", DESCENT_DEFAULTS)
     check_numbers(args, [("--descent-gain", lambda v: math.isfinite(v) and 0 < v <= 20, "a gain in (0, 20] (× λ)"),
-                         ("--descent-sigma", lambda v: math.isfinite(v) and 0 <= v <= 1000, "a σ in [0, 1000] mm")])
+                         ("--descent-sigma", lambda v: math.isfinite(v) and 0 <= v <= 1000, "a σ in [0, 1000] mm"),
+                         ("--descent-until", lambda v: math.isfinite(v) and 0 <= v < 1, "a fraction in [0, 1)")])
     if law == "descent" and getattr(args, "trust", "none") != "none":
         raise ValueError(f"--coarse-law descent with --trust {args.trust}: the trust region adapts the law's "
                          f"Gauss-Newton / LM model; use one or the other")
@@ -163,7 +167,8 @@ def control_config(args) -> ControlConfig:
                          max_linear_speed=ms[0] * 1e-3, max_angular_speed=np.deg2rad(ms[1]),
                          trust=getattr(args, "trust", "none"), trust_limit=getattr(args, "trust_limit", 100.0),
                          coarse_law=law, descent_gain=getattr(args, "descent_gain", DESCENT_DEFAULTS["descent_gain"]),
-                         descent_sigma=getattr(args, "descent_sigma", DESCENT_DEFAULTS["descent_sigma"]) * 1e-3)
+                         descent_sigma=getattr(args, "descent_sigma", DESCENT_DEFAULTS["descent_sigma"]) * 1e-3,
+                         descent_until=getattr(args, "descent_until", DESCENT_DEFAULTS["descent_until"]))
 
 
 def stop_config(args) -> StopConfig:

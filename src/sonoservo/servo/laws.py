@@ -46,7 +46,9 @@ class ControlConfig:
         (default: ``law`` at every level) or ``"descent"`` (:func:`descent_velocity`,
         docs/MODEL.md §5.7): at the levels of σ ≥ ``descent_sigma`` (m; None: every coarse
         level) the steepest descent of the cost in the block-scaled metric, with the gain
-        ``descent_gain`` × λ; the finer levels, and the finest always, use ``law``.
+        ``descent_gain`` × λ, until the level's visual error is below ``descent_until`` × its
+        first (then ``law`` finishes the level; 0: descent throughout); the finer levels, and
+        the finest always, use ``law``.
     """
 
     gain: float = 1.0
@@ -60,12 +62,15 @@ class ControlConfig:
     coarse_law: str = "gn"
     descent_gain: float = 4.0
     descent_sigma: float | None = 0.016
+    descent_until: float = 0.25
 
     def __post_init__(self):
         if self.coarse_law not in COARSE_LAWS:
             raise ValueError(f"coarse_law must be one of {', '.join(COARSE_LAWS)}, got {self.coarse_law!r}")
         if not (np.isfinite(self.descent_gain) and 0 < self.descent_gain <= 20):
             raise ValueError(f"descent_gain must be in (0, 20] (× λ), got {self.descent_gain!r}")
+        if not (np.isfinite(self.descent_until) and 0 <= self.descent_until < 1):
+            raise ValueError(f"descent_until must be a fraction in [0, 1), got {self.descent_until!r}")
         if self.descent_sigma is not None and not (np.isfinite(self.descent_sigma) and self.descent_sigma >= 0):
             raise ValueError(f"descent_sigma must be a σ ≥ 0 (m) or None, got {self.descent_sigma!r}")
         if self.coarse_law == "descent" and self.trust != "none":

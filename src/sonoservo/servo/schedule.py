@@ -88,6 +88,13 @@ class CoarseToFine:
     def at_finest(self) -> bool:
         return self.index == len(self.sigmas) - 1
 
+    @property
+    def level_progress(self) -> float:
+        """The level's best visual error over its first (1.0 before its first update)."""
+        if self._first is None or not self._first > 0 or not math.isfinite(self._best):
+            return 1.0
+        return self._best / self._first
+
     def update(self, visual_error) -> bool:
         """Record this iteration's visual error; True when the schedule moved to the next σ."""
         e = float(visual_error)

@@ -435,13 +435,15 @@ class IntensityServo:
 
     def _descent_level(self) -> bool:
         """Whether this level's law is the steepest descent: ``coarse_law`` "descent", a level
-        coarser than the schedule's finest σ and at or above ``descent_sigma``."""
+        coarser than the schedule's finest σ, at or above ``descent_sigma``, whose visual error
+        is still above ``descent_until`` × its first (docs/MODEL.md §5.7)."""
         cc = self.cfg.control
         if cc.coarse_law != "descent" or self.schedule is None:
             return False
         sigma = self.sensor.sigma
-        return sigma > self.sensor.cfg.smoothing[-1] + 1e-12 and (cc.descent_sigma is None
-                                                                   or sigma >= cc.descent_sigma - 1e-12)
+        return (sigma > self.sensor.cfg.smoothing[-1] + 1e-12
+                and (cc.descent_sigma is None or sigma >= cc.descent_sigma - 1e-12)
+                and self.schedule.level_progress > cc.descent_until)
 
     def _robust_law(self, rl, ob, e, gL, target_twist):
         """The law on √w-scaled rows, with the photometric parameters eliminated

@@ -454,7 +454,7 @@ def _extra(cfg, geometry, floors, contact, T_des, pose0, loop=None) -> dict:
             "matrix": cfg.control.matrix, "law": cfg.control.law,
             "gain": cfg.control.gain, "period_s": cfg.period, "smoothing_mm": [s * 1e3 for s in fc.smoothing],
             "prefilter": fc.prefilter, "coarse_moments": fc.coarse_moments, "coarse_law": cfg.control.coarse_law,
-            **({"descent_gain": cfg.control.descent_gain,
+            **({"descent_gain": cfg.control.descent_gain, "descent_until": cfg.control.descent_until,
                 "descent_sigma_mm": None if cfg.control.descent_sigma is None else cfg.control.descent_sigma * 1e3}
                if cfg.control.coarse_law == "descent" else {}),
             "noise_floor": floors[0], "robot": cfg.robot, "odometry": cfg.odometry,
