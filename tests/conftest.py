@@ -56,3 +56,28 @@ def fd_columns():
     """The finite-difference interaction matrix of rendered images (:func:`_fd_columns`), for
     the tests that check an analytic one against it."""
     return _fd_columns
+
+
+def _run_free_probe(servo, start_mm_deg, n: int = 900, period: float = 0.04):
+    """Step ``servo`` on a free-flying probe from ``start_mm_deg`` (relative to the desired
+    identity pose) until it stops or ``n`` iterations: (last Command, the σ of each iteration
+    (m), the pose error at the end (mm, deg))."""
+    from sonoservo import se3
+    from sonoservo.sim.carriers import FreeProbe
+
+    probe = FreeProbe(se3.pose_from_mm_deg(list(start_mm_deg)))
+    sigmas = []
+    for _ in range(n):
+        cmd = servo.step(probe.pose().copy())
+        sigmas.append(cmd.sigma)
+        if cmd.stop:
+            break
+        probe.step(cmd.twist, period)
+    return cmd, sigmas, se3.mm_deg_from_pose(probe.pose())
+
+
+@pytest.fixture(scope="session")
+def run_free_probe():
+    """A servo run on a free-flying probe (:func:`_run_free_probe`), for the tests of the laws'
+    coarse-to-fine runs."""
+    return _run_free_probe

@@ -16,7 +16,6 @@ from sonoservo.servo import IntensityServo, ServoConfig
 from sonoservo.servo.interaction import normal_equations
 from sonoservo.servo.laws import ControlConfig, check_coarse_law, control_velocity, descent_velocity
 from sonoservo.servo.stops import StopConfig
-from sonoservo.sim.carriers import FreeProbe
 from sonoservo.tasks.positioning import PositioningConfig
 
 PROBE = dict(width=90, height=90, roi_size=(60, 80))
@@ -108,19 +107,11 @@ def test_a_level_turns_to_gauss_newton_once_its_error_is_below_descent_until_of_
         assert np.allclose(cmd.twist, want, rtol=1e-5, atol=1e-9), until
 
 
-def test_a_run_descends_then_switches_to_gauss_newton_and_converges(small):
+def test_a_run_descends_then_switches_to_gauss_newton_and_converges(small, run_free_probe):
     servo = _servo(small)
-    probe = FreeProbe(se3.pose_from_mm_deg([2.0, -1.5, 1.5, -2.0, 2.0, 2.0]))
-    sigmas = []
-    for _ in range(900):
-        cmd = servo.step(probe.pose().copy())
-        sigmas.append(cmd.sigma)
-        if cmd.stop:
-            break
-        probe.step(cmd.twist, 0.04)
+    cmd, sigmas, err = run_free_probe(servo, (2.0, -1.5, 1.5, -2.0, 2.0, 2.0))
     assert cmd.reason.name == "CONVERGED", cmd.message
     assert sigmas[0] == 4e-3 and sigmas[-1] == 2e-3
-    err = se3.mm_deg_from_pose(probe.pose())
     assert np.all(np.abs(err[:3]) < 0.1) and np.all(np.abs(err[3:]) < 0.1), err
 
 

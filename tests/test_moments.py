@@ -20,7 +20,6 @@ from sonoservo.servo import IntensityServo, ServoConfig
 from sonoservo.servo.interaction import interaction_matrix_pixels
 from sonoservo.servo.laws import ControlConfig, control_velocity
 from sonoservo.servo.stops import StopConfig
-from sonoservo.sim.carriers import FreeProbe
 from sonoservo.tasks.positioning import PositioningConfig
 
 POSE = se3.pose_from_mm_deg([1.0, -2.0, 1.5, 4.0, -6.0, 8.0])
@@ -135,19 +134,11 @@ def test_the_law_servos_the_moments_at_the_coarse_level_and_the_grey_levels_at_t
     assert np.allclose(cmd2.twist, control_velocity(Hp2, bp2, 1.0), rtol=1e-5, atol=1e-9)
 
 
-def test_a_servo_run_on_moments_switches_level_and_converges(small):
+def test_a_servo_run_on_moments_switches_level_and_converges(small, run_free_probe):
     servo = _servo(small, 6)
-    probe = FreeProbe(se3.pose_from_mm_deg([2.0, -1.5, 1.5, -2.0, 2.0, 2.0]))
-    sigmas = []
-    for _ in range(900):
-        cmd = servo.step(probe.pose().copy())
-        sigmas.append(cmd.sigma)
-        if cmd.stop:
-            break
-        probe.step(cmd.twist, 0.04)
+    cmd, sigmas, err = run_free_probe(servo, (2.0, -1.5, 1.5, -2.0, 2.0, 2.0))
     assert cmd.reason.name == "CONVERGED", cmd.message
     assert sigmas[0] == 4e-3 and sigmas[-1] == 2e-3
-    err = se3.mm_deg_from_pose(probe.pose())
     assert np.all(np.abs(err[:3]) < 0.1) and np.all(np.abs(err[3:]) < 0.1), err
 
 
