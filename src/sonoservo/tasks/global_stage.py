@@ -159,6 +159,17 @@ def pose_servo(T_start, T_goal, config: GlobalConfig | None = None) -> tuple[np.
     return np.array(path), n_max * cfg.period, bool(np.linalg.norm(e[:3]) < tol_t and np.linalg.norm(e[3:]) < tol_r)
 
 
+def _planned_move(T_start, goal, config: GlobalConfig):
+    """The pose servo's path to ``goal`` planned (:func:`pose_servo`) and checked against
+    ``config.box`` (:func:`outside_box`, the path and the goal itself): (path, motion time s,
+    reached, refused); a refused move is not made: the path is the start pose alone."""
+    path, t_move, ok = pose_servo(T_start, goal, config)
+    refused = outside_box(T_start, np.concatenate([path, np.asarray(goal, float)[None]]), config.box)
+    if refused:
+        return np.asarray(T_start, float)[None].copy(), 0.0, False, refused
+    return path, t_move, ok, ""
+
+
 def _image(volume: Volume, T, probe: Probe2D) -> np.ndarray:
     return render_frames(volume, T, probe.frames(full=True)).images[0].copy()
 
@@ -196,10 +207,7 @@ def global_stage(volume: Volume, prior: Volume | SliceRegistration, T_start, des
     compute = time.perf_counter() - t0
     move = se3.inv(cur.pose) @ T_prior_des
     goal = T_start @ move
-    path, t_move, ok = pose_servo(T_start, goal, cfg)   # planned, then checked against the box
-    refused = outside_box(T_start, path, cfg.box) or outside_box(T_start, goal, cfg.box)
-    if refused:
-        path, t_move, ok = T_start[None].copy(), 0.0, False
+    path, t_move, ok, refused = _planned_move(T_start, goal, cfg)
     return GlobalResult(path[-1], goal, move, cur, des, path, t_move, ok, compute, refused)
 
 
@@ -337,8 +345,7 @@ def _other_candidates(volume, reg, r: GlobalResult, T_start, img0, want, probe, 
             continue
         seen.append(alt.pose)
         goal = T_start @ se3.inv(alt.pose) @ T_prior_des
-        path, t_move, _ = pose_servo(T_start, goal, cfg)
-        refused = outside_box(T_start, path, cfg.box) or outside_box(T_start, goal, cfg.box)
+        path, t_move, _, refused = _planned_move(T_start, goal, cfg)
         if refused:
             tried.append({"pose_mm_deg": [round(float(x), 3) for x in se3.mm_deg_from_pose(goal)],
                           "score": round(alt.score, 4), "refused": refused})
