@@ -412,7 +412,7 @@ class IntensityServo:
             return self._robust_law(rl, ob, e, gL, target_twist)
         normal_equations(*gL, sensor.x, sensor.y, self._z(), e, H, b)
         Hc, bc = H, b    # the law's: the grey levels', or their moments' at a coarse level (§6.6)
-        if self._moments is not None and sensor.sigma > sensor.cfg.smoothing[-1]:
+        if self._moments is not None and self._coarse_level():
             Hc, bc = self._moments.normal_equations(*gL, sensor.x, sensor.y, self._z(), e)
             singular, cond = spectrum(Hc, self.cfg.stop.rcond)
             if singular:
@@ -440,10 +440,14 @@ class IntensityServo:
         cc = self.cfg.control
         if cc.coarse_law != "descent" or self.schedule is None:
             return False
-        sigma = self.sensor.sigma
-        return (sigma > self.sensor.cfg.smoothing[-1] + 1e-12
-                and (cc.descent_sigma is None or sigma >= cc.descent_sigma - 1e-12)
+        return (self._coarse_level()
+                and (cc.descent_sigma is None or self.sensor.sigma >= cc.descent_sigma - 1e-12)
                 and self.schedule.level_progress > cc.descent_until)
+
+    def _coarse_level(self) -> bool:
+        """Whether the sensor's σ is coarser than the schedule's finest (the moments' and the
+        descent's levels, §6.6 and §5.7)."""
+        return self.sensor.sigma > self.sensor.cfg.smoothing[-1] + 1e-12
 
     def _robust_law(self, rl, ob, e, gL, target_twist):
         """The law on √w-scaled rows, with the photometric parameters eliminated
