@@ -37,6 +37,17 @@ from sonoservo.cli._prior import (  # noqa: F401  (the global stage's prior and 
 
 #: the options of --coarse-law descent and their defaults (refused without it)
 DESCENT_DEFAULTS = {"descent_gain": 4.0, "descent_sigma": 16.0, "descent_until": 0.25}
+#: the coarse levels' law options and their defaults (a command that servos at the finest σ only refuses them)
+COARSE_LAW_DEFAULTS = {"coarse_law": "gn", **DESCENT_DEFAULTS}
+
+
+def refuse_coarse_options(args, defaults: dict, why: str, after: str = "") -> None:
+    """Refuse the coarse levels' options of ``defaults`` (dest → default) given to a command
+    that servos at the finest σ only (``why``): they would be ignored (ValueError naming them)."""
+    given = given_options(args, defaults)
+    if given:
+        raise ValueError(f"{', '.join(given)}: {why}, so the coarse levels' options would be ignored; remove "
+                         f"{'it' if len(given) == 1 else 'them'}{after}")
 
 
 def add_control_options(p, gain=1.0, max_iter=2000, period=0.04, matrix_choices=("current", "desired", "mean")):

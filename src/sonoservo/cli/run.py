@@ -245,11 +245,8 @@ def build_config(args):
         return int(v[0]), int(v[1])
 
     check_timing(args)
-    coarse = C.given_options(args, {"coarse_law": "gn", **C.DESCENT_DEFAULTS})
-    if coarse:
-        raise ValueError(f"{', '.join(coarse)}: run servos at the finest σ of --smoothing (no coarse-to-fine on "
-                         f"external images), so the coarse levels' law would be ignored; remove "
-                         f"{'it' if len(coarse) == 1 else 'them'}")
+    C.refuse_coarse_options(args, C.COARSE_LAW_DEFAULTS, "run servos at the finest σ of --smoothing (no "
+                            "coarse-to-fine on external images)")
     sig = C.parse_smoothing(args.smoothing)
     C.check_numbers(args, C.ONLINE_RULES + [
         ("--visual-tol", lambda v: math.isfinite(v) and v >= 0, "a visual error ≥ 0 grey levels"),

@@ -187,7 +187,7 @@ _KALMAN_DEFAULTS = {"kalman_q": _si_pair_text("kalman_q"), "kalman_r": _si_pair_
 
 #: the options of positioning's coarse levels: tracking has none (the finest σ only)
 _COARSE_DEFAULTS = {"coarse_roi": None, "coarse_moments": 0, "escalate": "auto", "escalate_ratio": 0.25,
-                    "coarse_law": "gn", **C.DESCENT_DEFAULTS}
+                    **C.COARSE_LAW_DEFAULTS}
 
 
 def build_config(args):
@@ -196,11 +196,8 @@ def build_config(args):
 
     C.refuse_without(args, "--reacquire", args.reacquire, _REACQUIRE_DEFAULTS)
     C.refuse_without(args, "--kalman", args.kalman, _KALMAN_DEFAULTS)
-    coarse = C.given_options(args, _COARSE_DEFAULTS)
-    if coarse:
-        raise ValueError(f"{', '.join(coarse)}: tracking starts at the desired image and servos at the finest σ "
-                         f"of --smoothing only, so the coarse levels' options would be ignored; remove "
-                         f"{'it' if len(coarse) == 1 else 'them'} (they act on positioning and domain)")
+    C.refuse_coarse_options(args, _COARSE_DEFAULTS, "tracking starts at the desired image and servos at the "
+                            "finest σ of --smoothing only", " (they act on positioning and domain)")
     if not (args.duration >= 0 and np.isfinite(args.duration)):
         raise ValueError(f"--duration must be ≥ 0 s, got {args.duration}")
     if np.isfinite(args.period) and args.period > 0:   # (--period itself is checked with the law's options)
