@@ -81,3 +81,27 @@ def run_free_probe():
     """A servo run on a free-flying probe (:func:`_run_free_probe`), for the tests of the laws'
     coarse-to-fine runs."""
     return _run_free_probe
+
+
+@pytest.fixture(scope="session")
+def pixel_L_case(smooth_volume):
+    """A small 2-D probe (41 × 41 pixels of 0.6 mm, ROI 30 × 36) on ``smooth_volume`` at
+    (1, −2, 1.5 mm, 4, −6, 8°): the rendering (with its gradient ``g``), the ROI's x, y (float32,
+    flat), the analytic pixel interaction matrix ``L`` and its finite differences ``L_fd``."""
+    from types import SimpleNamespace
+
+    from sonoservo import se3
+    from sonoservo.imaging.probes import Probe2D
+    from sonoservo.imaging.render import render_frames
+    from sonoservo.servo.interaction import interaction_matrix_pixels
+
+    pose = se3.pose_from_mm_deg([1.0, -2.0, 1.5, 4.0, -6.0, 8.0])
+    probe = Probe2D(width=41, height=41, pixel_size=(0.6e-3, 0.6e-3), roi_size=(30, 36))
+    fr = probe.frames()
+    r = render_frames(smooth_volume, pose, fr, gradient=True)
+    g = r.gradient[0]
+    x, y = probe.roi_xy()
+    x, y = np.ravel(x).astype(np.float32), np.ravel(y).astype(np.float32)
+    L = interaction_matrix_pixels(g[..., 0], g[..., 1], g[..., 2], x, y)
+    L_fd = _fd_columns(smooth_volume, fr, pose, lambda im: im[0])
+    return SimpleNamespace(rendered=r, g=g, x=x, y=y, L=L, L_fd=L_fd)

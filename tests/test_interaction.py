@@ -4,9 +4,8 @@ import numpy as np
 import pytest
 
 from sonoservo import se3
-from sonoservo.servo.interaction import (interaction_matrix, interaction_matrix_pixels,
-                                   interaction_matrix_voxels, normal_equations)
-from sonoservo.imaging.probes import MatrixProbe, Probe2D
+from sonoservo.servo.interaction import interaction_matrix, interaction_matrix_voxels, normal_equations
+from sonoservo.imaging.probes import MatrixProbe
 from sonoservo.imaging.render import render_frames
 
 POSE = se3.pose_from_mm_deg([1.0, -2.0, 1.5, 4.0, -6.0, 8.0])
@@ -16,14 +15,8 @@ def _rel_err(L, L_fd):
     return np.linalg.norm(L - L_fd, axis=0) / np.linalg.norm(L_fd, axis=0)
 
 
-def test_pixel_L_matches_finite_differences(smooth_volume, fd_columns):
-    probe = Probe2D(width=41, height=41, pixel_size=(0.6e-3, 0.6e-3), roi_size=(30, 36))
-    fr = probe.frames()
-    r = render_frames(smooth_volume, POSE, fr, gradient=True)
-    g = r.gradient[0]
-    x, y = probe.roi_xy()
-    L = interaction_matrix_pixels(g[..., 0], g[..., 1], g[..., 2], x, y)
-    L_fd = fd_columns(smooth_volume, fr, POSE, lambda im: im[0])
+def test_pixel_L_matches_finite_differences(pixel_L_case):
+    L, L_fd = pixel_L_case.L, pixel_L_case.L_fd
     err = _rel_err(L, L_fd)
     assert np.all(err < 1e-2), err
     # a wrong sign or a swapped axis must fail

@@ -15,14 +15,11 @@ from sonoservo.features.moments import (MomentProjector, check_moment_order, mom
 from sonoservo.features.sensor import FeatureConfig, make_sensor
 from sonoservo.imaging.phantom import default_phantom
 from sonoservo.imaging.probes import Probe2D
-from sonoservo.imaging.render import render_frames
 from sonoservo.servo import IntensityServo, ServoConfig
-from sonoservo.servo.interaction import interaction_matrix_pixels
 from sonoservo.servo.laws import ControlConfig, control_velocity
 from sonoservo.servo.stops import StopConfig
 from sonoservo.tasks.positioning import PositioningConfig
 
-POSE = se3.pose_from_mm_deg([1.0, -2.0, 1.5, 4.0, -6.0, 8.0])
 PROBE = dict(width=90, height=90, roi_size=(60, 80))
 
 
@@ -66,18 +63,13 @@ def test_bad_degrees_and_too_few_samples_are_refused():
         make_sensor(default_phantom("small"), "matrix", FeatureConfig(gradient="filters", coarse_moments=6))
 
 
-def test_the_moments_interaction_matrix_matches_finite_differences(smooth_volume, fd_columns):
+def test_the_moments_interaction_matrix_matches_finite_differences(pixel_L_case):
     """L_m = QᵀL̂ predicts the change of the moments Qᵀs of images rendered at T·exp(±δ)."""
-    probe = Probe2D(width=41, height=41, pixel_size=(0.6e-3, 0.6e-3), roi_size=(30, 36))
-    fr = probe.frames()
-    r = render_frames(smooth_volume, POSE, fr, gradient=True)
-    g = r.gradient[0]
-    x, y = probe.roi_xy()
-    x, y = np.ravel(x).astype(np.float32), np.ravel(y).astype(np.float32)
+    c = pixel_L_case
+    r, g, x, y = c.rendered, c.g, c.x, c.y
     Q = moment_basis(x, y, 4)
-    L = interaction_matrix_pixels(g[..., 0], g[..., 1], g[..., 2], x, y)
-    Lm = Q.T @ L
-    Lm_fd = Q.T @ fd_columns(smooth_volume, fr, POSE, lambda im: im[0])   # the moments are linear in s
+    Lm = Q.T @ c.L
+    Lm_fd = Q.T @ c.L_fd   # the moments are linear in s
     err = np.linalg.norm(Lm - Lm_fd, axis=0) / np.linalg.norm(Lm_fd, axis=0)
     assert np.all(err < 2e-2), err
     bad = Lm.copy()
