@@ -56,6 +56,33 @@ def test_truncated_mha_says_expected_and_got(tmp_path, small):
         load_volume(p)
 
 
+@pytest.mark.parametrize("damage", ["flipped", "short"])
+def test_compressed_mha_whose_stream_is_corrupt_or_short_is_refused(tmp_path, small, damage):
+    """CompressedDataSize matches the bytes on disk, but they do not inflate to the volume: the
+    reader would hand back zeros (it says so only on its stderr), the loader refuses."""
+    import zlib
+
+    import SimpleITK as sitk
+
+    p = tmp_path / "v.mha"
+    sitk.WriteImage(sitk.GetImageFromArray(small.data), str(p), True)
+    head, _, _ = p.read_bytes().partition(b"ElementDataFile = LOCAL\n")
+    raw = small.data.astype(np.float32).tobytes()
+    body = zlib.compress(raw[: len(raw) // 2] if damage == "short" else raw)
+    if damage == "flipped":
+        body = body[:2] + bytes(x ^ 0xFF for x in body[2:40]) + body[40:]
+    head = b"\n".join(b"CompressedDataSize = %d" % len(body) if x.startswith(b"CompressedDataSize") else x
+                       for x in head.split(b"\n"))
+    p.write_bytes(head + b"ElementDataFile = LOCAL\n" + body)
+    with pytest.raises(VolumeError) as ei:
+        load_volume(p)
+    msg = str(ei.value)
+    assert str(p) in msg and ("once inflated" in msg if damage == "short" else "zlib" in msg), msg
+    p.write_bytes(head.replace(b"%d" % len(body), b"%d" % len(zlib.compress(raw))) + b"ElementDataFile = LOCAL\n"
+                  + zlib.compress(raw))
+    assert np.array_equal(load_volume(p).data, small.data)   # the same header with a whole stream loads
+
+
 def test_mhd_with_missing_or_short_data_file(tmp_path, small):
     p = save_volume(small, tmp_path / "v.mhd")
     data = next(tmp_path.glob("v.*raw"))

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import struct
 import tempfile
 from contextlib import contextmanager
@@ -180,6 +181,9 @@ def load_volume(path: str | Path) -> Volume:
             img = sitk.ReadImage(str(path))
     except (RuntimeError, MemoryError, OverflowError) as exc:
         raise VolumeError(f"{path}: unreadable, corrupt or truncated ({_reason(exc, said)})") from None
+    failed = [x for x in said if _READ_FAILED.search(x)]
+    if failed:   # MetaIO prints "Uncompress failed" and still returns an image of zeros
+        raise VolumeError(f"{path}: unreadable, corrupt or truncated ({' '.join(failed[:3])})")
     if img.GetNumberOfComponentsPerPixel() != 1:
         raise VolumeError(
             f"{path}: {img.GetNumberOfComponentsPerPixel()} components per pixel; a scalar volume is expected"
@@ -203,6 +207,10 @@ def load_volume(path: str | Path) -> Volume:
                           f"(columns not orthonormal: |DᵀD − I| = {err:.3g}); the voxel grid must be rectilinear")
     return Volume(data=arr, spacing=spacing_mm * 1e-3, origin=origin * 1e-3, direction=direction,
                   source=str(path))
+
+
+#: what the C++ readers print when they could not read the voxels but return an image anyway
+_READ_FAILED = re.compile(r"failed|cannot read|could not read|unable to read", re.I)
 
 
 @contextmanager
@@ -434,8 +442,31 @@ def _check_meta(path: Path) -> None:
     what = "voxel data" + ("" if data == path else f" in {data.name}")
     if compressed and _digits(csize) and got < int(csize):
         raise _short(path, "compressed " + what, int(csize), got)
+    if compressed:   # MetaIO fills what it could not inflate with zeros, and says so only on stderr
+        _check_inflated(path, data, path.stat().st_size - got, expected, what)
     if not compressed and got < expected:
         raise _short(path, what, expected, got)
+
+
+def _check_inflated(path: Path, data: Path, start: int, expected: int, what: str) -> None:
+    """The zlib stream of ``data`` from byte ``start`` inflates to at least ``expected`` bytes."""
+    import zlib
+
+    z, n = zlib.decompressobj(), 0
+    try:
+        with open(data, "rb") as fh:
+            fh.seek(start)
+            while n < expected and not z.eof:
+                chunk = fh.read(1 << 20)
+                if not chunk:
+                    break
+                n += len(z.decompress(chunk, expected - n + 1))
+                while z.unconsumed_tail and n < expected:
+                    n += len(z.decompress(z.unconsumed_tail, expected - n + 1))
+    except zlib.error as exc:
+        raise VolumeError(f"{path}: corrupt: its compressed {what} is not a valid zlib stream ({exc})") from None
+    if n < expected:
+        raise _short(path, what + " once inflated", expected, n)
 
 
 def _check_nrrd(path: Path) -> None:
