@@ -275,7 +275,7 @@ def domain_rows(draw):
                reason=draw(st.sampled_from(["converged", "iteration_limit", "stalled", "diverged"])),
                signs=draw(st.text("+-", min_size=6, max_size=6)), calib_signs="+-+-+-",
                stage_kept=draw(st.sampled_from(["", "yes", "no"])))
-    row["key"] = f"t1-r2-{row['trial']}"
+    row.update(t_mm=1.0, r_deg=2.0, key=f"t1-r2-{row['trial']}")   # the key names its cell and trial
     if draw(st.booleans()):
         row["time_to_converge_s"] = float("nan")
     return row
@@ -322,7 +322,8 @@ def test_domain_row_bad_value_names_file_line_and_field(tmp_path, field, value):
         rows = store.read()
     except DS.RowError as exc:
         msg = str(exc)
-        assert msg.startswith(f"{store.csv}, line 2, field {field!r}") and "delete" in msg
+        keyed = field in ("key", "t_mm", "r_deg", "trial") and "is not the run of its fields" in msg
+        assert (keyed or msg.startswith(f"{store.csv}, line 2, field {field!r}")) and "delete" in msg
         return
     assert len(rows) == 1 and rows[0]["outcome"] in DS.OUTCOMES
 

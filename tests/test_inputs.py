@@ -275,6 +275,21 @@ def test_domain_csv_not_utf8_names_file_and_line(tmp_path):
         st.read()
 
 
+@pytest.mark.parametrize("second,what", [
+    (_domain_row(key="t1-r2-1", t_mm="7", trial="1"), r"key 't1-r2-1' is not the run of its fields.*t7-r2-1"),
+    (_domain_row(), r"run 't1-r2-0' again \(first on line 2\)"),
+    (",".join(_domain_row(key="t1-r2-1", trial="1").split(",")[:-3]), r"fields, expected")])
+def test_domain_csv_edited_duplicated_or_short_row_is_refused(tmp_path, second, what):
+    """A row whose key and fields tell two runs, a run twice, a row cut short inside the file: each
+    would be counted wrong or silently run again; the resume refuses them, naming the line."""
+    from sonoservo.studies.domain_store import CSV_COLUMNS, DomainStore
+
+    st = DomainStore(tmp_path)
+    st.csv.write_text(",".join(CSV_COLUMNS) + "\n" + _domain_row() + "\n" + second + "\n")
+    with pytest.raises(ValueError, match=r"domain\.csv, line 3.*" + what):
+        st.read()
+
+
 def _tiny_settings(**kw):
     from sonoservo.features.sensor import FeatureConfig
     from sonoservo.servo.stops import StopConfig
@@ -347,3 +362,65 @@ def test_reproduce_unreachable_scheduler_is_quick(tmp_path, small):
     assert time.monotonic() - t0 < 10
     with pytest.raises(ValueError, match="scheduler_timeout"):
         Setup(scheduler_timeout=-1)
+
+
+# ---------------------------------------------------------------------------------------
+# values that were silently dropped, wrapped, ignored or overwritten (the audit of session 10)
+# ---------------------------------------------------------------------------------------
+_SMALL = ["--phantom-size", "small", "--image-size", "90x90", "--roi-size", "60x80", "--max-iter", "5", "--quiet"]
+
+
+@pytest.mark.parametrize("extra,what", [
+    (["--smoothing", "4,,2"], r"--smoothing: an empty item in '4,,2'"),
+    (["--initial-error", "3,,-2.4,3,-3,-3,1.8"], r"--initial-error: expected 6"),
+    (["--pose-noise", "3,1,"], r"--pose-noise: an empty item"),
+    (["--calibration-error", "0,0,0,0,0,360"], r"--calibration-error: rotation .* 360°"),
+    (["--calibration-error", "0,400"], r"--calibration-error '0,400': 400° on each axis"),
+    (["--max-iter", "99999999999"], r"--max-iter 99999999999: expected an iteration limit in \[1, 1000000\]"),
+    (["--volume", ""], r"--volume: an empty value"),
+    (["--trust-limit", "5"], r"--trust-limit: only with --trust"),
+    (["--smoothing", "2", "--escalate", "16"], r"--escalate 16: --smoothing 2 has one level"),
+    (["--smoothing", "2", "--coarse-roi", "80x90"], r"--coarse-roi: --smoothing 2 has one level"),
+    (["--smoothing", "4,2", "--escalate", "none", "--escalate-ratio", "0.5"], r"--escalate-ratio 0.5: only with"),
+])
+def test_cli_refuses_what_it_would_drop_wrap_or_ignore(tmp_path, capsys, extra, what):
+    import re
+
+    rc = cli.main(["positioning", *_SMALL, "--out", str(tmp_path / "o"), *extra])
+    err = capsys.readouterr().err
+    assert rc == 2 and re.search(what, err), err
+    assert "Traceback" not in err and not (tmp_path / "o" / "result.json").exists()
+
+
+@pytest.mark.parametrize("spec,what", [("sin:ty=7mm,,period=5s", "an empty item"), ("sin:ty=7mm,period=5s,", "an empty item")])
+def test_motion_spec_with_an_empty_item_is_refused(spec, what):
+    with pytest.raises(ValueError, match=what):
+        MS.parse_motion(spec)
+
+
+def test_reproduce_only_with_an_empty_name_is_refused():
+    from sonoservo.studies.reproduce import select_experiments
+
+    with pytest.raises(ValueError, match="an empty experiment name"):
+        select_experiments("fig6,,fig7")
+    assert "fig7" in select_experiments("fig6, fig7")
+
+
+def test_two_outputs_on_one_path_are_refused(tmp_path, capsys):
+    same = str(tmp_path / "same.mha")
+    assert cli.main(["phantom", "--size", "small", "--out", same, "--labels", same]) == 2
+    assert "--out and --labels both name" in capsys.readouterr().err and not (tmp_path / "same.mha").exists()
+    assert cli.main(["sweep", "--out", same, "--sequence", same]) == 2
+    assert "--out and --sequence both name" in capsys.readouterr().err
+
+
+def test_config_naming_one_option_twice_is_refused(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("max_iter = 3\nmax-iter = 4\n")
+    with pytest.raises(SystemExit) as ei:
+        cli.main(["positioning", "--config", str(cfg), "--out", str(tmp_path / "o")])
+    assert ei.value.code == 2 and "'max_iter' and 'max-iter' set the same option" in capsys.readouterr().err
+    cfg.write_text("max_iter = 3\n[positioning]\nmax-iter = 2\n")   # the command's table overrides the top level
+    from sonoservo.cli import read_config
+
+    assert read_config(cfg, "positioning", ("positioning",)) == {"max-iter": 2}

@@ -233,8 +233,8 @@ def parse_pose(text: str, name: str = "pose") -> np.ndarray:
     [1.0, 0.0, 0.0, 0.0, 0.0, 90.0]
     """
     form = "6 comma-separated numbers 'tx,ty,tz,rx,ry,rz' (mm, deg)"
-    parts = [p for p in str(text).replace(" ", "").split(",") if p != ""]
-    if len(parts) != 6:
+    parts = str(text).replace(" ", "").split(",")
+    if len(parts) != 6 or "" in parts:
         raise ValueError(f"{name}: expected {form}, got {text!r}")
     try:
         vals = np.array([float(p) for p in parts])

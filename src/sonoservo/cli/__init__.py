@@ -188,6 +188,8 @@ NOT_REPEATED = ("overwrite", "video", "record")
 
 def _load_config_file(path) -> tuple[dict, bool]:
     """The parsed content of ``path`` and whether it is JSON (a result.json)."""
+    if not str(path).strip():
+        raise ConfigError("--config: an empty value; expected a .toml file or a result.json")
     p = Path(path).expanduser()
     if not p.exists():
         raise ConfigError(f"--config {path}: no such file")
@@ -239,8 +241,24 @@ def read_config(path, command: str, commands=()) -> dict:
             raise ConfigError(f"--config {path}: unknown table [{k}]: a table is named after a command"
                               + (f"; close matches: {', '.join(close)}" if close else
                                  f" ({', '.join(commands)})"))
-    out.update(table)
-    return out
+    out, table = _one_spelling(path, out, ""), _one_spelling(path, table, f"[{command}] ")
+    merged = {_spelling(k): (k, v) for k, v in out.items()}
+    merged.update({_spelling(k): (k, v) for k, v in table.items()})   # the command's table wins
+    return dict(merged.values())
+
+
+def _spelling(key) -> str:
+    return str(key).lstrip("-").replace("-", "_")
+
+
+def _one_spelling(path, options: dict, where: str) -> dict:
+    """``options`` unchanged, or a ConfigError when two of its keys name one option."""
+    seen = {}
+    for k in options:
+        other = seen.setdefault(_spelling(k), k)
+        if other != k:
+            raise ConfigError(f"--config {path}: {where}{other!r} and {k!r} set the same option; keep one")
+    return options
 
 
 def resolved_config(parser, args) -> dict:
@@ -343,6 +361,12 @@ def _one_line(text) -> str:
     return " ".join(str(text).split())
 
 
+def _empty_options(parser, args) -> list[str]:
+    """The options of ``args`` given as an empty (or blank) text: no option has "" as a value."""
+    return [a.option_strings[-1] for a in option_actions(parser)
+            if isinstance(getattr(args, a.dest, None), str) and not getattr(args, a.dest).strip()]
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status (docs/OUTCOMES.md): 0 done, 1 a safe stop,
     2 bad input, 3 an environment fault or an internal error, 130 interrupted (SIGINT/SIGTERM).
@@ -356,6 +380,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     debug = os.environ.get("SONOSERVO_DEBUG", "").strip() not in ("", "0")
     name = f"sonoservo {args.command}"
+    empty = _empty_options(parser.subcommands[args.command], args)
+    if empty:   # e.g. --volume "" would otherwise mean "no volume": the embedded phantom
+        print(f"{name}: error: {', '.join(empty)}: an empty value; give a value or leave the option out",
+              file=sys.stderr)
+        return EXIT_USAGE
     from sonoservo.cli import _common
 
     try:

@@ -23,8 +23,8 @@ from sonoservo.servo.laws import TRUST_MODES, ControlConfig
 from sonoservo.servo.stops import StopConfig
 from sonoservo.tasks.results import atomic_open, write_json  # noqa: F401 (C.write_json)
 from sonoservo.cli._output import (  # noqa: F401  (the output paths, re-exported)
-    RUN_FILES, OutputPathError, add_output_options, check_output_file, check_output_path, check_run_dir, out_dir,
-    run_dir)
+    RUN_FILES, OutputPathError, add_output_options, check_distinct_files, check_output_file, check_output_path,
+    check_run_dir, out_dir, run_dir)
 from sonoservo.cli._parse import (  # noqa: F401  (the value syntax, re-exported)
     MAX_BLOCK_SIDE, MAX_BLOCK_VOXELS, MAX_IMAGE_SIDE, SIZE_FORMS, SMOOTHING_HELP, _finite_pos, check_numbers,
     mm_deg_pair, mm_deg_to_si, parse_calibration, parse_floats, parse_size, parse_smoothing, parse_spacing)
@@ -147,6 +147,10 @@ FORCE_DEFAULTS = {"force_gain": 3.0, "stiffness": 1000.0}
 MAX_FORCE = 100.0
 
 
+#: the largest --max-iter (each iteration keeps a row of the trace in memory)
+MAX_ITER = 1_000_000
+
+
 def control_config(args) -> ControlConfig:
     """ControlConfig of --gain, --law, --mu, --matrix, --max-speed (mm/s, deg/s → SI); checks
     --period, --max-iter and --seed too."""
@@ -154,7 +158,8 @@ def control_config(args) -> ControlConfig:
         ("--gain", _finite_pos, "a gain λ > 0 (1/s)"),
         ("--mu", lambda v: math.isfinite(v) and v >= 0, "a damping μ ≥ 0"),
         ("--period", lambda v: math.isfinite(v) and 0 < v <= MAX_PERIOD, f"a control period in (0, {MAX_PERIOD:g}] s"),
-        ("--max-iter", lambda v: v >= 1, "an iteration limit ≥ 1"),
+        ("--max-iter", lambda v: 1 <= v <= MAX_ITER, f"an iteration limit in [1, {MAX_ITER}] (its trace is "
+                                                     "kept in memory: 11 h of servoing at 25 Hz)"),
         ("--trust-limit", lambda v: math.isfinite(v) and v >= 1, "a limit ≥ 1 (largest μ, 1/smallest scale)"),
         ("--seed", lambda v: v >= 0, "a seed ≥ 0")])
     if args.gain * args.period > 2:
@@ -168,6 +173,7 @@ def control_config(args) -> ControlConfig:
         raise ValueError(f"--max-speed {args.max_speed}: expected two speeds > 0 (mm/s, deg/s)")
     law = getattr(args, "coarse_law", "gn")
     refuse_without(args, "--coarse-law descent", law == "descent", DESCENT_DEFAULTS)
+    refuse_without(args, "--trust damping|step", getattr(args, "trust", "none") != "none", {"trust_limit": 100.0})
     check_numbers(args, [("--descent-gain", lambda v: math.isfinite(v) and 0 < v <= 20, "a gain in (0, 20] (× λ)"),
                          ("--descent-sigma", lambda v: math.isfinite(v) and 0 <= v <= 1000, "a σ in [0, 1000] mm"),
                          ("--descent-until", lambda v: math.isfinite(v) and 0 <= v < 1, "a fraction in [0, 1)")])

@@ -126,6 +126,13 @@ def feature_config(args, kind: str) -> FeatureConfig:
         raise ValueError("--coarse-roi: the matrix probe has no ROI (--probe 2d or motorized)")
     esc = _escalate(getattr(args, "escalate", "auto"), sig)
     cm = _moments_option(getattr(args, "coarse_moments", 0), kind)
+    one = f"--smoothing {args.smoothing} has one level, which is the finest"
+    if len(sig) < 2 and (cr is not None or isinstance(esc, float)):
+        raise ValueError(f"{'--coarse-roi' if cr is not None else '--escalate ' + str(args.escalate)}: {one}, so there is "
+                         "no coarse level for it; give a coarse-to-fine list (e.g. --smoothing 8,4) or remove it")
+    if getattr(args, "escalate_ratio", 0.25) != 0.25 and (esc is None or (esc == "auto" and len(sig) < 2)):
+        raise ValueError(f"--escalate-ratio {args.escalate_ratio:g}: only with an escalation (--escalate MM, or "
+                         f"auto with two levels or more); here {'--escalate none' if esc is None else one}")
     if cm and len(sig) < 2:
         raise ValueError(f"--coarse-moments {cm}: --smoothing {args.smoothing} has one level, which is the finest "
                          "(it servos the grey levels), so the moments would never be used; give a coarse-to-fine "

@@ -11,7 +11,7 @@ import shutil
 import tempfile
 from pathlib import Path
 
-__all__ = ["OutputPathError", "check_output_path", "check_run_dir", "out_dir", "check_output_file", "add_output_options",
+__all__ = ["OutputPathError", "check_distinct_files", "check_output_path", "check_run_dir", "out_dir", "check_output_file", "add_output_options",
            "RUN_FILES", "run_dir"]
 
 
@@ -71,6 +71,23 @@ def check_output_file(path, option: str, suffixes: tuple[str, ...] | None = None
                               f"replace it, or choose another name")
     _make_folder(p.parent, option, path)
     return p
+
+
+def check_distinct_files(*named) -> None:
+    """Each (option, path or None) of ``named`` names another file: an output written over an input
+    or over another output would lose it. Raises :class:`OutputPathError` naming both options.
+
+    >>> check_distinct_files(("--out", "a.mha"), ("--labels", "b.mha"), ("--volume", None))
+    """
+    seen = {}
+    for option, path in named:
+        if path is None:
+            continue
+        key = Path(path).expanduser().resolve()
+        if key in seen:
+            raise OutputPathError(f"{seen[key]} and {option} both name {path}: one file would overwrite the "
+                                  f"other; choose another name")
+        seen[key] = option
 
 
 def add_output_options(g, default: str):

@@ -16,7 +16,7 @@ import re
 
 import numpy as np
 
-from sonoservo.se3 import vector_from_mm_deg
+from sonoservo.se3 import MAX_ROTATION_DEG, parse_pose, vector_from_mm_deg
 
 __all__ = ["mm_deg_to_si", "mm_deg_pair", "parse_floats", "parse_size", "parse_spacing", "parse_smoothing",
            "parse_calibration", "check_numbers", "SIZE_FORMS", "SMOOTHING_HELP", "MAX_IMAGE_SIDE",
@@ -46,8 +46,11 @@ def _finite_pos(v) -> bool:
 
 
 def parse_floats(text: str, name: str, n: int | None = None) -> list[float]:
+    items = str(text).replace(" ", "").split(",")
+    if items != [""] and "" in items:
+        raise ValueError(f"{name}: an empty item in {text!r}; expected comma-separated numbers")
     try:
-        vals = [float(x) for x in str(text).replace(" ", "").split(",") if x != ""]
+        vals = [float(x) for x in items if x != ""]
     except ValueError:
         raise ValueError(f"{name}: expected comma-separated numbers, got {text!r}") from None
     if n is not None and len(vals) != n:
@@ -130,7 +133,12 @@ def parse_calibration(text: str) -> np.ndarray:
         return np.zeros(6)
     if len(vals) == 2:
         s = np.array([1, -1, 1, -1, 1, -1], float)
-        return mm_deg_to_si(s * np.array([vals[0]] * 3 + [vals[1]] * 3))
-    if len(vals) == 6:
+        vals = s * np.array([vals[0]] * 3 + [vals[1]] * 3)
+        if np.linalg.norm(vals[3:]) > MAX_ROTATION_DEG:
+            raise ValueError(f"--calibration-error {text!r}: {abs(vals[3]):g}° on each axis is a rotation of "
+                             f"{np.linalg.norm(vals[3:]):.6g}° (‖θu‖); the allowed range is ≤ {MAX_ROTATION_DEG:g}° "
+                             f"(≤ {MAX_ROTATION_DEG / np.sqrt(3):.4g}° per axis)")
         return mm_deg_to_si(vals)
+    if len(vals) == 6:
+        return mm_deg_to_si(parse_pose(text, "--calibration-error"))
     raise ValueError(f"--calibration-error: expected 'mm,deg' or 6 values, got {text!r}")

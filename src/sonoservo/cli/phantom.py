@@ -96,13 +96,14 @@ def run(args) -> int:
     from sonoservo.imaging.phantom import cache_path, cached_phantom
     from sonoservo.imaging.volume import Volume, save_volume
 
-    from sonoservo.cli._common import check_output_file
+    from sonoservo.cli._common import check_distinct_files, check_output_file
 
     if not _suffix_ok(args.out):
         raise ValueError(f"--out {args.out!r}: unsupported file type; use .nrrd, .nhdr, .mha, .mhd, .nii or .nii.gz")
     if args.labels is not None and not _suffix_ok(args.labels):
         raise ValueError(f"--labels {args.labels!r}: unsupported file type; use .nrrd, .mha, .nii(.gz)")
     cfg = build_config(args)
+    check_distinct_files(("--out", args.out), ("--labels", args.labels))
     check_output_file(args.out, "--out")          # before the minute of generation
     if args.labels is not None:
         check_output_file(args.labels, "--labels")

@@ -67,6 +67,7 @@ def run(args) -> int:
 
     C.check_numbers(args, [("--spacing", lambda v: np.isfinite(v) and v > 0, "a voxel size > 0 mm"),
                            ("--fill-holes", lambda v: 0 <= v <= 10, "a radius in [0, 10] voxels")])
+    C.check_distinct_files(("SEQUENCE", args.sequence), ("--out", args.out))
     out = C.check_output_file(args.out, "--out", SUPPORTED_SUFFIXES)
     t0 = time.perf_counter()
     seq = read_sequence(args.sequence)

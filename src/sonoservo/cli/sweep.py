@@ -9,6 +9,7 @@ import time
 import numpy as np
 
 from sonoservo.cli import _common as C
+from sonoservo.se3 import parse_pose
 
 DESCRIPTION = """\
 Simulates a freehand sweep of a volume with a 2-D probe: --length mm along the probe's
@@ -69,7 +70,7 @@ def build_config(args, volume=None):
         ("--jitter", lambda v: np.isfinite(v) and v >= 0, "a standard deviation ≥ 0 mm"),
         ("--spacing", lambda v: np.isfinite(v) and v > 0, "a voxel size > 0 mm"),
         ("--fill-holes", lambda v: 0 <= v <= 10, "a radius in [0, 10] voxels")])
-    center = C.mm_deg_to_si(C.parse_floats(args.center, "--center", 6))
+    center = C.mm_deg_to_si(parse_pose(args.center, "--center"))
     tn = C.parse_floats(args.tracker_noise, "--tracker-noise", 2)
     if min(tn) < 0:
         raise ValueError(f"--tracker-noise {args.tracker_noise!r}: expected MM,DEG ≥ 0")
@@ -99,6 +100,7 @@ def run(args) -> int:
     if args.volume and args.phantom_seed is not None:
         raise ValueError("--phantom-seed: only for the embedded phantom (no --volume); a volume file is "
                          "imaged as it is")
+    C.check_distinct_files(("--volume", args.volume), ("--out", args.out), ("--sequence", args.sequence))
     out = _volume_suffix(args.out, "--out")
     seq_path = None
     if args.sequence is not None:

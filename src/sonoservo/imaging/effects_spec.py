@@ -234,7 +234,10 @@ class _Items:
 
     def __init__(self, spec: str, profile: str, body: str):
         self.spec, self.profile, self.kv, self.bare = spec, profile, {}, []
-        for item in (x.strip() for x in body.split(",")):
+        items = [x.strip() for x in body.split(",")]
+        if items != [""] and "" in items:
+            raise ValueError(f"imaging {spec!r}: profile '{profile}': an empty item (two commas, or one at an end)")
+        for item in items:
             if not item:
                 continue
             if "=" not in item:

@@ -55,7 +55,10 @@ def _items(spec: str, body: str):
     """The ``KEY=VALUE`` items of a profile's body, keys lower-cased: (key, value text); an item
     without ``=`` or a key given twice is a ValueError naming it."""
     seen: set[str] = set()
-    for item in (x.strip() for x in body.split(",")):
+    items = [x.strip() for x in body.split(",")]
+    if items != [""] and "" in items:
+        raise ValueError(f"motion {spec!r}: an empty item (two commas, or one at an end); {_MOTION_HELP}")
+    for item in items:
         if not item:
             continue
         if "=" not in item:

@@ -113,12 +113,16 @@ class DomainStore:
         if header != CSV_COLUMNS:
             raise SettingsMismatch(f"{self.csv}: unexpected header (not written by this version of the "
                                    f"domain study)")
-        rows, seen = [], set()
+        rows, seen = [], {}
         for lineno, line in enumerate(lines[1:], start=2):
             rec = _csv_fields(self.csv, lineno, line)
-            if len(rec) != len(CSV_COLUMNS) or rec[0] in seen:
-                continue
-            seen.add(rec[0])
+            if len(rec) != len(CSV_COLUMNS):
+                raise RowError(f"{self.csv}, line {lineno}: {len(rec)} fields, expected {len(CSV_COLUMNS)} "
+                               f"(the header's); {_RECOVER}")
+            if rec[0] in seen:
+                raise RowError(f"{self.csv}, line {lineno}: run {rec[0]!r} again (first on line {seen[rec[0]]}); "
+                               f"{_RECOVER}")
+            seen[rec[0]] = lineno
             rows.append(_parse_row(dict(zip(CSV_COLUMNS, rec)), self.csv, lineno))
         return rows
 
@@ -189,7 +193,15 @@ def _parse_row(d: dict, path: Path | str = "domain.csv", lineno: int | None = No
             if not (math.isfinite(x) and x == int(x) and x >= 0):
                 raise RowError(f"{where}, field {c!r}: {v!r} is not a whole number ≥ 0; {_RECOVER}")
             x = int(x)
+        elif c in ("t_mm", "r_deg") and not (math.isfinite(x) and x >= 0):
+            raise RowError(f"{where}, field {c!r}: {v!r} is not a cell's size ≥ 0; {_RECOVER}")
         out[c] = x
+    from sonoservo.studies.domain import run_key
+
+    key = run_key(out["t_mm"], out["r_deg"], out["trial"])
+    if key != d["key"]:   # a row edited by hand: its fields and its key tell two runs
+        raise RowError(f"{where}: key {d['key']!r} is not the run of its fields t_mm {d['t_mm']}, r_deg "
+                       f"{d['r_deg']}, trial {d['trial']} ({key}); {_RECOVER}")
     if d["outcome"] not in OUTCOMES:
         raise RowError(f"{where}, field 'outcome': {d['outcome']!r} is not one of {', '.join(OUTCOMES)}; "
                        f"{_RECOVER}")

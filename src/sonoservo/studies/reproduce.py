@@ -123,7 +123,8 @@ def select_experiments(only=None) -> list[str]:
     if only is None or (isinstance(only, str) and not only.strip()):
         return names
     items = [x.strip().lower() for x in (only.split(",") if isinstance(only, str) else only)]
-    items = [x for x in items if x]
+    if "" in items:
+        raise ValueError(f"--only {only!r}: an empty experiment name (two commas, or one at an end)")
     want = set()
     bad = []
     for x in items:
