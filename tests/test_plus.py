@@ -505,3 +505,25 @@ def test_reconstruct_refuses_a_tracker_buffer_before_asking_for_a_calibration(na
         err = capsys.readouterr().err
         assert "a tracker buffer, not an image sweep" in err and "Traceback" not in err
     assert not (tmp_path / "v.mha").exists()
+
+
+def test_a_transform_that_is_not_rigid_is_refused_unless_its_frame_is_invalid():
+    """A tracked pose with a scale (m00 = 5), or a pixel transform with a shear or a bad last row,
+    would be reconstructed or replayed as if it were a pose; only frames with status OK count."""
+    n = 3
+    frames = np.zeros((n, 4, 4), np.uint8)
+    P = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+    P[1, 0, 0] = 5.0
+    with pytest.raises(SequenceError, match=r"'ProbeToReference', frame 1: its rotation part is not a rotation"):
+        Sequence(frames, {"ProbeToReference": P})
+    Sequence(frames, {"ProbeToReference": P}, {"ProbeToReference": np.array(["OK", "INVALID", "OK"])})
+    I2P = np.diag([0.2, -0.2, 0.2, 1.0])          # a pixel spacing and a flip: a pixel transform may have them
+    Sequence(frames, {"ImageToProbe": I2P})
+    sheared = I2P.copy()
+    sheared[0, 1] = 0.1
+    with pytest.raises(SequenceError, match=r"'ImageToProbe', frame 0: its columns are not orthogonal"):
+        Sequence(frames, {"ImageToProbe": sheared})
+    last = I2P.copy()
+    last[3, 3] = 0.0
+    with pytest.raises(SequenceError, match=r"last row is not \(0, 0, 0, 1\)"):
+        Sequence(frames, {"ImageToProbe": last})

@@ -187,6 +187,8 @@ class Sequence:
         if extra:
             raise SequenceError(f"{src}: status given for unknown transform(s) {sorted(extra)}")
         self.transform_status = st
+        for name, T in tr.items():
+            _check_rigid(src, name, T, self.valid(name))
         ts = np.full(n, np.nan) if self.timestamps is None else np.asarray(self.timestamps, float).reshape(-1)
         if ts.shape != (n,):
             raise SequenceError(f"{src}: timestamps must have n={n} entries, got {ts.shape}")
@@ -284,6 +286,39 @@ class Sequence:
         sp = self.pixel_spacing * 1e3
         return (f"Sequence({n} frames of {W}×{H} {self.frames.dtype}, pixel {sp[0]:.3g}×{sp[1]:.3g} mm, "
                 f"transforms {sorted(self.transforms)}, source={self.source!r})")
+
+
+#: the largest |RᵀR − I| of a tracked (rigid) transform, and of the normalised RᵀR of a pixel
+#: transform (its columns the pixel spacing): rounding in the file, not a scale or a shear
+RIGID_TOLERANCE = 1e-2
+
+
+def _check_rigid(src: str, name: str, T: np.ndarray, ok: np.ndarray) -> None:
+    """The frames of transform ``name`` whose status is OK hold a rigid motion (a pixel transform,
+    ``Image…``: orthogonal columns of any length, the pixel spacing) with a last row (0, 0, 0, 1);
+    else a SequenceError naming the file, the transform, the frame and what is wrong."""
+    good = ok & np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)
+    if not good.any():
+        return
+    M = T[good]
+    frames = np.flatnonzero(good)
+    row = np.abs(M[:, 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
+    R = M[:, :3, :3]
+    G = np.einsum("nki,nkj->nij", R, R)
+    if _pixel_domain(name):
+        d = np.sqrt(np.maximum(np.einsum("nii->ni", G), 1e-300))
+        dev = np.abs(G / d[:, :, None] / d[:, None, :] - np.eye(3)).max(axis=(1, 2))
+        dev = np.where(np.abs(np.linalg.det(R)) > 0, dev, np.inf)
+        what = "its columns are not orthogonal (a shear, or a singular matrix)"
+    else:
+        dev = np.where(np.linalg.det(R) > 0, np.abs(G - np.eye(3)).max(axis=(1, 2)), np.inf)
+        what = "its rotation part is not a rotation (a scale, a shear or a reflection)"
+    for bad, why in ((row > 1e-6, "its last row is not (0, 0, 0, 1)"), (dev > RIGID_TOLERANCE, what)):
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise SequenceError(f"{src}: transform {name!r}, frame {int(frames[k])}: {why} ({int(bad.sum())} "
+                                f"frame(s) with status OK are so); fix the file's matrices or mark those frames' "
+                                f"status INVALID")
 
 
 def _split_name(name: str, src: str = "") -> tuple[str, str]:
