@@ -6,6 +6,7 @@ schedule 4 → 2 mm.
 """
 
 import argparse
+import re
 
 import numpy as np
 import pytest
@@ -93,6 +94,35 @@ def test_positioning_with_a_coarse_roi_switches_to_the_users_roi_and_converges(s
     assert np.all(sizes[sig == 2e-3] == 60 * 80)                   # ... the user's at the finest
     assert servo.s_star.size == 60 * 80 and servo.desired_image.shape == (80, 60)
     assert np.abs(final[:3]).max() < 0.1 and np.abs(final[3:]).max() < 0.1
+
+
+def test_positioning_cli_with_a_coarse_roi_writes_its_difference_images(tmp_path):
+    """The first image is taken at the coarse level's ROI and σ; the run's initial difference image
+    is the start seen at the finest level, the desired image's (it was a broadcast error)."""
+    from sonoservo import cli
+
+    out = tmp_path / "o"
+    rc = cli.main(["positioning", "--phantom-size", "small", "--image-size", "90x90", "--roi-size", "60x80",
+                   "--smoothing", "4,2", "--coarse-roi", "72x80", "--initial-error", "1.5,-1,1,-1,1,1", "--max-iter", "600", "--quiet", "--out", str(out)])
+    assert rc == 0 and (out / "difference_initial.png").is_file() and (out / "difference_final.png").is_file()
+    import json
+
+    assert json.loads((out / "result.json").read_text())["reason"] == "converged"   # it reached the finest level
+
+
+def test_a_coarse_roi_outside_the_volume_is_refused_with_one_that_fits(tmp_path, capsys):
+    """The user's ROI fits at the desired pose, the coarse levels' does not: the error names
+    --coarse-roi (not the probe) and the largest coarse ROI that fits, which then runs."""
+    from sonoservo import cli
+
+    base = ["positioning", "--phantom-size", "small", "--image-size", "90x90", "--roi-size", "60x80", "--smoothing",
+            "4,2", "--max-iter", "3", "--quiet"]
+    assert cli.main(base + ["--coarse-roi", "90x90", "--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    m = re.search(r"--coarse-roi: the ROI of the coarse levels \(90x90 pixels\) is \d+% outside .* at this pose "
+                  r"--coarse-roi (\d+x\d+) fits", err)
+    assert m, err
+    assert cli.main(base + ["--coarse-roi", m.group(1), "--out", str(tmp_path / "b")]) in (0, 1)
 
 
 def test_the_trust_region_shrinks_the_step_when_the_cost_grows():
