@@ -424,3 +424,32 @@ def test_config_naming_one_option_twice_is_refused(tmp_path, capsys):
     from sonoservo.cli import read_config
 
     assert read_config(cfg, "positioning", ("positioning",)) == {"max-iter": 2}
+
+
+@pytest.mark.parametrize("argv,what", [
+    (["bench", "--soak-every", "50"], r"--soak-every: only with --soak"),
+    (["bench", "--predict", "kalman"], r"--predict kalman: the prediction of a delayed loop"),
+    (["positioning", *_SMALL, "--predict", "smith"], r"--predict smith: .* no delay"),
+    (["positioning", *_SMALL, "--desired-force", "2"], r"--desired-force 2: .* neither is on"),
+    (["tracking", *_SMALL, "--settle", "5", "--duration", "0.2"], r"--settle 5 s: .* choose --settle below"),
+    (["run", "--divergence", "0.5,5"], r"--divergence: RATIO .* > 1"),
+])
+def test_cli_refuses_options_it_would_ignore(tmp_path, capsys, argv, what):
+    import re
+
+    rc = cli.main(argv + (["--out", str(tmp_path / "o")] if argv[0] in ("positioning", "tracking") else []))
+    err = capsys.readouterr().err
+    assert rc == 2 and re.search(what, err), err
+
+
+def test_run_robot_options_of_another_robot_are_refused():
+    import argparse
+
+    from sonoservo.cli.run import make_robot_arg
+
+    ns = argparse.Namespace(robot="sim", robot_host="1.2.3.4", ros2_twist_topic="/sonoservo/probe_twist")
+    with pytest.raises(ValueError, match=r"--robot-host 1\.2\.3\.4: the address of a ur or franka robot; --robot is sim"):
+        make_robot_arg(ns, None, 0.04)
+    ns = argparse.Namespace(robot="igtl", robot_host=None, ros2_twist_topic="/x")
+    with pytest.raises(ValueError, match=r"--ros2-twist-topic /x: the topic of --robot ros2"):
+        make_robot_arg(ns, None, 0.04)

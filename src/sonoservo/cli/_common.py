@@ -293,6 +293,9 @@ def force_kwargs(args) -> dict:
         ("--stiffness", _finite_pos, "a contact stiffness > 0 N/m"),
         ("--desired-force", lambda v: math.isfinite(v) and 0 <= v <= MAX_FORCE, f"a contact force in [0, {MAX_FORCE:g}] N")])
     refuse_without(args, "--force NEWTONS", args.force > 0, FORCE_DEFAULTS, " (the force control, off at 0)")
+    if args.desired_force is not None and args.force == 0 and "compression" not in str(getattr(args, "imaging", "")):
+        raise ValueError(f"--desired-force {args.desired_force:g}: the force of the desired image, used by the force "
+                         f"control (--force) and the compression imaging (--imaging compression:…); neither is on")
     if args.force > 0 and args.force_gain * args.period > 2:
         raise ValueError(f"--force-gain {args.force_gain:g} with --period {args.period:g} s: λ_f·period = "
                          f"{args.force_gain * args.period:.3g} > 2, the force loop diverges; choose --force-gain ≤ "

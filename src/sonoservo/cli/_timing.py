@@ -96,5 +96,9 @@ def timing_kwargs(args) -> dict:
             raise ValueError(f"--odometry-tolerance: expected a fraction of d0 ≥ 0 (inf: never restart), got {tol!r}")
         kw["odometry_tolerance"] = float(tol)
     timing = TimingConfig(**kw) if kw else None
-    return {"timing": timing if timing is not None and timing.active else None,
-            "predict": getattr(args, "predict", "none")}
+    timing = timing if timing is not None and timing.active else None
+    predict = getattr(args, "predict", "none")
+    if predict != "none" and timing is None:
+        raise ValueError(f"--predict {predict}: the prediction of a delayed loop, and this loop has no delay; give "
+                         f"its timing (--latency, --image-rate, --drop, --command-latency) or remove --predict")
+    return {"timing": timing, "predict": predict}

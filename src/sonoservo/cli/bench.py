@@ -64,7 +64,7 @@ def run(args) -> int:
 
     if args.repeat is not None and args.repeat < 1:
         raise ValueError(f"--repeat must be ≥ 1, got {args.repeat}")
-    from sonoservo.cli._common import check_output_file
+    from sonoservo.cli._common import check_output_file, refuse_without
     from sonoservo.tasks.results import write_json
 
     out = check_output_file(args.json, "--json", (".json",)) if args.json else None   # before the timings
@@ -76,6 +76,7 @@ def run(args) -> int:
     from sonoservo.cli._timing import timing_kwargs
 
     tkw = timing_kwargs(args)
+    refuse_without(args, "--soak SECONDS", args.soak is not None, {"soak_every": 1000, "odometry_tolerance": None})
     if args.global_stage is not None:
         return _global(args, out, tkw)
     if args.soak is not None:

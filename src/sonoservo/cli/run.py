@@ -280,6 +280,9 @@ def build_config(args):
     dv = C.parse_floats(args.divergence, "--divergence", 2)
     if int(dv[1]) != dv[1] or dv[1] < 1:
         raise ValueError(f"--divergence: FRAMES must be an integer ≥ 1, got {args.divergence!r}")
+    if not dv[0] > 1:
+        raise ValueError(f"--divergence: RATIO is how many times its lowest the visual error may grow, > 1, got "
+                         f"{args.divergence!r}")
     ws_min = ws_max = None
     if args.workspace:
         w = np.array(C.parse_floats(args.workspace, "--workspace", 6)) * 1e-3
@@ -309,6 +312,10 @@ def make_robot_arg(args, source, period):
     from sonoservo.bridges.robots import make_robot
 
     name = args.robot or "igtl"
+    if args.robot_host and name not in ("ur", "franka"):
+        raise ValueError(f"--robot-host {args.robot_host}: the address of a ur or franka robot; --robot is {name}")
+    if args.ros2_twist_topic != "/sonoservo/probe_twist" and name != "ros2":
+        raise ValueError(f"--ros2-twist-topic {args.ros2_twist_topic}: the topic of --robot ros2; --robot is {name}")
     if name == "igtl":
         return make_robot("igtl", source=source)
     if name == "sim":

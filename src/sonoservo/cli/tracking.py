@@ -200,6 +200,9 @@ def build_config(args):
                             "finest σ of --smoothing only", " (they act on positioning and domain)")
     if not (args.duration >= 0 and np.isfinite(args.duration)):
         raise ValueError(f"--duration must be ≥ 0 s, got {args.duration}")
+    if args.settle != 1.0 and np.isfinite(args.settle) and args.settle >= args.duration:
+        raise ValueError(f"--settle {args.settle:g} s: the steady-state statistics count the time after it, and "
+                         f"--duration is {args.duration:g} s; choose --settle below --duration")
     if np.isfinite(args.period) and args.period > 0:   # (--period itself is checked with the law's options)
         n = float(np.floor(args.duration / args.period + 1e-9)) + 1   # TrackingConfig.n_iterations, as a float
         # (--duration 1e308 must not overflow int())
