@@ -433,6 +433,10 @@ def test_config_naming_one_option_twice_is_refused(tmp_path, capsys):
     (["positioning", *_SMALL, "--desired-force", "2"], r"--desired-force 2: .* neither is on"),
     (["tracking", *_SMALL, "--settle", "5", "--duration", "0.2"], r"--settle 5 s: .* choose --settle below"),
     (["run", "--divergence", "0.5,5"], r"--divergence: RATIO .* > 1"),
+    (["phantom", "--seed", "-1", "--out", "p.mha"], r"--seed -1: expected a seed in \[0, 2⁶³\)"),
+    (["sweep", "--seed", "-1", "--out", "s.mha"], r"--seed -1: expected a seed"),
+    (["positioning", *_SMALL, "--pose-noise", "-3,1"], r"--pose-noise -3,1: expected two standard deviations ≥ 0"),
+    (["view", "--roi-size", "100x100", "--image-size", "60x60", "--out", "v.png"], r"--roi-size 100x100: larger than"),
 ])
 def test_cli_refuses_options_it_would_ignore(tmp_path, capsys, argv, what):
     import re
@@ -453,3 +457,20 @@ def test_run_robot_options_of_another_robot_are_refused():
     ns = argparse.Namespace(robot="igtl", robot_host=None, ros2_twist_topic="/x")
     with pytest.raises(ValueError, match=r"--ros2-twist-topic /x: the topic of --robot ros2"):
         make_robot_arg(ns, None, 0.04)
+
+
+def test_a_pixel_size_beside_the_files_calibration_is_refused(tmp_path, capsys):
+    """--pixel-size is the pixel size of a sequence without calibration: beside the file's ImageToProbe it
+    would be ignored (replay) or silently replace the calibration (reconstruct)."""
+    from sonoservo.bridges.plus import Sequence, write_sequence
+
+    n = 4
+    P = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+    P[:, 2, 3] = np.arange(n) * 1e-3
+    seq = Sequence((np.arange(n * 30 * 30) % 251).reshape(n, 30, 30).astype(np.uint8),
+                   {"ProbeToReference": P, "ImageToProbe": np.diag([2e-4, 2e-4, 2e-4, 1.0])},
+                   timestamps=0.04 * np.arange(n))
+    f = write_sequence(tmp_path / "s.igs.mha", seq)
+    assert cli.main(["reconstruct", str(f), "--pixel-size", "5", "--out", str(tmp_path / "v.mha")]) == 2
+    assert "holds its own ImageToProbe calibration" in capsys.readouterr().err
+    assert cli.main(["reconstruct", str(f), "--out", str(tmp_path / "v.mha")]) == 0

@@ -194,6 +194,8 @@ def stop_config(args) -> StopConfig:
 
 def disturbance_kwargs(args) -> dict:
     pn = parse_floats(args.pose_noise, "--pose-noise", 2)
+    if min(pn) < 0:
+        raise ValueError(f"--pose-noise {args.pose_noise}: expected two standard deviations ≥ 0 (mm, deg)")
     from sonoservo.sim.noise import MAX_VARIANCE
 
     if not 0 <= args.intensity_noise <= MAX_VARIANCE:

@@ -54,6 +54,10 @@ def _calibration(args, seq):
         vals = C.parse_floats(args.image_to_probe, "--image-to-probe", 16)
         return matrix_from_plus(np.reshape(vals, (4, 4)), "ImageToProbe")
     if args.pixel_size is not None:
+        if "ImageToProbe" in seq.transforms:
+            raise ValueError(f"--pixel-size {args.pixel_size}: {seq.source} holds its own ImageToProbe calibration, "
+                             f"which sets the pixel size; remove --pixel-size, or replace the calibration with "
+                             f"--image-to-probe")
         W, H = seq.image_size
         return image_to_probe_centered(W, H, C.parse_spacing(args.pixel_size, "--pixel-size", 2))
     return None

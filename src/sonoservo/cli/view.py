@@ -52,7 +52,10 @@ def run(args) -> int:
     C.check_output_file(args.out, "--out", (".png",))
     if args.image:
         C.check_output_file(args.image, "--image", (".npy",))
-    probe = Probe2D(width=w, height=h, pixel_size=ps, roi_size=(min(rw, w), min(rh, h)))
+    if rw > w or rh > h:
+        raise ValueError(f"--roi-size {args.roi_size}: larger than --image-size {args.image_size}; the ROI is part "
+                         f"of the image")
+    probe = Probe2D(width=w, height=h, pixel_size=ps, roi_size=(rw, rh))
     T = pose_from_mm_deg(parse_pose(args.pose, "--pose"))
     fx = parse_imaging(args.imaging)
     C.check_numbers(args, [("--time", math.isfinite, "a time in s"),

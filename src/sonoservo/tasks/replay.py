@@ -263,6 +263,10 @@ def _pixel_map(seq, cfg: ReplayConfig) -> tuple[str, np.ndarray, np.ndarray, str
         Mc, okc = seq.transform(f"ImageTo{probe}")
         if okc.any():
             M, how = Mc[np.flatnonzero(okc)[0]], f"ImageTo{probe} of the file"
+            if cfg.pixel_spacing is not None:
+                raise ReplayError(f"pixel_spacing (--pixel-size) given, but {seq.source} holds its own ImageTo{probe} "
+                                  f"calibration, which sets the pixel size; leave it out, or replace the "
+                                  f"calibration (image_to_probe, --image-to-probe)")
     if M is None:
         sp = cfg.pixel_spacing or tuple(seq.pixel_spacing)
         M = image_to_probe_centered(W, H, sp)
