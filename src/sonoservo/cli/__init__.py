@@ -361,6 +361,23 @@ def _one_line(text) -> str:
     return " ".join(str(text).split())
 
 
+#: a configuration field whose option has another name (the rest are the field with dashes)
+_FIELD_OPTIONS = {"settle_time": "--settle", "min_ncc": "--reacquire-min-ncc", "desired_frames": "--desired-frames"}
+#: the one-word fields whose checks name them (other one-word messages start with plain words)
+_FIELD_WORDS = ("rate", "latency", "jitter", "drop", "duration", "period")
+
+
+def _option_named(parser, msg: str) -> str:
+    """``msg`` of a configuration's own check, which names its field ("loss_patience must be …"),
+    with the field replaced by the command's option ("--loss-patience must be …")."""
+    m = re.match(r"([a-z][a-z0-9]*(?:_[a-z0-9]+)+|[a-z]+)\b", msg)
+    if not m or ("_" not in m.group(1) and m.group(1) not in _FIELD_WORDS):
+        return msg
+    options = {s for a in option_actions(parser) for s in a.option_strings}
+    opt = _FIELD_OPTIONS.get(m.group(1), "--" + m.group(1).replace("_", "-"))
+    return opt + msg[m.end():] if opt in options else msg
+
+
 def _empty_options(parser, args) -> list[str]:
     """The options of ``args`` given as an empty (or blank) text: no option has "" as a value."""
     return [a.option_strings[-1] for a in option_actions(parser)
@@ -394,7 +411,7 @@ def main(argv: list[str] | None = None) -> int:
     except (CLIError, ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError) as exc:
         if debug:
             raise
-        print(f"{name}: error: {exc}", file=sys.stderr)
+        print(f"{name}: error: {_option_named(parser.subcommands[args.command], str(exc))}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt as exc:
         how = "SIGTERM" if isinstance(exc, Terminated) else (str(exc) or "SIGINT")
