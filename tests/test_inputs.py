@@ -437,8 +437,8 @@ def test_config_naming_one_option_twice_is_refused(tmp_path, capsys):
     (["sweep", "--seed", "-1", "--out", "s.mha"], r"--seed -1: expected a seed"),
     (["positioning", *_SMALL, "--pose-noise", "-3,1"], r"--pose-noise -3,1: expected two standard deviations ≥ 0"),
     (["view", "--roi-size", "100x100", "--image-size", "60x60", "--out", "v.png"], r"--roi-size 100x100: larger than"),
-    (["tracking", *_SMALL, "--loss-patience", "0"], r"error: --loss-patience must be an integer ≥ 1"),   # not the field
-    (["tracking", *_SMALL, "--settle", "-1"], r"error: --settle must be ≥ 0 s"),
+    (["tracking", *_SMALL, "--duration", "0.1", "--loss-patience", "0"], r"error: --loss-patience must be an integer ≥ 1"),   # not the field
+    (["tracking", *_SMALL, "--duration", "0.1", "--settle", "-1"], r"error: --settle must be ≥ 0 s"),
 ])
 def test_cli_refuses_options_it_would_ignore(tmp_path, capsys, argv, what):
     import re
