@@ -362,7 +362,8 @@ def _one_line(text) -> str:
 
 
 #: a configuration field whose option has another name (the rest are the field with dashes)
-_FIELD_OPTIONS = {"settle_time": "--settle", "min_ncc": "--reacquire-min-ncc", "desired_frames": "--desired-frames"}
+_FIELD_OPTIONS = {"settle_time": "--settle", "min_ncc": "--reacquire-min-ncc", "tilt_sigma": "--tilt",
+                  "jitter_sigma": "--jitter"}
 #: the one-word fields whose checks name them (other one-word messages start with plain words)
 _FIELD_WORDS = ("rate", "latency", "jitter", "drop", "duration", "period")
 

@@ -443,7 +443,7 @@ def _check_meta(path: Path) -> None:
     if compressed and _digits(csize) and got < int(csize):
         raise _short(path, "compressed " + what, int(csize), got)
     if compressed:   # MetaIO fills what it could not inflate with zeros, and says so only on stderr
-        _check_inflated(path, data, path.stat().st_size - got, expected, what)
+        _check_inflated(path, data, data.stat().st_size - got, expected, what)
     if not compressed and got < expected:
         raise _short(path, what, expected, got)
 
