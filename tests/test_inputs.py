@@ -83,6 +83,23 @@ def test_compressed_mha_whose_stream_is_corrupt_or_short_is_refused(tmp_path, sm
     assert np.array_equal(load_volume(p).data, small.data)   # the same header with a whole stream loads
 
 
+@pytest.mark.parametrize("suffix", [".mha", ".nrrd"])
+def test_volume_with_more_data_than_its_header_is_refused(tmp_path, small, suffix):
+    """A header edited to one slice fewer than its data (DimSize 8 7 5 for 6 slices) would load the
+    first five and leave the last unread."""
+    import SimpleITK as sitk
+
+    p = tmp_path / f"v{suffix}"
+    sitk.WriteImage(sitk.GetImageFromArray(small.data), str(p), False)
+    b = p.read_bytes()
+    field = b"DimSize = 8 7 6" if suffix == ".mha" else b"sizes: 8 7 6"
+    assert field in b
+    p.write_bytes(b.replace(field, field[:-1] + b"5", 1))
+    with pytest.raises(VolumeError, match=rf"{8 * 7 * 6 * 4} bytes of voxel data, {8 * 7 * 4} more than its "
+                                          r"header's .* the header and the data disagree"):
+        load_volume(p)
+
+
 def test_mhd_with_missing_or_short_data_file(tmp_path, small):
     p = save_volume(small, tmp_path / "v.mhd")
     data = next(tmp_path.glob("v.*raw"))

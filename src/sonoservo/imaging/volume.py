@@ -375,6 +375,17 @@ def _short(path: Path, what: str, expected: int, got: int) -> VolumeError:
     return VolumeError(f"{path}: truncated or corrupt: expected {expected} bytes of {what}, got {got}")
 
 
+def _slice_bytes(dims, expected: int) -> int:
+    """The bytes of one slice (the last axis) of ``expected`` bytes of voxels: a header edited to fewer
+    slices than its data holds leaves at least that much unread (less may be a writer's padding)."""
+    return max(expected // max(int(dims[-1]), 1), 1) if dims else 1
+
+
+def _long(path: Path, what: str, field: str, value: str, expected: int, got: int) -> VolumeError:
+    return VolumeError(f"{path}: {got} bytes of {what}, {got - expected} more than its header's {field} = {value} "
+                       f"asks for ({expected}): the header and the data disagree (the rest would be left unread)")
+
+
 def _plus_sequence(path: Path, frames: set, dims: list[int]) -> VolumeError:
     n = len(frames) or (dims[-1] if dims else 0)
     size = "×".join(map(str, dims[:2])) if len(dims) >= 2 else "?"
@@ -446,6 +457,9 @@ def _check_meta(path: Path) -> None:
         _check_inflated(path, data, data.stat().st_size - got, expected, what)
     if not compressed and got < expected:
         raise _short(path, what, expected, got)
+    from_end = fields.get("headersize", "0").strip() == "-1"   # the data are the file's last bytes
+    if not compressed and not from_end and got >= expected + _slice_bytes(dims, expected):
+        raise _long(path, what, "DimSize", fields["dimsize"], expected, got)
 
 
 def _check_inflated(path: Path, data: Path, start: int, expected: int, what: str) -> None:
@@ -503,6 +517,9 @@ def _check_nrrd(path: Path) -> None:
     got -= int(skip) if _digits(skip) else 0
     if got < expected:
         raise _short(path, "voxel data" + ("" if data == path else f" in {data.name}"), expected, got)
+    if got >= expected + _slice_bytes(dims, expected) and skip.strip() != "-1":
+        raise _long(path, "voxel data" + ("" if data == path else f" in {data.name}"), "sizes", fields["sizes"],
+                    expected, got)
 
 
 def _gzip_length(path: Path, head: int) -> tuple[bytes, int]:
