@@ -398,6 +398,7 @@ _SMALL = ["--phantom-size", "small", "--image-size", "90x90", "--roi-size", "60x
     (["--trust-limit", "5"], r"--trust-limit: only with --trust"),
     (["--smoothing", "2", "--escalate", "16"], r"--escalate 16: --smoothing 2 has one level"),
     (["--smoothing", "2", "--coarse-roi", "80x90"], r"--coarse-roi: --smoothing 2 has one level"),
+    (["--smoothing", "4,2", "--coarse-roi", "10x10"], r"--coarse-roi 10x10 is not larger than the ROI 60x80"),
     (["--smoothing", "4,2", "--escalate", "none", "--escalate-ratio", "0.5"], r"--escalate-ratio 0.5: only with"),
 ])
 def test_cli_refuses_what_it_would_drop_wrap_or_ignore(tmp_path, capsys, extra, what):

@@ -98,6 +98,11 @@ class Sensor:
         self.volume_raw = volume
         if config.coarse_roi is not None and kind == "matrix":
             raise ValueError("coarse_roi: the matrix probe has no ROI to grow (2d and motorized probes only)")
+        if (config.coarse_roi is not None and getattr(probe, "roi_size", None) is not None
+                and all(c <= r for c, r in zip(config.coarse_roi, probe.roi_size))):
+            raise ValueError(f"coarse_roi {config.coarse_roi[0]}x{config.coarse_roi[1]} is not larger than the ROI "
+                             f"{probe.roi_size[0]}x{probe.roi_size[1]} on either side: the coarse levels would "
+                             f"observe the same ROI; give a larger one or leave it out")
         if config.coarse_moments and kind == "matrix":
             raise ValueError("coarse_moments: the moments are polynomials over an image's ROI (2d and motorized "
                              "probes only), not over the matrix probe's voxel block")
