@@ -494,3 +494,17 @@ def test_a_pixel_size_beside_the_files_calibration_is_refused(tmp_path, capsys):
     assert cli.main(["reconstruct", str(f), "--pixel-size", "5", "--out", str(tmp_path / "v.mha")]) == 2
     assert "holds its own ImageToProbe calibration" in capsys.readouterr().err
     assert cli.main(["reconstruct", str(f), "--out", str(tmp_path / "v.mha")]) == 0
+
+
+@pytest.mark.parametrize("extra,rc", [([], 2), (["--intensity-range", "none"], None)])
+def test_replay_black_level_above_the_grey_scale_is_refused(extra, rc):
+    """On the 0–255 scale the frames are mapped to, a black level of 300 makes every pixel 'no echo'."""
+    from sonoservo.cli.replay import build_config
+
+    argv = ["replay", "seq.igs.mha", "--desired-frame", "0", "--black-level", "300", *extra]
+    args = cli.build_parser().parse_args(argv)
+    if rc == 2:
+        with pytest.raises(ValueError, match=r"--black-level 300.0: expected a grey level in \[0, 255\)"):
+            build_config(args)
+    else:
+        assert build_config(args).black_level == 300.0
