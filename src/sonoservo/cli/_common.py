@@ -30,7 +30,8 @@ from sonoservo.cli._parse import (  # noqa: F401  (the value syntax, re-exported
     mm_deg_pair, mm_deg_to_si, parse_calibration, parse_floats, parse_size, parse_smoothing, parse_spacing)
 from sonoservo.cli._features import (  # noqa: F401  (the feature options, re-exported)
     DEFAULT_GRADIENT, ONLINE_RULES, add_feature_options, feature_config, inapplicable_options)
-from sonoservo.cli._volume import add_volume_options, grey_volume, load_volume_arg  # noqa: F401 (re-exported)
+from sonoservo.cli._volume import (  # noqa: F401 (re-exported)
+    add_volume_options, black_level_rule, grey_volume, load_volume_arg)
 from sonoservo.cli._prior import (  # noqa: F401  (the global stage's prior and box, re-exported)
     add_global_box_option, global_box, global_stage_prior, load_prior)
 

@@ -5,9 +5,20 @@ Re-exported by :mod:`sonoservo.cli._common`.
 
 from __future__ import annotations
 
+import math
 import sys
 
-__all__ = ["add_volume_options", "grey_volume", "load_volume_arg"]
+__all__ = ["add_volume_options", "black_level_rule", "grey_volume", "load_volume_arg"]
+
+
+def black_level_rule(args) -> tuple:
+    """The :func:`~sonoservo.cli._parse.check_numbers` rule of ``--black-level`` (run, replay): a
+    grey level in [0, 255) on the scale the frames are mapped to; any finite level with
+    ``--intensity-range none`` (the frames keep their own scale)."""
+    unmapped = str(args.intensity_range).strip().lower() == "none"
+    return ("--black-level", lambda v: math.isfinite(v) and (0 <= v < 255 or unmapped),
+            "a grey level in [0, 255), the scale the frames are mapped to (any finite level with --intensity-range "
+            "none)")
 
 
 def add_volume_options(p):

@@ -110,8 +110,7 @@ def build_config(args):
         ("--n-ls", lambda v: v >= 1, "an integer ≥ 1 (the estimator's window, images)"),
         ("--beta", lambda v: 0 < v <= 1, "a forgetting factor in (0, 1]"),
         ("--d0", lambda v: np.isfinite(v) and v > 0, "a distance > 0 mm"),
-        ("--black-level", lambda v: np.isfinite(v) and (0 <= v < 255 or _unmapped(args)),
-         "a grey level in [0, 255), the scale the frames are mapped to (any finite level with --intensity-range none)")])
+        C.black_level_rule(args)])
     sig = C.parse_smoothing(args.smoothing)
     fc = FeatureConfig(smoothing=tuple(s * 1e-3 for s in sig), prefilter="image", gradient="online",
                        n_ls=args.n_ls, beta=args.beta, d0=None if args.d0 is None else args.d0 * 1e-3,
@@ -156,8 +155,3 @@ def run(args) -> int:
           f"median translation cosine to the goal {'n/a' if cg is None else f'{cg:.3f}'}")
     print(f"  wrote {out}/result.json, trace.csv", file=sys.stdout)
     return exit_code(res.reason, "live")
-
-
-def _unmapped(args) -> bool:
-    """--intensity-range none: the frames keep their own scale (a black level may exceed 255)."""
-    return str(args.intensity_range).strip().lower() == "none"

@@ -251,8 +251,7 @@ def build_config(args):
     C.check_numbers(args, C.ONLINE_RULES + [
         ("--visual-tol", lambda v: math.isfinite(v) and v >= 0, "a visual error ≥ 0 grey levels"),
         ("--max-force", lambda v: math.isfinite(v) and v >= 0, "a force limit ≥ 0 N (0 = none)"),
-        ("--black-level", lambda v: math.isfinite(v) and (0 <= v < 255 or _unmapped(args)),
-         "a grey level in [0, 255), the scale the frames are mapped to (any finite level with --intensity-range none)")])
+        C.black_level_rule(args)])
     if args.pixel_size:   # checked before connecting (used once the first frame has come)
         C.parse_spacing(args.pixel_size, "--pixel-size", 2)
     from sonoservo.bridges.igtl_wire import check_device_name
@@ -540,8 +539,3 @@ def write_plots(res, out: Path):
     if res.desired_roi is not None and res.final_roi is not None:
         plots.save_difference(difference_image(res.final_roi, res.desired_roi), out / "difference_final.png",
                               "final difference image")
-
-
-def _unmapped(args) -> bool:
-    """--intensity-range none: the frames keep their own scale (a black level may exceed 255)."""
-    return str(args.intensity_range).strip().lower() == "none"
