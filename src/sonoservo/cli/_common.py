@@ -27,7 +27,8 @@ from sonoservo.cli._output import (  # noqa: F401  (the output paths, re-exporte
     check_run_dir, out_dir, run_dir)
 from sonoservo.cli._parse import (  # noqa: F401  (the value syntax, re-exported)
     MAX_BLOCK_SIDE, MAX_BLOCK_VOXELS, MAX_IMAGE_SIDE, SIZE_FORMS, SMOOTHING_HELP, _finite_pos, check_numbers,
-    mm_deg_pair, mm_deg_to_si, parse_calibration, parse_floats, parse_size, parse_smoothing, parse_spacing)
+    mm_deg_pair, mm_deg_to_si, parse_calibration, parse_floats, parse_size, parse_smoothing, parse_spacing,
+    seed_rule)
 from sonoservo.cli._features import (  # noqa: F401  (the feature options, re-exported)
     DEFAULT_GRADIENT, ONLINE_RULES, add_feature_options, feature_config, inapplicable_options)
 from sonoservo.cli._volume import (  # noqa: F401 (re-exported)

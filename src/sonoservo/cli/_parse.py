@@ -19,7 +19,7 @@ import numpy as np
 from sonoservo.se3 import MAX_ROTATION_DEG, parse_pose, vector_from_mm_deg
 
 __all__ = ["mm_deg_to_si", "mm_deg_pair", "parse_floats", "parse_size", "parse_spacing", "parse_smoothing",
-           "parse_calibration", "check_numbers", "SIZE_FORMS", "SMOOTHING_HELP", "MAX_IMAGE_SIDE",
+           "parse_calibration", "check_numbers", "seed_rule", "SIZE_FORMS", "SMOOTHING_HELP", "MAX_IMAGE_SIDE",
            "MAX_BLOCK_SIDE", "MAX_BLOCK_VOXELS"]
 
 
@@ -39,6 +39,11 @@ def check_numbers(args, rules) -> None:
         v = getattr(args, option.lstrip("-").replace("-", "_"), None)
         if v is not None and not ok(v):
             raise ValueError(f"{option} {v}: expected {expected}")
+
+
+def seed_rule(option: str) -> tuple:
+    """The :func:`check_numbers` rule of a seed option: an integer in [0, 2⁶³) (numpy's generators)."""
+    return (option, lambda v: 0 <= v < 2**63, "a seed in [0, 2⁶³)")
 
 
 def _finite_pos(v) -> bool:

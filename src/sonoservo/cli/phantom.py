@@ -96,10 +96,9 @@ def run(args) -> int:
     from sonoservo.imaging.phantom import cache_path, cached_phantom
     from sonoservo.imaging.volume import Volume, save_volume
 
-    from sonoservo.cli._common import check_distinct_files, check_numbers, check_output_file
+    from sonoservo.cli._common import check_distinct_files, check_numbers, check_output_file, seed_rule
 
-    check_numbers(args, [("--seed", lambda v: 0 <= v < 2**63, "a seed in [0, 2⁶³)"),
-                         ("--anatomy-seed", lambda v: 0 <= v < 2**63, "a seed in [0, 2⁶³)")])
+    check_numbers(args, [seed_rule("--seed"), seed_rule("--anatomy-seed")])
     if not _suffix_ok(args.out):
         raise ValueError(f"--out {args.out!r}: unsupported file type; use .nrrd, .nhdr, .mha, .mhd, .nii or .nii.gz")
     if args.labels is not None and not _suffix_ok(args.labels):

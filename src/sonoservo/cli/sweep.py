@@ -101,8 +101,7 @@ def run(args) -> int:
         raise ValueError("--phantom-seed: only for the embedded phantom (no --volume); a volume file is "
                          "imaged as it is")
     C.check_distinct_files(("--volume", args.volume), ("--out", args.out), ("--sequence", args.sequence))
-    C.check_numbers(args, [("--seed", lambda v: 0 <= v < 2**63, "a seed in [0, 2⁶³)"),
-                           ("--phantom-seed", lambda v: 0 <= v < 2**63, "a seed in [0, 2⁶³)")])
+    C.check_numbers(args, [C.seed_rule("--seed"), C.seed_rule("--phantom-seed")])
     out = _volume_suffix(args.out, "--out")
     seq_path = None
     if args.sequence is not None:
