@@ -320,7 +320,7 @@ def run_positioning(volume: Volume, config: PositioningConfig, sensor: Sensor | 
     last = sensor.observe(final_T, gradient=False)
     final_C = visual_error(last.s, servo.s_star)
     initial_img = loop.initial_img if loop.initial_img is not None else last.image.copy()
-    if initial_img.shape != servo.desired_image.shape or len(cfg.features.smoothing) > 1:
+    if servo.schedule is not None:
         # the first image was taken at the coarsest σ (and its ROI, §1d): the start seen as s* is
         initial_img = sensor.observe(poses[0], gradient=False).image.copy()
     return TaskResult(
