@@ -134,7 +134,7 @@ def feature_config(args, kind: str) -> FeatureConfig:
         raise ValueError(f"--escalate-ratio {args.escalate_ratio:g}: only with an escalation (--escalate MM, or "
                          f"auto with two levels or more); here {'--escalate none' if esc is None else one}")
     if cm and len(sig) < 2:
-        raise ValueError(f"--coarse-moments {cm}: --smoothing {args.smoothing} has one level, which is the finest "
+        raise ValueError(f"--coarse-moments {cm}: {one} "
                          "(it servos the grey levels), so the moments would never be used; give a coarse-to-fine "
                          "list (e.g. --smoothing 8,4) or remove --coarse-moments")
     return FeatureConfig(smoothing=tuple(s * 1e-3 for s in sig), prefilter=args.prefilter, gradient=grad,
