@@ -515,11 +515,11 @@ def _check_nrrd(path: Path) -> None:
         data, got = path, path.stat().st_size - hlen
     skip = fields.get("byte skip", "0")
     got -= int(skip) if _digits(skip) else 0
+    what = "voxel data" + ("" if data == path else f" in {data.name}")
     if got < expected:
-        raise _short(path, "voxel data" + ("" if data == path else f" in {data.name}"), expected, got)
+        raise _short(path, what, expected, got)
     if got >= expected + _slice_bytes(dims, expected) and skip.strip() != "-1":
-        raise _long(path, "voxel data" + ("" if data == path else f" in {data.name}"), "sizes", fields["sizes"],
-                    expected, got)
+        raise _long(path, what, "sizes", fields["sizes"], expected, got)
 
 
 def _gzip_length(path: Path, head: int) -> tuple[bytes, int]:
