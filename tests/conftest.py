@@ -12,6 +12,8 @@ from scipy import ndimage
 from sonoservo.imaging.volume import Volume
 
 ROOT = Path(__file__).resolve().parents[1]
+#: the CLI options of the small phantom and a probe that fits it (``from conftest import SMALL_PROBE``)
+SMALL_PROBE = ["--phantom-size", "small", "--image-size", "90x90", "--roi-size", "60x80"]
 
 
 def shared_data_dir() -> Path | None:

@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import SMALL_PROBE
 
 from sonoservo import se3
 from sonoservo.features.sensor import FeatureConfig, make_sensor
@@ -139,8 +140,7 @@ def test_bad_settings_are_refused():
 def test_the_cli_options(tmp_path, capsys):
     from sonoservo.cli import main
 
-    small = ["--phantom-size", "small", "--image-size", "90x90", "--roi-size", "60x80", "--gradient", "filters",
-             "--smoothing", "4,2", "--max-iter", "3", "--quiet"]
+    small = [*SMALL_PROBE, "--gradient", "filters", "--smoothing", "4,2", "--max-iter", "3", "--quiet"]
     assert main(["positioning", *small, "--coarse-law", "descent", "--descent-sigma", "3", "--descent-gain", "2",
                  "--out", str(tmp_path / "p")]) in (0, 1)
     r = json.loads((tmp_path / "p" / "result.json").read_text())

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import SMALL_PROBE
 
 from sonoservo import cli
 from sonoservo.imaging.volume import Volume, VolumeError, load_volume, save_volume
@@ -384,7 +385,7 @@ def test_reproduce_unreachable_scheduler_is_quick(tmp_path, small):
 # ---------------------------------------------------------------------------------------
 # values that were silently dropped, wrapped, ignored or overwritten (the audit of session 10)
 # ---------------------------------------------------------------------------------------
-_SMALL = ["--phantom-size", "small", "--image-size", "90x90", "--roi-size", "60x80", "--max-iter", "5", "--quiet"]
+_SMALL = [*SMALL_PROBE, "--max-iter", "5", "--quiet"]
 
 
 @pytest.mark.parametrize("extra,what", [

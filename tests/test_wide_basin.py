@@ -10,6 +10,7 @@ import re
 
 import numpy as np
 import pytest
+from conftest import SMALL_PROBE
 
 from sonoservo import se3
 from sonoservo.cli import _common as C
@@ -102,8 +103,8 @@ def test_positioning_cli_with_a_coarse_roi_writes_its_difference_images(tmp_path
     from sonoservo import cli
 
     out = tmp_path / "o"
-    rc = cli.main(["positioning", "--phantom-size", "small", "--image-size", "90x90", "--roi-size", "60x80",
-                   "--smoothing", "4,2", "--coarse-roi", "72x80", "--initial-error", "1.5,-1,1,-1,1,1", "--max-iter", "600", "--quiet", "--out", str(out)])
+    rc = cli.main(["positioning", *SMALL_PROBE, "--smoothing", "4,2", "--coarse-roi", "72x80", "--initial-error",
+                   "1.5,-1,1,-1,1,1", "--max-iter", "600", "--quiet", "--out", str(out)])
     assert rc == 0 and (out / "difference_initial.png").is_file() and (out / "difference_final.png").is_file()
     import json
 
@@ -115,8 +116,7 @@ def test_a_coarse_roi_outside_the_volume_is_refused_with_one_that_fits(tmp_path,
     --coarse-roi (not the probe) and the largest coarse ROI that fits, which then runs."""
     from sonoservo import cli
 
-    base = ["positioning", "--phantom-size", "small", "--image-size", "90x90", "--roi-size", "60x80", "--smoothing",
-            "4,2", "--max-iter", "3", "--quiet"]
+    base = ["positioning", *SMALL_PROBE, "--smoothing", "4,2", "--max-iter", "3", "--quiet"]
     assert cli.main(base + ["--coarse-roi", "90x90", "--out", str(tmp_path / "a")]) == 2
     err = capsys.readouterr().err
     m = re.search(r"--coarse-roi: the ROI of the coarse levels \(90x90 pixels\) is \d+% outside .* at this pose "
